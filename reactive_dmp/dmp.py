@@ -1,0 +1,418 @@
+"""Discrete DMPs: the reference formulation (REFERENCE §1), fitting, targets and batched unrolls.
+
+Notation (one home for the DMP equations in this project; all vectors are in the DMP's local frame):
+
+* ``tau_r = 0.5 / T`` (T = movement duration, s); explicit Euler with step ``dt``.
+* canonical system, 2nd order (default): ``v' = tau_r * alpha_v * (beta_v * (0 - x) - v)``,
+  ``x' = tau_r * v``, ``x0 = 1, v0 = 0``; 1st order (the paper's eq. 2): ``s' = -tau_r * alpha_s * s``.
+* goal filter: ``g' = tau_r * alpha_g * (G - g)``, ``g0 = y0`` at unroll.
+* transformation system: ``z' = tau_r * (alpha_z * (beta_z * (g - y) - z) + f + C_t)``, ``y' = tau_r * z``.
+* forcing term: ``f = sum_i(psi_i * w_i) / sum_i(psi_i) * v`` (2nd order) or ``* s * a`` (1st order,
+  ``a`` the ratio of start-goal distances, the paper's amplitude scaling).
+
+One reference step, in this order: ``f`` from (x, v); ``y += yd * dt`` (old yd);
+``zd = tau_r * (alpha_z * (beta_z * (g - y) - z) + f + C_t)`` (new y); ``ydd = tau_r * zd``;
+``yd = tau_r * z`` (old z); ``z += zd * dt``; then x, v and g advance by explicit Euler. An unroll of
+duration T has ``N = round(T / dt) + 1`` steps and records each step's output, so its first sample
+is the start.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .frames import FrameRule, LocalFrame, as_point
+
+CanonicalOrder = Literal[1, 2]
+
+
+@dataclass(frozen=True)
+class DMPConfig:
+    """Constants of the DMP (REFERENCE §1 defaults)."""
+
+    alpha_z: float = 25.0
+    beta_z: float = 6.25
+    alpha_g: float = 12.5
+    alpha_v: float = 25.0
+    beta_v: float = 6.25
+    alpha_s: float = 25.0 / 3.0
+    n_basis: int = 25
+    dt: float = 1.0 / 300.0
+    canonical_order: CanonicalOrder = 2
+    scale_amplitude: bool = False
+
+    def __post_init__(self) -> None:
+        if self.canonical_order not in (1, 2):
+            raise ValueError(f"canonical_order must be 1 or 2, got {self.canonical_order}")
+        if self.n_basis < 2:
+            raise ValueError(f"n_basis must be at least 2, got {self.n_basis}")
+        if not (np.isfinite(self.dt) and self.dt > 0):
+            raise ValueError(f"dt must be a positive number, got {self.dt}")
+
+    @classmethod
+    def paper(cls, **kw: float) -> DMPConfig:
+        """The paper's variant: 1st-order canonical system with amplitude scaling (eq. 1-3)."""
+        return cls(canonical_order=1, scale_amplitude=True, **kw)  # type: ignore[arg-type]
+
+    def basis(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Basis centres ``c`` (K,) in phase and precisions ``D`` (K,)."""
+        t = np.linspace(0.0, 0.5, self.n_basis)
+        if self.canonical_order == 2:
+            h = self.alpha_v / 2.0  # 2nd-order system is critically damped: x = (1 + h t) e^{-h t}
+            c = (1.0 + h * t) * np.exp(-h * t)
+        else:
+            c = np.exp(-self.alpha_s * t)
+        d = 1.0 / (0.55 * np.diff(c)) ** 2
+        return c, np.append(d, d[-1])
+
+
+def tau_reciprocal(duration: ArrayLike) -> NDArray[np.float64]:
+    """``tau_r = 0.5 / T`` for durations T (s); raises ValueError for non-positive T."""
+    t = np.asarray(duration, dtype=float)
+    if not np.all(np.isfinite(t)) or np.any(t <= 0):
+        raise ValueError(f"duration must be positive and finite, got {t.tolist()}")
+    return 0.5 / t
+
+
+def n_steps(duration: float, dt: float) -> int:
+    """Number of samples of an unroll of ``duration`` s at step ``dt`` s (start included)."""
+    return int(round(duration / dt)) + 1
+
+
+def _phase_weights(cfg: DMPConfig, x: NDArray, v: NDArray) -> NDArray:
+    """Normalised, phase-modulated basis activations (S, K): f = weights @ w.T."""
+    c, d = cfg.basis()
+    psi = np.exp(-0.5 * d * (x[:, None] - c) ** 2)
+    gate = v if cfg.canonical_order == 2 else x
+    return psi * (gate / psi.sum(axis=1))[:, None]
+
+
+@dataclass
+class Primitive:
+    """A Cartesian position DMP learned in its own local frame.
+
+    Attributes:
+        weights: (3, K) forcing-term weights, local frame.
+        duration: T of the demonstrations, s.
+        start, goal: (3,) the demonstrations' mean start and goal, world frame, m.
+        frame_rule: how the local frame is built from start and goal ("reference", "paper" or
+            "identity"; "identity" means no local frame).
+        config: the DMP constants.
+    """
+
+    weights: NDArray[np.float64]
+    duration: float
+    start: NDArray[np.float64]
+    goal: NDArray[np.float64]
+    frame_rule: FrameRule = "reference"
+    config: DMPConfig = field(default_factory=DMPConfig)
+
+    def __post_init__(self) -> None:
+        self.weights = np.asarray(self.weights, dtype=float)
+        if self.weights.shape != (3, self.config.n_basis):
+            raise ValueError(f"weights must have shape (3, {self.config.n_basis}), got {self.weights.shape}")
+        if not np.all(np.isfinite(self.weights)):
+            raise ValueError("weights must be finite")
+        tau_reciprocal(self.duration)  # validates
+        self.duration = float(self.duration)
+        self.start = as_point(self.start, "start")
+        self.goal = as_point(self.goal, "goal")
+        self.frame  # validates start != goal
+
+    @property
+    def frame(self) -> LocalFrame:
+        """The local frame of the demonstrations' mean start and goal."""
+        return LocalFrame.from_start_goal(self.start, self.goal, self.frame_rule)
+
+    @property
+    def amplitude(self) -> float:
+        """Start-goal distance of the demonstrations, m (the denominator of the paper's ``a``)."""
+        return float(np.linalg.norm(self.goal - self.start))
+
+    def with_config(self, **changes: object) -> Primitive:
+        return replace(self, config=replace(self.config, **changes))
+
+    def to_json_dict(self) -> dict:
+        cfg = self.config
+        return {
+            "format": "reactive_dmp.primitive/1",
+            "weights": self.weights.tolist(), "duration": self.duration,
+            "start": self.start.tolist(), "goal": self.goal.tolist(), "frame_rule": self.frame_rule,
+            "config": {k: getattr(cfg, k) for k in cfg.__dataclass_fields__},
+        }
+
+    @classmethod
+    def from_json_dict(cls, data: dict) -> Primitive:
+        if not isinstance(data, dict) or data.get("format") != "reactive_dmp.primitive/1":
+            raise ValueError("not a reactive_dmp.primitive/1 description")
+        try:
+            cfg = DMPConfig(**data.get("config", {}))
+            return cls(weights=np.asarray(data["weights"], dtype=float), duration=float(data["duration"]),
+                       start=np.asarray(data["start"], dtype=float), goal=np.asarray(data["goal"], dtype=float),
+                       frame_rule=data.get("frame_rule", "reference"), config=cfg)
+        except KeyError as exc:
+            raise ValueError(f"primitive description lacks field {exc.args[0]!r}") from exc
+        except TypeError as exc:
+            raise ValueError(f"invalid primitive description: {exc}") from exc
+
+
+def load_authors_primitive(directory: str | Path) -> Primitive:
+    """Load a primitive in the authors' ``learned_prims_params/position/primK/`` layout.
+
+    Files (whitespace-separated text): ``w`` (3 x K), ``tau`` (s), ``start_global``, ``goal_global``
+    (m, world), ``canonical_sys_order``, ``ctraj_local_coordinate_frame_selection`` (0 none, 1 the
+    reference blend, 2 the paper's rule).
+    """
+    d = Path(directory)
+    if not d.is_dir():
+        raise ValueError(f"primitive directory {str(d)!r} does not exist")
+
+    def read(name: str) -> NDArray[np.float64]:
+        path = d / name
+        if not path.is_file():
+            raise ValueError(f"primitive directory {str(d)!r} lacks {name!r}")
+        try:
+            return np.atleast_1d(np.loadtxt(path, dtype=float))
+        except ValueError as exc:
+            raise ValueError(f"{name}: not a numeric table ({exc})") from exc
+
+    w = np.atleast_2d(read("w"))
+    order = int(read("canonical_sys_order")[0]) if (d / "canonical_sys_order").is_file() else 2
+    sel = int(read("ctraj_local_coordinate_frame_selection")[0]) \
+        if (d / "ctraj_local_coordinate_frame_selection").is_file() else 1
+    rules: dict[int, FrameRule] = {0: "identity", 1: "reference", 2: "paper"}
+    if sel not in rules:
+        raise ValueError(f"unsupported local frame selection {sel} (supported: {sorted(rules)})")
+    cfg = DMPConfig(n_basis=w.shape[1], canonical_order=order)  # type: ignore[arg-type]
+    return Primitive(weights=w, duration=float(read("tau")[0]), start=read("start_global"),
+                     goal=read("goal_global"), frame_rule=rules[sel], config=cfg)
+
+
+# --- fitting ------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """A sampled end-effector trajectory, world frame.
+
+    Attributes:
+        t: (N,) time stamps, s, strictly increasing and evenly spaced.
+        positions, velocities, accelerations: (N, 3) in m, m/s, m/s^2.
+    """
+
+    t: NDArray[np.float64]
+    positions: NDArray[np.float64]
+    velocities: NDArray[np.float64]
+    accelerations: NDArray[np.float64]
+
+    @classmethod
+    def from_positions(cls, t: ArrayLike, positions: ArrayLike) -> Trajectory:
+        """Derivatives by second-order finite differences (``numpy.gradient``)."""
+        t = np.asarray(t, dtype=float)
+        y = np.asarray(positions, dtype=float)
+        yd = np.gradient(y, t, axis=0)
+        return cls(t, y, yd, np.gradient(yd, t, axis=0))
+
+    def __post_init__(self) -> None:
+        t = np.asarray(self.t, dtype=float)
+        if t.ndim != 1 or t.size < 3:
+            raise ValueError(f"trajectory time must be a vector of at least 3 samples, got shape {t.shape}")
+        for name in ("positions", "velocities", "accelerations"):
+            arr = np.asarray(getattr(self, name), dtype=float)
+            if arr.shape != (t.size, 3):
+                raise ValueError(f"trajectory {name} must have shape ({t.size}, 3), got {arr.shape}")
+            if not np.all(np.isfinite(arr)):
+                raise ValueError(f"trajectory {name} contains NaN or Inf")
+            object.__setattr__(self, name, arr)
+        if not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
+            raise ValueError("trajectory time must be finite and strictly increasing")
+        object.__setattr__(self, "t", t)
+
+    @property
+    def duration(self) -> float:
+        return float(self.t[-1] - self.t[0])
+
+    @property
+    def dt(self) -> float:
+        return float(np.mean(np.diff(self.t)))
+
+
+def _simulate_phase_goal(cfg: DMPConfig, n: int, dt: float, tau_r: float, g0: NDArray, goal: NDArray):
+    """Phase (x, v) (n,) and goal g (n, 3) along a demonstration, by the unroll's Euler scheme."""
+    x = np.empty(n)
+    v = np.empty(n)
+    g = np.empty((n, 3))
+    xs, vs, gs = 1.0, 0.0, g0.astype(float).copy()
+    for i in range(n):
+        x[i], v[i], g[i] = xs, vs, gs
+        if cfg.canonical_order == 2:
+            xd = tau_r * vs
+            vd = tau_r * cfg.alpha_v * (cfg.beta_v * (0.0 - xs) - vs)
+            xs, vs = xs + xd * dt, vs + vd * dt
+        else:
+            xs = xs - tau_r * cfg.alpha_s * xs * dt
+            vs = 0.0
+        gs = gs + tau_r * cfg.alpha_g * (goal - gs) * dt
+    if cfg.canonical_order == 1:
+        v[:] = 0.0
+    return x, v, g
+
+
+def _transform_terms(cfg: DMPConfig, traj_local: tuple[NDArray, NDArray, NDArray], duration: float,
+                     dt: float, goal: NDArray):
+    """Phase, goal trajectory and the spring-damper residual ``a/tau_r^2 - alpha_z(beta_z(g-y) - yd/tau_r)``."""
+    y, yd, ydd = traj_local
+    tau_r = float(tau_reciprocal(duration))
+    # g0 makes the target continuous at t = 0 (REFERENCE §1).
+    g0 = ((ydd[0] / tau_r**2) / cfg.alpha_z + yd[0] / tau_r) / cfg.beta_z + y[0]
+    x, v, g = _simulate_phase_goal(cfg, y.shape[0], dt, tau_r, g0, goal)
+    residual = ydd / tau_r**2 - cfg.alpha_z * (cfg.beta_z * (g - y) - yd / tau_r)
+    return x, v, residual
+
+
+def fit_primitive(
+    demos: Sequence[Trajectory], *, config: DMPConfig | None = None, frame_rule: FrameRule = "reference",
+    regularization: float = 1e-10,
+) -> Primitive:
+    """Fit forcing-term weights to one or many demonstrations (REFERENCE §1).
+
+    Each demonstration is expressed in its own local frame (its own start and goal) with its own
+    duration; the weights solve the per-basis weighted least squares over all stacked samples.
+
+    Returns:
+        A primitive whose start, goal and duration are the demonstrations' means (world frame).
+    """
+    cfg = config or DMPConfig()
+    if len(demos) == 0:
+        raise ValueError("fit_primitive needs at least one demonstration")
+    c, d = cfg.basis()
+    num = np.zeros((3, cfg.n_basis))
+    den = np.zeros(cfg.n_basis)
+    for k, demo in enumerate(demos):
+        if not isinstance(demo, Trajectory):
+            raise ValueError(f"demonstration {k} must be a Trajectory, got {type(demo).__name__}")
+    distances = [float(np.linalg.norm(demo.positions[-1] - demo.positions[0])) for demo in demos]
+    mean_distance = float(np.mean(distances))
+    for demo, distance in zip(demos, distances, strict=True):
+        frame = LocalFrame.from_start_goal(demo.positions[0], demo.positions[-1], frame_rule)
+        local = (frame.points_to_local(demo.positions), frame.vectors_to_local(demo.velocities),
+                 frame.vectors_to_local(demo.accelerations))
+        x, v, residual = _transform_terms(cfg, local, demo.duration, demo.dt, local[0][-1])
+        # Locally weighted regression per basis function: f_t ~ w_i * gate, weighted by psi_i.
+        psi = np.exp(-0.5 * d * (x[:, None] - c) ** 2)  # (N, K)
+        gate = v if cfg.canonical_order == 2 else x
+        if cfg.scale_amplitude:
+            gate = gate * (distance / mean_distance)
+        num += ((psi * gate[:, None]).T @ residual).T
+        den += (psi * gate[:, None] ** 2).sum(axis=0)
+    weights = num / (den + regularization)
+    starts = np.mean([demo.positions[0] for demo in demos], axis=0)
+    goals = np.mean([demo.positions[-1] for demo in demos], axis=0)
+    duration = float(np.mean([demo.duration for demo in demos]))
+    return Primitive(weights=weights, duration=duration, start=starts, goal=goals, frame_rule=frame_rule,
+                     config=cfg)
+
+
+def coupling_term_targets(
+    primitive: Primitive, demo: Trajectory, *, frame: LocalFrame | None = None,
+) -> tuple[NDArray[np.float64], tuple[NDArray, NDArray, NDArray]]:
+    """The coupling term a demonstration implies relative to the baseline (REFERENCE §3, paper eq. 7).
+
+    ``C_t = a/tau_r^2 - alpha_z*(beta_z*(g - y) - v/tau_r) - f_baseline(x, v)`` with G the baseline's
+    goal, g0 from the demonstration's own first state and the demonstration's own duration.
+
+    Args:
+        primitive: the baseline primitive.
+        demo: an avoidance demonstration (world frame).
+        frame: local frame to use; default the primitive's own frame.
+
+    Returns:
+        C_t (N, 3), local frame, and the demonstration's (positions, velocities, accelerations) in that
+        local frame, each (N, 3).
+    """
+    cfg = primitive.config
+    frame = frame or primitive.frame
+    local = (frame.points_to_local(demo.positions), frame.vectors_to_local(demo.velocities),
+             frame.vectors_to_local(demo.accelerations))
+    goal_local = frame.points_to_local(primitive.goal)
+    x, v, residual = _transform_terms(cfg, local, demo.duration, demo.dt, goal_local)
+    f = _phase_weights(cfg, x, v) @ primitive.weights.T
+    return residual - f, local
+
+
+# --- stepping and unrolling ---------------------------------------------------------------------------
+
+
+@dataclass
+class DMPState:
+    """Batched DMP state, local frame. Arrays have a leading batch axis S.
+
+    y, yd, ydd: (S, 3) position (m), velocity (m/s), acceleration (m/s^2); z: (S, 3) scaled velocity;
+    g: (S, 3) filtered goal; goal: (S, 3) target goal G; x, v: (S,) phase; tau_r: (S,) 0.5/T;
+    amplitude: (S,) forcing-term scale.
+    """
+
+    y: NDArray[np.float64]
+    z: NDArray[np.float64]
+    yd: NDArray[np.float64]
+    ydd: NDArray[np.float64]
+    g: NDArray[np.float64]
+    goal: NDArray[np.float64]
+    x: NDArray[np.float64]
+    v: NDArray[np.float64]
+    tau_r: NDArray[np.float64]
+    amplitude: NDArray[np.float64]
+
+    @classmethod
+    def initial(cls, start: NDArray, goal: NDArray, duration: ArrayLike, amplitude: ArrayLike = 1.0) -> DMPState:
+        start = np.atleast_2d(np.asarray(start, dtype=float))
+        goal = np.atleast_2d(np.asarray(goal, dtype=float))
+        s = start.shape[0]
+        tau_r = np.broadcast_to(tau_reciprocal(duration), (s,)).astype(float)
+        return cls(y=start.copy(), z=np.zeros((s, 3)), yd=np.zeros((s, 3)), ydd=np.zeros((s, 3)),
+                   g=start.copy(), goal=goal.copy(), x=np.ones(s), v=np.zeros(s), tau_r=tau_r,
+                   amplitude=np.broadcast_to(np.asarray(amplitude, dtype=float), (s,)).astype(float))
+
+    def copy(self) -> DMPState:
+        return DMPState(**{k: np.array(getattr(self, k)) for k in self.__dataclass_fields__})
+
+
+def dmp_step(cfg: DMPConfig, weights: NDArray, s: DMPState, coupling: NDArray | None, dt: float,
+             active: NDArray | None = None) -> None:
+    """Advance the batched state ``s`` by one reference step in place (see the module docstring).
+
+    Args:
+        cfg: DMP constants.
+        weights: (3, K) forcing-term weights.
+        s: the state (modified in place).
+        coupling: (S, 3) coupling term C_t, or None for none.
+        dt: step, s.
+        active: optional (S,) bool; rows that are False keep their state (finished unrolls).
+    """
+    f = (_phase_weights(cfg, s.x, s.v) @ weights.T) * s.amplitude[:, None]
+    tr = s.tau_r[:, None]
+    y = s.y + s.yd * dt
+    zd = tr * (cfg.alpha_z * (cfg.beta_z * (s.g - y) - s.z) + f + (0.0 if coupling is None else coupling))
+    ydd = tr * zd
+    yd = tr * s.z
+    z = s.z + zd * dt
+    if cfg.canonical_order == 2:
+        xd = s.tau_r * s.v
+        vd = s.tau_r * cfg.alpha_v * (cfg.beta_v * (0.0 - s.x) - s.v)
+        x, v = s.x + xd * dt, s.v + vd * dt
+    else:
+        x, v = s.x - s.tau_r * cfg.alpha_s * s.x * dt, s.v
+    g = s.g + tr * cfg.alpha_g * (s.goal - s.g) * dt
+    if active is None:
+        s.y, s.z, s.yd, s.ydd, s.x, s.v, s.g = y, z, yd, ydd, x, v, g
+    else:
+        a3 = active[:, None]
+        s.y, s.z, s.yd, s.ydd = (np.where(a3, y, s.y), np.where(a3, z, s.z), np.where(a3, yd, s.yd),
+                                 np.where(a3, ydd, s.ydd))
+        s.x, s.v, s.g = np.where(active, x, s.x), np.where(active, v, s.v), np.where(a3, g, s.g)

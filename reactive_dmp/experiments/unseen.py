@@ -1,0 +1,85 @@
+"""The unseen-settings experiment (paper Table III; REFERENCE §8).
+
+63 spheres of radius 5 cm on a world-axis grid around the primitive's straight path; each is
+unrolled with the primitive's own start, goal and duration, and scored by the normalised distance to
+the true sphere and the final distance to the goal.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..coupling import CouplingModel
+from ..dmp import Primitive
+from ..metrics import goal_distance, normalized_distance, summarize
+from ..obstacles import reference_sphere_points
+from ..planning import Rollout, rollout
+from ..postprocess import PostProcessing
+
+SPHERE_RADIUS = 0.05  # m
+LATERAL_OFFSETS = (-0.025, 0.0, 0.025)  # m, around the start-goal midpoint in world y and z
+N_ALONG = 7
+
+# Paper, Table III (hits of 63; mean normalised distance where reported).
+PAPER_TABLE_III = {
+    "initial": {"hits": 35},
+    "sphere": {"hits": 2},
+    "cube": {"hits": 0},
+    "cylinder": {"hits": 1, "obstacle_distance_mean": 1.704},
+}
+
+
+def unseen_sphere_centers(start: NDArray[np.float64], goal: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(63, 3) sphere centres, world frame, in the reference order ``iy + 3*ix + 21*iz``."""
+    xs = np.linspace(start[0], goal[0], N_ALONG)
+    spacing = xs[1] - xs[0]
+    xs[0] -= spacing
+    xs[-1] += spacing
+    mid = 0.5 * (np.asarray(start) + np.asarray(goal))
+    ys = mid[1] + np.asarray(LATERAL_OFFSETS)
+    zs = mid[2] + np.asarray(LATERAL_OFFSETS)
+    centers = [(xs[ix], ys[iy], zs[iz]) for iz in range(3) for ix in range(N_ALONG) for iy in range(3)]
+    return np.asarray(centers)
+
+
+@dataclass
+class UnseenResult:
+    centers: NDArray[np.float64]
+    min_distance: NDArray[np.float64]
+    min_step: NDArray[np.int64]
+    goal_distance: NDArray[np.float64]
+    rollout: Rollout
+
+    @property
+    def hits(self) -> NDArray[np.bool_]:
+        return self.min_distance <= 0.0
+
+    def summary(self) -> dict[str, float | int]:
+        return summarize(self.min_distance, self.goal_distance)
+
+    def to_json_dict(self) -> dict:
+        return {
+            "summary": self.summary(),
+            "settings": [
+                {"index": i + 1, "center": c.tolist(), "min_distance": float(d), "min_step": int(k),
+                 "goal_distance": float(g), "hit": bool(d <= 0.0)}
+                for i, (c, d, k, g) in enumerate(
+                    zip(self.centers, self.min_distance, self.min_step, self.goal_distance, strict=True))
+            ],
+        }
+
+
+def run_unseen(primitive: Primitive, model: CouplingModel | None = None, *,
+               post: PostProcessing | None = None) -> UnseenResult:
+    """Unroll the primitive against the 63 unseen spheres (batched) and score each."""
+    centers = unseen_sphere_centers(primitive.start, primitive.goal)
+    points = np.stack([reference_sphere_points(c, SPHERE_RADIUS) for c in centers])
+    ro = rollout(primitive, obstacle_points=[points], model=model, post=post,
+                 starts=np.broadcast_to(primitive.start, centers.shape),
+                 goals=np.broadcast_to(primitive.goal, centers.shape))
+    d = normalized_distance(ro.positions, centers[:, None, :], SPHERE_RADIUS)
+    return UnseenResult(centers=centers, min_distance=d.min(axis=1), min_step=d.argmin(axis=1),
+                        goal_distance=goal_distance(ro.final_positions(), primitive.goal), rollout=ro)

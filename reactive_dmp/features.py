@@ -1,0 +1,89 @@
+"""Coupling-term features (REFERENCE §4), batched, local frame.
+
+The 17 features of a state (end-effector position ``p``, velocity ``v``) against one obstacle given
+by its points ``o_k``:
+
+====== =====================================================================================
+index  feature
+====== =====================================================================================
+0-2    ``o_c - p``, ``o_c`` the mean of the obstacle points
+3-11   ``o_(j) - p`` for the 3 points nearest ``p``, ordered [p1x p2x p3x p1y p2y p3y p1z p2z p3z]
+12-14  ``(T / 0.5) * v`` (duration-normalised velocity, which makes the features tau-invariant)
+15     ``|o_c - p|``
+16     cos of the angle between ``o_(1) - p`` and ``v``; -1 when ``|v| = 0``
+====== =====================================================================================
+
+(0-based here; REFERENCE numbers them from 1.)
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+N_FEATURES = 17
+N_NEAREST = 3
+REFERENCE_DURATION = 0.5  # s; the tau_r = 0.5 / T convention
+FEATURE_NAMES: tuple[str, ...] = (
+    "oc_minus_p_x", "oc_minus_p_y", "oc_minus_p_z",
+    "near1_x", "near2_x", "near3_x", "near1_y", "near2_y", "near3_y", "near1_z", "near2_z", "near3_z",
+    "v_scaled_x", "v_scaled_y", "v_scaled_z",
+    "dist_oc", "cos_near1_v",
+)
+
+
+def _check(p: ArrayLike, v: ArrayLike, obstacle_points: ArrayLike) -> tuple[NDArray, NDArray, NDArray]:
+    p = np.asarray(p, dtype=float)
+    v = np.asarray(v, dtype=float)
+    o = np.asarray(obstacle_points, dtype=float)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"p must have shape (B, 3), got {p.shape}")
+    if v.shape != p.shape:
+        raise ValueError(f"v must have the shape of p {p.shape}, got {v.shape}")
+    if o.ndim == 2:
+        o = np.broadcast_to(o, (p.shape[0], *o.shape))
+    if o.ndim != 3 or o.shape[0] != p.shape[0] or o.shape[2] != 3:
+        raise ValueError(f"obstacle_points must have shape (B, P, 3) or (P, 3), got {o.shape}")
+    if o.shape[1] == 0:
+        raise ValueError("obstacle_points is empty: an obstacle needs at least one point")
+    return p, v, o
+
+
+def obstacle_features(
+    p: ArrayLike, v: ArrayLike, obstacle_points: ArrayLike, duration: ArrayLike
+) -> NDArray[np.float64]:
+    """The 17 features for a batch of states against one obstacle each.
+
+    Args:
+        p: (B, 3) end-effector positions, local frame, m.
+        v: (B, 3) end-effector velocities, local frame, m/s.
+        obstacle_points: (B, P, 3) obstacle points (or (P, 3) shared by the batch), local frame, m.
+        duration: scalar or (B,) movement duration T, s.
+
+    Returns:
+        (B, 17) features, in the order of :data:`FEATURE_NAMES`. With fewer than 3 points the farthest
+        available one is repeated.
+    """
+    p, v, o = _check(p, v, obstacle_points)
+    b, n_pts = o.shape[0], o.shape[1]
+    rel = o - p[:, None, :]  # (B, P, 3)
+    dist2 = np.einsum("bpk,bpk->bp", rel, rel)
+    order = np.argsort(dist2, axis=1, kind="stable")[:, :N_NEAREST]
+    if n_pts < N_NEAREST:
+        order = np.concatenate([order, np.repeat(order[:, -1:], N_NEAREST - n_pts, axis=1)], axis=1)
+    nearest = np.take_along_axis(rel, order[:, :, None], axis=1)  # (B, 3, 3): [point j, axis]
+    oc = rel.mean(axis=1)
+    scale = np.broadcast_to(np.asarray(duration, dtype=float) / REFERENCE_DURATION, (b,))
+    out = np.empty((b, N_FEATURES))
+    out[:, 0:3] = oc
+    out[:, 3:12] = nearest.transpose(0, 2, 1).reshape(b, 9)
+    out[:, 12:15] = v * scale[:, None]
+    out[:, 15] = np.sqrt(np.einsum("bk,bk->b", oc, oc))
+    n1 = nearest[:, 0, :]
+    speed = np.sqrt(np.einsum("bk,bk->b", v, v))
+    denom = np.sqrt(np.einsum("bk,bk->b", n1, n1)) * speed
+    moving = denom > 0
+    cos = np.full(b, -1.0)
+    cos[moving] = np.einsum("bk,bk->b", n1[moving], v[moving]) / denom[moving]
+    out[:, 16] = cos
+    return out

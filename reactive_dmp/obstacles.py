@@ -1,0 +1,289 @@
+"""Obstacles: spheres, boxes, cylinders and raw point clouds.
+
+Every obstacle gives the point set the coupling features use (``points``, world frame, m) and the
+true signed distance from query points to its surface (``signed_distance``: negative inside).
+Poses are a position (m, world) and a unit quaternion in (w, x, y, z) order: rotation to the world
+frame from the obstacle's own frame.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field, replace
+from typing import Any, ClassVar
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .frames import as_point, matrix_to_quat_wxyz, quat_wxyz_to_matrix
+
+_IDENTITY_WXYZ = (1.0, 0.0, 0.0, 0.0)
+
+
+def _positive(value: float, name: str) -> float:
+    value = float(value)
+    if not np.isfinite(value) or value <= 0:
+        raise ValueError(f"{name} must be a positive finite number, got {value}")
+    return value
+
+
+def _quat(value: ArrayLike) -> NDArray[np.float64]:
+    q = np.asarray(value, dtype=float)
+    if q.shape != (4,) or not np.all(np.isfinite(q)) or np.linalg.norm(q) < 1e-9:
+        raise ValueError(f"wxyz must be a finite non-zero quaternion of shape (4,), got {q.tolist()}")
+    return q / np.linalg.norm(q)
+
+
+def reference_sphere_points(center: ArrayLike, radius: float) -> NDArray[np.float64]:
+    """The reference code's 35-point sphere cloud (REFERENCE §8).
+
+    Polar angles {pi/5, 2pi/5, 3pi/5, 4pi/5} x 8 azimuths (0, pi/4, ... 7pi/4), then both poles, then
+    the centre. Returns (35, 3) points, world frame, m.
+    """
+    c = as_point(center, "center")
+    r = _positive(radius, "radius")
+    polar = np.pi * np.arange(1, 5) / 5.0
+    azimuth = 2.0 * np.pi * np.arange(8) / 8.0
+    pol, az = np.meshgrid(polar, azimuth, indexing="ij")
+    shell = np.stack([np.sin(pol) * np.cos(az), np.sin(pol) * np.sin(az), np.cos(pol)], -1).reshape(-1, 3)
+    unit = np.vstack([shell, [[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]]])
+    return np.vstack([c + r * unit, c[None]])
+
+
+class Obstacle(ABC):
+    """An obstacle in the world frame."""
+
+    kind: ClassVar[str]
+
+    @abstractmethod
+    def points(self) -> NDArray[np.float64]:
+        """(P, 3) points representing the obstacle for the coupling features, world frame, m."""
+
+    @abstractmethod
+    def signed_distance(self, query: ArrayLike) -> NDArray[np.float64]:
+        """Signed distance (...,) in m from query points (..., 3) to the surface; negative inside."""
+
+    @abstractmethod
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready description; ``obstacle_from_dict`` inverts it."""
+
+    @property
+    def center(self) -> NDArray[np.float64]:
+        """(3,) the obstacle's centre, world frame, m."""
+        return self.points().mean(axis=0)
+
+    @abstractmethod
+    def moved(self, position: ArrayLike | None = None, wxyz: ArrayLike | None = None) -> Obstacle:
+        """A copy at a new pose (world frame); ``None`` keeps that part of the pose."""
+
+
+@dataclass(frozen=True)
+class _Posed(Obstacle):
+    position: NDArray[np.float64]
+    wxyz: NDArray[np.float64] = field(default_factory=lambda: np.array(_IDENTITY_WXYZ))
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "position", as_point(self.position, "position"))
+        object.__setattr__(self, "wxyz", _quat(self.wxyz))
+
+    @property
+    def rotation(self) -> NDArray[np.float64]:
+        """(3, 3) rotation to the world frame from the obstacle frame."""
+        return quat_wxyz_to_matrix(self.wxyz)
+
+    @property
+    def center(self) -> NDArray[np.float64]:
+        return self.position.copy()
+
+    def _to_own_frame(self, query: ArrayLike) -> NDArray[np.float64]:
+        q = np.asarray(query, dtype=float)
+        if q.shape[-1:] != (3,):
+            raise ValueError(f"query points must have shape (..., 3), got {q.shape}")
+        return (q - self.position) @ self.rotation
+
+    def _to_world(self, local: NDArray[np.float64]) -> NDArray[np.float64]:
+        return local @ self.rotation.T + self.position
+
+    def moved(self, position: ArrayLike | None = None, wxyz: ArrayLike | None = None) -> Obstacle:
+        return replace(
+            self,
+            position=self.position if position is None else np.asarray(position, dtype=float),
+            wxyz=self.wxyz if wxyz is None else np.asarray(wxyz, dtype=float),
+        )
+
+    def _pose_dict(self) -> dict[str, Any]:
+        return {"kind": self.kind, "position": self.position.tolist(), "wxyz": self.wxyz.tolist()}
+
+
+@dataclass(frozen=True)
+class Sphere(_Posed):
+    """A sphere of ``radius`` m; its feature points are the reference's 35-point cloud."""
+
+    radius: float = 0.05
+    kind: ClassVar[str] = "sphere"
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        object.__setattr__(self, "radius", _positive(self.radius, "radius"))
+
+    def points(self) -> NDArray[np.float64]:
+        return reference_sphere_points(self.position, self.radius)
+
+    def signed_distance(self, query: ArrayLike) -> NDArray[np.float64]:
+        q = np.asarray(query, dtype=float)
+        return np.linalg.norm(q - self.position, axis=-1) - self.radius
+
+    def to_dict(self) -> dict[str, Any]:
+        return {**self._pose_dict(), "radius": self.radius}
+
+
+@dataclass(frozen=True)
+class Box(_Posed):
+    """A box with full edge lengths ``size`` (3,) m along its own axes."""
+
+    size: NDArray[np.float64] = field(default_factory=lambda: np.array([0.1, 0.1, 0.1]))
+    points_per_edge: int = 4
+    kind: ClassVar[str] = "box"
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        size = np.asarray(self.size, dtype=float)
+        if size.shape != (3,) or not np.all(np.isfinite(size)) or np.any(size <= 0):
+            raise ValueError(f"size must be three positive finite lengths, got {size.tolist()}")
+        object.__setattr__(self, "size", size)
+        if int(self.points_per_edge) < 2:
+            raise ValueError("points_per_edge must be at least 2")
+
+    def points(self) -> NDArray[np.float64]:
+        # A grid on each face (corners, edges and face interiors) plus the centre.
+        n = int(self.points_per_edge)
+        u = np.linspace(-0.5, 0.5, n)
+        grid = np.stack(np.meshgrid(u, u, u, indexing="ij"), -1).reshape(-1, 3)
+        on_surface = np.any(np.isclose(np.abs(grid), 0.5), axis=1)
+        local = np.vstack([grid[on_surface] * self.size, np.zeros((1, 3))])
+        return self._to_world(local)
+
+    def signed_distance(self, query: ArrayLike) -> NDArray[np.float64]:
+        d = np.abs(self._to_own_frame(query)) - 0.5 * self.size
+        outside = np.linalg.norm(np.maximum(d, 0.0), axis=-1)
+        inside = np.minimum(np.max(d, axis=-1), 0.0)
+        return outside + inside
+
+    def to_dict(self) -> dict[str, Any]:
+        return {**self._pose_dict(), "size": self.size.tolist()}
+
+
+@dataclass(frozen=True)
+class Cylinder(_Posed):
+    """A capped cylinder of ``radius`` and ``height`` m along its own z-axis, centred at its position."""
+
+    radius: float = 0.025
+    height: float = 0.19
+    rings: int = 5
+    points_per_ring: int = 6
+    kind: ClassVar[str] = "cylinder"
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        object.__setattr__(self, "radius", _positive(self.radius, "radius"))
+        object.__setattr__(self, "height", _positive(self.height, "height"))
+        if int(self.rings) < 2 or int(self.points_per_ring) < 3:
+            raise ValueError("rings must be >= 2 and points_per_ring >= 3")
+
+    def points(self) -> NDArray[np.float64]:
+        # Rings on the mantle (including both rims), the two cap centres and the axis midpoint.
+        zs = np.linspace(-0.5, 0.5, int(self.rings)) * self.height
+        az = 2.0 * np.pi * np.arange(int(self.points_per_ring)) / int(self.points_per_ring)
+        zz, aa = np.meshgrid(zs, az, indexing="ij")
+        mantle = np.stack([self.radius * np.cos(aa), self.radius * np.sin(aa), zz], -1).reshape(-1, 3)
+        axis = np.array([[0.0, 0.0, -0.5 * self.height], [0.0, 0.0, 0.5 * self.height], [0.0, 0.0, 0.0]])
+        return self._to_world(np.vstack([mantle, axis]))
+
+    def signed_distance(self, query: ArrayLike) -> NDArray[np.float64]:
+        q = self._to_own_frame(query)
+        d_radial = np.linalg.norm(q[..., :2], axis=-1) - self.radius
+        d_axial = np.abs(q[..., 2]) - 0.5 * self.height
+        d = np.stack([d_radial, d_axial], -1)
+        outside = np.linalg.norm(np.maximum(d, 0.0), axis=-1)
+        inside = np.minimum(np.max(d, axis=-1), 0.0)
+        return outside + inside
+
+    def to_dict(self) -> dict[str, Any]:
+        return {**self._pose_dict(), "radius": self.radius, "height": self.height}
+
+
+@dataclass(frozen=True)
+class PointCloud(Obstacle):
+    """An obstacle known only as measured points (e.g. motion-capture markers), world frame, m.
+
+    Its signed distance is the distance to the nearest point (a point cloud has no inside).
+    """
+
+    cloud: NDArray[np.float64]
+    kind: ClassVar[str] = "points"
+
+    def __post_init__(self) -> None:
+        pts = np.asarray(self.cloud, dtype=float)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise ValueError(f"obstacle points must have shape (P, 3), got {pts.shape}")
+        if pts.shape[0] == 0:
+            raise ValueError("obstacle has no points")
+        if not np.all(np.isfinite(pts)):
+            raise ValueError("obstacle points must be finite")
+        object.__setattr__(self, "cloud", pts)
+
+    def points(self) -> NDArray[np.float64]:
+        return self.cloud.copy()
+
+    def signed_distance(self, query: ArrayLike) -> NDArray[np.float64]:
+        q = np.asarray(query, dtype=float)
+        return np.min(np.linalg.norm(q[..., None, :] - self.cloud, axis=-1), axis=-1)
+
+    def moved(self, position: ArrayLike | None = None, wxyz: ArrayLike | None = None) -> Obstacle:
+        c = self.cloud.mean(axis=0)
+        rot = np.eye(3) if wxyz is None else quat_wxyz_to_matrix(_quat(wxyz))
+        target = c if position is None else as_point(position, "position")
+        return PointCloud((self.cloud - c) @ rot.T + target)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"kind": self.kind, "points": self.cloud.tolist()}
+
+
+OBSTACLE_KINDS: dict[str, type[Obstacle]] = {
+    "sphere": Sphere,
+    "box": Box,
+    "cube": Box,
+    "cylinder": Cylinder,
+    "points": PointCloud,
+}
+
+
+def obstacle_from_dict(data: dict[str, Any]) -> Obstacle:
+    """Build an obstacle from its ``to_dict`` form; raises ValueError naming a bad or missing field."""
+    if not isinstance(data, dict):
+        raise ValueError(f"obstacle must be an object, got {type(data).__name__}")
+    kind = data.get("kind")
+    if kind not in OBSTACLE_KINDS:
+        raise ValueError(f"obstacle kind must be one of {sorted(OBSTACLE_KINDS)}, got {kind!r}")
+    if kind == "points":
+        if "points" not in data:
+            raise ValueError("obstacle of kind 'points' needs 'points'")
+        return PointCloud(np.asarray(data["points"], dtype=float))
+    if "position" not in data:
+        raise ValueError(f"obstacle of kind {kind!r} needs 'position'")
+    pose = {"position": np.asarray(data["position"], dtype=float),
+            "wxyz": np.asarray(data.get("wxyz", _IDENTITY_WXYZ), dtype=float)}
+    try:
+        if kind == "sphere":
+            return Sphere(**pose, radius=float(data.get("radius", 0.05)))
+        if kind in ("box", "cube"):
+            return Box(**pose, size=np.asarray(data.get("size", [0.1, 0.1, 0.1]), dtype=float))
+        return Cylinder(**pose, radius=float(data.get("radius", 0.025)), height=float(data.get("height", 0.19)))
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"obstacle of kind {kind!r}: {exc}") from exc
+
+
+def obstacle_from_rotation(kind: str, position: ArrayLike, rotation: ArrayLike, **size: Any) -> Obstacle:
+    """Convenience: an obstacle posed by a rotation matrix instead of a quaternion."""
+    return obstacle_from_dict({"kind": kind, "position": np.asarray(position, dtype=float).tolist(),
+                               "wxyz": matrix_to_quat_wxyz(rotation).tolist(), **size})
