@@ -23,12 +23,17 @@ SPHERE_RADIUS = 0.05  # m
 LATERAL_OFFSETS = (-0.025, 0.0, 0.025)  # m, around the start-goal midpoint in world y and z
 N_ALONG = 7
 
-# Paper, Table III (hits of 63; mean normalised distance where reported).
+# Paper, Table III. Its two goal columns are labelled (max, mean) but read (mean, max) (REFERENCE §8).
+def _row(goal_mean: float, goal_max: float, obst_mean: float, obst_min: float, hits: int) -> dict:
+    return {"goal_distance_mean": goal_mean, "goal_distance_max": goal_max,
+            "obstacle_distance_mean": obst_mean, "obstacle_distance_min": obst_min, "hits": hits, "n": 63}
+
+
 PAPER_TABLE_III = {
-    "initial": {"hits": 35},
-    "sphere": {"hits": 2},
-    "cube": {"hits": 0},
-    "cylinder": {"hits": 1, "obstacle_distance_mean": 1.704},
+    "initial": _row(0.017, 0.017, 0.095, -0.918, 35),
+    "sphere": _row(0.011, 0.034, 0.933, -0.918, 2),
+    "cube": _row(0.021, 0.119, 2.235, 1.172, 0),
+    "cylinder": _row(0.033, 0.120, 1.704, -0.103, 1),
 }
 
 

@@ -1,0 +1,84 @@
+"""The ``reactive-dmp`` command."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from .coupling import write_json_atomic
+
+
+def _table(rows: list[tuple[str, dict]], columns: list[tuple[str, str, str]]) -> str:
+    head = ["model".ljust(28)] + [title.rjust(12) for _, title, _ in columns]
+    lines = [" ".join(head), "-" * len(" ".join(head))]
+    for name, values in rows:
+        cells = []
+        for key, _, fmt in columns:
+            v = values.get(key)
+            cells.append(("—" if v is None else format(v, fmt)).rjust(12))
+        lines.append(" ".join([name.ljust(28), *cells]))
+    return "\n".join(lines)
+
+
+UNSEEN_COLUMNS = [
+    ("goal_distance_mean", "goal mean m", ".3f"),
+    ("goal_distance_max", "goal max m", ".3f"),
+    ("obstacle_distance_mean", "obst mean", ".3f"),
+    ("obstacle_distance_min", "obst min", ".3f"),
+    ("hits", "hits/63", "d"),
+]
+
+
+def cmd_reproduce_unseen(args: argparse.Namespace) -> int:
+    from .coupling import NeuralCoupling, load_authors_network
+    from .dmp import load_authors_primitive
+    from .experiments.unseen import PAPER_TABLE_III, run_unseen
+
+    primitive = load_authors_primitive(args.primitive)
+    model = NeuralCoupling(load_authors_network(args.network)) if args.network else None
+    result = run_unseen(primitive, model)
+    summary = result.summary()
+    label = f"ours: {'NN ' + Path(args.network).name if args.network else 'Initial (no coupling)'}"
+    paper = PAPER_TABLE_III["cylinder" if args.network else "initial"]
+    paper_label = "paper: cylinder-trained NN" if args.network else "paper: Initial"
+    print("Unseen settings (63 spheres, r = 0.05 m), paper Table III columns")
+    print(_table([(label, summary), (paper_label, paper)], UNSEEN_COLUMNS))
+    worst = int(result.min_distance.argmin())
+    print(f"closest approach: setting {worst + 1} (counting from 1), d_n = {result.min_distance[worst]:.3f}")
+    if args.json:
+        write_json_atomic(args.json, result.to_json_dict())
+        print(f"wrote {args.json}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="reactive-dmp", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    rep = sub.add_parser("reproduce", help="reproduce the paper's numbers from the authors' own models")
+    rep_sub = rep.add_subparsers(dest="what", required=True)
+    unseen = rep_sub.add_parser("unseen", help="the unseen-settings experiment (Table III)")
+    unseen.add_argument("--primitive", required=True, help="authors' primitive directory (prim1/)")
+    unseen.add_argument("--network", help="network directory in the authors' export format")
+    unseen.add_argument("--json", help="write every number to this JSON file")
+    unseen.set_defaults(func=cmd_reproduce_unseen)
+
+    from . import cli_extra
+
+    cli_extra.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

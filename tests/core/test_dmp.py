@@ -1,0 +1,130 @@
+"""DMP equations: fitting, convergence, integration accuracy, temporal scaling, stepping."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from reactive_dmp.dmp import DMPConfig, Primitive, coupling_term_targets, fit_primitive, n_steps
+from reactive_dmp.planning import DMPController, rollout
+from tests.conftest import min_jerk_demo
+
+
+@pytest.mark.parametrize("config", [DMPConfig(), DMPConfig.paper()], ids=["reference", "paper-1st-order"])
+def test_fit_reproduces_a_smooth_demo_and_converges(config):
+    demo = min_jerk_demo()
+    prim = fit_primitive([demo], config=config)
+    ro = rollout(prim)
+    assert ro.positions.shape == (1, demo.t.size, 3)
+    assert np.linalg.norm(ro.positions[0] - demo.positions, axis=1).max() < 0.005
+    assert np.linalg.norm(ro.final_positions()[0] - demo.positions[-1]) < 0.005
+    # well after T the system sits on the goal
+    late = rollout(prim, durations=prim.duration, dt=prim.config.dt)
+    longer = rollout(Primitive(prim.weights, prim.duration, prim.start, prim.goal, config=config),
+                     durations=prim.duration)
+    np.testing.assert_allclose(late.positions, longer.positions)
+
+
+def test_fit_from_many_demos_averages_them():
+    demos = [min_jerk_demo(duration=T, bump=b) for T, b in ((1.4, 0.06), (1.6, 0.08), (1.8, 0.10))]
+    prim = fit_primitive(demos)
+    assert prim.duration == pytest.approx(1.6)
+    ro = rollout(prim)
+    mid = ro.positions[0, ro.positions.shape[1] // 2]
+    bump = mid[2] - 0.94
+    assert 0.06 < bump < 0.10
+
+
+def test_reference_scheme_first_sample_is_the_start(authors_primitive):
+    ro = rollout(authors_primitive)
+    np.testing.assert_array_equal(ro.positions[0, 0], authors_primitive.start)
+    assert ro.positions.shape[1] == n_steps(authors_primitive.duration, 1 / 300)
+
+
+def test_halving_dt_changes_the_path_by_under_3mm(authors_primitive):
+    a = rollout(authors_primitive, dt=1 / 300)
+    b = rollout(authors_primitive, dt=1 / 600)
+    n = a.positions.shape[1]
+    diff = np.linalg.norm(b.positions[0, ::2][:n] - a.positions[0, : b.positions[0, ::2].shape[0]], axis=1)
+    assert diff.max() < 0.003
+    assert diff.max() > 1e-5  # first-order scheme: it does change
+
+
+def test_scaling_duration_keeps_the_path_shape(authors_primitive):
+    base = rollout(authors_primitive)
+    slow = rollout(authors_primitive, durations=2 * authors_primitive.duration)
+    sub = slow.positions[0, ::2]
+    n = min(sub.shape[0], base.positions.shape[1])
+    np.testing.assert_allclose(sub[:n], base.positions[0, :n], atol=0.003)
+    assert slow.t[-1] == pytest.approx(2 * base.t[-1], abs=2 / 300)
+
+
+def test_controller_steps_equal_the_batched_rollout(authors_primitive, authors_network):
+    obstacle = np.array([-0.4, 2.02, 0.94]) + 0.05 * np.eye(3)
+    ro = rollout(authors_primitive, obstacle_points=[obstacle], model=authors_network)
+    ctl = DMPController(authors_primitive, model=authors_network)
+    ctl.set_obstacles([obstacle])
+    path = np.array([ctl.step().position for _ in range(ro.positions.shape[1])])
+    np.testing.assert_allclose(path, ro.positions[0], atol=1e-12)
+    assert ctl.finished
+
+
+def test_goal_change_during_a_run_converges_to_the_new_goal(authors_primitive):
+    ctl = DMPController(authors_primitive)
+    new_goal = authors_primitive.goal + np.array([0.0, 0.1, 0.05])
+    for i in range(3 * n_steps(authors_primitive.duration, ctl.dt)):
+        if i == 100:
+            ctl.set_goal(new_goal)
+        out = ctl.step()
+    assert np.linalg.norm(out.position - new_goal) < 0.002
+    assert np.all(np.isfinite(out.velocity))
+
+
+def test_coupling_targets_of_the_unrolled_baseline_are_zero(authors_primitive):
+    """A demo that is the baseline's own unroll implies no coupling (C_t ~ 0)."""
+    from reactive_dmp.dmp import Trajectory
+
+    ro = rollout(authors_primitive)
+    demo = Trajectory(ro.t, ro.positions[0], ro.velocities[0], ro.accelerations[0])
+    ct, _ = coupling_term_targets(authors_primitive, demo)
+    # the unroll's discrete scheme differs from the continuous target by O(dt); compare to f's scale
+    f_scale = np.abs(authors_primitive.weights).max()
+    assert np.abs(ct[5:-5]).max() < 0.05 * f_scale
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"starts": [np.nan, 0, 0]}, "NaN"),
+        ({"starts": [[0, 0]]}, "shape"),
+        ({"durations": -1.0}, "duration"),
+        ({"obstacle_points": [np.zeros((0, 3))]}, "no points"),
+        ({"obstacle_points": [np.zeros((4, 2))]}, "shape"),
+        ({"dt": 0.0}, "dt"),
+    ],
+)
+def test_bad_rollout_input_is_refused(authors_primitive, kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        rollout(authors_primitive, **kwargs)
+
+
+def test_start_equal_to_goal_is_refused(authors_primitive):
+    with pytest.raises(ValueError, match="coincide"):
+        rollout(authors_primitive, starts=authors_primitive.start, goals=authors_primitive.start)
+
+
+def test_bad_primitive_is_refused():
+    with pytest.raises(ValueError, match="weights"):
+        Primitive(np.zeros((3, 7)), 1.0, [0, 0, 0], [1, 0, 0])
+    with pytest.raises(ValueError, match="duration"):
+        Primitive(np.zeros((3, 25)), 0.0, [0, 0, 0], [1, 0, 0])
+    with pytest.raises(ValueError, match="at least one"):
+        fit_primitive([])
+
+
+def test_primitive_json_round_trip(authors_primitive):
+    again = Primitive.from_json_dict(authors_primitive.to_json_dict())
+    np.testing.assert_array_equal(again.weights, authors_primitive.weights)
+    np.testing.assert_array_equal(rollout(again).positions, rollout(authors_primitive).positions)
+    with pytest.raises(ValueError, match="primitive"):
+        Primitive.from_json_dict({"format": "something else"})

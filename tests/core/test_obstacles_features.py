@@ -1,0 +1,120 @@
+"""Obstacles, the 17 features and the post-processing steps."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from reactive_dmp.features import FEATURE_NAMES, obstacle_features
+from reactive_dmp.obstacles import Box, Cylinder, PointCloud, Sphere, obstacle_from_dict, reference_sphere_points
+from reactive_dmp.postprocess import PostProcessing
+
+
+def test_reference_sphere_cloud():
+    pts = reference_sphere_points([1.0, 2.0, 3.0], 0.05)
+    assert pts.shape == (35, 3)
+    np.testing.assert_allclose(pts[-1], [1, 2, 3])
+    np.testing.assert_allclose(np.linalg.norm(pts[:-1] - [1, 2, 3], axis=1), 0.05)
+    np.testing.assert_allclose(pts[32], [1, 2, 3.05])
+    np.testing.assert_allclose(pts[33], [1, 2, 2.95])
+
+
+def test_signed_distances_of_each_shape():
+    s = Sphere(position=np.zeros(3), radius=0.1)
+    assert s.signed_distance([0.3, 0, 0]) == pytest.approx(0.2)
+    assert s.signed_distance([0, 0, 0]) == pytest.approx(-0.1)
+    b = Box(position=np.zeros(3), size=np.array([0.2, 0.4, 0.6]))
+    assert b.signed_distance([0.3, 0, 0]) == pytest.approx(0.2)
+    assert b.signed_distance([0.2, 0.3, 0]) == pytest.approx(np.hypot(0.1, 0.1))
+    assert b.signed_distance([0, 0, 0]) == pytest.approx(-0.1)
+    # rotated 90 degrees about z: the long y side now lies along x
+    rb = Box(position=np.zeros(3), size=np.array([0.2, 0.4, 0.6]),
+             wxyz=np.array([np.cos(np.pi / 4), 0, 0, np.sin(np.pi / 4)]))
+    assert rb.signed_distance([0.3, 0, 0]) == pytest.approx(0.1)
+    c = Cylinder(position=np.zeros(3), radius=0.05, height=0.2)
+    assert c.signed_distance([0.15, 0, 0]) == pytest.approx(0.1)
+    assert c.signed_distance([0, 0, 0.2]) == pytest.approx(0.1)
+    assert c.signed_distance([0, 0, 0]) == pytest.approx(-0.05)
+    for ob in (s, b, rb, c):
+        d = ob.signed_distance(ob.points())
+        assert np.all(d <= 1e-9), ob.kind  # feature points lie on or in the shape
+        np.testing.assert_allclose(ob.points().mean(axis=0), ob.position, atol=1e-9)
+    pc = PointCloud(np.array([[0.0, 0, 0], [1, 0, 0]]))
+    assert pc.signed_distance([0.4, 0, 0]) == pytest.approx(0.4)
+
+
+def test_obstacle_dict_round_trip_and_moves():
+    for ob in (Sphere(position=np.ones(3), radius=0.06), Box(position=np.ones(3), size=np.array([0.1, 0.2, 0.3])),
+               Cylinder(position=np.ones(3)), PointCloud(np.eye(3))):
+        again = obstacle_from_dict(ob.to_dict())
+        np.testing.assert_allclose(again.points(), ob.points())
+        moved = ob.moved(position=np.array([0.0, 0.0, 2.0]))
+        np.testing.assert_allclose(moved.points().mean(axis=0), [0, 0, 2], atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    ("data", "message"),
+    [
+        ({"kind": "torus"}, "kind"),
+        ({"kind": "sphere"}, "position"),
+        ({"kind": "sphere", "position": [0, 0, 0], "radius": -1}, "radius"),
+        ({"kind": "box", "position": [0, 0, 0], "size": [0.1, 0.1]}, "size"),
+        ({"kind": "points", "points": []}, "shape|no points"),
+        ({"kind": "sphere", "position": [0, np.nan, 0]}, "finite"),
+    ],
+)
+def test_bad_obstacles_are_refused(data, message):
+    with pytest.raises(ValueError, match=message):
+        obstacle_from_dict(data)
+
+
+def test_features_by_hand():
+    p = np.array([[0.0, 0.0, 0.0]])
+    v = np.array([[0.2, 0.0, 0.0]])
+    o = np.array([[1.0, 0.0, 0.0], [0.0, 2.0, 0.0], [0.0, 0.0, 3.0], [4.0, 4.0, 4.0]])
+    f = obstacle_features(p, v, o, duration=1.0)[0]
+    assert len(FEATURE_NAMES) == f.size == 17
+    np.testing.assert_allclose(f[0:3], o.mean(axis=0))
+    np.testing.assert_allclose(f[3:12], [1, 0, 0, 0, 2, 0, 0, 0, 3])  # [p1x p2x p3x p1y ...]
+    np.testing.assert_allclose(f[12:15], [0.4, 0, 0])  # (T / 0.5) v
+    assert f[15] == pytest.approx(np.linalg.norm(o.mean(axis=0)))
+    assert f[16] == pytest.approx(1.0)
+    still = obstacle_features(p, np.zeros((1, 3)), o, 1.0)[0]
+    assert still[16] == -1.0
+
+
+def test_features_are_batched_row_by_row():
+    rng = np.random.default_rng(0)
+    p, v = rng.normal(size=(50, 3)), rng.normal(size=(50, 3))
+    o = rng.normal(size=(50, 35, 3))
+    dur = rng.uniform(1, 2, 50)
+    batch = obstacle_features(p, v, o, dur)
+    for i in range(0, 50, 7):
+        np.testing.assert_allclose(batch[i], obstacle_features(p[i : i + 1], v[i : i + 1], o[i], dur[i])[0])
+
+
+def test_features_refuse_bad_shapes():
+    with pytest.raises(ValueError, match="empty"):
+        obstacle_features(np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 0, 3)), 1.0)
+    with pytest.raises(ValueError, match="p must"):
+        obstacle_features(np.zeros(3), np.zeros(3), np.zeros((2, 3)), 1.0)
+
+
+def test_post_processing_steps_are_independent():
+    obs = np.array([[0.4, 0.0, 0.0], [0.5, 0.1, 0.0]])
+    goal = np.array([1.0, 0, 0])
+    raw = np.array([[1.0, 2.0, 3.0]])
+    before = np.array([[0.2, 0.0, 0.0]])
+    past = np.array([[0.8, 0.0, 0.0]])
+    none = PostProcessing.off()
+    np.testing.assert_array_equal(none.apply(raw.copy(), before, obs, goal), raw)
+    zx = PostProcessing(zero_x=True, fade_past_obstacle=False, drop_beyond_goal=False)
+    np.testing.assert_array_equal(zx.apply(raw.copy(), before, obs, goal), [[0, 2, 3]])
+    fade = PostProcessing(zero_x=False, fade_past_obstacle=True, drop_beyond_goal=False)
+    np.testing.assert_array_equal(fade.apply(raw.copy(), before, obs, goal), raw)
+    np.testing.assert_allclose(fade.apply(raw.copy(), past, obs, goal), raw * np.exp(-10 * 0.3**2))
+    drop = PostProcessing(zero_x=False, fade_past_obstacle=False, drop_beyond_goal=True)
+    np.testing.assert_array_equal(drop.apply(raw.copy(), before, obs + [1.0, 0, 0], goal), [[0, 0, 0]])
+    np.testing.assert_array_equal(drop.apply(raw.copy(), before, obs, goal), raw)
+    guard = PostProcessing(zero_x=False, fade_past_obstacle=False, drop_beyond_goal=False, finite_only=True)
+    np.testing.assert_array_equal(guard.apply(np.array([[np.nan, np.inf, 1.0]]), before, obs, goal), [[0, 0, 1]])

@@ -1,0 +1,98 @@
+"""The unseen-settings experiment against the numbers the authors' reference logic gives (REFERENCE §8)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from reactive_dmp.experiments.unseen import run_unseen, unseen_sphere_centers
+from reactive_dmp.planning import rollout
+from tests.conftest import AUTHORS_NETWORK_DIR, AUTHORS_PRIMITIVE_DIR
+
+
+@pytest.fixture(scope="module")
+def initial(authors_primitive):
+    return run_unseen(authors_primitive)
+
+
+@pytest.fixture(scope="module")
+def coupled(authors_primitive, authors_network):
+    return run_unseen(authors_primitive, authors_network)
+
+
+def test_sphere_grid_order(authors_primitive):
+    c = unseen_sphere_centers(authors_primitive.start, authors_primitive.goal)
+    assert c.shape == (63, 3)
+    # index = iy + 3*ix + 21*iz: y varies fastest, then x, then z.
+    assert c[1, 1] - c[0, 1] == pytest.approx(0.025)
+    assert c[3, 0] > c[0, 0] and c[3, 1] == c[0, 1]
+    assert c[21, 2] - c[0, 2] == pytest.approx(0.025)
+    xs = np.unique(np.round(c[:, 0], 12))
+    assert len(xs) == 7 and xs.min() < authors_primitive.start[0] and xs.max() > authors_primitive.goal[0]
+
+
+def test_initial_matches_reference(initial):
+    s = initial.summary()
+    assert s["hits"] == 37
+    assert s["obstacle_distance_min"] == pytest.approx(-0.918, abs=5e-4)
+    assert int(np.argmin(initial.min_distance)) + 1 == 25
+    assert s["goal_distance_max"] < 0.002
+
+
+def test_authors_network_matches_reference(coupled):
+    s = coupled.summary()
+    assert s["hits"] == 0
+    assert s["obstacle_distance_min"] == pytest.approx(0.029, abs=5e-4)
+    assert int(np.argmin(coupled.min_distance)) + 1 == 18
+    assert s["obstacle_distance_mean"] == pytest.approx(1.714, abs=5e-4)
+    assert s["goal_distance_mean"] == pytest.approx(0.039, abs=5e-4)
+    assert s["goal_distance_max"] == pytest.approx(0.131, abs=5e-4)
+
+
+def test_per_setting_numbers_are_deterministic_and_batch_independent(authors_primitive, authors_network, coupled):
+    again = run_unseen(authors_primitive, authors_network)
+    np.testing.assert_allclose(again.min_distance, coupled.min_distance, atol=1e-6, rtol=0)
+    np.testing.assert_allclose(again.goal_distance, coupled.goal_distance, atol=1e-6, rtol=0)
+    # one scene at a time gives the batch's numbers
+    from reactive_dmp.obstacles import reference_sphere_points
+
+    for k in (0, 17, 24, 62):
+        pts = reference_sphere_points(coupled.centers[k], 0.05)
+        single = rollout(authors_primitive, obstacle_points=[pts], model=authors_network)
+        np.testing.assert_allclose(single.positions[0], coupled.rollout.positions[k], atol=1e-9, rtol=0)
+
+
+def test_coupling_is_what_avoids(initial, coupled):
+    hit = initial.min_distance <= 0
+    assert np.all(coupled.min_distance[hit] > 0)
+    assert np.all(coupled.min_distance[hit] > initial.min_distance[hit])
+
+
+def test_cli_prints_both_rows_and_writes_json(tmp_path):
+    out = tmp_path / "unseen.json"
+    proc = subprocess.run(
+        [sys.executable, "-m", "reactive_dmp.cli", "reproduce", "unseen", "--primitive", str(AUTHORS_PRIMITIVE_DIR),
+         "--network", str(AUTHORS_NETWORK_DIR), "--json", str(out)],
+        capture_output=True, text=True, timeout=120, check=True,
+    )
+    assert "paper: cylinder-trained NN" in proc.stdout and "ours: NN" in proc.stdout
+    data = json.loads(out.read_text())
+    assert data["summary"]["hits"] == 0
+    assert len(data["settings"]) == 63
+    first = data["settings"][0]
+    assert set(first) >= {"center", "min_distance", "min_step", "goal_distance", "hit"}
+    assert data["settings"][17]["min_distance"] == pytest.approx(0.0288, abs=1e-3)
+
+
+def test_cli_refuses_a_bad_network_dir(tmp_path):
+    (tmp_path / "IW1_1.txt").write_text("not numbers\n")
+    proc = subprocess.run(
+        [sys.executable, "-m", "reactive_dmp.cli", "reproduce", "unseen", "--primitive", str(AUTHORS_PRIMITIVE_DIR),
+         "--network", str(tmp_path)], capture_output=True, text=True, timeout=120,
+    )
+    assert proc.returncode == 2
+    assert "lacks" in proc.stderr or "numeric" in proc.stderr
