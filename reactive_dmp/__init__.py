@@ -7,7 +7,14 @@ post-processing use the movement's local frame (origin at the start, x towards t
 """
 
 from .coupling import CouplingModel, MinMaxMLP, NeuralCoupling, NoCoupling, load_authors_network
-from .dmp import DMPConfig, Primitive, Trajectory, coupling_term_targets, fit_primitive, load_authors_primitive
+from .dmp import (
+    DMPConfig,
+    Primitive,
+    Trajectory,
+    coupling_term_targets,
+    fit_primitive,
+    load_authors_primitive,
+)
 from .features import obstacle_features
 from .frames import LocalFrame
 from .metrics import goal_distance, nmse, normalized_distance, virtual_sphere

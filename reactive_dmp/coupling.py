@@ -22,7 +22,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .features import N_FEATURES, obstacle_features
+from .features import N_FEATURES, obstacle_features, obstacle_features_one
 
 N_OUTPUTS = 3
 
@@ -133,6 +133,18 @@ class MinMaxMLP:
                 np.tanh(a, out=a)
         return (a - self.y_ymin) / self.y_gain + self.y_offset
 
+    def forward_one(self, features: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Numpy inference for one feature vector (n_in,) -> (n_out,): the control loop's path."""
+        a = (features - self.x_offset) * self.x_gain + self.x_ymin
+        last = len(self.weights) - 1
+        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            a = w @ a + b
+            if i < last:
+                np.maximum(a, 0.0, out=a)
+            elif self.output_activation == "tanh":
+                np.tanh(a, out=a)
+        return (a - self.y_ymin) / self.y_gain + self.y_offset
+
     # --- serialisation: plain JSON, never pickle --------------------------------------------------
 
     def to_json_dict(self) -> dict[str, Any]:
@@ -230,7 +242,13 @@ class NeuralCoupling:
         return self.params.forward(features)
 
     def coupling_term(self, p, v, obstacle_points, duration) -> NDArray[np.float64]:  # noqa: ANN001
+        """``obstacle_points`` may also be a prepared :class:`reactive_dmp.features.ObstacleBatch`."""
         return self.params.forward(obstacle_features(p, v, obstacle_points, duration))
+
+    def coupling_term_one(self, p: NDArray, v: NDArray, points: NDArray, centroid: NDArray,
+                          duration: float) -> NDArray[np.float64]:
+        """C_t (3,) for one state (p, v (3,)) and one obstacle (points (P, 3), centroid (3,)), local frame."""
+        return self.params.forward_one(obstacle_features_one(p, v, points, centroid, duration))
 
     def torch_module(self):  # noqa: ANN201 - torch is imported lazily
         """An equivalent ``torch.nn.Module`` (float64), e.g. for training or GPU inference."""

@@ -19,6 +19,7 @@ is the start.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -61,15 +62,23 @@ class DMPConfig:
         return cls(canonical_order=1, scale_amplitude=True, **kw)  # type: ignore[arg-type]
 
     def basis(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Basis centres ``c`` (K,) in phase and precisions ``D`` (K,)."""
-        t = np.linspace(0.0, 0.5, self.n_basis)
-        if self.canonical_order == 2:
-            h = self.alpha_v / 2.0  # 2nd-order system is critically damped: x = (1 + h t) e^{-h t}
-            c = (1.0 + h * t) * np.exp(-h * t)
-        else:
-            c = np.exp(-self.alpha_s * t)
-        d = 1.0 / (0.55 * np.diff(c)) ** 2
-        return c, np.append(d, d[-1])
+        """Basis centres ``c`` (K,) in phase and precisions ``D`` (K,) (computed once per config)."""
+        return _basis(self)
+
+
+@functools.lru_cache(maxsize=64)
+def _basis(cfg: DMPConfig) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    t = np.linspace(0.0, 0.5, cfg.n_basis)
+    if cfg.canonical_order == 2:
+        h = cfg.alpha_v / 2.0  # the 2nd-order system is critically damped: x = (1 + h t) e^{-h t}
+        c = (1.0 + h * t) * np.exp(-h * t)
+    else:
+        c = np.exp(-cfg.alpha_s * t)
+    d = 1.0 / (0.55 * np.diff(c)) ** 2
+    d = np.append(d, d[-1])
+    c.setflags(write=False)  # shared by every caller through the cache
+    d.setflags(write=False)
+    return c, d
 
 
 def tau_reciprocal(duration: ArrayLike) -> NDArray[np.float64]:
@@ -123,7 +132,7 @@ class Primitive:
         self.duration = float(self.duration)
         self.start = as_point(self.start, "start")
         self.goal = as_point(self.goal, "goal")
-        self.frame  # validates start != goal
+        _ = self.frame  # validates start != goal
 
     @property
     def frame(self) -> LocalFrame:
@@ -346,6 +355,14 @@ def coupling_term_targets(
     return residual - f, local
 
 
+def forcing_sequence(cfg: DMPConfig, weights: NDArray, duration: float, dt: float, n: int) -> NDArray[np.float64]:
+    """Forcing term f (n, 3) at each of the first n steps of an unroll of ``duration``, before
+    amplitude scaling; the phase evolves exactly as in :func:`dmp_step`."""
+    tau_r = float(tau_reciprocal(duration))
+    x, v, _ = _simulate_phase_goal(cfg, n, dt, tau_r, np.zeros(3), np.zeros(3))
+    return _phase_weights(cfg, x, v) @ weights.T
+
+
 # --- stepping and unrolling ---------------------------------------------------------------------------
 
 
@@ -384,7 +401,7 @@ class DMPState:
 
 
 def dmp_step(cfg: DMPConfig, weights: NDArray, s: DMPState, coupling: NDArray | None, dt: float,
-             active: NDArray | None = None) -> None:
+             active: NDArray | None = None, forcing: NDArray | None = None) -> None:
     """Advance the batched state ``s`` by one reference step in place (see the module docstring).
 
     Args:
@@ -394,8 +411,12 @@ def dmp_step(cfg: DMPConfig, weights: NDArray, s: DMPState, coupling: NDArray | 
         coupling: (S, 3) coupling term C_t, or None for none.
         dt: step, s.
         active: optional (S,) bool; rows that are False keep their state (finished unrolls).
+        forcing: optional (S, 3) forcing term f for the current phase, precomputed by the caller
+            (the phase does not depend on the position, so a batch can compute it ahead).
     """
-    f = (_phase_weights(cfg, s.x, s.v) @ weights.T) * s.amplitude[:, None]
+    if forcing is None:
+        forcing = _phase_weights(cfg, s.x, s.v) @ weights.T
+    f = forcing * s.amplitude[:, None]
     tr = s.tau_r[:, None]
     y = s.y + s.yd * dt
     zd = tr * (cfg.alpha_z * (cfg.beta_z * (s.g - y) - s.z) + f + (0.0 if coupling is None else coupling))

@@ -18,6 +18,8 @@ index  feature
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -49,8 +51,29 @@ def _check(p: ArrayLike, v: ArrayLike, obstacle_points: ArrayLike) -> tuple[NDAr
     return p, v, o
 
 
+class ObstacleBatch:
+    """Obstacle points of a batch with the quantities every step needs precomputed (static obstacles).
+
+    Attributes:
+        points: (B, P, 3), local frame, m. centroid: (B, 3). x_min, x_max: (B,) extent along local x.
+    """
+
+    __slots__ = ("points", "centroid", "x_min", "x_max")
+
+    def __init__(self, points: ArrayLike) -> None:
+        pts = np.asarray(points, dtype=float)
+        if pts.ndim != 3 or pts.shape[2] != 3:
+            raise ValueError(f"obstacle_points must have shape (B, P, 3), got {pts.shape}")
+        if pts.shape[1] == 0:
+            raise ValueError("obstacle_points is empty: an obstacle needs at least one point")
+        self.points = pts
+        self.centroid = pts.mean(axis=1)
+        self.x_min = pts[:, :, 0].min(axis=1)
+        self.x_max = pts[:, :, 0].max(axis=1)
+
+
 def obstacle_features(
-    p: ArrayLike, v: ArrayLike, obstacle_points: ArrayLike, duration: ArrayLike
+    p: ArrayLike, v: ArrayLike, obstacle_points: ArrayLike | ObstacleBatch, duration: ArrayLike
 ) -> NDArray[np.float64]:
     """The 17 features for a batch of states against one obstacle each.
 
@@ -64,20 +87,25 @@ def obstacle_features(
         (B, 17) features, in the order of :data:`FEATURE_NAMES`. With fewer than 3 points the farthest
         available one is repeated.
     """
-    p, v, o = _check(p, v, obstacle_points)
+    if isinstance(obstacle_points, ObstacleBatch):
+        o, oc = obstacle_points.points, obstacle_points.centroid - p
+    else:
+        p, v, o = _check(p, v, obstacle_points)
+        oc = None
     b, n_pts = o.shape[0], o.shape[1]
     rel = o - p[:, None, :]  # (B, P, 3)
     dist2 = np.einsum("bpk,bpk->bp", rel, rel)
     order = np.argsort(dist2, axis=1, kind="stable")[:, :N_NEAREST]
     if n_pts < N_NEAREST:
         order = np.concatenate([order, np.repeat(order[:, -1:], N_NEAREST - n_pts, axis=1)], axis=1)
-    nearest = np.take_along_axis(rel, order[:, :, None], axis=1)  # (B, 3, 3): [point j, axis]
-    oc = rel.mean(axis=1)
-    scale = np.broadcast_to(np.asarray(duration, dtype=float) / REFERENCE_DURATION, (b,))
+    nearest = rel[np.arange(b)[:, None], order]  # (B, 3, 3): [point j, axis]
+    if oc is None:
+        oc = rel.mean(axis=1)
+    scale = np.asarray(duration, dtype=float) / REFERENCE_DURATION
     out = np.empty((b, N_FEATURES))
     out[:, 0:3] = oc
     out[:, 3:12] = nearest.transpose(0, 2, 1).reshape(b, 9)
-    out[:, 12:15] = v * scale[:, None]
+    out[:, 12:15] = v * (scale[:, None] if scale.ndim else scale)
     out[:, 15] = np.sqrt(np.einsum("bk,bk->b", oc, oc))
     n1 = nearest[:, 0, :]
     speed = np.sqrt(np.einsum("bk,bk->b", v, v))
@@ -86,4 +114,29 @@ def obstacle_features(
     cos = np.full(b, -1.0)
     cos[moving] = np.einsum("bk,bk->b", n1[moving], v[moving]) / denom[moving]
     out[:, 16] = cos
+    return out
+
+
+def obstacle_features_one(p: NDArray[np.float64], v: NDArray[np.float64], points: NDArray[np.float64],
+                          centroid: NDArray[np.float64], duration: float) -> NDArray[np.float64]:
+    """The 17 features of one state (p, v: (3,)) against one obstacle (points (P, 3), centroid (3,)).
+
+    Same numbers as :func:`obstacle_features` for a batch of one, with less overhead per call: this is
+    the control loop's path, called every tick (local frame, m; no input checks).
+    """
+    rel = points - p
+    d2 = np.einsum("pk,pk->p", rel, rel)
+    order = np.argsort(d2, kind="stable")[:N_NEAREST]
+    if order.size < N_NEAREST:
+        order = np.concatenate([order, np.repeat(order[-1:], N_NEAREST - order.size)])
+    nearest = rel[order]
+    oc = centroid - p
+    out = np.empty(N_FEATURES)
+    out[0:3] = oc
+    out[3:12] = nearest.T.ravel()
+    out[12:15] = v * (duration / REFERENCE_DURATION)
+    out[15] = math.sqrt(oc @ oc)
+    n1 = nearest[0]
+    denom = math.sqrt(n1 @ n1) * math.sqrt(v @ v)
+    out[16] = (n1 @ v) / denom if denom > 0 else -1.0
     return out

@@ -13,7 +13,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .coupling import CouplingModel, NoCoupling
-from .dmp import DMPState, Primitive, dmp_step, n_steps, tau_reciprocal
+from .dmp import DMPState, Primitive, dmp_step, forcing_sequence, n_steps, tau_reciprocal
+from .features import ObstacleBatch
 from .frames import FrameRule, LocalFrame, as_point
 from .postprocess import PostProcessing
 
@@ -131,7 +132,7 @@ def rollout(
     rot = np.stack([f.rotation for f in frames])
     org = np.stack([f.origin for f in frames])
     obstacles = _obstacle_batches(obstacle_points, s_count)
-    obstacles_local = [np.einsum("spk,skj->spj", o - org[:, None, :], rot) for o in obstacles]
+    obstacles_local = [ObstacleBatch(np.einsum("spk,skj->spj", o - org[:, None, :], rot)) for o in obstacles]
     start_l = np.einsum("sk,skj->sj", starts_a - org, rot)
     goal_l = np.einsum("sk,skj->sj", goals_a - org, rot)
     amplitude = 1.0
@@ -147,9 +148,12 @@ def rollout(
     acc = np.empty_like(pos)
     cts = np.empty_like(pos)
     uniform = bool(np.all(steps == n_max))
+    # The phase is independent of the state: compute f for every step of each distinct duration up front.
+    unique_dur, which = np.unique(dur, return_inverse=True)
+    forcing = np.stack([forcing_sequence(cfg, primitive.weights, T, dt, n_max) for T in unique_dur])
     for i in range(n_max):
         ct = coupled_term(model, post, state.y, state.yd, obstacles_local, state.goal, dur)
-        dmp_step(cfg, primitive.weights, state, ct, dt, None if uniform else i < steps)
+        dmp_step(cfg, primitive.weights, state, ct, dt, None if uniform else i < steps, forcing[which, i])
         pos[:, i], vel[:, i], acc[:, i], cts[:, i] = state.y, state.yd, state.ydd, ct
     return Rollout(
         t=np.arange(n_max) * dt,
@@ -223,7 +227,11 @@ class DMPController:
         self._update_local_obstacles()
 
     def _update_local_obstacles(self) -> None:
-        self._obstacles_local = [self.frame.points_to_local(o) for o in self._obstacles_world]
+        # (points, centroid, x_min, x_max) per obstacle, local frame: what every step needs.
+        self._obstacles_local = []
+        for o in self._obstacles_world:
+            pts = self.frame.points_to_local(o)
+            self._obstacles_local.append((pts, pts.mean(axis=0), float(pts[:, 0].min()), float(pts[:, 0].max())))
 
     @property
     def finished(self) -> bool:
@@ -231,8 +239,19 @@ class DMPController:
 
     def coupling(self) -> NDArray[np.float64]:
         """The post-processed C_t (3,) for the current state, local frame."""
+        total = np.zeros(3)
+        if isinstance(self.model, NoCoupling):
+            return total
         s = self.state
-        return coupled_term(self.model, self.post, s.y, s.yd, self._obstacles_local, s.goal, self.duration)[0]
+        y, yd, goal = s.y[0], s.yd[0], s.goal[0]
+        one = getattr(self.model, "coupling_term_one", None)
+        for pts, centroid, x_min, x_max in self._obstacles_local:
+            if one is not None:
+                ct = np.array(one(y, yd, pts, centroid, self.duration), dtype=float)
+            else:
+                ct = np.array(self.model.coupling_term(s.y, s.yd, pts[None], self.duration)[0], dtype=float)
+            total += self.post.apply_one(ct, y, x_min, x_max, goal)
+        return total
 
     def step(self, coupling: ArrayLike | None = None) -> StepOutput:
         """Advance one step. ``coupling`` (3,), local frame, overrides the model's term if given."""

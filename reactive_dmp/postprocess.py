@@ -15,10 +15,13 @@ them); it is not part of the paper and can be switched off.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+
+from .features import ObstacleBatch
 
 
 @dataclass(frozen=True)
@@ -45,13 +48,14 @@ class PostProcessing:
         Args:
             ct: (B, 3) raw coupling terms, local frame.
             p: (B, 3) end-effector positions the terms were computed at, local frame, m.
-            obstacle_points: (B, P, 3) or (P, 3) obstacle points, local frame, m.
+            obstacle_points: (B, P, 3) or (P, 3) obstacle points, or an ObstacleBatch, local frame, m.
             goal: (B, 3) or (3,) goal positions, local frame, m.
         """
-        o = np.asarray(obstacle_points)
-        ox = o[..., 0]
-        o_max = ox.max(axis=-1)
-        o_min = ox.min(axis=-1)
+        if isinstance(obstacle_points, ObstacleBatch):
+            o_max, o_min = obstacle_points.x_max, obstacle_points.x_min
+        else:
+            ox = np.asarray(obstacle_points)[..., 0]
+            o_max, o_min = ox.max(axis=-1), ox.min(axis=-1)
         if self.zero_x:
             ct[:, 0] = 0.0
         if self.fade_past_obstacle:
@@ -61,5 +65,20 @@ class PostProcessing:
             gx = np.asarray(goal)[..., 0]
             ct[np.broadcast_to(gx < o_min, (ct.shape[0],))] = 0.0
         if self.finite_only:
+            ct[~np.isfinite(ct)] = 0.0
+        return ct
+
+    def apply_one(self, ct: NDArray[np.float64], p: NDArray[np.float64], x_min: float, x_max: float,
+                  goal: NDArray[np.float64]) -> NDArray[np.float64]:
+        """:meth:`apply` for one coupling term ct (3,) at p (3,), obstacle extent [x_min, x_max] along
+        local x and goal (3,), local frame; modifies ct in place and returns it."""
+        if self.zero_x:
+            ct[0] = 0.0
+        if self.fade_past_obstacle and p[0] > x_max:
+            past = p[0] - x_max
+            ct *= math.exp(-self.fade_gain * past * past)
+        if self.drop_beyond_goal and goal[0] < x_min:
+            ct[:] = 0.0
+        if self.finite_only and not np.all(np.isfinite(ct)):
             ct[~np.isfinite(ct)] = 0.0
         return ct

@@ -1,0 +1,102 @@
+"""Core library speed: one coupled control step, and batched coupled unrolls.
+
+Run: .venv/bin/python bench/bench_core.py [--repeats N]
+Targets (issue 2 / 7): coupled step <= 50 us median and <= 200 us p99 on one core; the 63-setting
+batched coupled unroll <= 0.1 s; >= 1 M coupled steps/s batched.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")  # one core, as the targets say
+
+import numpy as np  # noqa: E402
+
+from reactive_dmp.coupling import NeuralCoupling, load_authors_network  # noqa: E402
+from reactive_dmp.dmp import load_authors_primitive  # noqa: E402
+from reactive_dmp.experiments.unseen import run_unseen  # noqa: E402
+from reactive_dmp.obstacles import reference_sphere_points  # noqa: E402
+from reactive_dmp.planning import DMPController, rollout  # noqa: E402
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "gsutanto_dmp_learn_obs_avoid" / "static_obs"
+PRIM = DATA / "learned_prims_params" / "position" / "prim1"
+NET = DATA / "data_multi_demo_vicon_static" / "trained_NN_params" / "cyl_multi_settings"
+
+
+def percentiles(samples_s: list[float]) -> tuple[float, float]:
+    a = np.asarray(samples_s) * 1e6
+    return float(np.median(a)), float(np.percentile(a, 99))
+
+
+def bench_step(prim, net, n: int = 20000) -> dict:
+    ctl = DMPController(prim, model=net)
+    obstacle = reference_sphere_points(0.5 * (prim.start + prim.goal), 0.05)
+    ctl.set_obstacles([obstacle])
+    times = []
+    steps_per_run = 484
+    for i in range(n):
+        if i % steps_per_run == 0:
+            ctl.reset()
+        t0 = time.perf_counter()
+        ctl.step()
+        times.append(time.perf_counter() - t0)
+    dmp_only = DMPController(prim)
+    plain = []
+    for i in range(n):
+        if i % steps_per_run == 0:
+            dmp_only.reset()
+        t0 = time.perf_counter()
+        dmp_only.step()
+        plain.append(time.perf_counter() - t0)
+    med, p99 = percentiles(times)
+    dmed, dp99 = percentiles(plain)
+    return {"coupled_step_median_us": med, "coupled_step_p99_us": p99,
+            "dmp_step_median_us": dmed, "dmp_step_p99_us": dp99}
+
+
+def bench_unseen(prim, net, repeats: int) -> dict:
+    run_unseen(prim, net)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        run_unseen(prim, net)
+        times.append(time.perf_counter() - t0)
+    return {"unseen63_s_median": float(np.median(times)), "unseen63_s_min": float(np.min(times))}
+
+
+def bench_random_scenes(prim, net, n_scenes: int = 1000, repeats: int = 3) -> dict:
+    rng = np.random.default_rng(0)
+    mid = 0.5 * (prim.start + prim.goal)
+    centers = mid + rng.uniform([-0.4, -0.08, -0.08], [0.4, 0.08, 0.08], size=(n_scenes, 3))
+    pts = np.stack([reference_sphere_points(c, 0.05) for c in centers])
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        ro = rollout(prim, starts=np.broadcast_to(prim.start, (n_scenes, 3)), obstacle_points=[pts], model=net)
+        times.append(time.perf_counter() - t0)
+    steps = n_scenes * ro.positions.shape[1]
+    best = float(np.median(times))
+    return {"random1000_s_median": best, "coupled_steps_per_s": steps / best}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--repeats", type=int, default=7)
+    args = parser.parse_args()
+    prim = load_authors_primitive(PRIM)
+    net = NeuralCoupling(load_authors_network(NET))
+    print(f"machine: {platform.machine()} {os.cpu_count()} cores, Python {platform.python_version()}, "
+          f"numpy {np.__version__}")
+    results = {**bench_step(prim, net), **bench_unseen(prim, net, args.repeats),
+               **bench_random_scenes(prim, net)}
+    for k, v in results.items():
+        print(f"{k:28s} {v:14.3f}")
+
+
+if __name__ == "__main__":
+    main()
