@@ -1,0 +1,644 @@
+"""Reading and writing demonstrations.
+
+Formats (all SI units, world frame):
+
+``reference``
+    The authors' layout: one space-separated text file per demo with 10 columns
+    ``t x y z xd yd zd xdd ydd zdd`` (s, m, m/s, m/s^2), e.g. ``<setting>/endeff_trajs/<k>.txt``; the
+    obstacle's marker points in ``<setting>/obs_markers_global_coord.txt`` (P x 3, m). A folder holds
+    ``baseline/`` and numbered settings ``1/``, ``2/``, ... The reader also understands the
+    ``obs_sph_center_coord.txt`` + ``obs_sph_radius.txt`` pair of the authors' synthetic example and
+    this project's ``obstacle.json`` (full obstacle geometry, written next to the markers).
+``csv``
+    A header naming the columns (``t,x,y,z`` required; ``xd,yd,zd`` and ``xdd,ydd,zdd`` optional),
+    then one row per sample. Lines starting with ``#`` are comments.
+``npz``
+    ``numpy.savez`` archive loaded with ``allow_pickle=False``: ``t`` (N,), ``positions`` (N, 3),
+    optional ``velocities``, ``accelerations`` (N, 3), ``obstacle_points`` (P, 3), and the string
+    scalars ``obstacles_json`` (a JSON list of obstacle dicts), ``setting``, ``source``, ``name``,
+    ``meta_json``. Object arrays are refused.
+``json``
+    The REST body ``{"t": [...], "positions": [[x, y, z], ...], "obstacles": [obstacle dicts],
+    "setting": ..., "source": ...}`` with optional ``velocities``, ``accelerations``, ``name``, ``meta``.
+
+A dataset on disk (:func:`save_dataset`, :func:`load_dataset`) is a folder with ``manifest.json`` and
+one NPZ file per demo under ``demos/``.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import re
+import zipfile
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..obstacles import Obstacle, PointCloud, Sphere, obstacle_from_dict
+from .types import Dataset, Demonstration, DemonstrationError
+from .validate import validate_demonstration
+
+__all__ = [
+    "Format",
+    "REFERENCE_COLUMNS",
+    "demonstration_from_json",
+    "demonstration_to_json",
+    "load_dataset",
+    "load_demonstration",
+    "read_csv",
+    "read_json",
+    "read_npz",
+    "read_reference_file",
+    "read_reference_folder",
+    "read_reference_trajectory",
+    "save_dataset",
+    "save_demonstration",
+    "write_csv",
+    "write_json",
+    "write_npz",
+    "write_reference_folder",
+    "write_reference_trajectory",
+]
+
+Format = Literal["reference", "csv", "npz", "json"]
+Source = str | Path | bytes | bytearray
+
+REFERENCE_COLUMNS = ("t", "x", "y", "z", "xd", "yd", "zd", "xdd", "ydd", "zdd")
+OBSTACLE_MARKERS_FILE = "obs_markers_global_coord.txt"
+OBSTACLE_JSON_FILE = "obstacle.json"
+MANIFEST_FILE = "manifest.json"
+_TEXT_FORMAT = "%.10g"
+_CSV_ALIASES = {"time": "t", "vx": "xd", "vy": "yd", "vz": "zd", "ax": "xdd", "ay": "ydd", "az": "zdd"}
+
+
+# --- helpers -----------------------------------------------------------------------------------------
+
+
+def _read_source(src: Source, name: str | None) -> tuple[bytes, str]:
+    if isinstance(src, bytes | bytearray):
+        return bytes(src), name or "<upload>"
+    path = Path(src)
+    try:
+        return path.read_bytes(), name or str(path)
+    except OSError as exc:
+        raise DemonstrationError(f"cannot read file ({exc.strerror or exc})", name=name or str(path)) from exc
+
+
+def _decode(data: bytes, name: str) -> str:
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise DemonstrationError(f"is not UTF-8 text ({exc.reason} at byte {exc.start})", name=name) from exc
+
+
+def _parse_table(text: str, n_cols: int, name: str, what: str) -> NDArray[np.float64]:
+    """Whitespace-separated numbers, ``n_cols`` per line; ``#`` comments and blank lines skipped."""
+    rows: list[list[float]] = []
+    for lineno, line in enumerate(text.splitlines(), start=1):
+        stripped = line.split("#", 1)[0].strip()
+        if not stripped:
+            continue
+        fields = stripped.replace(",", " ").split()
+        if len(fields) != n_cols:
+            raise DemonstrationError(f"line {lineno} has {len(fields)} columns, expected {n_cols} ({what})",
+                                     name=name, field="columns")
+        try:
+            rows.append([float(f) for f in fields])
+        except ValueError as exc:
+            raise DemonstrationError(f"line {lineno} is not numeric ({exc})", name=name, field="values") from exc
+    return np.asarray(rows, dtype=float).reshape(-1, n_cols)
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def _obstacles_from_json(items: Any, name: str, field: str = "obstacles") -> list[Obstacle]:
+    if items is None:
+        return []
+    if not isinstance(items, list):
+        raise DemonstrationError(f"must be a list of obstacle objects, got {type(items).__name__}", name=name,
+                                 field=field)
+    out: list[Obstacle] = []
+    for i, item in enumerate(items):
+        if isinstance(item, dict) and item.get("kind") == "points" and np.size(item.get("points", [])) == 0:
+            raise DemonstrationError("obstacle has no points", name=name, field=f"{field}[{i}]")
+        try:
+            out.append(obstacle_from_dict(item))
+        except (TypeError, ValueError) as exc:
+            raise DemonstrationError(str(exc), name=name, field=f"{field}[{i}]") from exc
+    return out
+
+
+def _points_obstacle(points: Any, name: str, field: str) -> PointCloud:
+    try:
+        pts = np.asarray(points, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise DemonstrationError(f"must be numeric ({exc})", name=name, field=field) from exc
+    if pts.size == 0:
+        raise DemonstrationError("obstacle has no points", name=name, field=field)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise DemonstrationError(f"must have shape (P, 3), got {pts.shape}", name=name, field=field)
+    if not np.all(np.isfinite(pts)):
+        raise DemonstrationError("obstacle points contain NaN or Inf", name=name, field=field)
+    return PointCloud(pts)
+
+
+def _finish(demo: Demonstration, validate: bool) -> Demonstration:
+    if validate:
+        warnings = validate_demonstration(demo)
+        if warnings:
+            demo.meta = {**demo.meta, "warnings": warnings}
+    return demo
+
+
+def _table(demo: Demonstration) -> NDArray[np.float64]:
+    assert demo.velocities is not None and demo.accelerations is not None
+    return np.column_stack([demo.t, demo.positions, demo.velocities, demo.accelerations])
+
+
+# --- reference text layout ------------------------------------------------------------------------------
+
+
+def read_reference_trajectory(src: Source, *, name: str | None = None, obstacles: list[Obstacle] | None = None,
+                              setting: str = "baseline", source: str = "reference",
+                              validate: bool = True) -> Demonstration:
+    """One reference-layout trajectory file (10 columns ``t x y z xd yd zd xdd ydd zdd``, SI, world).
+
+    Args:
+        src: a path or the file's bytes.
+        name: the name used in messages (default: the path).
+        obstacles: obstacles to attach (the layout keeps them in a separate file).
+        setting, source: stored on the demo.
+        validate: run :func:`validate_demonstration` (raises :class:`DemonstrationError`).
+    """
+    data, label = _read_source(src, name)
+    table = _parse_table(_decode(data, label), len(REFERENCE_COLUMNS), label, " ".join(REFERENCE_COLUMNS))
+    if table.shape[0] == 0:
+        raise DemonstrationError("has no samples", name=label, field="t")
+    stem = Path(label).stem if not isinstance(src, bytes | bytearray) else label
+    demo = Demonstration(table[:, 0], table[:, 1:4], table[:, 4:7], table[:, 7:10], obstacles=list(obstacles or []),
+                         setting=setting, source=source, name=stem)
+    if validate:
+        demo.name = label
+        _finish(demo, True)
+        demo.name = stem
+    return demo
+
+
+def read_reference_file(path: str | Path, *, obstacle_points_path: str | Path | None = None,
+                        setting: str | None = None, source: str = "reference",
+                        validate: bool = True) -> Demonstration:
+    """One trajectory file of a reference-layout setting folder, with that setting's obstacle.
+
+    The obstacle comes from ``obstacle_points_path`` when given, else from the setting folder two
+    levels up (``<setting>/endeff_trajs/<k>.txt``) when it holds an obstacle description.
+    """
+    path = Path(path)
+    setting_dir = path.parent.parent if path.parent.name == "endeff_trajs" else path.parent
+    if obstacle_points_path is not None:
+        data, label = _read_source(obstacle_points_path, None)
+        pts = _parse_table(_decode(data, label), 3, label, "x y z")
+        obstacles: list[Obstacle] = [_points_obstacle(pts, label, "obstacle points")]
+    else:
+        obstacles = _read_setting_obstacles(setting_dir)
+    if setting is None:
+        setting = setting_dir.name if (setting_dir / "endeff_trajs").is_dir() else "baseline"
+    demo = read_reference_trajectory(path, obstacles=obstacles, setting=setting, source=source, validate=validate)
+    demo.name = f"{setting}_{path.stem}"
+    return demo
+
+
+def _read_setting_obstacles(setting_dir: Path) -> list[Obstacle]:
+    exists_file = setting_dir / "does_obs_exist.txt"
+    if exists_file.is_file() and exists_file.read_text().strip() in ("0", "0.0"):
+        return []
+    js = setting_dir / OBSTACLE_JSON_FILE
+    if js.is_file():
+        try:
+            items = json.loads(js.read_text())
+        except json.JSONDecodeError as exc:
+            raise DemonstrationError(f"is not valid JSON ({exc.msg}, line {exc.lineno})", name=str(js)) from exc
+        return _obstacles_from_json(items, str(js))
+    markers = setting_dir / OBSTACLE_MARKERS_FILE
+    if markers.is_file():
+        pts = _parse_table(markers.read_text(), 3, str(markers), "x y z")
+        return [_points_obstacle(pts, str(markers), "obstacle points")]
+    centre, radius = setting_dir / "obs_sph_center_coord.txt", setting_dir / "obs_sph_radius.txt"
+    if centre.is_file() and radius.is_file():
+        c = np.asarray(centre.read_text().split(), dtype=float)
+        r = float(radius.read_text().split()[0])
+        return [Sphere(position=c, radius=r)]
+    return []
+
+
+def _natural_key(p: Path) -> tuple[int, str]:
+    return (int(p.stem), "") if p.stem.isdigit() else (1 << 30, p.stem)
+
+
+def read_reference_folder(root: str | Path, *, source: str = "reference", validate: bool = True) -> Dataset:
+    """A whole reference-layout folder: ``baseline/`` and numbered settings ``1/``, ``2/``, ...
+
+    Each setting folder holds ``endeff_trajs/<k>.txt`` and its obstacle description
+    (``obstacle.json``, else ``obs_markers_global_coord.txt`` as a point cloud, else the sphere
+    centre/radius files). Demos are ordered baseline first, then settings and files numerically.
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise DemonstrationError("is not a folder", name=str(root))
+    folders = [root / "baseline"] if (root / "baseline").is_dir() else []
+    folders += sorted((p for p in root.iterdir() if p.is_dir() and p.name.isdigit()), key=lambda p: int(p.name))
+    demos: list[Demonstration] = []
+    for folder in folders:
+        traj_dir = folder / "endeff_trajs"
+        if not traj_dir.is_dir():
+            continue
+        obstacles = [] if folder.name == "baseline" else _read_setting_obstacles(folder)
+        for f in sorted(traj_dir.glob("*.txt"), key=_natural_key):
+            demo = read_reference_trajectory(f, obstacles=obstacles, setting=folder.name, source=source,
+                                             validate=validate)
+            demo.name = f"{folder.name}_{f.stem}"
+            demos.append(demo)
+    if not demos:
+        raise DemonstrationError("holds no <setting>/endeff_trajs/<k>.txt files", name=str(root))
+    return Dataset(demos, {"source_folder": str(root)})
+
+
+def write_reference_trajectory(demo: Demonstration, path: str | Path, *, fmt: str = _TEXT_FORMAT) -> None:
+    """Write one demo as a 10-column reference text file (``fmt`` sets the printed precision)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savetxt(path, _table(demo), fmt=fmt, delimiter=" ")
+
+
+def write_reference_folder(dataset: Dataset, root: str | Path, *, fmt: str = _TEXT_FORMAT) -> dict[str, str]:
+    """Write a dataset in the reference layout.
+
+    Obstacle-free demos go to ``baseline/endeff_trajs/<k>.txt``; every other setting, in order of first
+    appearance, to a numbered folder (its own name when it is a positive integer, else the next free
+    number) with ``obs_markers_global_coord.txt`` (the obstacle's points), ``obstacle.json`` (its
+    geometry), ``does_obs_exist.txt`` and ``is_obs_static.txt``.
+
+    Returns:
+        setting name -> folder name.
+    """
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    groups: dict[str, list[Demonstration]] = {}
+    for d in dataset.demos:
+        groups.setdefault("baseline" if not d.obstacles else d.setting, []).append(d)
+    used = {int(s) for s in groups if s.isdigit() and int(s) > 0}
+    folders: dict[str, str] = {}
+    counter = 1
+    for setting in groups:
+        if setting == "baseline" or (setting.isdigit() and int(setting) > 0):
+            folders[setting] = setting
+            continue
+        while counter in used:
+            counter += 1
+        used.add(counter)
+        folders[setting] = str(counter)
+    for setting, demos in groups.items():
+        folder = root / folders[setting]
+        (folder / "endeff_trajs").mkdir(parents=True, exist_ok=True)
+        for k, d in enumerate(demos, start=1):
+            write_reference_trajectory(d, folder / "endeff_trajs" / f"{k}.txt", fmt=fmt)
+        has_obs = bool(demos[0].obstacles)
+        (folder / "does_obs_exist.txt").write_text("1\n" if has_obs else "0\n")
+        (folder / "is_obs_static.txt").write_text("1\n")
+        if has_obs:
+            np.savetxt(folder / OBSTACLE_MARKERS_FILE, demos[0].obstacle_points, fmt=fmt, delimiter=" ")
+            (folder / OBSTACLE_JSON_FILE).write_text(json.dumps([o.to_dict() for o in demos[0].obstacles]))
+    return folders
+
+
+# --- CSV ------------------------------------------------------------------------------------------------
+
+
+def read_csv(src: Source, *, name: str | None = None, obstacles: list[Obstacle] | None = None,
+             setting: str = "baseline", source: str = "upload", validate: bool = True) -> Demonstration:
+    """A CSV demo with a header: ``t,x,y,z`` required, ``xd,yd,zd`` / ``xdd,ydd,zdd`` optional (SI, world)."""
+    data, label = _read_source(src, name)
+    lines = [(i, ln) for i, ln in enumerate(_decode(data, label).splitlines(), start=1)
+             if ln.strip() and not ln.lstrip().startswith("#")]
+    if not lines:
+        raise DemonstrationError("is empty", name=label)
+    header = [_CSV_ALIASES.get(h.strip().lower(), h.strip().lower()) for h in lines[0][1].split(",")]
+    if all(_is_number(h) for h in header):
+        raise DemonstrationError("CSV header is missing: the first line must name the columns (t,x,y,z,...)",
+                                 name=label, field="header")
+    allowed = set(REFERENCE_COLUMNS)
+    unknown = [h for h in header if h not in allowed]
+    if unknown:
+        raise DemonstrationError(f"CSV header has unknown column(s) {unknown}; allowed: {list(REFERENCE_COLUMNS)}",
+                                 name=label, field="header")
+    if len(set(header)) != len(header):
+        raise DemonstrationError(f"CSV header repeats a column: {header}", name=label, field="header")
+    missing = [c for c in ("t", "x", "y", "z") if c not in header]
+    if missing:
+        raise DemonstrationError(f"CSV header lacks required column(s) {missing} (needs t,x,y,z)", name=label,
+                                 field="header")
+    for group in (("xd", "yd", "zd"), ("xdd", "ydd", "zdd")):
+        present = [c for c in group if c in header]
+        if present and len(present) != 3:
+            raise DemonstrationError(f"CSV header has {present} but not all of {list(group)}", name=label,
+                                     field="header")
+    rows: list[list[float]] = []
+    for lineno, line in lines[1:]:
+        fields = line.split(",")
+        if len(fields) != len(header):
+            raise DemonstrationError(f"line {lineno} has {len(fields)} columns, expected {len(header)} "
+                                     f"({','.join(header)})", name=label, field="columns")
+        try:
+            rows.append([float(f) for f in fields])
+        except ValueError as exc:
+            raise DemonstrationError(f"line {lineno} is not numeric ({exc})", name=label, field="values") from exc
+    table = np.asarray(rows, dtype=float).reshape(-1, len(header))
+    col = {h: table[:, i] for i, h in enumerate(header)}
+    vel = np.column_stack([col[c] for c in ("xd", "yd", "zd")]) if "xd" in col else None
+    acc = np.column_stack([col[c] for c in ("xdd", "ydd", "zdd")]) if "xdd" in col else None
+    demo = Demonstration(col["t"], np.column_stack([col["x"], col["y"], col["z"]]), vel, acc,
+                         obstacles=list(obstacles or []), setting=setting, source=source, name=label)
+    return _finish(demo, validate)
+
+
+def write_csv(demo: Demonstration, path: str | Path, *, fmt: str = "%.17g") -> None:
+    """Write a demo as CSV with the header ``t,x,y,z,xd,yd,zd,xdd,ydd,zdd`` (obstacles are not kept)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savetxt(path, _table(demo), fmt=fmt, delimiter=",", header=",".join(REFERENCE_COLUMNS), comments="")
+
+
+# --- NPZ ------------------------------------------------------------------------------------------------
+
+
+def read_npz(src: Source, *, name: str | None = None, validate: bool = True,
+             setting: str | None = None, source: str | None = None) -> Demonstration:
+    """An NPZ demo, loaded with ``allow_pickle=False`` (object arrays are refused, never unpickled)."""
+    data, label = _read_source(src, name)
+    if not zipfile.is_zipfile(io.BytesIO(data)):
+        raise DemonstrationError("is not an NPZ (zip) archive", name=label)
+    try:
+        archive = np.load(io.BytesIO(data), allow_pickle=False)
+    except ValueError as exc:
+        raise DemonstrationError(f"cannot be loaded safely ({exc})", name=label) from exc
+    arrays: dict[str, np.ndarray] = {}
+    with archive:
+        for key in archive.files:
+            try:
+                arrays[key] = archive[key]
+            except ValueError as exc:
+                raise DemonstrationError(f"holds an object array, refused (pickled data is never loaded: {exc})",
+                                         name=label, field=key) from exc
+    for key, arr in arrays.items():
+        if arr.dtype.kind not in "biufU":
+            raise DemonstrationError(f"has unsupported dtype {arr.dtype}", name=label, field=key)
+    for key in ("t", "positions"):
+        if key not in arrays:
+            raise DemonstrationError(f"NPZ lacks the required array {key!r} (has {sorted(arrays)})", name=label,
+                                     field=key)
+
+    def text(key: str) -> str | None:
+        if key not in arrays:
+            return None
+        if arrays[key].dtype.kind != "U" or arrays[key].ndim != 0:
+            raise DemonstrationError("must be a string scalar", name=label, field=key)
+        return str(arrays[key][()])
+
+    obstacles: list[Obstacle] = []
+    obs_text = text("obstacles_json")
+    if obs_text is not None:
+        try:
+            obstacles = _obstacles_from_json(json.loads(obs_text), label, "obstacles_json")
+        except json.JSONDecodeError as exc:
+            raise DemonstrationError(f"is not valid JSON ({exc.msg})", name=label, field="obstacles_json") from exc
+    elif "obstacle_points" in arrays:
+        obstacles = [_points_obstacle(arrays["obstacle_points"], label, "obstacle_points")]
+    meta_text = text("meta_json")
+    meta = json.loads(meta_text) if meta_text else {}
+    for key in ("t", "positions", "velocities", "accelerations"):
+        if key in arrays and arrays[key].dtype.kind not in "biuf":
+            raise DemonstrationError(f"must be numeric, got dtype {arrays[key].dtype}", name=label, field=key)
+    demo = Demonstration(arrays["t"], arrays["positions"], arrays.get("velocities"), arrays.get("accelerations"),
+                         obstacles=obstacles, setting=setting or text("setting") or "baseline",
+                         source=source or text("source") or "upload", name=label, meta=meta)
+    _finish(demo, validate)
+    stored_name = text("name")
+    demo.name = stored_name if stored_name is not None else (Path(label).stem if label != "<upload>" else "")
+    return demo
+
+
+def write_npz(demo: Demonstration, path: str | Path | io.BytesIO) -> None:
+    """Write a demo as a compressed NPZ (no object arrays: loadable with ``allow_pickle=False``)."""
+    if not isinstance(path, io.BytesIO):
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+    payload: dict[str, Any] = {
+        "t": demo.t, "positions": demo.positions, "velocities": demo.velocities,
+        "accelerations": demo.accelerations,
+        "obstacles_json": np.array(json.dumps([o.to_dict() for o in demo.obstacles])),
+        "setting": np.array(demo.setting), "source": np.array(demo.source), "name": np.array(demo.name),
+        "meta_json": np.array(json.dumps(demo.meta)),
+    }
+    if demo.obstacles:
+        payload["obstacle_points"] = demo.obstacle_points
+    np.savez_compressed(path, **payload)
+
+
+# --- JSON -----------------------------------------------------------------------------------------------
+
+
+def demonstration_to_json(demo: Demonstration) -> dict[str, Any]:
+    """The REST body of a demo (lists of floats; obstacles as their ``to_dict`` form)."""
+    assert demo.velocities is not None and demo.accelerations is not None
+    return {
+        "t": demo.t.tolist(), "positions": demo.positions.tolist(), "velocities": demo.velocities.tolist(),
+        "accelerations": demo.accelerations.tolist(), "obstacles": [o.to_dict() for o in demo.obstacles],
+        "setting": demo.setting, "source": demo.source, "name": demo.name, "meta": demo.meta,
+    }
+
+
+def demonstration_from_json(body: Any, *, name: str | None = None, validate: bool = True) -> Demonstration:
+    """A demo from a parsed REST body (see the module docstring); raises DemonstrationError naming the field."""
+    label = name or "<json>"
+    if not isinstance(body, dict):
+        raise DemonstrationError(f"must be a JSON object, got {type(body).__name__}", name=label)
+    for key in ("t", "positions"):
+        if key not in body:
+            raise DemonstrationError("is required", name=label, field=key)
+    obstacles = _obstacles_from_json(body.get("obstacles"), label)
+    if body.get("obstacle_points") is not None:
+        obstacles.append(_points_obstacle(body["obstacle_points"], label, "obstacle_points"))
+    meta = body.get("meta") or {}
+    if not isinstance(meta, dict):
+        raise DemonstrationError("must be an object", name=label, field="meta")
+    try:
+        demo = Demonstration(body["t"], body["positions"], body.get("velocities"), body.get("accelerations"),
+                             obstacles=obstacles, setting=str(body.get("setting", "baseline")),
+                             source=str(body.get("source", "upload")), name=label, meta=dict(meta))
+    except DemonstrationError:
+        raise
+    except (TypeError, ValueError) as exc:
+        raise DemonstrationError(str(exc), name=label) from exc
+    _finish(demo, validate)
+    demo.name = str(body.get("name", "")) or ("" if label == "<json>" else Path(label).stem)
+    return demo
+
+
+def read_json(src: Source, *, name: str | None = None, validate: bool = True) -> Demonstration:
+    """A JSON file or bytes holding the REST body of one demo."""
+    data, label = _read_source(src, name)
+    try:
+        body = json.loads(_decode(data, label))
+    except json.JSONDecodeError as exc:
+        raise DemonstrationError(f"is not valid JSON ({exc.msg}, line {exc.lineno})", name=label) from exc
+    return demonstration_from_json(body, name=label, validate=validate)
+
+
+def write_json(demo: Demonstration, path: str | Path) -> None:
+    """Write a demo as its REST JSON body (floats printed with full precision)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(demonstration_to_json(demo)))
+
+
+# --- dispatch -------------------------------------------------------------------------------------------
+
+
+_EXTENSIONS: dict[str, Format] = {".txt": "reference", ".dat": "reference", ".csv": "csv", ".npz": "npz",
+                                  ".json": "json"}
+
+
+def _sniff(data: bytes, name: str) -> Format:
+    suffix = Path(name).suffix.lower()
+    if suffix in _EXTENSIONS:
+        return _EXTENSIONS[suffix]
+    if data[:4] == b"PK\x03\x04":
+        return "npz"
+    head = data.lstrip()[:1]
+    if head in (b"{", b"["):
+        return "json"
+    first = next((ln for ln in data.decode("utf-8", "replace").splitlines() if ln.strip()
+                  and not ln.lstrip().startswith("#")), "")
+    return "csv" if re.search(r"[A-Za-z_]", first.replace("e-", "").replace("e+", "").replace("nan", "")
+                              .replace("inf", "")) else "reference"
+
+
+def load_demonstration(src: Source, format: Format | None = None, *, name: str | None = None,
+                       obstacles: list[Obstacle] | None = None, setting: str | None = None,
+                       source: str | None = None, validate: bool = True) -> Demonstration:
+    """Load one demo from a path or bytes (an upload), in any supported format.
+
+    Args:
+        src: a file path, or the file's bytes.
+        format: ``"reference"``, ``"csv"``, ``"npz"``, ``"json"``; ``None`` guesses from the name's
+            extension, else from the content (zip -> npz, ``{`` -> json, a header -> csv, else reference).
+        name: file name for messages and format guessing (for bytes: e.g. the upload's file name).
+        obstacles: obstacles to attach when the format carries none (reference, csv); they replace
+            those found in the file when given.
+        setting, source: override the stored values.
+        validate: run :func:`validate_demonstration`; raises :class:`DemonstrationError` on bad data.
+    """
+    data, label = _read_source(src, name)
+    fmt = format or _sniff(data, label)
+    if fmt == "reference":
+        demo = read_reference_trajectory(data, name=label, obstacles=obstacles, setting=setting or "baseline",
+                                         source=source or "upload", validate=validate)
+        demo.name = Path(label).stem if label != "<upload>" else ""
+        return demo
+    if fmt == "csv":
+        demo = read_csv(data, name=label, obstacles=obstacles, setting=setting or "baseline",
+                        source=source or "upload", validate=validate)
+        demo.name = Path(label).stem if label != "<upload>" else ""
+        return demo
+    if fmt == "npz":
+        demo = read_npz(data, name=label, validate=validate, setting=setting, source=source)
+    elif fmt == "json":
+        demo = read_json(data, name=label, validate=validate)
+    else:
+        raise DemonstrationError(f"format must be one of reference, csv, npz, json; got {fmt!r}", name=label,
+                                 field="format")
+    if obstacles is not None:
+        demo.obstacles = list(obstacles)
+    if setting is not None:
+        demo.setting = setting
+    if source is not None:
+        demo.source = source
+    return demo
+
+
+def save_demonstration(demo: Demonstration, path: str | Path, format: Format | None = None) -> None:
+    """Write one demo; the format defaults from the extension (.txt reference, .csv, .npz, .json)."""
+    path = Path(path)
+    fmt = format or _EXTENSIONS.get(path.suffix.lower())
+    writers = {"reference": write_reference_trajectory, "csv": write_csv, "npz": write_npz, "json": write_json}
+    if fmt not in writers:
+        raise ValueError(f"format must be one of {sorted(writers)} (or a known extension), got {fmt!r}")
+    writers[fmt](demo, path)
+
+
+# --- datasets -------------------------------------------------------------------------------------------
+
+
+def _file_stem(demo: Demonstration, index: int, taken: set[str]) -> str:
+    stem = re.sub(r"[^A-Za-z0-9_.-]", "_", demo.name) or f"demo_{index:05d}"
+    candidate, k = stem, 1
+    while candidate in taken:
+        k += 1
+        candidate = f"{stem}_{k}"
+    taken.add(candidate)
+    return candidate
+
+
+def save_dataset(dataset: Dataset, directory: str | Path) -> Path:
+    """Write ``directory/manifest.json`` and one NPZ per demo under ``directory/demos/``.
+
+    Returns the manifest path. The manifest lists per demo: file, name, setting, shape, source,
+    sample count, duration, obstacle dicts and meta.
+    """
+    directory = Path(directory)
+    (directory / "demos").mkdir(parents=True, exist_ok=True)
+    taken: set[str] = set()
+    files: list[str] = []
+    for i, demo in enumerate(dataset.demos):
+        rel = f"demos/{_file_stem(demo, i, taken)}.npz"
+        write_npz(demo, directory / rel)
+        files.append(rel)
+    manifest_path = directory / MANIFEST_FILE
+    manifest_path.write_text(json.dumps(dataset.manifest(files), indent=1))
+    return manifest_path
+
+
+def load_dataset(directory: str | Path, *, validate: bool = True) -> Dataset:
+    """Read a dataset written by :func:`save_dataset` (NPZ files are loaded with ``allow_pickle=False``)."""
+    directory = Path(directory)
+    manifest_path = directory / MANIFEST_FILE
+    if not manifest_path.is_file():
+        raise DemonstrationError(f"has no {MANIFEST_FILE}", name=str(directory))
+    try:
+        manifest = json.loads(manifest_path.read_text())
+    except json.JSONDecodeError as exc:
+        raise DemonstrationError(f"is not valid JSON ({exc.msg})", name=str(manifest_path)) from exc
+    entries = manifest.get("demos")
+    if not isinstance(entries, list):
+        raise DemonstrationError("must hold a 'demos' list", name=str(manifest_path), field="demos")
+    demos: list[Demonstration] = []
+    for i, entry in enumerate(entries):
+        if not isinstance(entry, dict) or "file" not in entry:
+            raise DemonstrationError("needs a 'file'", name=str(manifest_path), field=f"demos[{i}]")
+        path = (directory / entry["file"]).resolve()
+        if directory.resolve() not in path.parents:
+            raise DemonstrationError("points outside the dataset folder", name=str(manifest_path),
+                                     field=f"demos[{i}].file")
+        demo = read_npz(path, validate=validate)
+        demo.setting = str(entry.get("setting", demo.setting))
+        demo.source = str(entry.get("source", demo.source))
+        demos.append(demo)
+    return Dataset(demos, dict(manifest.get("meta") or {}))

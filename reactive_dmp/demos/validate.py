@@ -1,0 +1,188 @@
+"""Plausibility checks for demonstrations at the boundary (uploads, teleop, generated data).
+
+:func:`validate_demonstration` raises :class:`DemonstrationError` (a ``ValueError``) whose message names
+the file, the field and the reason; it returns a list of warnings for suspicious but usable data.
+:func:`check_against_baseline` flags demos whose start or goal is far from the baseline's.
+
+Thresholds (SI units, world frame): fewer than 20 samples, speed above 3 m/s, acceleration above
+50 m/s^2 after light smoothing, path shorter than 5 cm, or coordinates above 10 m (millimetres) are
+refused.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.signal import savgol_filter
+
+from .types import Demonstration, DemonstrationError
+
+__all__ = [
+    "DemonstrationError",
+    "MAX_ABS_POSITION_M",
+    "MAX_ACCELERATION",
+    "MAX_SPEED",
+    "MIN_PATH_LENGTH",
+    "MIN_SAMPLES",
+    "check_against_baseline",
+    "smoothed_acceleration",
+    "validate_arrays",
+    "validate_demonstration",
+]
+
+MIN_SAMPLES = 20
+MAX_SPEED = 3.0  # m/s
+MAX_ACCELERATION = 50.0  # m/s^2, after light smoothing
+MIN_PATH_LENGTH = 0.05  # m
+MAX_ABS_POSITION_M = 10.0  # m; larger coordinates are taken as millimetres
+_SMOOTH_WINDOW_S = 0.05  # s, Savitzky-Golay window for the acceleration check
+
+
+def _first_bad(mask: NDArray[np.bool_]) -> int:
+    return int(np.flatnonzero(mask.reshape(mask.shape[0], -1).any(axis=1))[0])
+
+
+def smoothed_acceleration(t: ArrayLike, positions: ArrayLike) -> NDArray[np.float64]:
+    """Acceleration (N', 3) m/s^2 after light smoothing, for plausibility checks.
+
+    The positions (N, 3) are linearly resampled to a uniform grid at the median time step and
+    differentiated twice with a Savitzky-Golay filter (cubic, about 50 ms window), which removes
+    marker-noise spikes but keeps real movement accelerations. Returns the samples on that grid.
+    """
+    tt = np.asarray(t, dtype=float)
+    p = np.asarray(positions, dtype=float)
+    dt = float(np.median(np.diff(tt)))
+    n = int(np.floor((tt[-1] - tt[0]) / dt + 1e-9)) + 1
+    grid = tt[0] + dt * np.arange(n)
+    uniform = np.column_stack([np.interp(grid, tt, p[:, k]) for k in range(3)])
+    window = max(5, int(round(_SMOOTH_WINDOW_S / dt)) | 1)
+    if window > n:
+        window = n if n % 2 else n - 1
+    if window < 5:
+        return np.zeros((n, 3))
+    return savgol_filter(uniform, window, 3, deriv=2, delta=dt, axis=0)
+
+
+def validate_arrays(t: ArrayLike, positions: ArrayLike, *, name: str | None = None,
+                    min_samples: int = MIN_SAMPLES, max_speed: float = MAX_SPEED,
+                    max_acceleration: float = MAX_ACCELERATION,
+                    min_path_length: float = MIN_PATH_LENGTH) -> list[str]:
+    """Check time stamps (N,) s and positions (N, 3) world m; raise DemonstrationError or return warnings."""
+    tt = np.asarray(t, dtype=float)
+    p = np.asarray(positions, dtype=float)
+    if tt.ndim != 1:
+        raise DemonstrationError(f"must have shape (N,), got {tt.shape}", name=name, field="t")
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise DemonstrationError(f"must have shape (N, 3), got {p.shape}", name=name, field="positions")
+    if p.shape[0] != tt.shape[0]:
+        raise DemonstrationError(f"has {p.shape[0]} samples but t has {tt.shape[0]}", name=name,
+                                 field="positions")
+    for field_name, arr in (("t", tt), ("positions", p)):
+        if np.isnan(arr).any():
+            raise DemonstrationError(f"contains NaN at sample {_first_bad(np.isnan(arr))}", name=name,
+                                     field=field_name)
+        if np.isinf(arr).any():
+            raise DemonstrationError(f"contains Inf at sample {_first_bad(np.isinf(arr))}", name=name,
+                                     field=field_name)
+    n = tt.shape[0]
+    if n < min_samples:
+        raise DemonstrationError(f"has {n} samples, fewer than the {min_samples} required", name=name,
+                                 field="t")
+    dt = np.diff(tt)
+    if np.any(dt <= 0):
+        k = int(np.flatnonzero(dt <= 0)[0])
+        raise DemonstrationError(
+            f"time is not strictly increasing at sample {k + 1} (t={tt[k + 1]:.6g} s after {tt[k]:.6g} s)",
+            name=name, field="t")
+    biggest = float(np.max(np.abs(p)))
+    if biggest > MAX_ABS_POSITION_M:
+        raise DemonstrationError(
+            f"coordinates up to {biggest:.4g} exceed {MAX_ABS_POSITION_M:g} m: units look like millimetres; "
+            "give positions in metres", name=name, field="positions")
+    speed = np.linalg.norm(np.diff(p, axis=0), axis=1) / dt
+    peak = float(np.max(speed))
+    if peak > max_speed:
+        k = int(np.argmax(speed))
+        hint = ""
+        if float(np.median(speed)) / 1000.0 < max_speed and float(np.median(speed)) > max_speed / 10:
+            hint = "; step sizes imply millimetres, give positions in metres"
+        raise DemonstrationError(
+            f"speed {peak:.3g} m/s at t={tt[k]:.4g} s exceeds {max_speed:g} m/s (absurd speed){hint}",
+            name=name, field="positions")
+    acc = smoothed_acceleration(tt, p)
+    acc_norm = np.linalg.norm(acc, axis=1)
+    if acc_norm.size and float(np.max(acc_norm)) > max_acceleration:
+        raise DemonstrationError(
+            f"acceleration {float(np.max(acc_norm)):.3g} m/s^2 (after light smoothing) exceeds "
+            f"{max_acceleration:g} m/s^2 (absurd acceleration)", name=name, field="positions")
+    length = float(np.sum(np.linalg.norm(np.diff(p, axis=0), axis=1)))
+    if length < min_path_length:
+        raise DemonstrationError(
+            f"path length {length * 100:.3g} cm is shorter than {min_path_length * 100:g} cm (path too short)",
+            name=name, field="positions")
+    warnings: list[str] = []
+    rel = np.abs(dt - np.median(dt)) / np.median(dt)
+    if float(np.max(rel)) > 0.5:
+        warnings.append(f"{name or 'demo'}: t: sampling is irregular (steps from {dt.min():.3g} to "
+                        f"{dt.max():.3g} s); preprocess to resample")
+    return warnings
+
+
+def validate_demonstration(demo: Demonstration, *, name: str | None = None,
+                           min_samples: int = MIN_SAMPLES, max_speed: float = MAX_SPEED,
+                           max_acceleration: float = MAX_ACCELERATION,
+                           min_path_length: float = MIN_PATH_LENGTH) -> list[str]:
+    """Validate a demonstration; raise :class:`DemonstrationError` or return a list of warnings.
+
+    Refused: NaN/Inf (t, positions, velocities, accelerations, obstacle points), non-increasing time,
+    fewer than ``min_samples`` samples, speed above ``max_speed`` m/s, lightly smoothed acceleration
+    above ``max_acceleration`` m/s^2, path shorter than ``min_path_length`` m, coordinates that look
+    like millimetres, an obstacle without points. Warned: irregular sampling, a path that enters an
+    obstacle.
+    """
+    label = name or demo.name or None
+    warnings = validate_arrays(demo.t, demo.positions, name=label, min_samples=min_samples,
+                               max_speed=max_speed, max_acceleration=max_acceleration,
+                               min_path_length=min_path_length)
+    for field_name in ("velocities", "accelerations"):
+        arr = getattr(demo, field_name)
+        if arr is not None and not np.all(np.isfinite(arr)):
+            raise DemonstrationError(f"contains NaN or Inf at sample {_first_bad(~np.isfinite(arr))}",
+                                     name=label, field=field_name)
+    for i, obs in enumerate(demo.obstacles):
+        try:
+            pts = obs.points()
+        except ValueError as exc:
+            raise DemonstrationError(str(exc), name=label, field=f"obstacles[{i}]") from exc
+        if pts.ndim != 2 or pts.shape[0] == 0:
+            raise DemonstrationError("obstacle has no points", name=label, field=f"obstacles[{i}]")
+        if not np.all(np.isfinite(pts)):
+            raise DemonstrationError("obstacle points contain NaN or Inf", name=label, field=f"obstacles[{i}]")
+        if float(np.max(np.abs(pts))) > MAX_ABS_POSITION_M:
+            raise DemonstrationError("obstacle coordinates exceed 10 m: units look like millimetres",
+                                     name=label, field=f"obstacles[{i}]")
+        clearance = float(np.min(obs.signed_distance(demo.positions)))
+        if clearance < 0:
+            warnings.append(f"{label or 'demo'}: obstacles[{i}]: the path enters the obstacle "
+                            f"(signed distance {clearance * 100:.2g} cm)")
+    return warnings
+
+
+def check_against_baseline(demo: Demonstration, start: ArrayLike, goal: ArrayLike, *, tol: float = 0.1,
+                           strict: bool = False, name: str | None = None) -> list[str]:
+    """Compare a demo's first/last position with the baseline's start/goal (world, m).
+
+    Returns one warning per endpoint farther than ``tol`` m from the baseline's; with ``strict`` raises
+    :class:`DemonstrationError` instead. Such demos should not be used silently with the baseline DMP.
+    """
+    label = name or demo.name or None
+    msgs: list[str] = []
+    for field_name, ref, got in (("start", start, demo.positions[0]), ("goal", goal, demo.positions[-1])):
+        d = float(np.linalg.norm(np.asarray(got, dtype=float) - np.asarray(ref, dtype=float)))
+        if d > tol:
+            msg = (f"{field_name} {np.round(got, 4).tolist()} is {d * 100:.3g} cm from the baseline "
+                   f"{field_name} {np.round(np.asarray(ref, dtype=float), 4).tolist()} (more than {tol * 100:g} cm)")
+            if strict:
+                raise DemonstrationError(msg, name=label, field=field_name)
+            msgs.append(f"{label or 'demo'}: {field_name}: {msg}")
+    return msgs

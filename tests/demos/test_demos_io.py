@@ -1,0 +1,176 @@
+"""File formats: round trips, the reference layout, uploads from bytes, safe NPZ loading."""
+
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from reactive_dmp.demos import (
+    Dataset,
+    Demonstration,
+    DemonstrationError,
+    generate_baseline,
+    generate_setting,
+    load_dataset,
+    load_demonstration,
+    read_reference_file,
+    read_reference_folder,
+    save_dataset,
+    save_demonstration,
+    write_reference_folder,
+)
+from reactive_dmp.demos.io import demonstration_to_json, write_npz
+from reactive_dmp.obstacles import Box, PointCloud, Sphere
+
+DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
+SYNTHETIC = DATA / "gsutanto_dmp_learn_obs_avoid" / "learning_algo_verification" / "synthetic_data"
+
+
+@pytest.fixture(scope="module")
+def demo() -> Demonstration:
+    return generate_setting("cube", 0, seed=0, n_demos=1)[0]
+
+
+def _same(a: Demonstration, b: Demonstration, tol: float, *, obstacles: bool = True) -> None:
+    for f in ("t", "positions", "velocities", "accelerations"):
+        x, y = getattr(a, f), getattr(b, f)
+        assert x.shape == y.shape
+        assert np.allclose(x, y, rtol=tol, atol=tol), f
+    if obstacles:
+        assert [o.to_dict() for o in a.obstacles] == [o.to_dict() for o in b.obstacles]
+        assert a.shape == b.shape
+
+
+@pytest.mark.parametrize(("suffix", "tol", "keeps_obstacles"),
+                         [(".npz", 1e-9, True), (".json", 1e-9, True), (".csv", 1e-12, False),
+                          (".txt", 1e-8, False)])
+def test_round_trip_through_every_format(tmp_path, demo, suffix, tol, keeps_obstacles) -> None:
+    path = tmp_path / f"d{suffix}"
+    save_demonstration(demo, path)
+    back = load_demonstration(path)
+    _same(demo, back, tol, obstacles=keeps_obstacles)
+    if keeps_obstacles:
+        assert (back.setting, back.source, back.name) == (demo.setting, demo.source, demo.name)
+        assert back.meta["margin_m"] == demo.meta["margin_m"]
+    # the same file as an upload (bytes), format from the name or sniffed from the content
+    up = load_demonstration(path.read_bytes(), name=f"upload{suffix}")
+    _same(demo, up, tol, obstacles=keeps_obstacles)
+    sniffed = load_demonstration(path.read_bytes())
+    _same(demo, sniffed, tol, obstacles=keeps_obstacles)
+
+
+def test_npz_and_json_are_exact(tmp_path, demo) -> None:
+    buf = io.BytesIO()
+    write_npz(demo, buf)
+    back = load_demonstration(buf.getvalue(), format="npz")
+    assert np.array_equal(back.positions, demo.positions)
+    body = json.dumps(demonstration_to_json(demo)).encode()
+    assert np.array_equal(load_demonstration(body, format="json").positions, demo.positions)
+
+
+def test_json_rest_body_minimal(demo) -> None:
+    body = {"t": demo.t.tolist(), "positions": demo.positions.tolist(),
+            "obstacles": [demo.obstacles[0].to_dict()], "setting": "s1", "source": "teleop"}
+    d = load_demonstration(json.dumps(body).encode(), format="json")
+    assert (d.setting, d.source, d.shape) == ("s1", "teleop", "cube")
+    assert np.allclose(d.velocities, np.gradient(demo.positions, demo.t, axis=0))
+
+
+def test_csv_with_only_positions_gets_derivatives(tmp_path, demo) -> None:
+    table = np.column_stack([demo.t, demo.positions])
+    lines = ["t,x,y,z"] + [",".join(repr(float(v)) for v in row) for row in table]
+    d = load_demonstration("\n".join(lines).encode(), name="up.csv", obstacles=demo.obstacles, setting="9")
+    assert d.setting == "9" and d.shape == "cube" and d.source == "upload"
+    assert np.allclose(d.velocities, np.gradient(demo.positions, demo.t, axis=0))
+
+
+def test_dataset_round_trip(tmp_path) -> None:
+    demos = generate_baseline(seed=0, n_demos=2) + generate_setting("sphere", 1, seed=0, n_demos=2)
+    ds = Dataset(demos, {"seed": 0})
+    manifest_path = save_dataset(ds, tmp_path / "ds")
+    manifest = json.loads(manifest_path.read_text())
+    assert [e["file"] for e in manifest["demos"]] == [f"demos/{d.name}.npz" for d in demos]
+    assert [e["shape"] for e in manifest["demos"]] == ["none", "none", "sphere", "sphere"]
+    assert manifest["demos"][2]["obstacles"][0]["kind"] == "sphere"
+    back = load_dataset(tmp_path / "ds")
+    assert back.meta == {"seed": 0}
+    for a, b in zip(ds, back, strict=True):
+        _same(a, b, 1e-12)
+        assert (a.setting, a.source, a.name) == (b.setting, b.source, b.name)
+
+
+def test_reference_folder_round_trip(tmp_path) -> None:
+    demos = generate_baseline(seed=0, n_demos=2) + generate_setting("cylinder", 2, seed=0, n_demos=2)
+    folders = write_reference_folder(Dataset(demos), tmp_path)
+    assert folders == {"baseline": "baseline", "83": "83"}
+    markers = np.loadtxt(tmp_path / "83" / "obs_markers_global_coord.txt")
+    assert np.allclose(markers, demos[-1].obstacle_points, atol=1e-9)
+    back = read_reference_folder(tmp_path)
+    assert [d.setting for d in back] == ["baseline", "baseline", "83", "83"]
+    for a, b in zip(demos, back, strict=True):
+        _same(a, b, 1e-8)
+    # without the geometry file the markers are read as a point cloud
+    (tmp_path / "83" / "obstacle.json").unlink()
+    pc = read_reference_folder(tmp_path)[-1]
+    assert isinstance(pc.obstacles[0], PointCloud) and pc.shape == "points"
+
+
+def test_reads_the_authors_reference_layout_file() -> None:
+    path = SYNTHETIC / "1" / "endeff_trajs" / "1.txt"
+    raw = np.loadtxt(path)
+    d = read_reference_file(path)
+    assert d.n_samples == raw.shape[0] == 462
+    assert np.array_equal(d.t, raw[:, 0]) and np.array_equal(d.positions, raw[:, 1:4])
+    assert np.array_equal(d.velocities, raw[:, 4:7]) and np.array_equal(d.accelerations, raw[:, 7:10])
+    assert d.setting == "1" and d.source == "reference"
+    assert isinstance(d.obstacles[0], Sphere)
+    assert np.allclose(d.obstacles[0].center, [0.3005, 0.344, 0.067]) and d.obstacles[0].radius == 0.05
+    ds = read_reference_folder(SYNTHETIC)
+    assert ds.settings() == ["baseline", "1"] and ds[0].shape == "none"
+    assert np.allclose(load_demonstration(path).positions, raw[:, 1:4])
+
+
+def test_reference_file_with_explicit_marker_file(tmp_path, demo) -> None:
+    save_demonstration(demo, tmp_path / "1.txt")
+    np.savetxt(tmp_path / "markers.txt", demo.obstacle_points)
+    d = read_reference_file(tmp_path / "1.txt", obstacle_points_path=tmp_path / "markers.txt", setting="5")
+    assert d.setting == "5" and np.allclose(d.obstacle_points, demo.obstacle_points)
+
+
+_UNPICKLED: list[str] = []
+
+
+def _mark() -> str:
+    _UNPICKLED.append("unpickled!")
+    return "x"
+
+
+class _Payload:
+    def __reduce__(self):  # noqa: ANN204 - pickle protocol
+        return (_mark, ())
+
+
+def test_npz_with_an_object_array_is_refused_not_unpickled(demo) -> None:
+    buf = io.BytesIO()
+    np.savez(buf, t=demo.t, positions=demo.positions, evil=np.array([_Payload()], dtype=object))
+    with pytest.raises(DemonstrationError, match="object array"):
+        load_demonstration(buf.getvalue(), name="evil.npz")
+    assert _UNPICKLED == []
+
+
+def test_a_pickle_is_not_an_npz() -> None:
+    import pickle
+
+    with pytest.raises(DemonstrationError, match="not an NPZ"):
+        load_demonstration(pickle.dumps(_Payload()), format="npz", name="x.npz")
+    assert _UNPICKLED == []
+
+
+def test_box_obstacle_in_json_round_trip(tmp_path, demo) -> None:
+    assert isinstance(demo.obstacles[0], Box)
+    save_demonstration(demo, tmp_path / "d.json")
+    assert load_demonstration(tmp_path / "d.json").obstacles[0].to_dict() == demo.obstacles[0].to_dict()

@@ -1,0 +1,123 @@
+"""The synthetic demonstrator: determinism, clearance, validity, baseline endpoints, far obstacles."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from reactive_dmp.demos import (
+    AUTHORS_GOAL,
+    AUTHORS_START,
+    AUTHORS_TAU,
+    demos_generate_main,
+    generate_baseline,
+    generate_dataset,
+    generate_setting,
+    load_dataset,
+    read_reference_folder,
+    validate_demonstration,
+)
+from reactive_dmp.demos.synthetic import SHAPES, setting_number, setting_templates
+
+
+def _far_index(shape: str) -> int:
+    return next(i for i, t in enumerate(setting_templates(shape)) if t.category == "far")
+
+
+def test_generator_is_bitwise_deterministic_for_a_seed_and_differs_for_another() -> None:
+    a = generate_dataset(seed=3, shapes=("cylinder",), n_settings=2, n_demos=2, n_baseline=2)
+    b = generate_dataset(seed=3, shapes=("cylinder",), n_settings=2, n_demos=2, n_baseline=2)
+    c = generate_dataset(seed=4, shapes=("cylinder",), n_settings=2, n_demos=2, n_baseline=2)
+    assert len(a) == len(b) == len(c) == 2 + 2 * 2
+    for da, db in zip(a, b, strict=True):
+        assert da.positions.tobytes() == db.positions.tobytes()
+        assert da.t.tobytes() == db.t.tobytes()
+        assert da.obstacle_points.tobytes() == db.obstacle_points.tobytes()
+    assert any(da.positions.shape != dc.positions.shape or not np.array_equal(da.positions, dc.positions)
+               for da, dc in zip(a, c, strict=True))
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+def test_avoidance_demos_validate_and_clear_their_obstacle(shape: str) -> None:
+    for index in range(7):  # one setting of each category (templates are interleaved)
+        demos = generate_setting(shape, index, seed=0, n_demos=3)
+        assert {d.setting for d in demos} == {str(setting_number(shape, index))}
+        for d in demos:
+            assert validate_demonstration(d) == []
+            assert d.shape == shape
+            assert d.min_clearance() > 0.01
+            # the drawn margin (3-7 cm) is met up to 2 mm
+            assert d.min_clearance() >= d.meta["margin_m"] - 0.0021
+            assert np.allclose(np.diff(d.t), 1 / 300)
+        # one obstacle and one detour direction per setting
+        assert len({d.obstacles[0].to_dict().__repr__() for d in demos}) == 1
+        assert len({d.meta["detour_direction_deg"] for d in demos}) == 1
+
+
+def test_detour_side_follows_the_geometry() -> None:
+    # a sphere on the path is passed over, the tall cylinder on the path around its side
+    sphere = generate_setting("sphere", 0, seed=0, n_demos=2)
+    cylinder = generate_setting("cylinder", 0, seed=0, n_demos=2)
+    assert sphere[0].meta["detour_direction_deg"] == 0.0
+    assert cylinder[0].meta["detour_direction_deg"] in (90.0, 270.0)
+    for d in sphere:
+        c = d.obstacles[0].center
+        i = np.argmin(np.abs(d.positions[:, 0] - c[0]))
+        assert d.positions[i, 2] > c[2] + 0.06 + 0.02
+    for d in cylinder:
+        c = d.obstacles[0].center
+        i = np.argmin(np.abs(d.positions[:, 0] - c[0]))
+        assert abs(d.positions[i, 1] - c[1]) > 0.025 + 0.02
+
+
+def test_baseline_demos_go_from_near_the_start_to_near_the_goal() -> None:
+    demos = generate_baseline(seed=0, n_demos=21)
+    assert len(demos) == 21
+    for d in demos:
+        assert d.obstacles == [] and d.shape == "none" and d.setting == "baseline"
+        assert np.linalg.norm(d.start - AUTHORS_START) < 0.015
+        assert np.linalg.norm(d.goal - AUTHORS_GOAL) < 0.015
+        assert abs(d.duration - AUTHORS_TAU) < 0.12 * AUTHORS_TAU
+        assert validate_demonstration(d) == []
+    assert np.linalg.norm(np.mean([d.start for d in demos], axis=0) - AUTHORS_START) < 0.005
+    assert np.linalg.norm(np.mean([d.goal for d in demos], axis=0) - AUTHORS_GOAL) < 0.005
+    assert abs(np.mean([d.duration for d in demos]) - AUTHORS_TAU) < 0.05
+
+
+def _deviation_from_line(p: np.ndarray) -> float:
+    u = (AUTHORS_GOAL - AUTHORS_START) / np.linalg.norm(AUTHORS_GOAL - AUTHORS_START)
+    rel = p - AUTHORS_START
+    return float(np.max(np.linalg.norm(rel - np.outer(rel @ u, u), axis=1)))
+
+
+def test_a_far_obstacle_causes_no_detour() -> None:
+    baseline = generate_baseline(seed=0, n_demos=5)
+    base_dev = max(_deviation_from_line(d.positions) for d in baseline)
+    for shape in SHAPES:
+        far = generate_setting(shape, _far_index(shape), seed=0, n_demos=5)
+        for d in far:
+            assert d.meta["category"] == "far"
+            assert d.meta["detour_m"] == 0.0
+            assert d.min_clearance() > 0.15
+            assert _deviation_from_line(d.positions) < base_dev + 0.005
+    near = generate_setting("sphere", 0, seed=0, n_demos=2)
+    assert min(_deviation_from_line(d.positions) for d in near) > base_dev + 0.05
+
+
+def test_demos_generate_main_writes_both_layouts(tmp_path, capsys) -> None:
+    ds = demos_generate_main(tmp_path, seed=1, shapes=("sphere", "cube"), n_settings=1, n_demos=2, n_baseline=2)
+    out = capsys.readouterr().out
+    assert "6 demos" in out and "baseline" in out
+    ref = tmp_path / "reference"
+    assert (ref / "baseline" / "endeff_trajs" / "1.txt").is_file()
+    assert (ref / "1" / "obs_markers_global_coord.txt").is_file()
+    assert (ref / "41" / "endeff_trajs" / "2.txt").is_file()  # cube block starts after 40 sphere settings
+    assert (ref / "baseline_mean_tau.txt").is_file()
+    back = load_dataset(tmp_path)
+    assert [d.name for d in back] == [d.name for d in ds]
+    assert [d.shape for d in back] == ["none", "none", "sphere", "sphere", "cube", "cube"]
+    text = read_reference_folder(ref)
+    assert text.settings() == ["baseline", "1", "41"]
+    for a, b in zip(ds, text, strict=True):
+        assert np.allclose(a.positions, b.positions, rtol=1e-8, atol=1e-9)
+        assert a.shape == b.shape
