@@ -1,6 +1,6 @@
 """Core library speed: one coupled control step, and batched coupled unrolls.
 
-Run: .venv/bin/python bench/bench_core.py [--repeats N]
+Run: .venv/bin/python bench/bench_core.py [--repeats N], or as part of the suite: python -m bench --only core
 Targets (issue 2 / 7): coupled step <= 50 us median and <= 200 us p99 on one core; the 63-setting
 batched coupled unroll <= 0.1 s; >= 1 M coupled steps/s batched.
 """
@@ -26,6 +26,14 @@ from reactive_dmp.planning import DMPController, rollout  # noqa: E402
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "gsutanto_dmp_learn_obs_avoid" / "static_obs"
 PRIM = DATA / "learned_prims_params" / "position" / "prim1"
 NET = DATA / "data_multi_demo_vicon_static" / "trained_NN_params" / "cyl_multi_settings"
+
+
+TARGETS: dict[str, tuple[str, float]] = {
+    "coupled_step_median_us": ("<=", 50.0),
+    "coupled_step_p99_us": ("<=", 200.0),
+    "unseen63_s_median": ("<=", 0.1),
+    "coupled_steps_per_s": (">=", 1e6),
+}
 
 
 def percentiles(samples_s: list[float]) -> tuple[float, float]:
@@ -84,16 +92,23 @@ def bench_random_scenes(prim, net, n_scenes: int = 1000, repeats: int = 3) -> di
     return {"random1000_s_median": best, "coupled_steps_per_s": steps / best}
 
 
+def run(quick: bool = False, repeats: int = 7) -> dict[str, float]:
+    """All figures (suite convention): per-step us, unroll s, steps/s. ``quick``: a smoke run of seconds."""
+    prim = load_authors_primitive(PRIM)
+    net = NeuralCoupling(load_authors_network(NET))
+    if quick:
+        return {**bench_step(prim, net, n=2000), **bench_unseen(prim, net, 1),
+                **bench_random_scenes(prim, net, n_scenes=1000, repeats=1)}
+    return {**bench_step(prim, net), **bench_unseen(prim, net, repeats), **bench_random_scenes(prim, net)}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--repeats", type=int, default=7)
     args = parser.parse_args()
-    prim = load_authors_primitive(PRIM)
-    net = NeuralCoupling(load_authors_network(NET))
     print(f"machine: {platform.machine()} {os.cpu_count()} cores, Python {platform.python_version()}, "
           f"numpy {np.__version__}")
-    results = {**bench_step(prim, net), **bench_unseen(prim, net, args.repeats),
-               **bench_random_scenes(prim, net)}
+    results = run(repeats=args.repeats)
     for k, v in results.items():
         print(f"{k:28s} {v:14.3f}")
 

@@ -1,0 +1,104 @@
+"""The benchmark suite: a quick run produces numeric figures and the report; absent things are reported."""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from bench import suite
+from bench.__main__ import main as bench_main
+
+
+def _read(out: Path) -> tuple[dict, str]:
+    return json.loads((out / "results.json").read_text()), (out / "BENCHMARKS.md").read_text()
+
+
+def test_quick_core_and_peers(tmp_path: Path) -> None:
+    assert bench_main(["--quick", "--only", "core,peers", "--out", str(tmp_path)]) == 0
+    data, md = _read(tmp_path)
+    assert list(data["benchmarks"]) == ["core", "peers"]
+    for name in ("core", "peers"):
+        entry = data["benchmarks"][name]
+        assert entry["status"] == "ok", entry
+        figures = entry["figures"]
+        assert figures and all(isinstance(v, float) and math.isfinite(v) for v in figures.values()), figures
+        for fig, target in entry["targets"].items():
+            assert fig in figures, f"{name}: target {fig} has no figure"
+            assert target["op"] in ("<=", ">=") and isinstance(target["pass"], bool)
+    core = data["benchmarks"]["core"]["figures"]
+    assert core["coupled_step_median_us"] > 0 and core["coupled_steps_per_s"] > 0
+    peers = data["benchmarks"]["peers"]["figures"]
+    assert peers["ours_coupled_step_median_us"] > 0
+    assert "ours_batched63_coupled_rollout_steps_per_s_median" in peers
+    env = data["environment"]
+    assert env["cpu_model"] and env["versions"]["python"] and env["versions"]["numpy"]
+    machine = [line for line in md.splitlines() if line.startswith("- machine: ")]
+    assert machine and env["cpu_model"] in machine[0]
+    assert "git commit" in md and "load average" in md and "numpy " in md
+    assert "| core | coupled_step_median_us |" in md
+
+
+@pytest.mark.parametrize("peer, modules, tokens", [
+    ("pydmps", ("pydmps", "pydmps.dmp_discrete"), ("pydmps",)),
+    # pydmps' hand-coupled step borrows movement_primitives' obstacle term, so it goes too
+    ("movement_primitives", ("movement_primitives.dmp",), ("mp_", "_mp", "handcoupled")),
+])
+def test_absent_peer_is_reported_not_faked(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, peer: str,
+                                            modules: tuple[str, ...], tokens: tuple[str, ...]) -> None:
+    for mod in modules:
+        monkeypatch.setitem(sys.modules, mod, None)  # makes ``import mod`` raise ImportError
+    assert bench_main(["--quick", "--only", "peers", "--out", str(tmp_path)]) == 0
+    data, md = _read(tmp_path)
+    entry = data["benchmarks"]["peers"]
+    assert entry["status"] == "ok"
+    assert peer in entry["skipped"] and "Error" in entry["skipped"][peer]
+    faked = [f for f in entry["figures"] if any(t in f for t in tokens)]
+    assert not faked, faked
+    assert entry["figures"]["ours_coupled_step_median_us"] > 0
+    assert f"SKIPPED {peer}" in md
+    if peer == "movement_primitives":  # the target depends on it: reported as not measured
+        assert entry["targets"]["ratio_coupled_step_ours_over_mp"]["pass"] is None
+
+
+def test_missing_and_failing_modules_are_reported(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    pkg = tmp_path / "fakebench"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "boom.py").write_text(textwrap.dedent("""
+        def run(quick=False):
+            raise RuntimeError("kaboom")
+    """))
+    (pkg / "norun.py").write_text("X = 1\n")
+    (pkg / "good.py").write_text(textwrap.dedent("""
+        TARGETS = {"speed_per_s": (">=", 10.0), "lat_us": ("<=", 1.0)}
+        def run(quick=False):
+            return {"speed_per_s": 12.0, "lat_us": 2.0, "label": "not a number"}
+    """))
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setattr(suite, "REGISTRY", {"absent": "fakebench.absent", "boom": "fakebench.boom",
+                                            "norun": "fakebench.norun", "good": "fakebench.good"})
+    assert suite.main(["--out", str(tmp_path / "out")]) == 0
+    assert suite.main(["--out", str(tmp_path / "out"), "--strict"]) == 1
+    data, md = _read(tmp_path / "out")
+    b = data["benchmarks"]
+    assert b["absent"]["status"] == "missing"
+    assert b["boom"]["status"] == "error" and "kaboom" in b["boom"]["reason"]
+    assert b["norun"]["status"] == "missing"
+    assert b["good"]["figures"] == {"speed_per_s": 12.0, "lat_us": 2.0}
+    assert b["good"]["targets"]["speed_per_s"]["pass"] is True
+    assert b["good"]["targets"]["lat_us"]["pass"] is False
+    assert "MISS" in md and "missing" in md and "kaboom" in md
+
+
+def test_unknown_bench_name_is_refused() -> None:
+    with pytest.raises(SystemExit):
+        suite.parse_args(["--only", "nope"])
+
+
+def test_registry_lists_the_suite() -> None:
+    assert set(suite.REGISTRY) == {"peers", "core", "ik", "loop", "training", "service"}
