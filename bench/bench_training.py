@@ -1,0 +1,184 @@
+"""Benchmark: coupling-network training (LM) on a per-setting-size dataset and a Rai-2014 ARD fit.
+
+Prints hardware and versions, then median (and min) wall times:
+
+1. one LM training (one restart, full ``trainlm`` schedule) on ~7400 rows: the authors' 823 real
+   samples repeated 9x with 1% noise (a per-setting dataset is ~15 demos x ~500 samples), with the
+   Kronecker-factored ``J^T J`` (default) and with the explicit Jacobian (the "before");
+2. the per-epoch cost pieces: ``J^T J`` kron vs explicit, Jacobian via ``torch.func.vmap(jacrev)``,
+   one ``scipy.optimize.least_squares(method="lm")`` iteration (why LM is hand-written);
+3. one Rai-2014 fit (features + pruning + ARD per axis) on 7500 synthetic states.
+
+Run: ``python bench/bench_training.py [--repeats 5]``, or through the suite (``python -m bench --only
+training``: :func:`run` returns the figures, :data:`TARGETS` the goals). Timings on a shared 2-core VM
+vary a lot; compare numbers from the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+import scipy
+import sklearn
+import torch
+
+from reactive_dmp.training import LMConfig, fit_rai2014, train_coupling_network
+from reactive_dmp.training._mlp import Layout, gauss_newton, init_theta, jacobian_into
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "gsutanto_dmp_learn_obs_avoid" / "static_obs"
+UNROLL = DATA / "neural_nets" / "pmnn" / "unroll_test_dataset"
+
+
+TARGETS: dict[str, tuple[str, float]] = {
+    "lm_train_7400rows_median_s": ("<=", 2.0),
+}
+NOTES: list[str] = []
+
+
+def _times(fn, repeats: int) -> tuple[float, float, object]:
+    out, ts = None, []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        out = fn()
+        ts.append(time.perf_counter() - t)
+    return statistics.median(ts), min(ts), out
+
+
+def _dataset() -> tuple[np.ndarray, np.ndarray]:
+    X = np.loadtxt(UNROLL / "subsampled_test_unroll_prim_1_X_raw_obs_avoid.txt")
+    Y = np.loadtxt(UNROLL / "subsampled_test_unroll_prim_1_Ct_target_obs_avoid.txt")
+    rng = np.random.default_rng(0)
+    Xb = np.concatenate([X + 0.01 * X.std(0) * rng.standard_normal(X.shape) for _ in range(9)])
+    Yb = np.concatenate([Y + 0.01 * Y.std(0) * rng.standard_normal(Y.shape) for _ in range(9)])
+    return Xb, Yb
+
+
+def run(quick: bool = False, repeats: int = 5) -> dict[str, float]:
+    """All figures (suite convention). ``quick``: one repeat, no scipy / torch.func comparison."""
+    figures: dict[str, float] = {}
+    reps = 1 if quick else repeats
+    NOTES.clear()
+    print(f"python {platform.python_version()}, numpy {np.__version__}, scipy {scipy.__version__}, "
+          f"torch {torch.__version__}, scikit-learn {sklearn.__version__}")
+    print(f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, torch threads "
+          f"{torch.get_num_threads()}")
+
+    X, Y = _dataset()
+    print(f"\n1. LM training, {X.shape[0]} rows (80% fit set, trainlm 70/15/15 of it), 1 restart, seed 0")
+    for jac in ("kron", "explicit"):
+        med, mn, r = _times(lambda jac=jac: train_coupling_network(X, Y, seed=0, restarts=1,
+                                                                   lm_config=LMConfig(jacobian=jac)), reps)
+        print(f"   jacobian={jac:8s}: median {med:.2f} s, min {mn:.2f} s; {r.epochs} epochs ({r.stop_reason}), "
+              f"{med / max(r.epochs, 1) * 1e3:.0f} ms/epoch; NMSE train {np.round(r.nmse_train, 3)} "
+              f"test {np.round(r.nmse_test, 3)}")
+        figures[f"lm_train_7400rows_{jac}_median_s" if jac != "kron" else "lm_train_7400rows_median_s"] = med
+        figures[f"lm_epoch_7400rows_{jac}_ms"] = med / max(r.epochs, 1) * 1e3
+        NOTES.append(f"LM ({jac}) on {X.shape[0]} rows: {r.epochs} epochs, stop {r.stop_reason}")
+        if quick:
+            break
+
+    layout = Layout((17, 20, 10, 3))
+    rng = np.random.default_rng(0)
+    theta = init_theta(layout, rng)
+    n = int(X.shape[0] * 0.8 * 0.7)
+    xs, ys = rng.uniform(-1, 1, (n, 17)), rng.uniform(-1, 1, (n, 3))
+    jbuf = np.empty((n, 3, layout.n_params))
+    print(f"\n2. per-epoch pieces, {n} training rows, {layout.n_params} parameters")
+    med, mn, _ = _times(lambda: gauss_newton(layout, theta, xs, ys), 3 * reps)
+    print(f"   J^T J kron (no Jacobian):          median {med * 1e3:.1f} ms, min {mn * 1e3:.1f} ms")
+    figures["jtj_kron_ms"] = med * 1e3
+
+    def explicit():
+        jacobian_into(layout, theta, xs, jbuf)
+        j2 = jbuf.reshape(-1, layout.n_params)
+        return j2.T @ j2
+
+    med, mn, _ = _times(explicit, 3 * reps)
+    print(f"   explicit J + J^T J (syrk):         median {med * 1e3:.1f} ms, min {mn * 1e3:.1f} ms")
+    figures["jtj_explicit_ms"] = med * 1e3
+    med, mn, _ = _times(lambda: jacobian_into(layout, theta, xs, jbuf), 3 * reps)
+    print(f"   explicit analytic J only:          median {med * 1e3:.1f} ms, min {mn * 1e3:.1f} ms")
+
+    if not quick:
+        _comparisons(layout, theta, xs, ys, jbuf, reps)
+    _rai(figures, reps)
+    return figures
+
+
+def _comparisons(layout: Layout, theta: np.ndarray, xs: np.ndarray, ys: np.ndarray, jbuf: np.ndarray,
+                 reps: int) -> None:
+    ws, _ = layout.unpack(theta)
+    tw = [torch.tensor(w) for w in ws]
+
+    def net(flat: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        a, pos = x, 0
+        for i, w in enumerate(tw):
+            o, k = w.shape
+            blk = flat[pos:pos + o * (k + 1)].reshape(o, k + 1)
+            pos += o * (k + 1)
+            a = a @ blk[:, :k].T + blk[:, k]
+            a = torch.relu(a) if i < len(tw) - 1 else torch.tanh(a)
+        return a
+
+    tflat = torch.from_numpy(theta.copy())
+    txs = torch.from_numpy(xs)
+    jfn = torch.func.vmap(torch.func.jacrev(net), in_dims=(None, 0))
+    med, mn, _ = _times(lambda: jfn(tflat, txs), reps)
+    print(f"   torch.func vmap(jacrev) J only:    median {med * 1e3:.1f} ms, min {mn * 1e3:.1f} ms")
+
+    from scipy.optimize import least_squares
+
+    from reactive_dmp.training._mlp import forward
+
+    def resid(th: np.ndarray) -> np.ndarray:
+        return (forward(layout, th, xs) - ys).ravel()
+
+    def jac(th: np.ndarray) -> np.ndarray:
+        jacobian_into(layout, th, xs, jbuf)
+        return jbuf.reshape(-1, layout.n_params)
+
+    t = time.perf_counter()
+    sol = least_squares(resid, theta, jac=jac, method="lm", max_nfev=4)
+    dt = time.perf_counter() - t
+    print(f"   scipy least_squares 'lm' (MINPACK): {dt / max(sol.njev, 1) * 1e3:.0f} ms per Jacobian evaluation "
+          f"({sol.nfev} f-evals, {sol.njev} J-evals in {dt:.2f} s)")
+
+
+
+def _rai(figures: dict[str, float], reps: int) -> None:
+    print("\n3. Rai-2014 fit (110 features, pruning to cond <= 100, ARD per axis), 7500 synthetic states")
+    rng = np.random.default_rng(0)
+    b = 7500
+    p = np.column_stack([rng.uniform(0, 0.6, b), rng.uniform(-0.1, 0.1, b), rng.uniform(-0.1, 0.1, b)])
+    v = np.column_stack([rng.uniform(0.2, 0.6, b), rng.normal(0, 0.1, b), rng.normal(0, 0.1, b)])
+    az, el = rng.uniform(0, 2 * np.pi, 35), rng.uniform(-1, 1, 35)
+    pts = np.array([0.3, 0.0, 0.02]) + 0.05 * np.column_stack(
+        [np.sqrt(1 - el**2) * np.cos(az), np.sqrt(1 - el**2) * np.sin(az), el])
+    from reactive_dmp.training import rai2014_features
+
+    phi = rai2014_features(p, v, pts, 1.6)
+    y = 2.0 * phi[:, 5] - 1.5 * phi[:, 37] + 3.0 * phi[:, 104]
+    fit_rai2014(p[:50], v[:50], pts, 1.6, y[:50])  # warm the sklearn import
+    med, mn, m = _times(lambda: fit_rai2014(p, v, pts, 1.6, y, test_fraction=0.2), reps)
+    print(f"   median {med:.2f} s, min {mn:.2f} s; NMSE test {np.round(m.metadata['nmse_test'], 4)}, "
+          f"kept {m.metadata['kept']}")
+    figures["rai2014_fit_7500_median_s"] = med
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--quick", action="store_true")
+    args = ap.parse_args()
+    figures = run(quick=args.quick, repeats=args.repeats)
+    print("\n" + "\n".join(f"{k}: {v:.4g}" for k, v in figures.items()))
+
+
+if __name__ == "__main__":
+    main()

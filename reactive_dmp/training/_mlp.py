@@ -1,0 +1,212 @@
+"""Flat-parameter maths of the min-max scaled MLP: initialisation, forward pass, Jacobian, ``J^T J``.
+
+Everything here works on *scaled* data (inputs and outputs mapped to [-1, 1] by ``mapminmax``), in
+float64 numpy. The parameter vector ``theta`` is the concatenation, layer by layer, of the
+augmented matrix ``[W_l | b_l]`` (shape (out_l, in_l + 1), row-major: each unit's input weights
+followed by its bias); for the 17 -> 20 -> 10 -> 3 network that is 20*18 + 10*21 + 3*11 = 603 numbers.
+
+Hidden layers are ReLU, the output layer tanh (bounded) or linear.
+
+Gauss-Newton matrix without forming the Jacobian
+-------------------------------------------------
+Row (n, j) of the Jacobian (output j of sample n), restricted to layer l, is the Kronecker product
+``g_l[n, j] (x) a_l[n]`` of the backpropagated sensitivity ``g_l[n, j] = d y_j / d z_l`` (out_l,)
+and the augmented layer input ``a_l[n] = [h_{l-1}[n], 1]`` (in_l + 1,). Hence the (l, m) block of
+``J^T J`` is ``sum_n kron(S_n, T_n)`` with ``S_n = g_l[n]^T g_m[n]`` (out_l, out_m; summed over the
+outputs j) and ``T_n = a_l[n] a_m[n]^T``: one matrix product of an (N, out_l*out_m) by an
+(N, (in_l+1)(in_m+1)) array, using only the upper triangles of the symmetric ``S_n``, ``T_n`` on the
+diagonal blocks. For the 603-parameter net that is ~4x fewer flops than ``J^T J`` from the explicit
+(3N x 603) Jacobian, and no Jacobian is stored (:func:`jacobian_into` still builds it, for tests).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+INIT_METHODS = ("nguyen_widrow", "torch")
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Where each layer's ``[W | b]`` lives in the flat parameter vector."""
+
+    layer_sizes: tuple[int, ...]
+    output_activation: str = "tanh"
+    _tri: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+
+    @property
+    def n_layers(self) -> int:
+        return len(self.layer_sizes) - 1
+
+    @property
+    def offsets(self) -> list[tuple[int, int]]:
+        """Per layer: (start, end) of its ``[W | b]`` block in ``theta``."""
+        out, pos = [], 0
+        for n_in, n_out in zip(self.layer_sizes[:-1], self.layer_sizes[1:], strict=True):
+            out.append((pos, pos + n_out * (n_in + 1)))
+            pos = out[-1][1]
+        return out
+
+    @property
+    def n_params(self) -> int:
+        return self.offsets[-1][1]
+
+    def unpack(self, theta: NDArray[np.float64]) -> tuple[list[NDArray], list[NDArray]]:
+        """Views ``(weights (out, in), biases (out,))`` into ``theta`` (no copies)."""
+        ws, bs = [], []
+        for (s, e), n_in, n_out in zip(self.offsets, self.layer_sizes[:-1], self.layer_sizes[1:], strict=True):
+            blk = theta[s:e].reshape(n_out, n_in + 1)
+            ws.append(blk[:, :n_in])
+            bs.append(blk[:, n_in])
+        return ws, bs
+
+    def pack(self, weights: list[NDArray], biases: list[NDArray]) -> NDArray[np.float64]:
+        return np.concatenate([np.hstack([np.asarray(w, float), np.asarray(b, float).reshape(-1, 1)]).ravel()
+                               for w, b in zip(weights, biases, strict=True)])
+
+    def tri_index(self, n: int) -> tuple[NDArray, NDArray, NDArray]:
+        """Upper-triangle indices (iu, ju) of an n x n matrix and the (n, n) map to their position."""
+        if n not in self._tri:
+            iu, ju = np.triu_indices(n)
+            pos = np.empty((n, n), dtype=np.intp)
+            pos[iu, ju] = np.arange(iu.size)
+            pos[ju, iu] = np.arange(iu.size)
+            self._tri[n] = (iu, ju, pos)
+        return self._tri[n]
+
+
+def init_theta(layout: Layout, rng: np.random.Generator, method: str = "nguyen_widrow") -> NDArray[np.float64]:
+    """Random initial parameters.
+
+    ``"nguyen_widrow"``: per layer with ``S`` units and ``R`` inputs, weight rows drawn uniformly in
+    [-1, 1] and rescaled to norm ``beta = 0.7 * S**(1/R)``, biases uniform in [-beta, beta] (the
+    Nguyen-Widrow rule MATLAB's ``initnw`` follows, applied to every layer as if its inputs lay in
+    [-1, 1]). ``"torch"``: PyTorch's ``nn.Linear`` default, weights and biases uniform in
+    +-1/sqrt(R). Both draw only from ``rng``, so a seed fixes them bitwise.
+    """
+    if method not in INIT_METHODS:
+        raise ValueError(f"init must be one of {INIT_METHODS}, got {method!r}")
+    ws, bs = [], []
+    for n_in, n_out in zip(layout.layer_sizes[:-1], layout.layer_sizes[1:], strict=True):
+        if method == "nguyen_widrow":
+            beta = 0.7 * n_out ** (1.0 / n_in)
+            w = rng.uniform(-1.0, 1.0, size=(n_out, n_in))
+            w *= beta / np.maximum(np.linalg.norm(w, axis=1, keepdims=True), 1e-12)
+            b = rng.uniform(-beta, beta, size=n_out)
+        else:
+            bound = 1.0 / np.sqrt(n_in)
+            w = rng.uniform(-bound, bound, size=(n_out, n_in))
+            b = rng.uniform(-bound, bound, size=n_out)
+        ws.append(w)
+        bs.append(b)
+    return layout.pack(ws, bs)
+
+
+def forward(layout: Layout, theta: NDArray[np.float64], x: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Scaled inputs (N, n_in) -> scaled outputs (N, n_out)."""
+    ws, bs = layout.unpack(theta)
+    a = x
+    last = layout.n_layers - 1
+    for i, (w, b) in enumerate(zip(ws, bs, strict=True)):
+        a = a @ w.T + b
+        if i < last:
+            np.maximum(a, 0.0, out=a)
+        elif layout.output_activation == "tanh":
+            np.tanh(a, out=a)
+    return a
+
+
+def _sensitivities(layout: Layout, theta: NDArray[np.float64], x: NDArray[np.float64]
+                   ) -> tuple[NDArray, list[NDArray], list[NDArray]]:
+    """Forward + backward: outputs (N, m), augmented layer inputs ``a_l`` (N, in_l + 1) and
+    sensitivities ``g_l`` (N, m, out_l) = d y / d z_l, per layer."""
+    ws, bs = layout.unpack(theta)
+    n = x.shape[0]
+    ones = np.ones((n, 1))
+    acts = [np.hstack([x, ones])]
+    masks = []
+    a = x
+    for w, b in zip(ws[:-1], bs[:-1], strict=True):
+        z = a @ w.T + b
+        masks.append(z > 0.0)
+        a = np.maximum(z, 0.0)
+        acts.append(np.hstack([a, ones]))
+    y = a @ ws[-1].T + bs[-1]
+    m = y.shape[1]
+    if layout.output_activation == "tanh":
+        np.tanh(y, out=y)
+        s = 1.0 - y * y  # d tanh / d z
+    else:
+        s = np.ones_like(y)
+    gs: list[NDArray] = [None] * layout.n_layers  # type: ignore[list-item]
+    g = np.zeros((n, m, m))
+    g[:, np.arange(m), np.arange(m)] = s
+    gs[-1] = g
+    for li in range(layout.n_layers - 2, -1, -1):
+        g = (g @ ws[li + 1]) * masks[li][:, None, :]
+        gs[li] = g
+    return y, acts, gs
+
+
+def jacobian_into(layout: Layout, theta: NDArray[np.float64], x: NDArray[np.float64],
+                  out: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Explicit Jacobian of the scaled outputs w.r.t. ``theta``, written into ``out``.
+
+    Args:
+        x: (N, n_in) scaled inputs.
+        out: (N, n_out, n_params) float64 C-contiguous buffer, overwritten.
+
+    Returns:
+        The scaled outputs (N, n_out) at ``theta``.
+    """
+    y, acts, gs = _sensitivities(layout, theta, x)
+    n, m = y.shape
+    for (s, e), a, g in zip(layout.offsets, acts, gs, strict=True):
+        blk = np.reshape(out[:, :, s:e], (n, m, g.shape[2], a.shape[1]), copy=False)
+        np.multiply(g[:, :, :, None], a[:, None, None, :], out=blk)
+    return y
+
+
+def gauss_newton(layout: Layout, theta: NDArray[np.float64], x: NDArray[np.float64], y: NDArray[np.float64]
+                 ) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
+    """``J^T J`` (P, P), ``J^T r`` (P,) and the sum of squared residuals ``r = y_hat - y`` on (x, y).
+
+    Computed block by block from Kronecker factors (module docstring), never forming J. (Batched
+    ``matmul`` and ``take`` are used over einsum / fancy indexing: 3-10x faster here.)
+    """
+    yhat, acts, gs = _sensitivities(layout, theta, x)
+    r = yhat - y
+    n = x.shape[0]
+    p = layout.n_params
+    jtj = np.empty((p, p))
+    jtr = np.empty(p)
+    offs = layout.offsets
+    nl = layout.n_layers
+    gts = [np.ascontiguousarray(g.transpose(0, 2, 1)) for g in gs]  # (N, out_l, m)
+    for li in range(nl):
+        s0, e0 = offs[li]
+        gl, al = gs[li], acts[li]
+        ol, cl = gl.shape[2], al.shape[1]
+        # J^T r block: sum_n kron(sum_j r_nj g_l[n, j], a_l[n]).
+        jtr[s0:e0] = (np.matmul(gts[li], r[:, :, None])[:, :, 0].T @ al).ravel()
+        # Diagonal block from the upper triangles of S_n and T_n.
+        iu, ju, pos = layout.tri_index(ol)
+        ic, jc, posc = layout.tri_index(cl)
+        s_tri = np.matmul(gts[li], gl).reshape(n, ol * ol).take(iu * ol + ju, axis=1)
+        t_tri = al.take(ic, axis=1) * al.take(jc, axis=1)
+        r_tri = s_tri.T @ t_tri
+        blk = r_tri[pos[:, :, None, None], posc[None, None, :, :]]  # (ol, ol, cl, cl)
+        jtj[s0:e0, s0:e0] = blk.transpose(0, 2, 1, 3).reshape(ol * cl, ol * cl)
+        for mi in range(li + 1, nl):
+            s1, e1 = offs[mi]
+            gm, am = gs[mi], acts[mi]
+            om, cm = gm.shape[2], am.shape[1]
+            s_full = np.matmul(gts[li], gm).reshape(n, ol * om)
+            t_full = (al[:, :, None] * am[:, None, :]).reshape(n, cl * cm)
+            rr = (s_full.T @ t_full).reshape(ol, om, cl, cm).transpose(0, 2, 1, 3).reshape(ol * cl, om * cm)
+            jtj[s0:e0, s1:e1] = rr
+            jtj[s1:e1, s0:e0] = rr.T
+    return jtj, jtr, float(np.sum(r * r))

@@ -1,0 +1,192 @@
+"""Levenberg-Marquardt training of the min-max scaled MLP, after MATLAB's ``trainlm``.
+
+One epoch: build the Gauss-Newton system ``J^T J`` and ``J^T r`` on the training split (the analytic
+Jacobian of :mod:`._mlp`, accumulated in chunks so memory stays bounded for any N), then try
+``dtheta = -(J^T J + mu I)^-1 J^T r`` with growing ``mu`` (x ``mu_inc``) until the training MSE falls;
+on success ``mu`` shrinks (x ``mu_dec``). After each epoch the validation MSE is checked; ``max_fail``
+consecutive epochs without a new best stop training and the best-validation parameters are returned.
+Training also stops at ``max_epochs``, when the gradient norm falls below ``min_grad`` or when ``mu``
+exceeds ``mu_max``. Defaults are ``trainlm``'s: mu 1e-3, mu_dec 0.1, mu_inc 10, mu_max 1e10,
+1000 epochs, 6 validation failures, min_grad 1e-7 (here on the gradient of the MSE loss).
+
+Why this is written by hand: no well-kept library offers LM with validation-based early stopping
+for torch / numpy networks (torch.optim has none; ``scipy.optimize.least_squares(method="lm")`` is
+MINPACK's ``lmder`` with no hook to stop on a validation set or return the best-validation iterate,
+and it QR-factorises the full (3N x 603) Jacobian every iteration). Measured with
+``bench/bench_training.py`` on this shared 2-core VM, 4147 training rows, 603 parameters: one
+``least_squares`` 'lm' iteration with the same analytic Jacobian took ~4.4 s against ~0.3 s for a
+whole epoch here (same contended run; ~0.1 s when the machine is quiet), and building the Jacobian
+with ``torch.func.vmap(jacrev(...))`` took ~0.8 s against ~0.06 s for the analytic backprop
+(``_mlp.jacobian_into``). The normal equations default to the Kronecker-factored ``J^T J`` of
+:func:`._mlp.gauss_newton` (~2x faster than explicit J + BLAS syrk; ``LMConfig(jacobian="explicit")``
+keeps the other path). The loop itself is ~40 lines.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ._mlp import Layout, forward, gauss_newton, jacobian_into
+
+#: Largest sample chunk for the normal equations (bounds memory: the explicit Jacobian of a chunk
+#: is chunk * n_outputs * P floats, ~60 MB for 603 parameters).
+JACOBIAN_CHUNK = 4096
+
+
+@dataclass
+class LMConfig:
+    """``trainlm`` settings (MATLAB names)."""
+
+    max_epochs: int = 1000
+    mu: float = 1e-3
+    mu_dec: float = 0.1
+    mu_inc: float = 10.0
+    mu_max: float = 1e10
+    max_fail: int = 6
+    min_grad: float = 1e-7
+    goal: float = 0.0
+    #: ``"kron"`` (Kronecker-factored J^T J, default) or ``"explicit"`` (build J, then J^T J).
+    jacobian: str = "kron"
+
+
+@dataclass
+class FitHistory:
+    """Per-epoch curves (index 0 = the initial parameters) and why training stopped."""
+
+    train_mse: list[float] = field(default_factory=list)
+    val_mse: list[float] = field(default_factory=list)
+    test_mse: list[float] = field(default_factory=list)
+    best_epoch: int = 0
+    epochs: int = 0
+    stop_reason: str = ""
+
+
+EpochCallback = Callable[[int, dict[str, Any]], None]
+
+
+def _mse(layout: Layout, theta: NDArray, x: NDArray, y: NDArray) -> float:
+    if x.shape[0] == 0:
+        return float("nan")
+    d = forward(layout, theta, x) - y
+    return float(np.mean(d * d))
+
+
+def _normal_equations(layout: Layout, theta: NDArray, x: NDArray, y: NDArray,
+                      jacobian: str) -> tuple[NDArray, NDArray, float]:
+    """``J^T J`` (P, P), ``J^T r`` (P,) and the MSE on (x, y), accumulated over sample chunks."""
+    p = layout.n_params
+    n = x.shape[0]
+    n_chunks = -(-n // JACOBIAN_CHUNK)
+    size = -(-n // n_chunks)  # equal chunks: 4148 rows -> 2 x 2074, not 4096 + 52
+    jtj = np.zeros((p, p))
+    jtr = np.zeros(p)
+    sse = 0.0
+    buf = np.empty((size, y.shape[1], p)) if jacobian == "explicit" else None
+    for s in range(0, n, size):
+        e = min(n, s + size)
+        if buf is None:
+            a, b, c = gauss_newton(layout, theta, x[s:e], y[s:e])
+        else:
+            jb = buf[: e - s]
+            r = (jacobian_into(layout, theta, x[s:e], jb) - y[s:e]).reshape(-1)
+            j2 = jb.reshape(-1, p)
+            a, b, c = j2.T @ j2, j2.T @ r, float(r @ r)  # numpy sends A.T @ A to BLAS syrk
+        jtj += a
+        jtr += b
+        sse += c
+    return jtj, jtr, sse / (n * y.shape[1])
+
+
+def train_lm(
+    layout: Layout,
+    theta0: NDArray[np.float64],
+    x_train: NDArray[np.float64], y_train: NDArray[np.float64],
+    x_val: NDArray[np.float64], y_val: NDArray[np.float64],
+    x_test: NDArray[np.float64] | None = None, y_test: NDArray[np.float64] | None = None,
+    *,
+    config: LMConfig | None = None,
+    on_epoch: EpochCallback | None = None,
+) -> tuple[NDArray[np.float64], FitHistory]:
+    """Levenberg-Marquardt on scaled data; returns the best-validation parameters and the history.
+
+    Args:
+        layout: network layer sizes and output activation.
+        theta0: (P,) initial parameters (not modified).
+        x_train, y_train: (N_tr, n_in), (N_tr, n_out) scaled training data (the LM fit set).
+        x_val, y_val: validation data for early stopping (N_val >= 1).
+        x_test, y_test: optional data whose MSE is only recorded (``trainlm``'s test split).
+        config: settings; defaults to ``trainlm``'s.
+        on_epoch: called after each epoch as ``on_epoch(epoch, info)``; it may raise to abort.
+
+    Loss: MSE over all N_tr * n_out scaled residuals.
+    """
+    cfg = config or LMConfig()
+    theta = np.array(theta0, dtype=float, copy=True)
+    p = layout.n_params
+    has_test = x_test is not None and y_test is not None and x_test.shape[0] > 0
+    if cfg.jacobian not in ("kron", "explicit"):
+        raise ValueError(f"jacobian must be 'kron' or 'explicit', got {cfg.jacobian!r}")
+    hist = FitHistory()
+    mu = cfg.mu
+    eye = np.eye(p)
+
+    jtj, jtr, perf = _normal_equations(layout, theta, x_train, y_train, cfg.jacobian)
+    vperf = _mse(layout, theta, x_val, y_val)
+    best_theta, best_vperf, val_fail = theta.copy(), vperf, 0
+    hist.train_mse.append(perf)
+    hist.val_mse.append(vperf)
+    hist.test_mse.append(_mse(layout, theta, x_test, y_test) if has_test else float("nan"))
+    n_res = x_train.shape[0] * y_train.shape[1]
+    epoch = 0
+    while True:
+        grad_norm = float(np.linalg.norm(jtr)) * 2.0 / n_res  # |d MSE / d theta|
+        if perf <= cfg.goal:
+            hist.stop_reason = "goal"
+        elif grad_norm < cfg.min_grad:
+            hist.stop_reason = "min_grad"
+        elif mu > cfg.mu_max:
+            hist.stop_reason = "mu_max"
+        elif val_fail >= cfg.max_fail:
+            hist.stop_reason = "max_fail"
+        elif epoch >= cfg.max_epochs:
+            hist.stop_reason = "max_epochs"
+        if hist.stop_reason:
+            break
+        epoch += 1
+        accepted = False
+        while mu <= cfg.mu_max:
+            # numpy's LAPACK, not scipy's: mixing the two OpenBLAS thread pools in one loop made
+            # each 603x603 factorisation ~5x slower on 2 cores (busy-waiting threads contend).
+            try:
+                step = np.linalg.solve(jtj + mu * eye, jtr)
+            except np.linalg.LinAlgError:
+                mu *= cfg.mu_inc
+                continue
+            theta2 = theta - step
+            perf2 = _mse(layout, theta2, x_train, y_train)
+            if perf2 < perf:
+                theta = theta2
+                mu = max(mu * cfg.mu_dec, 1e-20)
+                accepted = True
+                break
+            mu *= cfg.mu_inc
+        if accepted:
+            jtj, jtr, perf = _normal_equations(layout, theta, x_train, y_train, cfg.jacobian)
+            vperf = _mse(layout, theta, x_val, y_val)
+        if vperf < best_vperf:
+            best_theta, best_vperf, val_fail, hist.best_epoch = theta.copy(), vperf, 0, epoch
+        elif vperf > best_vperf:
+            val_fail += 1
+        hist.train_mse.append(perf)
+        hist.val_mse.append(vperf)
+        hist.test_mse.append(_mse(layout, theta, x_test, y_test) if has_test else float("nan"))
+        if on_epoch is not None:
+            on_epoch(epoch, {"train_mse": perf, "val_mse": vperf, "mu": mu, "val_fail": val_fail,
+                             "grad_norm": grad_norm})
+    hist.epochs = epoch
+    return best_theta, hist

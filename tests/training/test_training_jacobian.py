@@ -1,0 +1,80 @@
+"""The LM building blocks: analytic Jacobian and the Kronecker-factored J^T J against torch autograd."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from reactive_dmp.torch_nets import MinMaxMLPModule
+from reactive_dmp.training._mlp import Layout, forward, gauss_newton, init_theta, jacobian_into
+from reactive_dmp.training.lm import LMConfig, train_lm
+
+
+def _setup(n: int = 64, seed: int = 0):
+    layout = Layout((17, 20, 10, 3))
+    rng = np.random.default_rng(seed)
+    theta = init_theta(layout, rng)
+    x = rng.uniform(-1, 1, (n, 17))
+    y = rng.uniform(-1, 1, (n, 3))
+    return layout, theta, x, y
+
+
+def test_layout_pack_unpack() -> None:
+    layout, theta, _, _ = _setup()
+    assert layout.n_params == 603
+    ws, bs = layout.unpack(theta)
+    assert [w.shape for w in ws] == [(20, 17), (10, 20), (3, 10)]
+    assert np.array_equal(layout.pack(ws, bs), theta)
+
+
+def test_jacobian_matches_torch_autograd() -> None:
+    layout, theta, x, _ = _setup(n=16)
+    jac = np.empty((16, 3, layout.n_params))
+    yhat = jacobian_into(layout, theta, x, jac)
+    np.testing.assert_allclose(yhat, forward(layout, theta, x), atol=1e-14)
+
+    ws, bs = layout.unpack(theta)
+    names = [f"layers.{i}.{k}" for i in range(3) for k in ("weight", "bias")]
+    params = {}
+    for i, (w, b) in enumerate(zip(ws, bs, strict=True)):
+        params[f"layers.{i}.weight"] = torch.tensor(w)
+        params[f"layers.{i}.bias"] = torch.tensor(b)
+
+    module = MinMaxMLPModule([17, 20, 10, 3])
+    with torch.no_grad():
+        for i, layer in enumerate(module.layers):
+            layer.weight.copy_(params[f"layers.{i}.weight"])
+            layer.bias.copy_(params[f"layers.{i}.bias"])
+        module.x_offset.fill_(-1.0)  # identity scalers: forward(x) == forward_scaled(x)
+        module.y_offset.fill_(-1.0)
+    xt = torch.from_numpy(x)
+    # The torch twin computes the same scaled forward pass.
+    np.testing.assert_allclose(module(xt).detach().numpy(), yhat, atol=1e-14)
+    jt = torch.func.jacrev(lambda p: torch.func.functional_call(module, p, (xt,)))(params)
+    for i, (w, _b) in enumerate(zip(ws, bs, strict=True)):
+        blk = jac[:, :, layout.offsets[i][0]:layout.offsets[i][1]].reshape(16, 3, w.shape[0], w.shape[1] + 1)
+        np.testing.assert_allclose(blk[..., :-1], jt[names[2 * i]].numpy(), atol=1e-12)
+        np.testing.assert_allclose(blk[..., -1], jt[names[2 * i + 1]].numpy(), atol=1e-12)
+
+
+def test_gauss_newton_matches_explicit_jacobian() -> None:
+    layout, theta, x, y = _setup(n=300)
+    jac = np.empty((300, 3, layout.n_params))
+    r = (jacobian_into(layout, theta, x, jac) - y).reshape(-1)
+    j2 = jac.reshape(-1, layout.n_params)
+    jtj, jtr, sse = gauss_newton(layout, theta, x, y)
+    np.testing.assert_allclose(jtj, j2.T @ j2, atol=1e-10 * np.abs(jtj).max())
+    np.testing.assert_allclose(jtr, j2.T @ r, atol=1e-10 * np.abs(jtr).max())
+    assert np.isclose(sse, r @ r)
+    assert np.array_equal(jtj, jtj.T)
+
+
+def test_lm_kron_and_explicit_agree_and_descend() -> None:
+    layout, theta, x, y = _setup(n=400, seed=1)
+    y = np.tanh(x[:, :3] * 1.5 - x[:, 3:6] * x[:, 6:9])  # learnable target
+    args = (layout, theta, x[:280], y[:280], x[280:340], y[280:340], x[340:], y[340:])
+    ta, ha = train_lm(*args, config=LMConfig(max_epochs=5, max_fail=100))
+    tb, hb = train_lm(*args, config=LMConfig(max_epochs=5, max_fail=100, jacobian="explicit"))
+    np.testing.assert_allclose(ha.train_mse, hb.train_mse, rtol=1e-6)
+    np.testing.assert_allclose(ta, tb, atol=1e-6)
+    assert ha.train_mse[-1] < 0.5 * ha.train_mse[0] and ha.epochs == 5 and ha.stop_reason == "max_epochs"

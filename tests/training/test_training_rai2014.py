@@ -1,0 +1,123 @@
+"""The Rai et al. 2014 baseline: features, pruning + ARD fit, JSON round trip."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from reactive_dmp.coupling import CouplingModel
+from reactive_dmp.training import Rai2014Coupling, fit_rai2014, rai2014_features
+from reactive_dmp.training.rai2014 import prune_columns
+
+TRUE_TERMS = [(5, 2.0), (37, -1.5), (104, 3.0)]  # (feature index, weight)
+
+
+@pytest.fixture(scope="module")
+def synthetic_fit(make_states):
+    p, v, pts, T = make_states(1500, seed=0)
+    phi = rai2014_features(p, v, pts, T)
+    y = sum(w * phi[:, f, :] for f, w in TRUE_TERMS)
+    y = y + 0.01 * y.std(axis=0) * np.random.default_rng(1).standard_normal(y.shape)
+    model = fit_rai2014(p, v, pts, T, y, test_fraction=0.2, seed=0)
+    return model, (p, v, pts, T, y)
+
+
+def _reference_point_features(p, v, o, T, beta, k, k3):
+    """Slow per-point reference: Rodrigues rotation by pi/2 about d x v, explicit."""
+    out1, out3 = np.zeros(3), np.zeros(3)
+    for oi in o:
+        d = oi - p
+        ax = np.cross(d, v)
+        if np.linalg.norm(ax) < 1e-12 or np.linalg.norm(v) == 0:
+            continue
+        u = ax / np.linalg.norm(ax)
+        K = np.array([[0, -u[2], u[1]], [u[2], 0, -u[0]], [-u[1], u[0], 0]])
+        R = np.eye(3) + np.sin(np.pi / 2) * K + (1 - np.cos(np.pi / 2)) * K @ K
+        th = abs(np.arccos(np.clip(d @ v / (np.linalg.norm(d) * np.linalg.norm(v)), -1, 1)))
+        out1 += (T / 0.5) * R @ v * (np.pi - th) * th * np.exp(-beta * th) * np.exp(-k * d @ d)
+        out3 += (T / 0.5) * R @ v * np.exp(-k3 * d @ d)
+    return out1 / len(o), out3 / len(o)
+
+
+def test_features_match_per_point_reference(make_states) -> None:
+    p, v, pts, T = make_states(5, seed=2)
+    phi = rai2014_features(p, v, pts, T)
+    assert phi.shape == (5, 110, 3)
+    betas = np.linspace(1 / np.pi, 21 / np.pi, 10)
+    ks = 1 / np.linspace(0.05, 0.75, 10) ** 2
+    for b in range(5):
+        for ib, ik in [(0, 0), (3, 7), (9, 9)]:
+            f1, f3 = _reference_point_features(p[b], v[b], pts, T, betas[ib], ks[ik], ks[ik])
+            np.testing.assert_allclose(phi[b, 10 * ib + ik], f1, rtol=1e-10, atol=1e-14)
+            np.testing.assert_allclose(phi[b, 100 + ik], f3, rtol=1e-10, atol=1e-14)
+
+
+def test_features_degenerate_cases() -> None:
+    p = np.zeros((2, 3))
+    v = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    pts = np.array([[0.2, 0.0, 0.0], [0.3, 0.0, 0.0]])  # on the line of motion: d x v = 0
+    assert np.all(rai2014_features(p, v, pts, 1.0) == 0.0)
+    # (P, 3) and (B, P, 3) obstacle forms agree; duration (B,) broadcasts.
+    p2 = np.array([[0.0, 0.05, 0.0], [0.1, -0.02, 0.01]])
+    v2 = np.array([[0.4, 0.0, 0.1], [0.3, 0.1, 0.0]])
+    a = rai2014_features(p2, v2, pts, np.array([1.0, 1.0]))
+    b = rai2014_features(p2, v2, np.broadcast_to(pts, (2, 2, 3)), 1.0)
+    assert np.array_equal(a, b) and np.any(a != 0)
+
+
+def test_fit_recovers_sparse_synthetic_model(synthetic_fit) -> None:
+    model, (p, v, pts, T, y) = synthetic_fit
+    meta = model.metadata
+    print(f"\nRai-2014 synthetic: NMSE train {np.round(meta['nmse_train'], 4)}, test {np.round(meta['nmse_test'], 4)}, "
+          f"kept {meta['kept']}, non-zero {meta['nonzero']}, cond {np.round(meta['condition_number'], 1)}")
+    assert np.all(np.asarray(meta["nmse_train"]) < 0.05) and np.all(np.asarray(meta["nmse_test"]) < 0.05)
+    for ax in model.axes:
+        assert ax.condition_number <= 100.0 and ax.kept.size > 0
+    assert isinstance(model, CouplingModel) and model.name == "rai2014"
+    ct = model.coupling_term(p[:7], v[:7], pts, T)
+    assert ct.shape == (7, 3)
+
+
+def test_pruning_bounds_condition_number(synthetic_fit) -> None:
+    _, (p, v, pts, T, _) = synthetic_fit
+    z = rai2014_features(p, v, pts, T)[:, :, 1]
+    z = z / np.sqrt(np.mean(z * z, axis=0))
+    assert np.linalg.cond(z) > 1e6  # the raw grid is badly conditioned
+    kept, cond = prune_columns(z)
+    assert cond <= 100.0 and np.isclose(np.linalg.cond(z[:, kept]), cond, rtol=1e-6)
+
+
+def test_json_round_trip(synthetic_fit, tmp_path) -> None:
+    model, (p, v, pts, T, _) = synthetic_fit
+    back = Rai2014Coupling.from_json_dict(json.loads(json.dumps(model.to_json_dict())))
+    assert np.array_equal(back.coupling_term(p, v, pts, T), model.coupling_term(p, v, pts, T))
+    model.save(tmp_path / "rai.json")
+    assert np.array_equal(Rai2014Coupling.load(tmp_path / "rai.json").coupling_term(p, v, pts, T),
+                          model.coupling_term(p, v, pts, T))
+    with pytest.raises(ValueError, match="rai2014/1"):
+        Rai2014Coupling.from_json_dict({"format": "other"})
+    bad = model.to_json_dict()
+    del bad["grid"]
+    with pytest.raises(ValueError, match="grid"):
+        Rai2014Coupling.from_json_dict(bad)
+
+
+def test_bad_inputs_raise(make_states) -> None:
+    p, v, pts, T = make_states(30, seed=3)
+    y = np.zeros((30, 3))
+    with pytest.raises(ValueError, match="v must have"):
+        fit_rai2014(p, v[:-1], pts, T, y)
+    with pytest.raises(ValueError, match="Ct_target must have shape"):
+        fit_rai2014(p, v, pts, T, y[:, :2])
+    with pytest.raises(ValueError, match="p contains non-finite"):
+        fit_rai2014(np.where(p > 0.5, np.nan, p), v, pts, T, y)
+    with pytest.raises(ValueError, match="Ct_target contains non-finite"):
+        fit_rai2014(p, v, pts, T, np.full((30, 3), np.nan))
+    with pytest.raises(ValueError, match="at least 10"):
+        fit_rai2014(p[:5], v[:5], pts, T, y[:5])
+    with pytest.raises(ValueError, match="obstacle_points"):
+        rai2014_features(p, v, pts[:, :2], T)
+    with pytest.raises(ValueError, match="duration"):
+        rai2014_features(p, v, pts, -1.0)
