@@ -224,10 +224,10 @@ class PointCloud(Obstacle):
 
     def __post_init__(self) -> None:
         pts = np.asarray(self.cloud, dtype=float)
+        if pts.size == 0:
+            raise ValueError("obstacle has no points")
         if pts.ndim != 2 or pts.shape[1] != 3:
             raise ValueError(f"obstacle points must have shape (P, 3), got {pts.shape}")
-        if pts.shape[0] == 0:
-            raise ValueError("obstacle has no points")
         if not np.all(np.isfinite(pts)):
             raise ValueError("obstacle points must be finite")
         object.__setattr__(self, "cloud", pts)

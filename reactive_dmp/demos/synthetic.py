@@ -122,6 +122,7 @@ class DemonstratorConfig:
     rate_hz: float = CONTROL_RATE_HZ
     min_clearance: float = 0.01
     nominal_margin: float = 0.05
+    trim_threshold: float = TRIM_THRESHOLD_M
 
     @property
     def frame(self) -> LocalFrame:
@@ -278,17 +279,19 @@ def _draw(rng: np.random.Generator, cfg: DemonstratorConfig) -> _DemoDraw:
 class _Reach:
     """The noise-free reach of one demo: raw start/goal extended by the trim distance, timing, via."""
 
-    def __init__(self, draw: _DemoDraw, frame: LocalFrame, sigma0: float | None, direction: NDArray[np.float64]):
+    def __init__(self, draw: _DemoDraw, frame: LocalFrame, sigma0: float | None, direction: NDArray[np.float64],
+                 trim: float = TRIM_THRESHOLD_M):
+        self.trim = trim
         u = draw.goal - draw.start
         length = float(np.linalg.norm(u))
         u /= length
         # The 1.5 cm trim removes the first and last 1.5 cm and the Butterworth filter then pulls the
         # ends inwards by about 6.5 mm: start and end the raw reach that much farther out.
-        ext = TRIM_THRESHOLD_M + _FILTER_END_PULL_M
+        ext = self.trim + _FILTER_END_PULL_M
         self.p0 = draw.start - ext * u
         self.p1 = draw.goal + ext * u
         raw_len = length + 2 * ext
-        tau0 = _min_jerk_phase(TRIM_THRESHOLD_M / raw_len)  # the trimmed part of the movement time
+        tau0 = _min_jerk_phase(self.trim / raw_len)  # the trimmed part of the movement time
         self.T = draw.duration / (1.0 - 2.0 * tau0)
         self.draw = draw
         self.frame = frame
@@ -350,7 +353,7 @@ def _choose_direction(obstacle: Obstacle, cfg: DemonstratorConfig, sigma0: float
                         cfg.nominal_margin, 0.0, 0)
     costs: dict[str, float] = {}
     for ang in _DIRECTIONS_DEG:
-        reach = _Reach(nominal, frame, sigma0, frame.vectors_to_world(_local_direction(float(ang))))
+        reach = _Reach(nominal, frame, sigma0, frame.vectors_to_world(_local_direction(float(ang))), cfg.trim_threshold)
         h = _solve_detour(reach, obstacle, cfg.nominal_margin)
         costs[str(int(ang))] = float("inf") if h is None else h * _direction_cost(float(ang))
     best = min(costs, key=lambda k: (costs[k], int(k)))
@@ -369,7 +372,7 @@ def _sample_demo(reach: _Reach, h: float, cfg: DemonstratorConfig) -> tuple[NDAr
 
 def _final_demo(reach: _Reach, h: float, cfg: DemonstratorConfig) -> tuple[NDArray[np.float64], ...]:
     t_raw, p_raw = _sample_demo(reach, h, cfg)
-    return preprocess_arrays(t_raw, p_raw, rate_hz=cfg.rate_hz)
+    return preprocess_arrays(t_raw, p_raw, rate_hz=cfg.rate_hz, trim_threshold=cfg.trim_threshold)
 
 
 def _setting_rng(seed: int, shape: str, index: int) -> np.random.Generator:
@@ -409,7 +412,7 @@ def generate_baseline(seed: int = 0, n_demos: int = 21, *, config: DemonstratorC
     demos = []
     for k in range(n_demos):
         draw = _draw(_demo_rng(seed, 0, 0, k), cfg)
-        reach = _Reach(draw, frame, None, np.zeros(3))
+        reach = _Reach(draw, frame, None, np.zeros(3), cfg.trim_threshold)
         t, p, v, a = _final_demo(reach, 0.0, cfg)
         meta = {"generator": "synthetic/1", "seed": int(seed), "demo": k + 1, "category": "baseline",
                 "duration_drawn_s": draw.duration, "bow_local_yz_m": draw.bow.tolist()}
@@ -435,7 +438,7 @@ def generate_setting(shape: str, index: int, seed: int = 0, n_demos: int = 15, *
     demos = []
     for k in range(n_demos):
         draw = _draw(_demo_rng(seed, _SHAPE_CODE[shape], index, k), cfg)
-        reach = _Reach(draw, cfg.frame, sigma0, direction)
+        reach = _Reach(draw, cfg.frame, sigma0, direction, cfg.trim_threshold)
         target = draw.margin
         clearance = -np.inf
         h: float | None = 0.0
