@@ -189,7 +189,7 @@ def train_coupling_network(
     cancel: Callable[[], bool] | None = None,
     init: str = "nguyen_widrow",
     output_activation: str = "tanh",
-    num_threads: int | None = None,
+    num_threads: int | None = 1,
     lm_config: LMConfig | None = None,
     adam_config: AdamConfig | None = None,
 ) -> TrainingResult:
@@ -212,7 +212,10 @@ def train_coupling_network(
         cancel: polled every epoch; when it returns True, :class:`TrainingCancelled` is raised.
         init: ``"nguyen_widrow"`` or ``"torch"`` (see :func:`._mlp.init_theta`).
         output_activation: ``"tanh"`` (bounded, the paper's) or ``"linear"``.
-        num_threads: if given, BLAS and torch threads are limited to this during the call.
+        num_threads: BLAS (threadpoolctl) and torch threads during the call (restored after;
+            process-wide while it runs); ``None`` leaves them alone. Default 1: on the shared 2-core
+            machine one thread was as fast as two when idle and ~7x faster under load (4.5 s vs
+            32 s for one 7400-row LM training), and keeps results independent of the core count.
         lm_config, adam_config: optimiser settings beyond the defaults.
 
     Raises:
