@@ -1,0 +1,40 @@
+"""``python -m server``: run the API with uvicorn (settings from ``RDMP_*`` environment variables)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import uvicorn
+
+from .app import create_app
+from .settings import Settings
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m server", description=__doc__)
+    parser.add_argument("--host", help="bind address (default RDMP_HOST or 127.0.0.1)")
+    parser.add_argument("--port", type=int, help="port (default RDMP_PORT or 8000)")
+    parser.add_argument("--data-dir", help="data directory (default RDMP_DATA_DIR or ./data)")
+    parser.add_argument("--scene", action="store_true", help="also start the viser scene (frontend)")
+    parser.add_argument("--log-level", default="info")
+    args = parser.parse_args(argv)
+    overrides = {k: v for k, v in {"host": args.host, "port": args.port, "data_dir": args.data_dir}.items()
+                 if v is not None}
+    if args.scene:
+        overrides["scene_enabled"] = True
+    try:
+        settings = Settings(**overrides)
+    except ValueError as exc:
+        print(f"refusing to start: {exc}", file=sys.stderr)
+        return 2
+    app = create_app(settings)
+    host = f"[{settings.host}]" if ":" in settings.host else settings.host
+    print(f"[reactive-dmp] API on http://{host}:{settings.port}/api/v1  (docs: http://{host}:{settings.port}/docs)",
+          flush=True)
+    uvicorn.run(app, host=settings.host, port=settings.port, log_level=args.log_level)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

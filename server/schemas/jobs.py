@@ -1,0 +1,57 @@
+"""Training job schemas."""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, Field
+
+from .common import Page
+
+
+class JobCreate(BaseModel):
+    """Start a training job on the stored demonstrations."""
+
+    model_config = {"json_schema_extra": {"examples": [{"shapes": ["sphere"], "algorithm": "nn", "seed": 0,
+                                                         "activate": "if_better", "max_epochs": 50}]}}
+
+    shapes: list[str] | None = Field(default=None, description="obstacle shapes to train on (default all)")
+    settings: list[str] | None = Field(default=None, description="settings to train on (default all)")
+    algorithm: Literal["nn", "nn-adam", "rai2014"] = "nn"
+    seed: int = Field(default=0, ge=0, le=2**31 - 1)
+    activate: Literal["never", "always", "if_better"] = "never"
+    name: str | None = Field(default=None, max_length=100)
+    max_epochs: int | None = Field(default=None, ge=1, le=10000)
+    restarts: int | None = Field(default=None, ge=1, le=20)
+    primitive: Literal["auto", "fit", "active"] = Field(
+        default="auto", description="fit the baseline from stored baseline demos, take the active model's, "
+                                    "or auto (fit when baseline demos exist)")
+
+
+class LossPoint(BaseModel):
+    restart: int | None = None
+    epoch: int | None = None
+    train_mse: float | None = None
+    val_mse: float | None = None
+
+
+class JobPublic(BaseModel):
+    id: int
+    status: Literal["queued", "running", "succeeded", "failed", "cancelled"]
+    params: dict[str, Any]
+    progress: float
+    info: dict[str, Any]
+    model_id: int | None
+    activated: bool
+    error: str | None
+    created_at: float
+    started_at: float | None
+    finished_at: float | None
+
+
+class JobDetail(JobPublic):
+    loss_curve: list[LossPoint]
+
+
+class JobList(Page):
+    items: list[JobPublic]

@@ -1,0 +1,94 @@
+"""Planning schemas."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from pydantic import BaseModel, Field, model_validator
+
+from .common import ObstacleSpec, Vec3
+
+
+class SceneSpec(BaseModel):
+    start: Vec3
+    goal: Vec3
+    obstacles: list[ObstacleSpec] = Field(default_factory=list)
+    duration: float | None = Field(default=None, gt=0, description="movement duration T, s (default the primitive's)")
+
+    def to_library(self) -> dict[str, Any]:
+        return {"start": self.start, "goal": self.goal, "duration": self.duration,
+                "obstacles": [o.to_library() for o in self.obstacles]}
+
+
+class PostProcessingSpec(BaseModel):
+    zero_x: bool | None = None
+    fade_past_obstacle: bool | None = None
+    drop_beyond_goal: bool | None = None
+    finite_only: bool | None = None
+    fade_gain: float | None = Field(default=None, ge=0)
+
+
+class PlanRequest(BaseModel):
+    """One scene (start, goal, obstacles, duration) or a batch in ``scenes``."""
+
+    model_config = {"json_schema_extra": {"examples": [{
+        "start": [-0.725, 2.0015, 0.9435], "goal": [-0.0622, 2.0383, 0.9402],
+        "obstacles": [{"kind": "sphere", "position": [-0.39, 2.02, 0.94], "radius": 0.05}]}]}}
+
+    start: Vec3 | None = None
+    goal: Vec3 | None = None
+    obstacles: list[ObstacleSpec] = Field(default_factory=list)
+    duration: float | None = Field(default=None, gt=0)
+    scenes: list[SceneSpec] | None = None
+    model_id: int | None = None
+    post_processing: PostProcessingSpec | None = None
+    include_uncoupled: bool = True
+    every: int = Field(default=1, ge=1, le=1000, description="return every k-th sample")
+
+    @model_validator(mode="after")
+    def _one_form(self) -> PlanRequest:
+        if self.scenes is None and (self.start is None or self.goal is None):
+            raise ValueError("give either start and goal (one scene) or scenes (a batch)")
+        if self.scenes is not None and (self.start is not None or self.goal is not None):
+            raise ValueError("give either start and goal or scenes, not both")
+        return self
+
+    def scene_dicts(self) -> list[dict[str, Any]]:
+        if self.scenes is not None:
+            return [s.to_library() for s in self.scenes]
+        return [{"start": self.start, "goal": self.goal, "duration": self.duration,
+                 "obstacles": [o.to_library() for o in self.obstacles]}]
+
+
+class ObstacleMetrics(BaseModel):
+    min_normalized_distance: float | None
+    min_clearance: float
+
+
+class PathMetrics(BaseModel):
+    obstacles: list[ObstacleMetrics]
+    min_clearance: float | None = Field(description="smallest true signed distance to any obstacle surface, m")
+    min_normalized_distance: float | None = Field(description="paper's d_n = (|p - c| - r) / r, virtual sphere")
+    goal_distance: float = Field(description="|p_end - goal|, m")
+    hit: bool
+
+
+class PathPublic(BaseModel):
+    positions: list[list[float | None]]
+    velocities: list[list[float | None]]
+    metrics: PathMetrics
+
+
+class ScenePlan(BaseModel):
+    t: list[float]
+    coupled: PathPublic
+    uncoupled: PathPublic | None
+    coupling: list[list[float | None]] = Field(description="(N, 3) coupling term C_t, local frame")
+    frame: dict[str, Any]
+
+
+class PlanResponse(BaseModel):
+    model: dict[str, Any]
+    dt: float
+    post_processing: dict[str, Any]
+    scenes: list[ScenePlan]

@@ -1,0 +1,39 @@
+"""Simulation schemas."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from pydantic import BaseModel, Field
+
+from .common import ObstacleSpec, Vec3
+
+
+class PointBody(BaseModel):
+    position: Vec3
+
+
+class SimObstacleCreate(ObstacleSpec):
+    id: str | None = Field(default=None, max_length=64, description="optional id (default generated)")
+
+
+class SimObstacleUpdate(BaseModel):
+    """Move an obstacle (position / orientation) or replace it (give ``kind``)."""
+
+    model_config = {"extra": "allow"}
+
+    kind: str | None = None
+    position: Vec3 | None = None
+    wxyz: list[float] | None = Field(default=None, min_length=4, max_length=4)
+
+
+class SimState(BaseModel):
+    model_config = {"extra": "allow"}
+
+    running: bool
+    state: dict[str, Any]
+
+
+class ObstacleCreated(BaseModel):
+    id: str
+    obstacle: dict[str, Any]

@@ -1,0 +1,58 @@
+"""Bearer-token authentication for mutating endpoints, and log redaction of tokens."""
+
+from __future__ import annotations
+
+import hmac
+import logging
+import re
+
+from fastapi import HTTPException, Request, status
+
+_TOKEN_IN_TEXT = re.compile(r"(token=)[^&\s\"']+", re.IGNORECASE)
+_BEARER_IN_TEXT = re.compile(r"(Bearer\s+)[A-Za-z0-9._~+/=-]+", re.IGNORECASE)
+
+
+def tokens_equal(given: str, expected: str) -> bool:
+    """Constant-time comparison."""
+    return hmac.compare_digest(given.encode("utf-8"), expected.encode("utf-8"))
+
+
+def check_bearer(request: Request) -> None:
+    """401 when the Authorization header is missing or not a bearer token, 403 when the token is wrong."""
+    expected: str = request.app.state.token
+    header = request.headers.get("authorization")
+    if not header:
+        raise HTTPException(status.HTTP_401_UNAUTHORIZED, "missing Authorization: Bearer <token> header",
+                            headers={"WWW-Authenticate": "Bearer"})
+    scheme, _, value = header.partition(" ")
+    if scheme.lower() != "bearer" or not value.strip():
+        raise HTTPException(status.HTTP_401_UNAUTHORIZED, "Authorization header must be 'Bearer <token>'",
+                            headers={"WWW-Authenticate": "Bearer"})
+    if not tokens_equal(value.strip(), expected):
+        raise HTTPException(status.HTTP_403_FORBIDDEN, "invalid token")
+
+
+def redact(text: str) -> str:
+    return _BEARER_IN_TEXT.sub(r"\1***", _TOKEN_IN_TEXT.sub(r"\1***", text))
+
+
+class RedactTokens(logging.Filter):
+    """Replaces ``token=...`` query values and bearer tokens in log records by ``***``."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        try:
+            message = record.getMessage()
+        except Exception:
+            return True
+        cleaned = redact(message)
+        if cleaned != message:
+            record.msg, record.args = cleaned, ()
+        return True
+
+
+def install_log_redaction() -> None:
+    flt = RedactTokens()
+    for name in ("uvicorn", "uvicorn.access", "uvicorn.error", "server", ""):
+        logger = logging.getLogger(name)
+        if not any(isinstance(f, RedactTokens) for f in logger.filters):
+            logger.addFilter(flt)

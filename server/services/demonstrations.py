@@ -1,0 +1,188 @@
+"""DemonstrationService: validate uploaded demonstrations and store them, all or nothing."""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from reactive_dmp.demos.io import (
+    demonstration_from_json,
+    demonstration_to_json,
+    load_demonstration,
+    read_npz,
+    write_npz,
+)
+from reactive_dmp.demos.types import Demonstration, DemonstrationError
+from reactive_dmp.obstacles import Obstacle, obstacle_from_dict
+
+from ..storage import DemoRecord, NewDemo, Storage
+from .errors import NotFound, PayloadTooLarge
+
+SHAPES = ("none", "sphere", "cube", "box", "cylinder", "points", "mixed")
+
+
+@dataclass
+class UploadedFile:
+    """One uploaded file: its client-side name and its bytes."""
+
+    filename: str
+    data: bytes
+
+
+def parse_obstacles(raw: str | list[Any] | None, label: str = "obstacles") -> list[Obstacle] | None:
+    """Obstacles given with an upload (a JSON list of obstacle dicts), or None."""
+    if raw is None or raw == "":
+        return None
+    items = raw
+    if isinstance(raw, str):
+        try:
+            items = json.loads(raw)
+        except json.JSONDecodeError as exc:
+            raise DemonstrationError(f"is not valid JSON ({exc.msg})", field=label) from exc
+    if not isinstance(items, list):
+        raise DemonstrationError("must be a JSON list of obstacle objects", field=label)
+    out = []
+    for i, item in enumerate(items):
+        try:
+            out.append(obstacle_from_dict(item))
+        except ValueError as exc:
+            raise DemonstrationError(str(exc), field=f"{label}[{i}]") from exc
+    return out
+
+
+def _check_label(value: str | None, field: str) -> str | None:
+    if value is None:
+        return None
+    value = value.strip()
+    if not value or len(value) > 100:
+        raise DemonstrationError("must be 1 to 100 characters", field=field)
+    return value
+
+
+class DemonstrationService:
+    """Stores validated demonstrations; usable in-process (e.g. by the viser scene) without HTTP."""
+
+    def __init__(self, storage: Storage, *, max_file_bytes: int, max_files: int) -> None:
+        self.storage = storage
+        self.max_file_bytes = max_file_bytes
+        self.max_files = max_files
+
+    # --- parsing ---------------------------------------------------------------------------------------
+
+    def parse_files(self, files: Sequence[UploadedFile], *, setting: str | None = None, shape: str | None = None,
+                    source: str | None = None, obstacles: list[Obstacle] | None = None) -> list[Demonstration]:
+        """Validate every file (nothing is stored); raises DemonstrationError naming the file and field."""
+        if not files:
+            raise DemonstrationError("at least one file is required", field="files")
+        if len(files) > self.max_files:
+            raise PayloadTooLarge(f"files: {len(files)} files in one batch, at most {self.max_files} allowed")
+        setting, source = _check_label(setting, "setting"), _check_label(source, "source")
+        if shape is not None and shape not in SHAPES:
+            raise DemonstrationError(f"must be one of {list(SHAPES)}, got {shape!r}", field="shape")
+        demos = []
+        for f in files:
+            if len(f.data) > self.max_file_bytes:
+                raise PayloadTooLarge(f"{f.filename}: {len(f.data)} bytes, at most {self.max_file_bytes} per file")
+            if not f.data:
+                raise DemonstrationError("is empty", name=f.filename)
+            demo = load_demonstration(f.data, name=f.filename or "upload", obstacles=obstacles, setting=setting,
+                                      source=source)
+            self._check_shape(demo, shape, f.filename)
+            if not demo.name:
+                demo.name = f.filename or "upload"
+            demos.append(demo)
+        return demos
+
+    @staticmethod
+    def _check_shape(demo: Demonstration, shape: str | None, label: str) -> None:
+        if shape is None or shape == demo.shape:
+            return
+        if not demo.obstacles:
+            raise DemonstrationError(f"shape {shape!r} given but the demonstration carries no obstacle; "
+                                     "pass its geometry in 'obstacles'", name=label, field="shape")
+        raise DemonstrationError(f"shape {shape!r} given but the obstacles are of shape {demo.shape!r}", name=label,
+                                 field="shape")
+
+    def parse_json(self, body: dict[str, Any], *, name: str | None = None) -> Demonstration:
+        demo = demonstration_from_json(body, name=name or str(body.get("name") or "<json>"))
+        if "shape" in body and body["shape"] is not None:
+            self._check_shape(demo, str(body["shape"]), name or demo.name or "<json>")
+        return demo
+
+    # --- storing ---------------------------------------------------------------------------------------
+
+    def store(self, demos: Sequence[Demonstration]) -> list[DemoRecord]:
+        """Store all demos in one transaction (all or nothing)."""
+        rows = []
+        for d in demos:
+            buf = io.BytesIO()
+            write_npz(d, buf)
+            data = buf.getvalue()
+            rows.append(NewDemo(name=d.name or "demo", setting=d.setting, shape=d.shape, source=d.source,
+                                n_samples=d.n_samples, duration_s=d.duration,
+                                obstacles=[o.to_dict() for o in d.obstacles], meta=d.meta, data=data,
+                                sha256=hashlib.sha256(data).hexdigest()))
+        ids = self.storage.insert_demos(rows)
+        return [self.get_record(i) for i in ids]
+
+    def upload(self, files: Sequence[UploadedFile], **kw: Any) -> list[DemoRecord]:
+        """Validate every file, then store them all in one transaction."""
+        return self.store(self.parse_files(files, **kw))
+
+    def add(self, demo: Demonstration) -> DemoRecord:
+        """Store one demonstration (e.g. recorded by teleoperation in the scene)."""
+        return self.store([demo])[0]
+
+    # --- reading ---------------------------------------------------------------------------------------
+
+    def list(self, *, shape: str | None = None, setting: str | None = None, source: str | None = None,
+             offset: int = 0, limit: int = 100) -> tuple[list[DemoRecord], int]:
+        items = self.storage.list_demos(shape=shape, setting=setting, source=source, offset=offset, limit=limit)
+        return items, self.storage.count_demos(shape=shape, setting=setting, source=source)
+
+    def count(self) -> int:
+        return self.storage.count_demos()
+
+    def get_record(self, demo_id: int) -> DemoRecord:
+        found = self.storage.get_demo(demo_id)
+        if found is None:
+            raise NotFound(f"demonstration {demo_id} does not exist")
+        return found[0]
+
+    def get(self, demo_id: int) -> tuple[DemoRecord, Demonstration]:
+        found = self.storage.get_demo(demo_id)
+        if found is None:
+            raise NotFound(f"demonstration {demo_id} does not exist")
+        record, blob = found
+        demo = read_npz(blob, name=record.name, validate=False)
+        demo.setting, demo.source, demo.name = record.setting, record.source, record.name
+        return record, demo
+
+    def get_json(self, demo_id: int) -> tuple[DemoRecord, dict[str, Any]]:
+        record, demo = self.get(demo_id)
+        return record, demonstration_to_json(demo)
+
+    def delete(self, demo_id: int) -> None:
+        if not self.storage.delete_demo(demo_id):
+            raise NotFound(f"demonstration {demo_id} does not exist")
+
+
+def load_stored_demos(storage: Storage, *, shapes: Sequence[str] | None = None,
+                      settings: Sequence[str] | None = None) -> tuple[list[Demonstration], list[Demonstration]]:
+    """(baseline demos, obstacle demos) from the database; obstacle demos filtered by shape/setting."""
+    baseline = []
+    for rec, blob in storage.demo_blobs(shape="none"):
+        d = read_npz(blob, name=rec.name, validate=False)
+        d.setting, d.source = rec.setting, rec.source
+        baseline.append(d)
+    obstacle_shapes = [s for s in (shapes or SHAPES) if s != "none"]
+    demos = []
+    for rec, blob in storage.demo_blobs(shape=obstacle_shapes, setting=list(settings) if settings else None):
+        d = read_npz(blob, name=rec.name, validate=False)
+        d.setting, d.source = rec.setting, rec.source
+        demos.append(d)
+    return baseline, demos

@@ -1,0 +1,271 @@
+"""ModelRegistry: model artifacts on disk, their rows in the database, and the active model.
+
+The active model is held as one immutable ``(id, artifact)`` pair swapped under a lock, so a plan
+request that takes ``registry.active()`` once at its start uses one model from start to end even if
+another request activates a different one meanwhile. Listeners (the simulation, the viser scene) are
+called after every swap.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import logging
+import tempfile
+import threading
+import uuid
+import zipfile
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path, PurePosixPath
+from typing import Any
+
+from reactive_dmp.artifacts import ModelArtifact
+from reactive_dmp.coupling import NeuralCoupling, load_authors_network
+
+from ..storage import ModelRecord, Storage
+from .errors import Conflict, NotFound, PayloadTooLarge
+
+log = logging.getLogger(__name__)
+
+#: The authors' exported network files (``load_authors_network``), without the ``.txt`` suffix.
+AUTHORS_NETWORK_FILES = ("IW1_1", "b1", "LW2_1", "b2", "LW3_2", "b3", "x1_step1_xoffset", "x1_step1_gain",
+                         "x1_step1_ymin", "y1_step1_xoffset", "y1_step1_gain", "y1_step1_ymin")
+MAX_ZIP_MEMBERS = 64
+
+
+@dataclass(frozen=True)
+class ActiveModel:
+    """The active model: its registry id and its loaded artifact (never mutated; swapped whole)."""
+
+    id: int
+    artifact: ModelArtifact
+
+
+def _sha256_file(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def read_network_zip(data: bytes, *, max_total: int) -> dict[str, bytes]:
+    """The authors' network files from a zip, read in memory with size limits (never extracted by name).
+
+    Only members whose base name is one of :data:`AUTHORS_NETWORK_FILES` + ``.txt`` are read; the
+    declared and the actual uncompressed sizes are both bounded by ``max_total`` in sum.
+    """
+    try:
+        zf = zipfile.ZipFile(io.BytesIO(data))
+    except zipfile.BadZipFile as exc:
+        raise ValueError(f"network archive is not a valid zip file ({exc})") from exc
+    with zf:
+        infos = zf.infolist()
+        if len(infos) > MAX_ZIP_MEMBERS:
+            raise PayloadTooLarge(f"network archive has {len(infos)} members, at most {MAX_ZIP_MEMBERS} allowed")
+        wanted = {f"{n}.txt" for n in AUTHORS_NETWORK_FILES}
+        out: dict[str, bytes] = {}
+        total = 0
+        for info in infos:
+            if info.is_dir():
+                continue
+            base = PurePosixPath(info.filename.replace("\\", "/")).name
+            if base not in wanted:
+                continue
+            if base in out:
+                raise ValueError(f"network archive holds {base} twice")
+            if info.file_size > max_total or total + info.file_size > max_total:
+                raise PayloadTooLarge(f"network archive: uncompressed size exceeds {max_total} bytes")
+            with zf.open(info) as fh:
+                chunk = fh.read(max_total - total + 1)
+            if total + len(chunk) > max_total:
+                raise PayloadTooLarge(f"network archive: uncompressed size exceeds {max_total} bytes")
+            total += len(chunk)
+            out[base] = chunk
+        return out
+
+
+def network_from_files(files: dict[str, bytes]) -> NeuralCoupling:
+    """Build the coupling network from the authors' text files given as ``{file name: bytes}``.
+
+    Files are written to a private temporary folder under the fixed names of
+    :data:`AUTHORS_NETWORK_FILES` (never under a client-given path) and read by ``load_authors_network``.
+    """
+    by_base = {PurePosixPath(k.replace("\\", "/")).name: v for k, v in files.items()}
+    missing = [f"{n}.txt" for n in AUTHORS_NETWORK_FILES if f"{n}.txt" not in by_base]
+    if missing:
+        raise ValueError(f"authors' network format needs the files {missing} (got {sorted(by_base)})")
+    with tempfile.TemporaryDirectory(prefix="rdmp-net-") as tmp:
+        for n in AUTHORS_NETWORK_FILES:
+            (Path(tmp) / f"{n}.txt").write_bytes(by_base[f"{n}.txt"])
+        params = load_authors_network(tmp)
+    params.metadata = {"source": "authors_export_upload"}
+    return NeuralCoupling(params)
+
+
+class ModelRegistry:
+    """Registered models (artifact files + database rows) and the active one."""
+
+    def __init__(self, storage: Storage, artifacts_dir: Path) -> None:
+        self.storage = storage
+        self.artifacts_dir = Path(artifacts_dir)
+        self.artifacts_dir.mkdir(parents=True, exist_ok=True)
+        self._lock = threading.RLock()
+        self._cache: dict[int, ModelArtifact] = {}
+        self._active: ActiveModel | None = None
+        self._listeners: list[Callable[[ActiveModel | None], None]] = []
+
+    # --- loading -----------------------------------------------------------------------------------
+
+    def load_active_from_db(self) -> ActiveModel | None:
+        rec = self.storage.active_model()
+        if rec is None:
+            self._swap(None)
+            return None
+        try:
+            active = ActiveModel(rec.id, self.artifact(rec.id))
+        except (ValueError, NotFound) as exc:
+            log.error("active model %s cannot be loaded: %s", rec.id, exc)
+            active = None
+        self._swap(active)
+        return active
+
+    def artifact(self, model_id: int) -> ModelArtifact:
+        """The loaded artifact of a registered model (cached; artifacts are immutable once registered)."""
+        with self._lock:
+            if model_id in self._cache:
+                return self._cache[model_id]
+        rec = self.record(model_id)
+        art = ModelArtifact.load(rec.artifact_path)
+        with self._lock:
+            self._cache[model_id] = art
+        return art
+
+    def record(self, model_id: int) -> ModelRecord:
+        rec = self.storage.get_model(model_id)
+        if rec is None:
+            raise NotFound(f"model {model_id} does not exist")
+        return rec
+
+    def list(self) -> list[ModelRecord]:
+        return self.storage.list_models()
+
+    def count(self) -> int:
+        return len(self.storage.list_models())
+
+    # --- registering -------------------------------------------------------------------------------
+
+    def register(self, artifact: ModelArtifact, *, origin: str, activate: bool = False) -> ModelRecord:
+        """Write the artifact atomically under ``artifacts/``, then commit its row (and maybe activate it)."""
+        path = self.artifacts_dir / f"{uuid.uuid4().hex}.json"
+        artifact.save(path)
+        try:
+            model_id = self.storage.insert_model(name=artifact.name, kind=artifact.kind, card=artifact.card(),
+                                                 artifact_path=str(path), sha256=_sha256_file(path), origin=origin,
+                                                 activate=activate)
+        except BaseException:
+            path.unlink(missing_ok=True)
+            raise
+        with self._lock:
+            self._cache[model_id] = artifact
+        if activate:
+            self._swap(ActiveModel(model_id, artifact))
+        return self.record(model_id)
+
+    def register_file(self, path: str | Path, *, origin: str, activate: bool = False) -> ModelRecord:
+        return self.register(ModelArtifact.load(path), origin=origin, activate=activate)
+
+    def import_artifact_bytes(self, data: bytes, *, name: str | None = None, activate: bool = False) -> ModelRecord:
+        art = ModelArtifact.loads(data)
+        if name:
+            art.name = name
+        return self.register(art, origin="import:artifact", activate=activate)
+
+    def import_authors_network(self, files: dict[str, bytes], *, name: str | None = None,
+                               primitive_from: int | None = None, activate: bool = False) -> ModelRecord:
+        """A network in the authors' text format, planned with the primitive of a registered model
+        (``primitive_from``, default the active model)."""
+        net = network_from_files(files)
+        base = self.active() if primitive_from is None else ActiveModel(primitive_from, self.artifact(primitive_from))
+        if base is None:
+            raise Conflict("importing a network in the authors' format needs a baseline primitive: "
+                           "activate a model first or pass primitive_from")
+        art = ModelArtifact.from_model(name or "authors-network", net, base.artifact.primitive,
+                                       post_processing=base.artifact.post_processing,
+                                       training={"source": "authors' exported network", "primitive_from": base.id})
+        return self.register(art, origin="import:authors", activate=activate)
+
+    # --- active model ------------------------------------------------------------------------------
+
+    def active(self) -> ActiveModel | None:
+        """One consistent reference to the active model (read once per request)."""
+        return self._active
+
+    def activate(self, model_id: int) -> ActiveModel:
+        art = self.artifact(model_id)
+        with self._lock:
+            self.storage.set_active_model(model_id)
+            active = ActiveModel(model_id, art)
+            self._swap(active)
+        return active
+
+    def _swap(self, active: ActiveModel | None) -> None:
+        with self._lock:
+            self._active = active
+            listeners = list(self._listeners)
+        for fn in listeners:
+            try:
+                fn(active)
+            except Exception:  # a listener must not break activation
+                log.exception("active-model listener failed")
+
+    def subscribe(self, fn: Callable[[ActiveModel | None], None]) -> None:
+        """Call ``fn(active)`` after every change of the active model."""
+        with self._lock:
+            self._listeners.append(fn)
+
+    def update_metrics(self, model_id: int, metrics: dict[str, Any]) -> ModelRecord:
+        """Merge evaluation numbers into the card in the database (the artifact file stays as written)."""
+        rec = self.record(model_id)
+        card = dict(rec.card)
+        card["metrics"] = {**card.get("metrics", {}), **metrics}
+        self.storage.update_model_card(model_id, card)
+        return self.record(model_id)
+
+    def delete(self, model_id: int) -> None:
+        rec = self.record(model_id)
+        if rec.active:
+            raise Conflict(f"model {model_id} is the active model; activate another one before deleting it")
+        if not self.storage.delete_model(model_id):
+            raise Conflict(f"model {model_id} is the active model; activate another one before deleting it")
+        with self._lock:
+            self._cache.pop(model_id, None)
+        try:
+            path = Path(rec.artifact_path)
+            if path.parent.resolve() == self.artifacts_dir.resolve():
+                path.unlink(missing_ok=True)
+        except OSError as exc:
+            log.warning("could not remove artifact of model %s: %s", model_id, exc)
+
+    def artifact_path(self, model_id: int) -> Path:
+        return Path(self.record(model_id).artifact_path)
+
+
+def better_than(candidate: dict[str, Any] | None, incumbent: dict[str, Any] | None) -> bool:
+    """Whether an unseen-benchmark summary beats another: fewer hits, then larger min distance."""
+    if not candidate:
+        return False
+    if not incumbent:
+        return True
+    ch, ih = int(candidate.get("hits", 1 << 30)), int(incumbent.get("hits", 1 << 30))
+    if ch != ih:
+        return ch < ih
+    return float(candidate.get("obstacle_distance_min", float("-inf"))) > float(
+        incumbent.get("obstacle_distance_min", float("-inf")))
+
+
+def unseen_summary(card: dict[str, Any]) -> dict[str, Any] | None:
+    """The 63-sphere benchmark summary stored on a card, if any."""
+    metrics = card.get("metrics") or {}
+    found = metrics.get("unseen")
+    return found if isinstance(found, dict) else None
+
+
+__all__: Sequence[str] = ("ActiveModel", "ModelRegistry", "better_than", "network_from_files", "read_network_zip")

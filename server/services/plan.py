@@ -1,0 +1,292 @@
+"""PlanService: coupled and uncoupled unrolls for start/goal/obstacle scenes, with their metrics.
+
+Every request takes one reference to its model (the active one, or a given id) at its start. The
+unrolls themselves are ``reactive_dmp.planning.rollout``; concurrent requests are merged into one
+batched rollout by a small micro-batcher (scenes that share model, post-processing and obstacle
+layout are stacked along the batch axis), which is what makes throughput scale: one rollout of 32
+scenes costs about twice one of a single scene. Uncoupled unrolls depend only on (primitive, start,
+goal, duration) and are kept in a small LRU cache, since an interactive scene replans with the same
+endpoints while an obstacle is dragged.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Sequence
+from concurrent.futures import Future
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from reactive_dmp.artifacts import ModelArtifact
+from reactive_dmp.coupling import NoCoupling
+from reactive_dmp.metrics import goal_distance, normalized_distance, virtual_sphere
+from reactive_dmp.obstacles import Obstacle, obstacle_from_dict
+from reactive_dmp.planning import rollout
+from reactive_dmp.postprocess import PostProcessing
+
+from .errors import Conflict
+from .models import ActiveModel, ModelRegistry
+
+MAX_DURATION_S = 20.0
+MAX_OBSTACLES = 16
+MAX_OBSTACLE_POINTS = 4096
+_CACHE_SIZE = 512
+
+
+@dataclass
+class Scene:
+    """One planning problem, world frame, m / s."""
+
+    start: NDArray[np.float64]
+    goal: NDArray[np.float64]
+    obstacles: list[Obstacle]
+    duration: float
+
+
+@dataclass
+class _Unroll:
+    positions: NDArray[np.float64]  # (N, 3) world
+    velocities: NDArray[np.float64]
+    coupling: NDArray[np.float64]  # (N, 3) local
+    n_steps: int
+    rotation: NDArray[np.float64]
+    origin: NDArray[np.float64]
+
+
+@dataclass
+class _Item:
+    key: tuple[Any, ...]
+    artifact: ModelArtifact
+    post: PostProcessing
+    coupled: bool
+    scene: Scene
+    future: Future = field(default_factory=Future)
+
+
+def parse_scene(data: dict[str, Any], primitive_duration: float, label: str = "scene") -> Scene:
+    """A Scene from a request dict; ValueError naming the field on any problem."""
+    def point(key: str) -> NDArray[np.float64]:
+        if data.get(key) is None:
+            raise ValueError(f"{label}.{key} is required")
+        try:
+            arr = np.asarray(data[key], dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{label}.{key} must be 3 numbers: {exc}") from exc
+        if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+            raise ValueError(f"{label}.{key} must be 3 finite numbers (world frame, m), got {data[key]!r}")
+        return arr
+
+    start, goal = point("start"), point("goal")
+    if np.linalg.norm(goal - start) < 1e-3:
+        raise ValueError(f"{label}: start and goal must be at least 1 mm apart")
+    duration = data.get("duration")
+    duration = primitive_duration if duration is None else float(duration)
+    if not (np.isfinite(duration) and 0.05 <= duration <= MAX_DURATION_S):
+        raise ValueError(f"{label}.duration must lie in [0.05, {MAX_DURATION_S}] s, got {duration}")
+    raw = data.get("obstacles") or []
+    if not isinstance(raw, list):
+        raise ValueError(f"{label}.obstacles must be a list of obstacle objects")
+    if len(raw) > MAX_OBSTACLES:
+        raise ValueError(f"{label}.obstacles: at most {MAX_OBSTACLES} obstacles, got {len(raw)}")
+    obstacles = []
+    for k, item in enumerate(raw):
+        try:
+            obs = obstacle_from_dict(item)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{label}.obstacles[{k}]: {exc}") from exc
+        if obs.points().shape[0] > MAX_OBSTACLE_POINTS:
+            raise ValueError(f"{label}.obstacles[{k}]: at most {MAX_OBSTACLE_POINTS} points")
+        obstacles.append(obs)
+    return Scene(start, goal, obstacles, duration)
+
+
+def _metrics(positions: NDArray[np.float64], goal: NDArray[np.float64], obstacles: Sequence[Obstacle]
+             ) -> dict[str, Any]:
+    per = []
+    for obs in obstacles:
+        pts = obs.points()
+        try:
+            c, r = virtual_sphere(pts)
+            dn = float(np.min(normalized_distance(positions, c, r)))
+        except ValueError:
+            dn = float("nan")
+        per.append({"min_normalized_distance": dn, "min_clearance": float(np.min(obs.signed_distance(positions)))})
+    clearance = min((p["min_clearance"] for p in per), default=None)
+    return {
+        "obstacles": per,
+        "min_clearance": clearance,
+        "min_normalized_distance": min((p["min_normalized_distance"] for p in per), default=None),
+        "goal_distance": float(goal_distance(positions[-1], goal)),
+        "hit": bool(clearance is not None and clearance <= 0.0),
+    }
+
+
+def _finite(x: NDArray[np.float64]) -> list[Any]:
+    """``tolist`` with non-finite numbers as None (JSON has no NaN)."""
+    if np.all(np.isfinite(x)):
+        return x.tolist()
+    return np.where(np.isfinite(x), x, np.nan).astype(object).tolist()
+
+
+class PlanService:
+    """Plans scenes with the active (or a given) model; thread-safe, usable without HTTP."""
+
+    def __init__(self, registry: ModelRegistry, *, max_scenes: int = 256, batch_window_s: float = 0.002) -> None:
+        self.registry = registry
+        self.max_scenes = max_scenes
+        self.batch_window_s = batch_window_s
+        self._queue: list[_Item] = []
+        self._cv = threading.Condition()
+        self._closed = False
+        self._cache: OrderedDict[tuple[Any, ...], _Unroll] = OrderedDict()
+        self._cache_lock = threading.Lock()
+        self._thread = threading.Thread(target=self._batch_loop, name="rdmp-plan-batcher", daemon=True)
+        self._thread.start()
+        self.stats = {"requests": 0, "scenes": 0, "rollouts": 0, "cache_hits": 0}
+
+    def close(self) -> None:
+        with self._cv:
+            self._closed = True
+            self._cv.notify_all()
+        self._thread.join(2.0)
+
+    # --- public ------------------------------------------------------------------------------------
+
+    def model_for(self, model_id: int | None) -> ActiveModel:
+        if model_id is None:
+            active = self.registry.active()
+            if active is None:
+                raise Conflict("no model is active: import or train one and activate it, or pass model_id")
+            return active
+        return ActiveModel(model_id, self.registry.artifact(model_id))
+
+    def plan(self, scenes: Sequence[dict[str, Any]], *, model_id: int | None = None,
+             post_processing: dict[str, Any] | None = None, include_uncoupled: bool = True,
+             every: int = 1) -> dict[str, Any]:
+        """Plan S scenes (dicts with start, goal, obstacles, duration?) and return a JSON-ready result.
+
+        Returns ``{"model": {...}, "scenes": [{"t", "coupled": {"positions", "velocities", "metrics"},
+        "uncoupled": {...} | None, "coupling", "frame": {"rotation", "origin"}}]}``; positions and velocities
+        (N, 3) world frame, coupling (N, 3) local frame, ``t`` (N,) s; samples every ``every``-th step
+        (the last one always included).
+        """
+        if not scenes:
+            raise ValueError("scenes must hold at least one scene")
+        if len(scenes) > self.max_scenes:
+            raise ValueError(f"scenes: at most {self.max_scenes} per request, got {len(scenes)}")
+        if every < 1:
+            raise ValueError(f"every must be >= 1, got {every}")
+        model = self.model_for(model_id)  # one reference for the whole request
+        art = model.artifact
+        post = art.post_processing
+        if post_processing:
+            try:
+                post = replace(post, **post_processing)
+            except TypeError as exc:
+                raise ValueError(f"post_processing: {exc}") from exc
+        label = "scene" if len(scenes) == 1 else "scenes[{}]"
+        parsed = [parse_scene(s, art.primitive.duration, label.format(i)) for i, s in enumerate(scenes)]
+        coupled = [self._submit(model.id, art, post, True, s) for s in parsed]
+        uncoupled = [self._uncoupled(model.id, art, s) if include_uncoupled else None for s in parsed]
+        out = []
+        dt = art.primitive.config.dt
+        for scene, fc, fu in zip(parsed, coupled, uncoupled, strict=True):
+            c = fc.result()
+            u = fu.result() if isinstance(fu, Future) else fu
+            idx = np.arange(0, c.n_steps, every)
+            if idx[-1] != c.n_steps - 1:
+                idx = np.append(idx, c.n_steps - 1)
+            entry: dict[str, Any] = {
+                "t": (idx * dt).tolist(),
+                "coupled": {"positions": _finite(c.positions[idx]), "velocities": _finite(c.velocities[idx]),
+                            "metrics": _metrics(c.positions[: c.n_steps], scene.goal, scene.obstacles)},
+                "coupling": _finite(c.coupling[idx]),
+                "frame": {"rotation": c.rotation.tolist(), "origin": c.origin.tolist()},
+                "uncoupled": None,
+            }
+            if u is not None:
+                entry["uncoupled"] = {"positions": _finite(u.positions[idx]),
+                                      "velocities": _finite(u.velocities[idx]),
+                                      "metrics": _metrics(u.positions[: u.n_steps], scene.goal, scene.obstacles)}
+            out.append(entry)
+        self.stats["requests"] += 1
+        self.stats["scenes"] += len(parsed)
+        return {"model": {"id": model.id, "name": art.name, "kind": art.kind}, "dt": dt * every,
+                "post_processing": post.to_dict(), "scenes": out}
+
+    # --- batching ----------------------------------------------------------------------------------
+
+    def _uncoupled(self, model_id: int, art: ModelArtifact, scene: Scene) -> _Unroll | Future:
+        key = (id(art.primitive), scene.start.tobytes(), scene.goal.tobytes(), scene.duration)
+        with self._cache_lock:
+            hit = self._cache.get(key)
+            if hit is not None:
+                self._cache.move_to_end(key)
+                self.stats["cache_hits"] += 1
+                return hit
+        fut = self._submit(model_id, art, PostProcessing(), False, Scene(scene.start, scene.goal, [], scene.duration))
+
+        def remember(f: Future) -> None:
+            if f.exception() is None:
+                with self._cache_lock:
+                    self._cache[key] = f.result()
+                    while len(self._cache) > _CACHE_SIZE:
+                        self._cache.popitem(last=False)
+
+        fut.add_done_callback(remember)
+        return fut
+
+    def _submit(self, model_id: int, art: ModelArtifact, post: PostProcessing, coupled: bool, scene: Scene) -> Future:
+        layout = tuple(o.points().shape[0] for o in scene.obstacles) if coupled else ()
+        key = (id(art), model_id, post if coupled else None, coupled, layout)
+        item = _Item(key, art, post, coupled, scene)
+        with self._cv:
+            if self._closed:
+                raise RuntimeError("plan service is closed")
+            self._queue.append(item)
+            self._cv.notify()
+        return item.future
+
+    def _batch_loop(self) -> None:
+        while True:
+            with self._cv:
+                while not self._queue and not self._closed:
+                    self._cv.wait()
+                if self._closed and not self._queue:
+                    return
+            if self.batch_window_s > 0:
+                time.sleep(self.batch_window_s)
+            with self._cv:
+                items, self._queue = self._queue, []
+            groups: dict[tuple[Any, ...], list[_Item]] = {}
+            for it in items:
+                groups.setdefault(it.key, []).append(it)
+            for group in groups.values():
+                self._run_group(group)
+
+    def _run_group(self, group: list[_Item]) -> None:
+        first = group[0]
+        try:
+            starts = np.stack([it.scene.start for it in group])
+            goals = np.stack([it.scene.goal for it in group])
+            durations = np.array([it.scene.duration for it in group])
+            n_obs = len(first.scene.obstacles) if first.coupled else 0
+            obstacle_points = [np.stack([it.scene.obstacles[k].points() for it in group]) for k in range(n_obs)]
+            model = first.artifact.coupling_model() if first.coupled else NoCoupling()
+            r = rollout(first.artifact.primitive, starts, goals, durations=durations, obstacle_points=obstacle_points,
+                        model=model, post=first.post)
+            self.stats["rollouts"] += 1
+        except Exception as exc:
+            for it in group:
+                it.future.set_exception(exc)
+            return
+        for i, it in enumerate(group):
+            n = int(r.n_steps[i])
+            it.future.set_result(_Unroll(positions=r.positions[i, :n], velocities=r.velocities[i, :n],
+                                         coupling=r.coupling[i, :n], n_steps=n, rotation=r.rotations[i],
+                                         origin=r.origins[i]))

@@ -1,0 +1,352 @@
+"""TrainingService: training jobs in a separate worker process, tracked in the database.
+
+Jobs run one at a time, each in a fresh process from the multiprocessing ``spawn`` context (the
+300 Hz loop and the API stay responsive: training never holds this process's GIL). A monitor thread
+per job reads the worker's queue and writes status, progress and the loss curve to the database.
+Cancelling sets an event the worker polls every epoch, then terminates it if it does not stop in
+time. A worker that dies without reporting marks its job failed. On success the model is
+registered and activated according to the job's ``activate`` policy: ``"never"`` (default),
+``"always"`` or ``"if_better"`` (fewer hits on the 63-sphere benchmark, then a larger closest approach).
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing as mp
+import queue as queue_mod
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from reactive_dmp.artifacts import ModelArtifact
+
+from ..storage import FINAL_STATUSES, JobRecord, Storage
+from .errors import Conflict, NotFound
+from .models import ModelRegistry, unseen_summary
+
+log = logging.getLogger(__name__)
+
+ALGORITHMS = ("nn", "nn-adam", "rai2014")
+ACTIVATE_POLICIES = ("never", "always", "if_better")
+PRIMITIVE_SOURCES = ("auto", "fit", "active")
+CANCEL_GRACE_S = 5.0
+MAX_LOSS_CURVE = 5000
+
+
+@dataclass
+class JobParams:
+    """What a training job trains on and how."""
+
+    shapes: list[str] | None = None
+    settings: list[str] | None = None
+    algorithm: str = "nn"
+    seed: int = 0
+    activate: str = "never"
+    name: str | None = None
+    max_epochs: int | None = None
+    restarts: int | None = None
+    primitive: str = "auto"
+
+    def check(self) -> None:
+        if self.algorithm not in ALGORITHMS:
+            raise ValueError(f"algorithm must be one of {list(ALGORITHMS)}, got {self.algorithm!r}")
+        if self.activate not in ACTIVATE_POLICIES:
+            raise ValueError(f"activate must be one of {list(ACTIVATE_POLICIES)}, got {self.activate!r}")
+        if self.primitive not in PRIMITIVE_SOURCES:
+            raise ValueError(f"primitive must be one of {list(PRIMITIVE_SOURCES)}, got {self.primitive!r}")
+        for key in ("max_epochs", "restarts"):
+            value = getattr(self, key)
+            if value is not None and int(value) < 1:
+                raise ValueError(f"{key} must be >= 1, got {value}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+
+@dataclass
+class _Running:
+    job_id: int
+    process: Any
+    queue: Any
+    cancel: Any
+    thread: threading.Thread | None = None
+    cancel_requested_at: float | None = None
+    loss: list[dict[str, Any]] = field(default_factory=list)
+
+
+class TrainingService:
+    """Queue, run, cancel and report training jobs."""
+
+    def __init__(self, storage: Storage, registry: ModelRegistry, *, max_epochs_cap: int | None = None) -> None:
+        self.storage = storage
+        self.registry = registry
+        self.max_epochs_cap = max_epochs_cap
+        self._ctx = mp.get_context("spawn")
+        self._lock = threading.RLock()
+        self._running: _Running | None = None
+        self._closed = False
+        self._wake = threading.Event()
+        self._dispatcher: threading.Thread | None = None
+        self._listeners: list[Any] = []
+
+    # --- life cycle --------------------------------------------------------------------------------
+
+    def start(self) -> None:
+        n = self.storage.fail_unfinished_jobs("interrupted: the server stopped while the job was queued or running")
+        if n:
+            log.warning("marked %d unfinished training job(s) failed after a restart", n)
+        self._dispatcher = threading.Thread(target=self._dispatch_loop, name="rdmp-training-dispatch", daemon=True)
+        self._dispatcher.start()
+
+    def close(self, timeout: float = 5.0) -> None:
+        self._closed = True
+        self._wake.set()
+        with self._lock:
+            run = self._running
+        if run is not None:
+            run.cancel.set()
+            run.process.join(timeout)
+            if run.process.is_alive():
+                run.process.terminate()
+                run.process.join(2.0)
+            if run.thread is not None:
+                run.thread.join(timeout)
+        if self._dispatcher is not None:
+            self._dispatcher.join(timeout)
+
+    def subscribe(self, fn: Any) -> None:
+        """Call ``fn(job_record)`` whenever a job changes state (from a background thread)."""
+        self._listeners.append(fn)
+
+    # --- API ---------------------------------------------------------------------------------------
+
+    def submit(self, params: JobParams) -> JobRecord:
+        params.check()
+        if self.max_epochs_cap is not None:
+            params.max_epochs = min(params.max_epochs or self.max_epochs_cap, self.max_epochs_cap)
+        obstacle_shapes = [s for s in (params.shapes or ["sphere", "cube", "box", "cylinder", "points", "mixed"])
+                           if s != "none"]
+        n_demos = self.storage.count_demos(shape=obstacle_shapes, setting=params.settings)
+        if n_demos == 0:
+            raise ValueError(f"no stored avoidance demonstrations match shapes={params.shapes} "
+                             f"settings={params.settings}")
+        n_base = self.storage.count_demos(shape="none")
+        if params.primitive == "fit" and n_base == 0:
+            raise ValueError("primitive 'fit' needs stored baseline (obstacle-free) demonstrations; none are stored")
+        if params.primitive == "active" and self.registry.active() is None:
+            raise Conflict("primitive 'active' needs an active model")
+        if params.primitive == "auto" and n_base == 0 and self.registry.active() is None:
+            raise ValueError("no baseline demonstrations are stored and no model is active to take a primitive from")
+        job_id = self.storage.insert_job(params.to_dict())
+        self._wake.set()
+        return self.get(job_id)
+
+    def get(self, job_id: int) -> JobRecord:
+        job = self.storage.get_job(job_id)
+        if job is None:
+            raise NotFound(f"job {job_id} does not exist")
+        return job
+
+    def list(self, *, status: str | None = None, offset: int = 0, limit: int = 100) -> tuple[list[JobRecord], int]:
+        return self.storage.list_jobs(status=status, offset=offset, limit=limit), self.storage.count_jobs(status=status)
+
+    def cancel(self, job_id: int) -> JobRecord:
+        job = self.get(job_id)
+        if job.status in FINAL_STATUSES:
+            raise Conflict(f"job {job_id} is already {job.status}")
+        with self._lock:
+            run = self._running
+            if run is not None and run.job_id == job_id:
+                run.cancel.set()
+                run.cancel_requested_at = time.monotonic()
+                return self.get(job_id)
+            if job.status == "queued":
+                self._finish(job_id, "cancelled", error="cancelled before it started")
+        return self.get(job_id)
+
+    def running_job(self) -> int | None:
+        with self._lock:
+            return None if self._running is None else self._running.job_id
+
+    def worker_pid(self) -> int | None:
+        with self._lock:
+            return None if self._running is None else self._running.process.pid
+
+    def wait(self, job_id: int, timeout: float = 60.0) -> JobRecord:
+        """Block until the job is final (for in-process callers and tests)."""
+        deadline = time.monotonic() + timeout
+        while True:
+            job = self.get(job_id)
+            if job.status in FINAL_STATUSES or time.monotonic() > deadline:
+                return job
+            time.sleep(0.05)
+
+    # --- internals ---------------------------------------------------------------------------------
+
+    def _dispatch_loop(self) -> None:
+        while not self._closed:
+            self._wake.wait(0.5)
+            self._wake.clear()
+            if self._closed:
+                return
+            with self._lock:
+                busy = self._running is not None
+            if busy:
+                continue
+            queued = self.storage.list_jobs(status="queued", limit=1000)
+            if queued:
+                job = min(queued, key=lambda j: j.id)
+                try:
+                    self._launch(job)
+                except Exception as exc:  # never let the dispatcher die
+                    log.warning("could not start training job %s: %s", job.id, exc)
+                    with self._lock:
+                        self._running = None
+                    message = str(exc) if isinstance(exc, ValueError) else f"could not start the worker: {exc}"
+                    self._finish(job.id, "failed", error=message)
+                    self._wake.set()
+
+    def _primitive_for(self, job: JobRecord) -> dict[str, Any] | None:
+        source = job.params.get("primitive", "auto")
+        n_base = self.storage.count_demos(shape="none")
+        if source == "fit" or (source == "auto" and n_base > 0):
+            return None
+        active = self.registry.active()
+        if active is None:
+            raise ValueError("no active model to take the baseline primitive from")
+        return active.artifact.primitive.to_json_dict()
+
+    def _launch(self, job: JobRecord) -> None:
+        from ..worker import run_job
+
+        primitive_json = self._primitive_for(job)
+        q = self._ctx.Queue()
+        cancel = self._ctx.Event()
+        proc = self._ctx.Process(target=run_job, name=f"rdmp-train-{job.id}", daemon=True,
+                                 args=(str(self.storage.path), job.id, job.params, q, cancel, primitive_json))
+        self.storage.update_job(job.id, status="running", started_at=time.time(), progress=0.0,
+                                info={"stage": "starting worker"})
+        run = _Running(job.id, proc, q, cancel)
+        with self._lock:
+            self._running = run
+        proc.start()
+        run.thread = threading.Thread(target=self._monitor, args=(run,), name=f"rdmp-train-monitor-{job.id}",
+                                      daemon=True)
+        run.thread.start()
+        self._notify(job.id)
+
+    def _monitor(self, run: _Running) -> None:
+        final = False
+        try:
+            while not final:
+                try:
+                    msg = run.queue.get(timeout=0.2)
+                except queue_mod.Empty:
+                    if run.cancel_requested_at is not None and \
+                            time.monotonic() - run.cancel_requested_at > CANCEL_GRACE_S:
+                        run.process.terminate()
+                        run.process.join(2.0)
+                        self._finish(run.job_id, "cancelled", error="cancelled (worker terminated)")
+                        final = True
+                    elif not run.process.is_alive():
+                        # the worker may have put its last message just before exiting
+                        try:
+                            msg = run.queue.get(timeout=0.5)
+                        except queue_mod.Empty:
+                            code = run.process.exitcode
+                            status = "cancelled" if run.cancel.is_set() else "failed"
+                            self._finish(run.job_id, status, error=f"training worker exited with code {code} "
+                                                                   "before finishing")
+                            final = True
+                            continue
+                    else:
+                        continue
+                final = self._handle(run, msg)
+        except Exception as exc:
+            log.exception("training monitor failed")
+            self._finish(run.job_id, "failed", error=f"monitor error: {exc}")
+        finally:
+            run.process.join(5.0)
+            if run.process.is_alive():
+                run.process.terminate()
+                run.process.join(2.0)
+            with self._lock:
+                self._running = None
+            self._wake.set()
+
+    def _handle(self, run: _Running, msg: tuple[Any, ...]) -> bool:
+        kind = msg[0]
+        if kind == "started":
+            self.storage.update_job(run.job_id, info={"stage": "training", "pid": msg[1].get("pid")})
+            return False
+        if kind == "progress":
+            _, fraction, info, points = msg
+            room = MAX_LOSS_CURVE - len(run.loss)
+            if room > 0:
+                run.loss.extend(points[:room])
+            self.storage.update_job(run.job_id, progress=float(fraction), info=info, loss_curve=run.loss)
+            self._notify(run.job_id)
+            return False
+        if kind == "done":
+            self._complete(run, msg[1], msg[2])
+            return True
+        if kind == "cancelled":
+            self._finish(run.job_id, "cancelled", error=str(msg[1]))
+            return True
+        if kind == "error":
+            log.warning("training job %s failed: %s", run.job_id, msg[1])
+            self._finish(run.job_id, "failed", error=str(msg[1]))
+            return True
+        return False
+
+    def _complete(self, run: _Running, artifact_json: dict[str, Any], unseen: dict[str, Any]) -> None:
+        job = self.get(run.job_id)
+        artifact = ModelArtifact.from_json_dict(artifact_json)
+        policy = job.params.get("activate", "never")
+        activate = policy == "always"
+        decision = "not activated (policy 'never')" if policy == "never" else "activated (policy 'always')"
+        if policy == "if_better":
+            incumbent = self.registry.active()
+            incumbent_summary = None if incumbent is None else self._incumbent_summary(incumbent.id)
+            from reactive_dmp.learning import beats
+
+            activate = beats(unseen, incumbent_summary)
+            decision = (f"{'activated' if activate else 'not activated'} (policy 'if_better': {unseen.get('hits')} "
+                        f"hits, min {unseen.get('obstacle_distance_min', float('nan')):.3f} vs "
+                        + ("no active model" if incumbent_summary is None else
+                           f"{incumbent_summary.get('hits')} hits, min "
+                           f"{incumbent_summary.get('obstacle_distance_min', float('nan')):.3f}") + ")")
+        rec = self.registry.register(artifact, origin=f"job:{run.job_id}", activate=activate)
+        self.storage.update_job(run.job_id, status="succeeded", progress=1.0, model_id=rec.id, activated=activate,
+                                info={"stage": "done", "activation": decision, "unseen": unseen},
+                                loss_curve=run.loss, finished_at=time.time())
+        self._notify(run.job_id)
+
+    def _incumbent_summary(self, model_id: int) -> dict[str, Any] | None:
+        """The active model's benchmark summary; computed (and stored on its card) if missing."""
+        summary = unseen_summary(self.registry.record(model_id).card)
+        if summary is None:
+            from reactive_dmp.learning import evaluate_unseen
+
+            summary = evaluate_unseen(self.registry.artifact(model_id))
+            self.registry.update_metrics(model_id, {"unseen": summary})
+        return summary
+
+    def _finish(self, job_id: int, status: str, *, error: str | None = None) -> None:
+        self.storage.update_job(job_id, status=status, error=error, finished_at=time.time())
+        self._notify(job_id)
+
+    def _notify(self, job_id: int) -> None:
+        if not self._listeners:
+            return
+        job = self.storage.get_job(job_id)
+        for fn in list(self._listeners):
+            try:
+                fn(job)
+            except Exception:
+                log.exception("job listener failed")
+
+
+__all__: Sequence[str] = ("ACTIVATE_POLICIES", "ALGORITHMS", "JobParams", "TrainingService")

@@ -1,0 +1,102 @@
+"""The training worker: runs in its own process (multiprocessing 'spawn'), one job per process.
+
+It reads the job's demonstrations from the database (read-only), calls
+``reactive_dmp.learning.train_from_demonstrations``, evaluates the result on the 63-sphere
+benchmark (``evaluate_unseen``) and sends messages back through a queue:
+
+* ``("started", {"pid": ...})``
+* ``("progress", fraction, info, loss_points)``: throttled; ``loss_points`` are new loss-curve points
+* ``("done", artifact_json_dict, unseen_summary)``
+* ``("cancelled", message)`` / ``("error", message)``
+
+This module imports only the standard library at import time, so spawning is cheap and the parent's
+state never leaks in.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+import traceback
+from typing import Any
+
+PROGRESS_INTERVAL_S = 0.2
+MAX_LOSS_POINTS = 5000
+
+
+def run_job(db_path: str, job_id: int, params: dict[str, Any], queue: Any, cancel_event: Any,
+            primitive_json: dict[str, Any] | None = None) -> None:
+    """Entry point of the worker process (its arguments must be picklable)."""
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    os.environ.setdefault("MKL_NUM_THREADS", "1")
+    try:
+        os.nice(int(params.get("nice", 5)))
+    except (OSError, AttributeError):
+        pass
+    queue.put(("started", {"pid": os.getpid()}))
+    try:
+        _train(db_path, job_id, params, queue, cancel_event, primitive_json)
+    except Exception as exc:  # reported to the parent, which marks the job failed
+        cancelled = type(exc).__name__ == "TrainingCancelled" or cancel_event.is_set()
+        if cancelled:
+            queue.put(("cancelled", str(exc) or "cancelled"))
+        else:
+            message = str(exc) if isinstance(exc, ValueError) else f"{type(exc).__name__}: {exc}"
+            queue.put(("error", message, traceback.format_exc(limit=5)))
+
+
+def _train(db_path: str, job_id: int, params: dict[str, Any], queue: Any, cancel_event: Any,
+           primitive_json: dict[str, Any] | None) -> None:
+    from reactive_dmp.dmp import Primitive
+    from reactive_dmp.learning import evaluate_unseen, train_from_demonstrations
+
+    from .services.demonstrations import load_stored_demos
+    from .storage import Storage
+
+    storage = Storage(db_path, read_only=True)
+    try:
+        baseline, demos = load_stored_demos(storage, shapes=params.get("shapes"), settings=params.get("settings"))
+    finally:
+        storage.close()
+    primitive = Primitive.from_json_dict(primitive_json) if primitive_json is not None else None
+    if primitive is None and not baseline:
+        raise ValueError("no baseline (obstacle-free) demonstrations are stored and no primitive was given")
+    if not demos:
+        raise ValueError("no avoidance demonstrations match the job's shapes/settings")
+
+    last = [0.0]
+    pending: list[dict[str, Any]] = []
+    n_points = [0]
+
+    def progress(fraction: float, info: dict[str, Any]) -> None:
+        if "train_mse" in info and n_points[0] < MAX_LOSS_POINTS:
+            pending.append({k: info[k] for k in ("restart", "epoch", "train_mse", "val_mse") if k in info})
+            n_points[0] += 1
+        now = time.monotonic()
+        if now - last[0] >= PROGRESS_INTERVAL_S or fraction >= 1.0:
+            last[0] = now
+            small = {k: v for k, v in info.items() if isinstance(v, int | float | str | bool)}
+            queue.put(("progress", 0.95 * float(fraction), small, list(pending)))
+            pending.clear()
+
+    options: dict[str, Any] = {}
+    for key in ("max_epochs", "restarts"):
+        if params.get(key) is not None:
+            options[key] = int(params[key])
+    if params.get("algorithm", "nn") != "rai2014":
+        options["num_threads"] = 1
+    artifact = train_from_demonstrations(
+        baseline, demos, algorithm=params.get("algorithm", "nn"), seed=int(params.get("seed", 0)),
+        name=params.get("name") or f"job{job_id}-{params.get('algorithm', 'nn')}-seed{params.get('seed', 0)}",
+        progress=progress, cancel=cancel_event.is_set, primitive=primitive, **options)
+    if pending:
+        queue.put(("progress", 0.95, {}, list(pending)))
+    if cancel_event.is_set():
+        queue.put(("cancelled", "cancelled before evaluation"))
+        return
+    queue.put(("progress", 0.96, {"stage": "evaluating on the 63 unseen spheres"}, []))
+    unseen = evaluate_unseen(artifact)
+    artifact.metrics = {**artifact.metrics, "unseen": unseen}
+    artifact.training = {**artifact.training, "job_id": job_id}
+    queue.put(("done", artifact.to_json_dict(), unseen))

@@ -1,0 +1,282 @@
+"""The service against a real uvicorn server on loopback (temporary data directory, httpx client)."""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import subprocess
+import sys
+import time
+import zipfile
+from pathlib import Path
+
+import httpx
+import pytest
+
+from tests.conftest import AUTHORS_NETWORK_DIR, PROJECT_ROOT
+
+from .conftest import TOKEN, RunningServer, csv_bytes, npz_bytes
+
+API = "/api/v1"
+
+
+@pytest.fixture(scope="module")
+def synthetic():
+    from reactive_dmp.demos.synthetic import generate_baseline, generate_setting
+
+    return generate_baseline(0, 3), generate_setting("sphere", 2, 0, 3)  # obstacle above the path
+
+
+@pytest.fixture(scope="module")
+def srv(server_factory, authors_artifact_path) -> RunningServer:
+    return server_factory(default_model=authors_artifact_path)
+
+
+def wait_job(c: httpx.Client, job_id: int, timeout: float = 90.0) -> list[dict]:
+    seen = []
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        job = c.get(f"{API}/jobs/{job_id}").json()
+        seen.append(job)
+        if job["status"] in ("succeeded", "failed", "cancelled"):
+            return seen
+        time.sleep(0.1)
+    raise AssertionError(f"job {job_id} did not finish: {seen[-1]}")
+
+
+def sphere_scene(obstacle: dict, start, goal) -> dict:  # noqa: ANN001
+    return {"start": list(start), "goal": list(goal), "obstacles": [obstacle]}
+
+
+def test_health_reports_default_model(srv: RunningServer) -> None:
+    with srv.client() as c:
+        h = c.get("/healthz").json()
+        assert h["database"]["ok"] is True
+        assert h["model"]["name"] == "authors-cyl-multi"
+        models = c.get(f"{API}/models").json()
+        assert models["active_id"] == h["model"]["id"]
+        assert c.get("/docs").status_code == 200
+        assert "/api/v1/plan" in c.get("/openapi.json").json()["paths"]
+
+
+def test_mutations_need_the_token(srv: RunningServer) -> None:
+    with srv.client() as c:
+        r = c.post(f"{API}/jobs", json={})
+        assert r.status_code == 401 and "Bearer" in r.json()["detail"]
+        r = c.post(f"{API}/jobs", json={}, headers={"Authorization": "Bearer wrong"})
+        assert r.status_code == 403 and r.json() == {"detail": "invalid token"}
+        r = c.delete(f"{API}/models/1", headers={"Authorization": "Basic abc"})
+        assert r.status_code == 401
+        for r in (c.post(f"{API}/sim/pause"), c.post(f"{API}/models/1/activate")):
+            assert r.status_code == 401
+            assert TOKEN not in r.text
+
+
+def test_upload_train_activate_plan(srv: RunningServer, synthetic) -> None:  # noqa: ANN001
+    baseline, demos = synthetic
+    with srv.client(headers=srv.auth) as c:
+        n0 = c.get(f"{API}/demonstrations").json()["total"]
+        files = [("files", (f"{d.name}.npz", npz_bytes(d), "application/octet-stream")) for d in baseline + demos]
+        r = c.post(f"{API}/demonstrations", files=files)
+        assert r.status_code == 201, r.text
+        created = r.json()["created"]
+        assert [d["shape"] for d in created] == ["none"] * 3 + ["sphere"] * 3
+        listing = c.get(f"{API}/demonstrations", params={"shape": "sphere"}).json()
+        assert listing["total"] == 3 and all(d["setting"] == demos[0].setting for d in listing["items"])
+        assert c.get(f"{API}/demonstrations").json()["total"] == n0 + 6
+        page = c.get(f"{API}/demonstrations", params={"limit": 2, "offset": 1}).json()
+        assert len(page["items"]) == 2 and page["offset"] == 1
+        one = c.get(f"{API}/demonstrations/{created[3]['id']}").json()
+        assert len(one["data"]["positions"]) == demos[0].n_samples and one["data"]["obstacles"][0]["kind"] == "sphere"
+
+        n_models = len(c.get(f"{API}/models").json()["items"])
+        r = c.post(f"{API}/jobs", json={"shapes": ["sphere"], "algorithm": "nn", "seed": 0, "activate": "always",
+                                        "max_epochs": 40, "restarts": 1, "name": "test-sphere"})
+        assert r.status_code == 202, r.text
+        job_id = r.json()["id"]
+        history = wait_job(c, job_id)
+        final = history[-1]
+        assert final["status"] == "succeeded", final
+        assert {"queued", "running"} & {h["status"] for h in history}
+        progress = [h["progress"] for h in history]
+        assert progress == sorted(progress) and progress[-1] == 1.0
+        assert len(final["loss_curve"]) > 0 and "train_mse" in final["loss_curve"][0]
+        assert final["activated"] is True and final["model_id"] is not None
+        models = c.get(f"{API}/models").json()
+        assert len(models["items"]) == n_models + 1 and models["active_id"] == final["model_id"]
+        card = c.get(f"{API}/models/{final['model_id']}").json()
+        assert card["name"] == "test-sphere" and "unseen" in card["metrics"] and "hits" in card["metrics"]["unseen"]
+        art = c.get(f"{API}/models/{final['model_id']}/artifact")
+        assert art.status_code == 200 and art.json()["format"] == "reactive_dmp.model/1"
+
+        # activate explicitly too (idempotent), then plan around the training obstacle
+        assert c.post(f"{API}/models/{final['model_id']}/activate").json()["active"] is True
+        obstacle = demos[0].obstacles[0].to_dict()
+        primitive = art.json()["primitive"]
+        scene = sphere_scene(obstacle, baseline[0].start, baseline[0].goal)
+        r = c.post(f"{API}/plan", json=scene)
+        assert r.status_code == 200, r.text
+        plan = r.json()
+        assert plan["model"]["id"] == final["model_id"]
+        s = plan["scenes"][0]
+        cm, um = s["coupled"]["metrics"], s["uncoupled"]["metrics"]
+        assert cm["min_clearance"] > um["min_clearance"], (cm, um)
+        assert cm["min_normalized_distance"] > um["min_normalized_distance"]
+        assert cm["hit"] is False
+        assert len(s["coupled"]["positions"]) == len(s["t"]) == len(s["coupling"])
+        assert primitive is not None
+
+        # batched form, with a second scene and subsampling
+        batch = {"scenes": [scene, sphere_scene(obstacle, baseline[1].start, baseline[1].goal)], "every": 10}
+        r = c.post(f"{API}/plan", json=batch)
+        assert r.status_code == 200 and len(r.json()["scenes"]) == 2
+        assert len(r.json()["scenes"][0]["t"]) < len(s["t"])
+
+
+def test_malformed_upload_stores_nothing(srv: RunningServer, synthetic) -> None:  # noqa: ANN001
+    baseline, _ = synthetic
+    with srv.client(headers=srv.auth) as c:
+        before = c.get(f"{API}/demonstrations").json()["total"]
+        bad = b"t,x,y,z\n0,0,0,0\n0.1,0,nan,0\n0.2,0,0,0\n"
+        files = [("files", ("good.csv", csv_bytes(baseline[0]), "text/csv")),
+                 ("files", ("broken.csv", bad, "text/csv"))]
+        r = c.post(f"{API}/demonstrations", files=files)
+        assert r.status_code == 422, r.text
+        assert "broken.csv" in r.json()["detail"]
+        r = c.post(f"{API}/demonstrations", files=[("files", ("x.npz", b"PK\x03\x04garbage", "application/zip"))])
+        assert r.status_code == 422 and "x.npz" in r.json()["detail"]
+        r = c.post(f"{API}/demonstrations/json", json={"t": [0, 0.1], "positions": [[0, 0]]})
+        assert r.status_code == 422 and "positions" in r.json()["detail"]
+        r = c.post(f"{API}/demonstrations", files=[("files", ("g.csv", csv_bytes(baseline[0]), "text/csv"))],
+                   data={"shape": "sphere"})
+        assert r.status_code == 422 and "shape" in r.json()["detail"]
+        assert c.get(f"{API}/demonstrations").json()["total"] == before
+
+
+def test_limits_and_validation_messages(server_factory, authors_artifact_path) -> None:  # noqa: ANN001
+    small = server_factory(default_model=authors_artifact_path, max_upload_bytes=2000, max_upload_files=2,
+                           sim_enabled=False)
+    with small.client(headers=small.auth) as c:
+        r = c.post(f"{API}/demonstrations", files=[("files", ("big.csv", b"t,x,y,z\n" + b"0,0,0,0\n" * 400,
+                                                              "text/csv"))])
+        assert r.status_code == 413 and "big.csv" in r.json()["detail"]
+        r = c.post(f"{API}/demonstrations", files=[("files", (f"{i}.csv", b"t,x,y,z\n", "text/csv")) for i in range(3)])
+        assert r.status_code == 413 and "at most 2" in r.json()["detail"]
+        r = c.post(f"{API}/demonstrations", content=b"x" * 2_000_000,
+                   headers={"Content-Type": "multipart/form-data; boundary=abc"})
+        assert r.status_code == 413
+        r = c.post(f"{API}/plan", json={"start": [0, 0], "goal": [1, 0, 0]})
+        assert r.status_code == 422 and "start" in r.json()["detail"]
+        r = c.post(f"{API}/plan", json={"start": [0, 0, 0], "goal": [1, 0, 0], "obstacles": [{"kind": "torus"}]})
+        assert r.status_code == 422 and "obstacles[0]" in r.json()["detail"] and "torus" in r.json()["detail"]
+        r = c.post(f"{API}/plan", json={"start": [0, 0, 0], "goal": [1, 0, 0],
+                                        "obstacles": [{"kind": "sphere", "position": [0.5, 0, 0], "radius": -1}]})
+        assert r.status_code == 422 and "radius" in r.json()["detail"]
+        r = c.post(f"{API}/plan", json={"start": [0, 0, 0], "goal": [0, 0, 0]})
+        assert r.status_code == 422 and "apart" in r.json()["detail"]
+        r = c.post(f"{API}/plan", json={"start": [0, 0, 0], "goal": [1, 0, 0], "model_id": 999})
+        assert r.status_code == 404
+        r = c.post(f"{API}/plan", content=b"{not json", headers={"Content-Type": "application/json"})
+        assert 400 <= r.status_code < 500
+        r = c.post(f"{API}/jobs", json={"algorithm": "svm"})
+        assert r.status_code == 422 and "algorithm" in r.json()["detail"]
+        r = c.post(f"{API}/jobs", json={"shapes": ["cube"]})
+        assert r.status_code == 422 and "no stored avoidance demonstrations" in r.json()["detail"]
+        assert c.get(f"{API}/jobs/12345").status_code == 404
+        assert c.get(f"{API}/demonstrations/12345").status_code == 404
+        assert c.get(f"{API}/sim/state").status_code == 503
+
+
+def test_import_authors_network_and_delete_rules(srv: RunningServer) -> None:
+    files = {p.name: p.read_bytes() for p in sorted(AUTHORS_NETWORK_DIR.glob("*.txt"))}
+    with srv.client(headers=srv.auth) as c:
+        r = c.post(f"{API}/models/import", files=[("files", (n, b, "text/plain")) for n, b in files.items()],
+                   data={"name": "imported-files"})
+        assert r.status_code == 201, r.text
+        imported = r.json()
+        assert imported["kind"] == "nn" and imported["active"] is False
+        buf = io.BytesIO()
+        with zipfile.ZipFile(buf, "w") as zf:
+            for n, b in files.items():
+                zf.writestr(f"../../evil/{n}", b)  # path traversal in names: only base names are used
+        r = c.post(f"{API}/models/import", files=[("files", ("net.zip", buf.getvalue(), "application/zip"))])
+        assert r.status_code == 201, r.text
+        assert not (srv.data_dir.parent / "evil").exists()
+        bomb = io.BytesIO()
+        with zipfile.ZipFile(bomb, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+            zf.writestr("IW1_1.txt", b"0 " * 5_000_000)
+        r = c.post(f"{API}/models/import", files=[("files", ("bomb.zip", bomb.getvalue(), "application/zip"))])
+        assert r.status_code == 413, r.text
+        r = c.post(f"{API}/models/import", files=[("files", ("IW1_1.txt", files["IW1_1.txt"], "text/plain")),
+                                                  ("files", ("b1.txt", files["b1.txt"], "text/plain"))])
+        assert r.status_code == 422 and "LW2_1.txt" in r.json()["detail"]
+        r = c.post(f"{API}/models/import", files=[("files", ("m.json", b'{"format": "nope"}', "application/json"))])
+        assert r.status_code == 422 and "format" in r.json()["detail"]
+        # artifact round trip: download one and import it back
+        art = c.get(f"{API}/models/{imported['id']}/artifact").content
+        r = c.post(f"{API}/models/import", files=[("files", ("m.json", art, "application/json"))],
+                   data={"name": "round-trip"})
+        assert r.status_code == 201 and r.json()["name"] == "round-trip"
+
+        active = c.get(f"{API}/models").json()["active_id"]
+        r = c.delete(f"{API}/models/{active}")
+        assert r.status_code == 409 and "active" in r.json()["detail"]
+        assert c.delete(f"{API}/models/{imported['id']}").status_code == 204
+        assert c.get(f"{API}/models/{imported['id']}").status_code == 404
+
+
+def test_cancel_a_job(srv: RunningServer) -> None:
+    with srv.client(headers=srv.auth) as c:
+        r = c.post(f"{API}/jobs", json={"shapes": ["sphere"], "max_epochs": 5000, "restarts": 5})
+        assert r.status_code == 202, r.text
+        job_id = r.json()["id"]
+        r = c.post(f"{API}/jobs/{job_id}/cancel")
+        assert r.status_code == 200
+        final = wait_job(c, job_id, timeout=60)[-1]
+        assert final["status"] == "cancelled", final
+        assert c.post(f"{API}/jobs/{job_id}/cancel").status_code == 409
+        assert any(j["id"] == job_id for j in c.get(f"{API}/jobs").json()["items"])
+
+
+def test_restart_keeps_demonstrations_and_models(server_factory, authors_artifact_path, synthetic) -> None:  # noqa: ANN001
+    baseline, _ = synthetic
+    first = server_factory(default_model=authors_artifact_path, sim_enabled=False)
+    with first.client(headers=first.auth) as c:
+        c.post(f"{API}/demonstrations", files=[("files", ("b.npz", npz_bytes(baseline[0]), "application/zip"))])
+        files = {p.name: p.read_bytes() for p in sorted(AUTHORS_NETWORK_DIR.glob("*.txt"))}
+        new = c.post(f"{API}/models/import", files=[("files", (n, b, "text/plain")) for n, b in files.items()],
+                     data={"activate": "true", "name": "second"}).json()
+        before = (c.get(f"{API}/demonstrations").json(), c.get(f"{API}/models").json())
+    assert before[1]["active_id"] == new["id"]
+    first.stop()
+    second = server_factory(data_dir=first.data_dir, default_model=authors_artifact_path, sim_enabled=False)
+    with second.client() as c:
+        after = (c.get(f"{API}/demonstrations").json(), c.get(f"{API}/models").json())
+        assert after == before  # same demos, same models (default not registered twice), same active one
+        assert c.get("/healthz").json()["model"]["id"] == new["id"]
+
+
+def test_token_generated_once_with_private_permissions(tmp_path: Path) -> None:
+    from server.settings import Settings
+
+    s = Settings(data_dir=tmp_path)
+    first = s.resolve_token(announce=False)
+    assert (tmp_path / "token").stat().st_mode & 0o777 == 0o600
+    assert Settings(data_dir=tmp_path).resolve_token() == first
+    with pytest.raises(ValueError, match="RDMP_TOKEN"):
+        Settings(data_dir=tmp_path, environment="production")
+    with pytest.raises(ValueError, match="RDMP_TOKEN"):
+        Settings(data_dir=tmp_path, environment="production", host="0.0.0.0")
+    assert Settings(data_dir=tmp_path, environment="production", token="x" * 32).token is not None
+
+
+def test_example_client_runs(server_factory, authors_artifact_path, tmp_path: Path) -> None:  # noqa: ANN001
+    srv = server_factory(default_model=authors_artifact_path, sim_enabled=False)  # fresh data: repeatable training
+    env = {**os.environ, "RDMP_URL": srv.base_url, "RDMP_TOKEN": srv.token, "PYTHONPATH": str(PROJECT_ROOT)}
+    proc = subprocess.run([sys.executable, str(PROJECT_ROOT / "examples" / "rest_client.py"), "--max-epochs", "40",
+                           "--demos", "3"], env=env, capture_output=True, text=True, timeout=240, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert summary["coupled_hit"] is False, summary
+    assert TOKEN not in proc.stdout
