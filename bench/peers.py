@@ -8,7 +8,7 @@ deviation is reported as ``*_path_max_dev_mm``).
 Figures (all medians over repeated movements, interleaved between libraries so load drifts hit all
 alike; spreads are the 25th-75th percentile over repeats):
 
-* ``*_coupled_step_us``: one DMP step with obstacle coupling, per step.
+* ``*_coupled_step_{median,p5,p95}_us``: one DMP step with obstacle coupling, per step.
   - ours: ``DMPController.step()`` with the authors' network (17 features from a 35-point sphere,
     MLP, post-processing, DMP step);
   - movement_primitives: ``DMP.step(y, yd, coupling_term=CouplingTermObstacleAvoidance3D(centre))``,
@@ -17,9 +17,10 @@ alike; spreads are the 25th-75th percentile over repeats):
     with its ``euler-cython`` integrator and ``int_dt = dt`` (one Euler step per step, like ours);
   - pydmps has no obstacle coupling: ``pydmps_handcoupled_step_us`` is its ``step(external_force=...)``
     with movement_primitives' ``obstacle_avoidance_acceleration_3d`` wired in by hand (this bench).
-* ``*_plain_step_us``: one DMP step without coupling.
-* ``*_rollout_steps_per_s``: open-loop rollout throughput (ours ``rollout``, movement_primitives
-  ``open_loop``, pydmps ``rollout``), and ours batched with coupling over 63 and 1000 scenes.
+* ``*_plain_step_*_us``: one DMP step without coupling.
+* ``*_rollout_steps_per_s`` / ``*_open_loop_steps_per_s``: open-loop rollout throughput (ours ``rollout``,
+  movement_primitives ``open_loop``, pydmps ``rollout``), plain and with the obstacle coupling for one
+  scene, and ours batched with coupling over 63 and 1000 scenes (steps/s counts scene-steps).
 * ``ratio_*``: ours / theirs per-step cost, from the same run (target: <= 0.2, i.e. >= 5x lower than
   movement_primitives' step with its obstacle coupling).
 
@@ -240,13 +241,18 @@ def _scenes(prim: Primitive, n: int, seed: int = 0) -> np.ndarray:
     return np.stack([reference_sphere_points(c, SPHERE_RADIUS) for c in centres])
 
 
-def _rollout_cases(prim: Primitive, net: NeuralCoupling, mp, pyd, scenes: dict[int, np.ndarray]):  # noqa: ANN001
+def _rollout_cases(prim: Primitive, net: NeuralCoupling, mp, pyd, obstacle: np.ndarray,  # noqa: ANN001
+                   scenes: dict[int, np.ndarray]) -> dict[str, BlockRun]:
     cases: dict[str, BlockRun] = {}
 
     def ours_plain() -> int:
         return rollout(prim).positions.shape[1]
 
+    def ours_coupled() -> int:
+        return rollout(prim, obstacle_points=[obstacle], model=net).positions.shape[1]
+
     cases["ours_rollout"] = lambda: _timed(ours_plain)
+    cases["ours_coupled_rollout"] = lambda: _timed(ours_coupled)
     for s, pts in scenes.items():
         starts = np.broadcast_to(prim.start, (s, 3))
 
@@ -256,7 +262,11 @@ def _rollout_cases(prim: Primitive, net: NeuralCoupling, mp, pyd, scenes: dict[i
 
         cases[f"ours_batched{s}_coupled_rollout"] = lambda f=ours_batch: _timed(f)
     if mp is not None:
+        from movement_primitives.dmp import CouplingTermObstacleAvoidance3D
+
+        term = CouplingTermObstacleAvoidance3D(obstacle.mean(axis=0))
         cases["mp_open_loop"] = lambda: _timed(lambda: len(mp.open_loop()[0]) - 1)
+        cases["mp_coupled_open_loop"] = lambda: _timed(lambda: len(mp.open_loop(coupling_term=term)[0]) - 1)
     if pyd is not None:
         cases["pydmps_rollout"] = lambda: _timed(lambda: len(pyd.rollout()[0]))
     return cases
@@ -307,7 +317,7 @@ def run(quick: bool = False) -> dict[str, float]:
         _add(fig, name, samples)
 
     scenes = {63: _scenes(prim, 63)} if quick else {63: _scenes(prim, 63), 1000: _scenes(prim, 1000)}
-    rates = _interleaved(_rollout_cases(prim, net, mp, pyd, scenes), 2 if quick else 7, warmup=1)
+    rates = _interleaved(_rollout_cases(prim, net, mp, pyd, obstacle, scenes), 2 if quick else 7, warmup=1)
     for name, samples in rates.items():
         _add_rate(fig, name, samples)
 
@@ -319,6 +329,8 @@ def run(quick: bool = False) -> dict[str, float]:
         fig["ratio_plain_step_ours_over_mp_euler"] = ours_p / fig["mp_euler_plain_step_median_us"]
         fig["ratio_rollout_rate_ours_over_mp"] = (fig["ours_rollout_steps_per_s_median"]
                                                   / fig["mp_open_loop_steps_per_s_median"])
+        fig["ratio_coupled_rollout_rate_ours_over_mp"] = (fig["ours_coupled_rollout_steps_per_s_median"]
+                                                          / fig["mp_coupled_open_loop_steps_per_s_median"])
     if pyd is not None:
         if "pydmps_handcoupled_step_median_us" in fig:
             fig["ratio_coupled_step_ours_over_pydmps_handcoupled"] = ours_c / fig["pydmps_handcoupled_step_median_us"]

@@ -76,12 +76,12 @@ def load_average() -> list[float] | None:
         return None
 
 
-def _git(*args: str) -> str | None:
+def _git(*args: str, strip: bool = True) -> str | None:
     try:
         out = subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True, timeout=10, check=True)
     except (OSError, subprocess.SubprocessError):
         return None
-    return out.stdout.strip()
+    return out.stdout.strip() if strip else out.stdout
 
 
 def versions() -> dict[str, str]:
@@ -95,7 +95,7 @@ def versions() -> dict[str, str]:
 
 
 def environment() -> dict[str, Any]:
-    dirty = _git("status", "--porcelain", "--untracked-files=no")
+    dirty = _git("status", "--porcelain", "--untracked-files=no", strip=False)
     mem = memory_gib()
     return {
         "date_utc": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M:%S UTC"),
@@ -105,7 +105,7 @@ def environment() -> dict[str, Any]:
         "memory_gib": None if mem is None else round(mem, 1),
         "os": platform.platform(),
         "git_commit": _git("rev-parse", "HEAD"),
-        "git_dirty_files": [] if not dirty else [line[3:] for line in dirty.splitlines()],
+        "git_dirty_files": [] if not dirty else [line[3:] for line in dirty.splitlines() if len(line) > 3],
         "versions": versions(),
         "blas_threads": 1,
     }
@@ -232,9 +232,9 @@ def write_markdown(path: Path, env: dict[str, Any], results: dict[str, Any], com
         f"- BLAS threads limited to {env['blas_threads']}; mode: "
         + ("quick (smoke, few repeats)" if env["quick"] else "full"),
         "",
-        "Every figure is a median over repeated runs, with its spread (p5/p95, p25/p75 or p99, as named)",
-        "as separate figures;",
-        "ratios are computed from figures measured in the same run. Figure names carry their units.",
+        "Every figure is a median over repeated runs, with its spread (p5/p95, p25/p75 or p99, as named) as",
+        "separate figures; ratios are computed from figures measured in the same run. Figure names carry",
+        "their units.",
         "",
         "| bench | figure | value | target | |",
         "|---|---|---:|---:|---|",
