@@ -1,5 +1,256 @@
-"""SimulationService: wraps reactive_dmp.control.ControlLoop (placeholder until it lands)."""
+"""SimulationService: the simulated 300 Hz WAM loop (``reactive_dmp.control.ControlLoop``) behind a
+thread-safe, JSON-friendly facade for the REST routes, the WebSocket and the viser scene.
+
+The loop runs in its own real-time thread and plans with the active model. ``ControlLoop`` takes its
+model at construction, so when the active model changes the loop is rebuilt on the same obstacle
+tracker (obstacles, start and goal are kept; the movement restarts from the start, stopped).
+"""
 
 from __future__ import annotations
 
-from reactive_dmp.control import ControlLoop  # noqa: F401  (ImportError -> simulation disabled)
+import itertools
+import logging
+import math
+import threading
+import time
+from typing import Any
+
+import numpy as np
+
+from reactive_dmp.control import ControlLoop, LoopConfig, LoopStatus, ObstacleTracker
+from reactive_dmp.obstacles import obstacle_from_dict
+from reactive_dmp.robot import RobotModel
+
+from .errors import Conflict, NotFound
+from .models import ActiveModel, ModelRegistry
+
+log = logging.getLogger(__name__)
+
+
+def _num(x: float) -> float | None:
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def _vec(a: Any) -> list[float | None]:
+    arr = np.asarray(a, dtype=float)
+    return [v if math.isfinite(v) else None for v in arr.tolist()]
+
+
+class SimulationService:
+    """Run/pause/reset the simulated arm, move the goal and obstacles, read its state."""
+
+    def __init__(self, registry: ModelRegistry, *, rate_hz: float = 300.0, autostart: bool = False,
+                 trail_points: int = 200) -> None:
+        self.registry = registry
+        self.rate_hz = float(rate_hz)
+        self.autostart = autostart
+        self.trail_points = trail_points
+        self.tracker = ObstacleTracker()
+        self._lock = threading.RLock()
+        self._loop: ControlLoop | None = None
+        self._model_id: int | None = None
+        self._robot: RobotModel | None = None
+        self._ids = itertools.count(1)
+        self._error: str | None = None
+        self._started = False
+        self._start_point: np.ndarray | None = None
+        self._goal_point: np.ndarray | None = None
+        self._state_cache: tuple[float, dict[str, Any], ControlLoop | None] | None = None
+        registry.subscribe(self._on_active_model)
+
+    # --- life cycle --------------------------------------------------------------------------------
+
+    def start(self) -> None:
+        """Build the loop for the active model and start its real-time thread."""
+        with self._lock:
+            self._started = True
+            self._rebuild(self.registry.active())
+            if self.autostart and self._loop is not None:
+                self._loop.run()
+
+    def close(self) -> None:
+        with self._lock:
+            self._started = False
+            loop, self._loop = self._loop, None
+        if loop is not None:
+            loop.shutdown()
+
+    def _on_active_model(self, active: ActiveModel | None) -> None:
+        with self._lock:
+            if not self._started or (active is not None and active.id == self._model_id):
+                return
+            self._rebuild(active)
+
+    def _rebuild(self, active: ActiveModel | None) -> None:
+        old = self._loop
+        if old is not None:
+            snap = old.snapshot()
+            self._start_point, self._goal_point = np.array(snap.start), np.array(snap.goal)
+            old.shutdown()
+        self._loop, self._model_id = None, None
+        if active is None:
+            self._error = "no active model"
+            return
+        try:
+            if self._robot is None:
+                self._robot = RobotModel.wam()
+            art = active.artifact
+            loop = ControlLoop(self._robot, art.primitive, model=art.coupling_model(), post=art.post_processing,
+                               tracker=self.tracker, config=LoopConfig(rate_hz=self.rate_hz),
+                               start=self._start_point, goal=self._goal_point)
+        except ValueError as exc:
+            self._error = f"cannot build the loop for model {active.id}: {exc}"
+            log.error("%s", self._error)
+            return
+        loop.start()
+        self._loop, self._model_id, self._error = loop, active.id, None
+
+    def _require(self) -> ControlLoop:
+        loop = self._loop
+        if loop is None:
+            raise Conflict(f"the simulation loop is not running: {self._error or 'not started'}")
+        return loop
+
+    # --- commands ----------------------------------------------------------------------------------
+
+    def run(self) -> dict[str, Any]:
+        """Run the movement (resume from pause; after a finished or stopped movement, restart it)."""
+        loop = self._require()
+        if loop.status in (LoopStatus.FINISHED, LoopStatus.SAFETY_STOP) or (
+                loop.status is LoopStatus.STOPPED and loop.snapshot().dmp_time > 0):
+            loop.reset(run=True)
+        else:
+            try:
+                loop.run()
+            except RuntimeError:
+                loop.reset(run=True)
+        return self.summary()
+
+    def pause(self) -> dict[str, Any]:
+        self._require().pause()
+        return self.summary()
+
+    def reset(self) -> dict[str, Any]:
+        self._require().reset()
+        return self.summary()
+
+    def set_goal(self, position: Any) -> dict[str, Any]:
+        loop = self._require()
+        loop.set_goal(position)
+        self._goal_point = np.asarray(position, dtype=float)
+        return self.summary()
+
+    def set_start(self, position: Any) -> dict[str, Any]:
+        """The start of the next movement: the arm is placed there by a reset (unreachable -> 422)."""
+        loop = self._require()
+        p = np.asarray(position, dtype=float)
+        loop.reset(start=p)
+        self._start_point = p
+        return self.summary()
+
+    def add_obstacle(self, spec: dict[str, Any], obstacle_id: str | None = None) -> tuple[str, dict[str, Any]]:
+        obstacle = obstacle_from_dict(spec)
+        with self._lock:
+            if obstacle_id is None:
+                existing = self.tracker.true_obstacles()
+                obstacle_id = next(f"obstacle-{i}" for i in self._ids if f"obstacle-{i}" not in existing)
+            elif not obstacle_id.strip():
+                raise ValueError("obstacle id must be a non-empty string")
+            self.tracker.add(obstacle_id, obstacle)
+        return obstacle_id, obstacle.to_dict()
+
+    def update_obstacle(self, obstacle_id: str, fields: dict[str, Any]) -> dict[str, Any]:
+        """Move (position / wxyz) or replace (``kind`` given) an obstacle."""
+        current = self.tracker.true_obstacles()
+        if obstacle_id not in current:
+            raise NotFound(f"obstacle {obstacle_id!r} does not exist")
+        if fields.get("kind") is not None:
+            obstacle = obstacle_from_dict(fields)
+            self.tracker.add(obstacle_id, obstacle)
+            return obstacle.to_dict()
+        if fields.get("position") is None and fields.get("wxyz") is None:
+            raise ValueError("give position and/or wxyz to move the obstacle, or kind (and its size) to replace it")
+        try:
+            moved = self.tracker.move(obstacle_id, fields.get("position"), fields.get("wxyz"))
+        except KeyError as exc:
+            raise NotFound(f"obstacle {obstacle_id!r} does not exist") from exc
+        return moved.to_dict()
+
+    def remove_obstacle(self, obstacle_id: str) -> None:
+        if obstacle_id not in self.tracker.true_obstacles():
+            raise NotFound(f"obstacle {obstacle_id!r} does not exist")
+        self.tracker.remove(obstacle_id)
+
+    def obstacles(self) -> dict[str, dict[str, Any]]:
+        return {k: o.to_dict() for k, o in self.tracker.true_obstacles().items()}
+
+    # --- observation -------------------------------------------------------------------------------
+
+    @property
+    def loop(self) -> ControlLoop | None:
+        """The underlying loop (for in-process users such as the viser scene); may be replaced."""
+        return self._loop
+
+    def summary(self) -> dict[str, Any]:
+        loop = self._loop
+        if loop is None:
+            return {"running": False, "status": "unavailable", "reason": self._error, "model_id": None}
+        s = loop.snapshot()
+        return {"running": s.status is LoopStatus.RUNNING, "status": s.status.value, "reason": s.reason,
+                "model_id": self._model_id, "time": s.time, "dmp_time": s.dmp_time}
+
+    def state(self, max_age_s: float = 0.004) -> dict[str, Any]:
+        """The latest snapshot as JSON-ready data (world frame, m, rad, s; non-finite numbers as None).
+
+        A state computed less than ``max_age_s`` ago is returned again (many WebSocket clients share it).
+        """
+        cached = self._state_cache
+        now = time.monotonic()
+        if cached is not None and now - cached[0] < max_age_s and cached[2] is self._loop:
+            return cached[1]
+        out = self._state()
+        self._state_cache = (now, out, self._loop)
+        return out
+
+    def _state(self) -> dict[str, Any]:
+        loop = self._loop
+        if loop is None:
+            return {"running": False, "status": "unavailable", "reason": self._error, "model_id": None,
+                    "obstacles": self.obstacles(), "wall_time": time.time()}
+        s = loop.snapshot()
+        trail = s.trail
+        if trail.shape[0] > self.trail_points:
+            trail = trail[np.linspace(0, trail.shape[0] - 1, self.trail_points).astype(int)]
+        tk, mv = s.ticks, s.movement
+        return {
+            "running": s.status is LoopStatus.RUNNING, "status": s.status.value, "reason": s.reason,
+            "model_id": self._model_id, "tick": s.tick, "time": s.time, "wall_time": time.time(),
+            "q": _vec(s.q), "qd": _vec(s.qd), "joint_names": list(getattr(loop.robot, "joint_names", []) or []),
+            "ee_position": _vec(s.ee_position), "reference": _vec(s.reference),
+            "reference_velocity": _vec(s.reference_velocity), "start": _vec(s.start), "goal": _vec(s.goal),
+            "coupling": _vec(s.coupling), "time_scale": _num(s.time_scale), "dmp_time": _num(s.dmp_time),
+            "duration": _num(s.duration),
+            "obstacles": {k: o.to_dict() for k, o in s.obstacles_true.items()},
+            "estimate_age": _num(s.estimate_age), "estimate_seq": s.estimate_seq,
+            "ee_clearance": _num(s.ee_clearance), "arm_clearance": _num(s.arm_clearance),
+            "arm_clearance_link": s.arm_clearance_link, "tracking_error": _num(s.tracking_error),
+            "ticks": {"ticks": tk.ticks, "realtime_ticks": tk.realtime_ticks, "deadline_misses": tk.misses,
+                      "skipped": tk.skipped, "miss_rate": _num(tk.miss_rate), "median_s": _num(tk.median_s),
+                      "p99_s": _num(tk.p99_s), "max_s": _num(tk.max_s)},
+            "movement": {"max_tracking_error": _num(mv.max_tracking_error),
+                         "min_ee_clearance": _num(mv.min_ee_clearance),
+                         "min_arm_clearance": _num(mv.min_arm_clearance), "ee_hits": mv.ee_hits,
+                         "arm_hits": mv.arm_hits, "goal_distance": _num(mv.goal_distance)},
+            "trail": [_vec(p) for p in trail],
+        }
+
+    def health(self) -> dict[str, Any]:
+        loop = self._loop
+        if loop is None:
+            return {"enabled": True, "ok": False, "reason": self._error, "rate_hz": self.rate_hz}
+        s = loop.snapshot()
+        return {"enabled": True, "ok": loop.running_thread, "thread_alive": loop.running_thread,
+                "status": s.status.value, "rate_hz": self.rate_hz, "model_id": self._model_id,
+                "deadline_misses": s.ticks.misses, "realtime_ticks": s.ticks.realtime_ticks,
+                "miss_rate": _num(s.ticks.miss_rate), "tick_p99_s": _num(s.ticks.p99_s)}

@@ -280,3 +280,63 @@ def test_example_client_runs(server_factory, authors_artifact_path, tmp_path: Pa
     summary = json.loads(proc.stdout.strip().splitlines()[-1])
     assert summary["coupled_hit"] is False, summary
     assert TOKEN not in proc.stdout
+
+
+def _next_non_state(ws) -> dict:  # noqa: ANN001
+    for _ in range(500):
+        msg = json.loads(ws.recv(timeout=10))
+        if msg["type"] != "state":
+            return msg
+    raise AssertionError("no reply to the control message")
+
+
+def test_sim_rest_and_websocket(srv: RunningServer) -> None:
+    from websockets.sync.client import connect
+
+    ws_url = srv.base_url.replace("http://", "ws://") + f"{API}/sim/ws"
+    with srv.client(headers=srv.auth) as c:
+        assert c.get(f"{API}/sim/state").json()["status"] in ("stopped", "running", "finished", "paused")
+        r = c.post(f"{API}/sim/obstacles", json={"kind": "sphere", "position": [-0.39, 2.1, 1.2], "radius": 0.05})
+        assert r.status_code == 201, r.text
+        oid = r.json()["id"]
+        r = c.put(f"{API}/sim/obstacles/{oid}", json={"position": [-0.4, 2.1, 1.25]})
+        assert r.status_code == 200 and r.json()["obstacle"]["position"] == [-0.4, 2.1, 1.25]
+        assert c.put(f"{API}/sim/obstacles/nope", json={"position": [0, 0, 0]}).status_code == 404
+        assert c.post(f"{API}/sim/obstacles", json={"kind": "blob"}).status_code == 422
+        assert c.post(f"{API}/sim/reset").status_code == 200
+        r = c.post(f"{API}/sim/start")
+        assert r.status_code == 200 and r.json()["status"] == "running", r.text
+
+        with connect(ws_url + "?rate=30") as ws:
+            states = [json.loads(ws.recv(timeout=10)) for _ in range(6)]
+            assert all(s["type"] == "state" for s in states)
+            ticks = [s["tick"] for s in states]
+            assert ticks == sorted(ticks) and ticks[-1] > ticks[0], ticks  # the loop runs
+            assert oid in states[-1]["obstacles"] and len(states[-1]["q"]) == 7
+            ws.send(json.dumps({"type": "set_goal", "position": [-0.06, 2.04, 0.94]}))
+            reply = _next_non_state(ws)
+            assert reply["type"] == "error" and "token" in reply["detail"]
+        with connect(ws_url + "?rate=60") as ws:
+            ws.send(json.dumps({"type": "auth", "token": srv.token}))
+            assert _next_non_state(ws) == {"type": "ack", "request": "auth"}
+            ws.send(json.dumps({"type": "set_goal", "position": [-0.07, 2.04, 0.95]}))
+            reply = _next_non_state(ws)
+            assert reply["type"] == "ack" and reply["request"] == "set_goal", reply
+            ws.send(json.dumps({"type": "move_obstacle", "id": oid, "position": [-0.41, 2.1, 1.25]}))
+            assert _next_non_state(ws)["type"] == "ack"
+            ws.send(json.dumps({"type": "warp"}))
+            assert "unknown message type" in _next_non_state(ws)["detail"]
+        with connect(ws_url + f"?rate=20&token={srv.token}") as ws:
+            ws.send(json.dumps({"type": "pause"}))
+            assert _next_non_state(ws)["type"] == "ack"
+        with connect(ws_url + "?token=wrong") as ws:
+            assert json.loads(ws.recv(timeout=10)) == {"type": "error", "detail": "invalid token"}
+        with connect(ws_url + "?rate=500") as ws:
+            assert "rate must lie" in json.loads(ws.recv(timeout=10))["detail"]
+
+        assert c.put(f"{API}/sim/goal", json={"position": [-0.06, 2.04, 0.94]}).status_code == 200
+        assert c.post(f"{API}/sim/pause").status_code == 200
+        assert c.delete(f"{API}/sim/obstacles/{oid}").status_code == 204
+        assert c.delete(f"{API}/sim/obstacles/{oid}").status_code == 404
+        health = c.get("/healthz").json()
+        assert health["loop"]["thread_alive"] is True and health["loop"]["rate_hz"] == 300.0
