@@ -1,0 +1,122 @@
+"""Benchmark of the simulated control loop (``reactive_dmp.control.ControlLoop``).
+
+1. Tick cost in simulated time (as fast as possible), the library path (``LoopConfig(fast=False)``:
+   ``DMPController.step``, batched features/network/post-processing, sampled whole-arm clearance)
+   against the optimised single-state path (``fast=True``), at 300 Hz: median and p99 tick time.
+2. Real time, 10 s at 300 Hz and at 1 kHz on the monotonic clock: deadline misses (target <= 0.1 %),
+   median / p99 tick time (target <= 100 us median, IK included), worst wake-up latency.
+
+Scene: the Barrett WAM (or ``--robot panda``), the authors' primitive and cylinder network, unseen
+setting 25 (sphere on the path); the movement is restarted whenever it finishes.
+
+Run: ``.venv/bin/python bench/bench_loop.py [--seconds 10] [--rates 300 1000] [--profile]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+DATA = ROOT.parent / "shared" / "data" / "gsutanto_dmp_learn_obs_avoid" / "static_obs"
+PRIMITIVE_DIR = DATA / "learned_prims_params" / "position" / "prim1"
+NETWORK_DIR = DATA / "data_multi_demo_vicon_static" / "trained_NN_params" / "cyl_multi_settings"
+
+
+def _make(robot_name: str, **cfg):  # noqa: ANN003, ANN202
+    from reactive_dmp.control import ControlLoop, LoopConfig, ObstacleTracker, scene_obstacles
+    from reactive_dmp.coupling import NeuralCoupling, load_authors_network
+    from reactive_dmp.dmp import load_authors_primitive
+    from reactive_dmp.robot import RobotModel
+
+    primitive = load_authors_primitive(PRIMITIVE_DIR)
+    net = NeuralCoupling(load_authors_network(NETWORK_DIR))
+    robot = RobotModel.wam() if robot_name == "wam" else RobotModel.panda()
+    tracker = ObstacleTracker(obstacles=scene_obstacles("unseen:25", primitive))
+    loop = ControlLoop(robot, primitive, model=net, tracker=tracker, config=LoopConfig(**cfg))
+    loop.run()
+    return loop
+
+
+def _header() -> None:
+    import numpy
+    import pinocchio
+
+    print(f"python {platform.python_version()}, numpy {numpy.__version__}, pinocchio {pinocchio.__version__}")
+    print(f"machine {platform.machine()}, {os.cpu_count()} CPUs, {platform.platform()}")
+    try:
+        print(f"load average {os.getloadavg()[0]:.2f} {os.getloadavg()[1]:.2f} {os.getloadavg()[2]:.2f}"
+              " (other processes compete for the CPUs when this is above 0)")
+    except OSError:
+        pass
+
+
+def _sim_ticks(robot: str, fast: bool, seconds: float, profile: bool) -> np.ndarray:
+    loop = _make(robot, fast=fast, history=int(seconds * 300) + 8)
+    loop.run_for(0.2)  # warm-up
+    if profile:
+        import cProfile
+        import pstats
+
+        pr = cProfile.Profile()
+        pr.enable()
+    n = int(seconds * 300)
+    done = 0
+    while done < n:
+        chunk = min(300, n - done)
+        loop.run_for(chunk / 300)
+        done += chunk
+        if loop.status.value in ("finished", "stopped"):
+            loop.reset(run=True)
+    if profile:
+        pr.disable()
+        print(f"-- profile, fast={fast}")
+        pstats.Stats(pr).sort_stats("tottime").print_stats(12)
+    return loop.history()["duration"][-n:]
+
+
+def _realtime(robot: str, rate: float, seconds: float) -> dict:
+    loop = _make(robot, rate_hz=rate, history=int(seconds * rate) + 8)
+    t_end = time.monotonic() + seconds
+    while time.monotonic() < t_end - 1e-3:
+        loop.run_for(min(1.0, t_end - time.monotonic()), realtime=True)
+        if loop.status.value in ("finished", "stopped"):
+            loop.reset(run=True)
+    return loop.summary()
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seconds", type=float, default=10.0, help="real-time run length per rate, s")
+    ap.add_argument("--sim-seconds", type=float, default=5.0, help="simulated-time run length per path, s")
+    ap.add_argument("--rates", type=float, nargs="+", default=[300.0, 1000.0])
+    ap.add_argument("--robot", choices=("wam", "panda"), default="wam")
+    ap.add_argument("--profile", action="store_true", help="print a cProfile of the simulated runs")
+    args = ap.parse_args(argv)
+    _header()
+    print(f"\n1) tick cost, simulated time, {args.sim_seconds:g} s at 300 Hz, {args.robot}, unseen:25")
+    for fast, label in ((False, "before: library path (fast=False)"), (True, "after:  fast path  (fast=True) ")):
+        d = _sim_ticks(args.robot, fast, args.sim_seconds, args.profile)
+        print(f"   {label}  median {1e6 * np.median(d):6.1f} us   p99 {1e6 * np.percentile(d, 99):7.1f} us"
+              f"   mean {1e6 * d.mean():6.1f} us   ({d.size} ticks)")
+    print(f"\n2) real time, {args.seconds:g} s per rate (monotonic clock, sleep + {200} us spin)")
+    for rate in args.rates:
+        s = _realtime(args.robot, rate, args.seconds)
+        total = s["realtime_ticks"]
+        print(f"   {rate:6.0f} Hz: ticks {total}, deadline misses {s['deadline_misses']}"
+              f" ({100 * s['miss_rate']:.3f} %; target <= 0.1 %), tick median {1e6 * s['tick_median_s']:.1f} us"
+              f" (target <= 100 us), p99 {1e6 * s['tick_p99_s']:.1f} us, max {1e6 * s['tick_max_s']:.0f} us,"
+              f" worst wake-up latency {1e6 * s['max_wake_latency_s']:.0f} us")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

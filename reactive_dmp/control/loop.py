@@ -1,0 +1,932 @@
+"""The fixed-rate control loop: obstacle estimate -> coupling -> post-processing -> DMP -> IK -> joints.
+
+One tick (period ``dt = 1 / rate_hz``, default 300 Hz):
+
+1. apply queued commands (run / pause / stop / reset / set_goal ..., from any thread);
+2. read the tracker's held obstacle estimate (world frame) and map it to the DMP's local frame when
+   a new frame arrives (25 Hz);
+3. safety checks: estimate age <= ``stale_limit_s``; finite raw coupling output, DMP reference and
+   IK result; otherwise a controlled stop (below);
+4. coupling term C_t (local frame) = sum over obstacles of the post-processed model output;
+5. one DMP step (``dt`` times the pause time scale) -> reference position (world, m);
+6. one differential-IK step from the last joint command towards the reference;
+7. the joint command is clamped (last line: acceleration, velocity and position limits) and applied to
+   the simulated joints (ideal tracking, or a first-order servo ``q' = (q_cmd - q) / T_servo``);
+8. measurements on the true obstacles: tracking error ``|FK(q) - reference|``, end-effector clearance
+   (signed distance of the ee point), whole-arm clearance (capsules), all in m.
+
+Controlled stop: the joint command velocity ``qd0`` at the fault is ramped linearly to zero in
+``T = max_i |qd0_i| / a_max_i``, all joints together (so the joint-space path is kept and every
+joint's deceleration is within its limit), then held. Pause is different: it ramps the DMP's time
+scale smoothly to zero (``pause_ramp_s``) so the arm stops *on* its plan and can resume.
+
+Threads: ``start()`` runs the ticks on a monotonic clock (``time.perf_counter``: sleep until shortly
+before the release, then spin) in a daemon thread; ``step_once`` / ``run_for`` run ticks as fast as
+possible in simulated time on the caller's thread. Commands from other threads are queued and
+applied at the next tick (the call waits for that). Published state is guarded by one lock
+(``_lock``), held only to copy values in (tick) and out (``snapshot``); a second lock only
+serialises ticks with commands applied while no loop thread runs.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections import deque
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from enum import StrEnum
+from types import MappingProxyType
+from typing import Any
+
+import numpy as np
+import pinocchio as pin
+from numpy.typing import ArrayLike, NDArray
+
+from ..coupling import CouplingModel, NeuralCoupling, NoCoupling
+from ..dmp import Primitive
+from ..frames import as_point
+from ..obstacles import Obstacle
+from ..planning import DMPController
+from ..postprocess import PostProcessing
+from ..robot import DLSIK, IKConfig, RobotModel
+from ..robot.clearance import min_clearance
+from ._fast import (
+    CapsuleKinematics,
+    FastDMP,
+    FastMLP,
+    LocalObstacle,
+    capsule_sphere_clearance,
+    features_one,
+    sphere_params,
+)
+from .tracker import ObstacleEstimate, ObstacleTracker
+
+__all__ = ["ControlLoop", "LoopConfig", "LoopSnapshot", "LoopStatus", "MovementStats", "TickStats"]
+
+
+class LoopStatus(StrEnum):
+    """What the arm is doing."""
+
+    RUNNING = "running"  #: executing the movement
+    PAUSED = "paused"  #: time scale ramping to / held at zero; ``run`` resumes
+    STOPPED = "stopped"  #: no movement: ready after ``reset`` (``run`` starts), or stopped by ``stop``
+    FINISHED = "finished"  #: past the movement's duration and settled (the DMP keeps converging)
+    SAFETY_STOP = "safety_stop"  #: controlled stop after a fault (``reason``); ``reset`` required
+
+
+_ACTIVE = (LoopStatus.RUNNING, LoopStatus.PAUSED, LoopStatus.FINISHED)
+_STATUS_CODE = {s: i for i, s in enumerate(LoopStatus)}
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """Loop settings (SI units).
+
+    Attributes:
+        rate_hz: tick rate, Hz (also the DMP's integration rate).
+        stale_limit_s: largest accepted obstacle-estimate age, s.
+        servo_time_constant_s: first-order joint servo time constant, s; ``None`` = ideal tracking.
+        joint_acceleration_limit: rad/s^2, scalar or (nv,); ``None`` = the robot's ``a_max`` if it has
+            one, else ``5 * v_max`` (full speed stops in 0.2 s).
+        clamp_acceleration: also clamp the joint command's acceleration every tick (not only in stops).
+        ik: differential-IK gains; ``IKConfig()`` if ``None``.
+        pause_ramp_s: time for the pause/resume time-scale ramp, s.
+        phase_stop_gain: DMP phase stopping, 1/m: the DMP's time runs at ``1 / (1 + k e)`` of real
+            time, ``e`` the kinematic tracking error of the joint command (m), so a reference the arm
+            cannot follow within its velocity/acceleration limits slows down instead of running away
+            (Ijspeert et al. 2013, sec. 3.2); 0 disables it.
+        history: ring-buffer length of the per-tick records (ticks).
+        trail_length: number of executed ee positions kept; trail_every: record one every n ticks.
+        arm_clearance_every: whole-arm clearance every n ticks (the last value is held in between).
+        clearance_spacing_m: sample spacing for the whole-arm clearance of non-sphere obstacles, m.
+        settle_speed: reference speed below which a movement past its duration counts as finished, m/s.
+        spin_s: busy-wait before each release in real time (sleep until then), s.
+        fast: use the single-state fast paths (``False``: the library's batched functions).
+        start_tolerance_m: largest accepted IK error of the start pose at ``reset``, m.
+    """
+
+    rate_hz: float = 300.0
+    stale_limit_s: float = 0.2
+    servo_time_constant_s: float | None = None
+    joint_acceleration_limit: float | tuple[float, ...] | None = None
+    clamp_acceleration: bool = False
+    ik: IKConfig | None = None
+    pause_ramp_s: float = 0.3
+    phase_stop_gain: float = 1000.0
+    history: int = 4096
+    trail_length: int = 2048
+    trail_every: int = 1
+    arm_clearance_every: int = 1
+    clearance_spacing_m: float = 0.01
+    settle_speed: float = 1e-3
+    spin_s: float = 2e-4
+    fast: bool = True
+    start_tolerance_m: float = 1e-3
+
+    def __post_init__(self) -> None:
+        for name in ("rate_hz", "stale_limit_s", "clearance_spacing_m", "settle_speed"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"LoopConfig.{name} must be positive, got {value}")
+        for name in ("pause_ramp_s", "spin_s", "phase_stop_gain"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"LoopConfig.{name} must be non-negative, got {getattr(self, name)}")
+        for name in ("history", "trail_length", "trail_every", "arm_clearance_every"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"LoopConfig.{name} must be at least 1, got {getattr(self, name)}")
+        tc = self.servo_time_constant_s
+        if tc is not None and not (math.isfinite(tc) and tc > 0):
+            raise ValueError(f"LoopConfig.servo_time_constant_s must be positive or None, got {tc}")
+
+
+@dataclass(frozen=True)
+class TickStats:
+    """Tick timing over the ring buffer (durations, s) and deadline misses since construction.
+
+    ``misses`` counts real-time ticks that finished after their deadline (the next release) plus
+    releases skipped after an overrun (``skipped``); ``miss_rate`` = misses / (realtime_ticks + skipped).
+    """
+
+    ticks: int
+    realtime_ticks: int
+    misses: int
+    skipped: int
+    miss_rate: float
+    window: int
+    median_s: float
+    p99_s: float
+    max_s: float
+    mean_s: float
+    max_wake_latency_s: float
+
+
+@dataclass(frozen=True)
+class MovementStats:
+    """Figures of the current movement (since the last ``reset``), m.
+
+    ``ee_hits`` / ``arm_hits`` count contact episodes (clearance dropping to <= 0) of the end-effector
+    point / of any capsule with the true obstacles. The tracking error counts only while tracking
+    (running, paused, finished), not during stops.
+    """
+
+    max_tracking_error: float
+    min_ee_clearance: float
+    min_arm_clearance: float
+    min_arm_clearance_link: str
+    ee_hits: int
+    arm_hits: int
+    goal_distance: float
+    time: float
+
+
+@dataclass(frozen=True)
+class LoopSnapshot:
+    """A consistent, immutable view of the loop (arrays are read-only copies; world frame, SI).
+
+    Attributes:
+        tick: ticks run so far (monotonic); time: loop time of the last tick, s.
+        status, reason: what the arm does, and why it stopped (``None`` unless stopped).
+        q, qd: (nq,) simulated joint positions (rad) and velocities (rad/s); q_command: (nq,) command.
+        ee_position: (3,) FK(q), m; reference, reference_velocity: (3,) the DMP's output, m and m/s.
+        start, goal: (3,) of the current movement (``start`` applies at the next ``reset``), m.
+        coupling: (3,) C_t of the last tick, local frame; time_scale: pause scale in [0, 1];
+        dmp_time: the movement's DMP time, s; duration: its T, s.
+        obstacles_true, obstacles_estimated: by id; estimate_age (s) and estimate_seq of the estimate.
+        ee_clearance, arm_clearance (m) and arm_clearance_link; tracking_error (m).
+        ticks, movement: statistics; trail: (M, 3) executed ee positions, oldest first, m.
+    """
+
+    tick: int
+    time: float
+    status: LoopStatus
+    reason: str | None
+    q: NDArray[np.float64]
+    qd: NDArray[np.float64]
+    q_command: NDArray[np.float64]
+    ee_position: NDArray[np.float64]
+    reference: NDArray[np.float64]
+    reference_velocity: NDArray[np.float64]
+    start: NDArray[np.float64]
+    goal: NDArray[np.float64]
+    coupling: NDArray[np.float64]
+    time_scale: float
+    dmp_time: float
+    duration: float
+    obstacles_true: Mapping[str, Obstacle]
+    obstacles_estimated: Mapping[str, Obstacle]
+    estimate_age: float
+    estimate_seq: int
+    ee_clearance: float
+    arm_clearance: float
+    arm_clearance_link: str
+    tracking_error: float
+    ticks: TickStats
+    movement: MovementStats
+    trail: NDArray[np.float64]
+
+
+@dataclass
+class _Command:
+    kind: str
+    args: tuple[Any, ...] = ()
+    done: threading.Event = field(default_factory=threading.Event)
+    error: BaseException | None = None
+
+
+def _ro(a: ArrayLike) -> NDArray[np.float64]:
+    out = np.array(a, dtype=float)
+    out.setflags(write=False)
+    return out
+
+
+class ControlLoop:
+    """Fixed-rate reactive-DMP control of any ``RobotModel`` against tracked obstacles.
+
+    Args:
+        robot: the arm (WAM, Panda or any ``RobotModel``); the loop works on its own copies.
+        primitive: the baseline DMP.
+        model: coupling model (``NoCoupling`` if ``None``).
+        post: post-processing of the coupling term (all steps on if ``None``).
+        tracker: obstacle tracker (a 25 Hz ``ObstacleTracker`` without obstacles if ``None``).
+        config: loop settings.
+        start, goal: (3,) world frame, m; default the primitive's. duration: T, s (the primitive's).
+
+    Raises:
+        ValueError: a start the IK cannot reach within ``config.start_tolerance_m``.
+    """
+
+    def __init__(self, robot: RobotModel, primitive: Primitive, *, model: CouplingModel | None = None,
+                 post: PostProcessing | None = None, tracker: ObstacleTracker | None = None,
+                 config: LoopConfig | None = None, start: ArrayLike | None = None,
+                 goal: ArrayLike | None = None, duration: float | None = None) -> None:
+        cfg = config or LoopConfig()
+        self.config = cfg
+        self.robot = robot
+        self.primitive = primitive
+        self.model: CouplingModel = model or NoCoupling()
+        self.post = post or PostProcessing()
+        self.tracker = tracker if tracker is not None else ObstacleTracker()
+        self.dt = 1.0 / cfg.rate_hz
+        self._robot = robot.copy()  # used by the tick only
+        self._reset_robot = robot.copy()  # used by ``reset`` callers only (under _reset_lock)
+        self._ik = DLSIK(self._robot, cfg.ik)
+        self._reset_ik = DLSIK(self._reset_robot, cfg.ik)
+        self._pin_model, self._pin_data = self._robot.model, self._robot.data
+        self._kin = CapsuleKinematics(self._robot)
+        self._cmd_data = self._robot.model.createData()
+        self._cmd_err = 0.0
+        self._ee_id = self._robot.ee_frame_id
+        nq, nv = robot.nq, robot.nv
+        if nq != nv:
+            raise ValueError(f"ControlLoop needs nq == nv, got nq={nq}, nv={nv}")
+        self._q_lo, self._q_hi = robot.q_lower.copy(), robot.q_upper.copy()
+        self._vstep = robot.v_max * self.dt
+        a = cfg.joint_acceleration_limit
+        if a is None:
+            a = getattr(robot, "a_max", None)
+        self.a_max = np.broadcast_to(np.asarray(5.0 * robot.v_max if a is None else a, dtype=float), (nv,)).copy()
+        if np.any(~np.isfinite(self.a_max)) or np.any(self.a_max <= 0):
+            raise ValueError(f"joint acceleration limits must be positive, got {self.a_max.tolist()}")
+        self._adt2 = self.a_max * self.dt * self.dt
+        tc = cfg.servo_time_constant_s
+        self._servo_alpha = None if tc is None else 1.0 - math.exp(-self.dt / tc)
+
+        self.controller = DMPController(primitive, model=self.model, post=self.post, dt=self.dt)
+        self._fast = cfg.fast
+        self._fdmp = FastDMP(self.controller)
+        self._fmlp = FastMLP(self.model.params) if cfg.fast and type(self.model) is NeuralCoupling else None
+        self._feat = np.empty(17)
+
+        self._lock = threading.Lock()
+        self._tick_lock = threading.Lock()
+        self._reset_lock = threading.Lock()
+        self._commands: deque[_Command] = deque()
+        self._thread: threading.Thread | None = None
+        self._stop_event = threading.Event()
+
+        h, m = int(cfg.history), int(cfg.trail_length)
+        # one float row per tick: time, duration, missed, tracking error, ee clearance, arm clearance,
+        # status code, C_t (3), reference (3), ee position (3), q (nq), qd (nv)
+        self._cols: dict[str, slice] = {}
+        widths = {"time": 1, "duration": 1, "missed": 1, "tracking_error": 1, "ee_clearance": 1,
+                  "arm_clearance": 1, "status": 1, "coupling": 3, "reference": 3, "ee_position": 3,
+                  "q": nq, "qd": nv}
+        col = 0
+        for name, w in widths.items():
+            self._cols[name] = slice(col, col + w)
+            col += w
+        self._rec = np.zeros((h, col))
+        self._trail = np.zeros((m, 3))
+        self._trail_n = 0
+        self._tick_count = 0
+        self._rt_ticks = 0
+        self._misses = 0
+        self._skipped = 0
+        self._max_wake = 0.0
+        self._time = 0.0
+        self._q_cache: tuple[tuple[float, ...], NDArray[np.float64]] | None = None
+
+        # state owned by the tick
+        self._status = LoopStatus.STOPPED
+        self._reason: str | None = None
+        self._fresh = False
+        self._braking = False
+        self._brake_qd0 = np.zeros(nv)
+        self._brake_T = 0.0
+        self._brake_k = 0
+        self._u = 1.0
+        self._u_target = 1.0
+        self._scale = 1.0
+        self._ct = [0.0, 0.0, 0.0]
+        self._ref = [0.0, 0.0, 0.0]
+        self._ref_vel = [0.0, 0.0, 0.0]
+        self._est: ObstacleEstimate | None = None
+        self._est_seq = -1
+        self._est_local: list[LocalObstacle] = []
+        self._local_cache: dict[int, tuple[Obstacle, LocalObstacle]] = {}
+        self._true_version = -1
+        self._true: Mapping[str, Obstacle] = MappingProxyType({})
+        self._true_list: list[Obstacle] = []
+        self._spheres: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
+        self._sphere_list: list[tuple[list[float], float]] = []
+        self._arm_clear, self._arm_link = math.inf, ""
+        self._ee_clear = math.inf
+        self._track_err = 0.0
+        self._ee = [0.0, 0.0, 0.0]
+
+        self._start = as_point(primitive.start if start is None else start, "start")
+        self._goal = as_point(primitive.goal if goal is None else goal, "goal")
+        self._duration = float(primitive.duration if duration is None else duration)
+        q0 = self._solve_start(self._start)
+        self._apply_reset(q0, self._start, self._goal, self._duration, False)
+        with self._tick_lock:
+            self._load_true()
+            self._measure(self._q)
+            self._publish(0.0, False, 0.0)
+
+    # ================================================================ public commands
+    def run(self) -> None:
+        """Start the movement (after ``reset``) or resume from pause. RuntimeError after a stop."""
+        self._submit(_Command("run"))
+
+    def pause(self) -> None:
+        """Pause: ramp the DMP's time scale to zero (the arm stops on its plan); ``run`` resumes."""
+        self._submit(_Command("pause"))
+
+    def stop(self) -> None:
+        """Controlled stop (decelerate the joints and hold), status ``stopped``; ``reset`` to go on."""
+        self._submit(_Command("stop"))
+
+    def reset(self, start: ArrayLike | None = None, goal: ArrayLike | None = None,
+              duration: float | None = None, *, run: bool = False) -> None:
+        """New movement: the arm back at the start pose (IK from ``robot.home``), the DMP restarted.
+
+        Args:
+            start, goal: (3,) world frame, m; default the current ones. duration: T, s.
+            run: start moving at once (status ``running``); otherwise ``stopped`` until ``run``.
+
+        The simulated arm is placed at the start pose directly (a simulation reset, not a motion).
+        Raises ValueError if the start is unreachable.
+        """
+        s = self._start if start is None else as_point(start, "start")
+        g = self._goal if goal is None else as_point(goal, "goal")
+        d = self._duration if duration is None else float(duration)
+        if not (math.isfinite(d) and d > 0):
+            raise ValueError(f"duration must be positive, got {d}")
+        q0 = self._solve_start(s)
+        self._submit(_Command("reset", (q0, s, g, d, bool(run))))
+
+    def set_goal(self, goal: ArrayLike) -> None:
+        """Move the goal G (world frame, m) now; the DMP's goal filter makes the change smooth."""
+        self._submit(_Command("goal", (as_point(goal, "goal"),)))
+
+    def set_start(self, start: ArrayLike) -> None:
+        """Set the start (world frame, m) used by the next ``reset``."""
+        self._submit(_Command("start", (as_point(start, "start"),)))
+
+    def set_duration(self, duration: float) -> None:
+        """Change the movement's duration T (s) from now on."""
+        d = float(duration)
+        if not (math.isfinite(d) and d > 0):
+            raise ValueError(f"duration must be positive, got {d}")
+        self._submit(_Command("duration", (d,)))
+
+    def set_obstacle(self, key: str, obstacle: Obstacle) -> None:
+        """Add or replace the true obstacle ``key`` (world frame) in the tracker."""
+        self.tracker.add(key, obstacle)
+
+    def move_obstacle(self, key: str, position: ArrayLike | None = None, wxyz: ArrayLike | None = None) -> None:
+        """Move the true obstacle ``key`` (world frame, m; quaternion wxyz)."""
+        self.tracker.move(key, position, wxyz)
+
+    def remove_obstacle(self, key: str) -> None:
+        """Remove the true obstacle ``key``."""
+        self.tracker.remove(key)
+
+    # ================================================================ running
+    @property
+    def running_thread(self) -> bool:
+        """Whether the real-time loop thread runs."""
+        t = self._thread
+        return t is not None and t.is_alive()
+
+    def start(self) -> None:
+        """Run the ticks in real time in a daemon thread (until ``shutdown``)."""
+        if self.running_thread:
+            return
+        self._stop_event.clear()
+        self._thread = threading.Thread(target=self._realtime, args=(self._stop_event, None),
+                                        name="reactive-dmp-control", daemon=True)
+        self._thread.start()
+
+    def shutdown(self, timeout: float = 2.0) -> None:
+        """Stop the loop thread (after a controlled stop if the arm is moving)."""
+        if not self.running_thread:
+            return
+        if self._status in _ACTIVE:
+            self.stop()
+            t_end = time.monotonic() + timeout
+            while self.snapshot().qd.any() and time.monotonic() < t_end:
+                time.sleep(self.dt)
+        self._stop_event.set()
+        assert self._thread is not None
+        self._thread.join(timeout)
+
+    def step_once(self) -> None:
+        """One tick in simulated time (the loop time advances by ``dt``); not while the thread runs."""
+        if self.running_thread:
+            raise RuntimeError("step_once while the real-time thread runs")
+        with self._tick_lock:
+            self._tick(self._time, None, 0.0)
+            self._time += self.dt
+
+    def run_for(self, seconds: float, realtime: bool = False) -> None:
+        """Run ``round(seconds * rate_hz)`` ticks: as fast as possible (simulated time), or in real time."""
+        if self.running_thread:
+            raise RuntimeError("run_for while the real-time thread runs")
+        if realtime:
+            self._realtime(threading.Event(), float(seconds))
+            return
+        for _ in range(int(round(seconds * self.config.rate_hz))):
+            self.step_once()
+
+    # ================================================================ observation
+    @property
+    def status(self) -> LoopStatus:
+        return self._status
+
+    def snapshot(self) -> LoopSnapshot:
+        """A consistent immutable copy of the loop state (safe from any thread)."""
+        with self._lock:
+            pub = self._pub
+            n = min(self._tick_count, self.config.history)
+            durations = self._rec[:, self._cols["duration"]][:, 0].copy()
+            m = min(self._trail_n, self.config.trail_length)
+            trail = self._trail.copy()
+            tn = self._trail_n
+            counts = (self._tick_count, self._rt_ticks, self._misses, self._skipped, self._max_wake)
+        p = self._snapshot_fields(pub)
+        ticks = self._tick_stats(durations[:n] if n < len(durations) else durations, *counts)
+        idx = (np.arange(tn - m, tn) % self.config.trail_length) if m else np.zeros(0, int)
+        p["trail"] = _ro(trail[idx])
+        p["ticks"] = ticks
+        return LoopSnapshot(**p)
+
+    @staticmethod
+    def _tick_stats(d: NDArray[np.float64], ticks: int, rt: int, misses: int, skipped: int,
+                    wake: float) -> TickStats:
+        if d.size:
+            med, p99 = np.percentile(d, [50.0, 99.0])
+            mx, mean = float(d.max()), float(d.mean())
+        else:
+            med = p99 = mx = mean = math.nan
+        total = rt + skipped
+        return TickStats(ticks, rt, misses, skipped, misses / total if total else 0.0, int(d.size),
+                         float(med), float(p99), mx, mean, wake)
+
+    def history(self) -> dict[str, NDArray[np.float64]]:
+        """The per-tick records in the ring buffer, oldest first.
+
+        Keys: time (s), duration (s), missed (bool), tracking_error, ee_clearance, arm_clearance (m),
+        coupling (n, 3) local frame, status (codes in ``LoopStatus`` order), q (n, nq) rad,
+        qd (n, nv) rad/s, reference and ee_position (n, 3) world, m.
+        """
+        with self._lock:
+            n = min(self._tick_count, self.config.history)
+            idx = np.arange(self._tick_count - n, self._tick_count) % self.config.history
+            rec = self._rec[idx]
+        out = {k: rec[:, c] if c.stop - c.start > 1 or k in ("q", "qd") else rec[:, c.start]
+               for k, c in self._cols.items()}
+        out["missed"] = out["missed"].astype(bool)
+        out["status"] = out["status"].astype(np.int8)
+        return out
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-ready summary: status, movement figures (m) and tick statistics (s)."""
+        s = self.snapshot()
+        mv, tk = s.movement, s.ticks
+        return {
+            "robot": self.robot.name, "rate_hz": self.config.rate_hz, "status": s.status.value,
+            "reason": s.reason, "time_s": s.time, "ticks": tk.ticks,
+            "ee_hits": mv.ee_hits, "arm_hits": mv.arm_hits,
+            "min_ee_clearance_m": mv.min_ee_clearance, "min_arm_clearance_m": mv.min_arm_clearance,
+            "min_arm_clearance_link": mv.min_arm_clearance_link,
+            "max_tracking_error_m": mv.max_tracking_error, "goal_distance_m": mv.goal_distance,
+            "tick_median_s": tk.median_s, "tick_p99_s": tk.p99_s, "tick_max_s": tk.max_s,
+            "realtime_ticks": tk.realtime_ticks, "deadline_misses": tk.misses, "miss_rate": tk.miss_rate,
+            "max_wake_latency_s": tk.max_wake_latency_s,
+        }
+
+    # ================================================================ commands (internal)
+    def _submit(self, cmd: _Command) -> None:
+        if cmd.kind == "run" and self._status is LoopStatus.SAFETY_STOP:
+            raise RuntimeError(f"safety stop ({self._reason}): reset before running again")
+        self._commands.append(cmd)
+        if self.running_thread:
+            if not cmd.done.wait(max(1.0, 50 * self.dt)) and not self.running_thread:
+                with self._tick_lock:
+                    self._drain()
+        else:
+            with self._tick_lock:
+                self._drain()
+        if cmd.error is not None:
+            raise cmd.error
+
+    def _drain(self) -> None:
+        cmds = self._commands
+        while cmds:
+            cmd = cmds.popleft()
+            try:
+                self._apply(cmd)
+            except Exception as exc:  # reported to the caller
+                cmd.error = exc
+            cmd.done.set()
+
+    def _apply(self, cmd: _Command) -> None:
+        k, st = cmd.kind, self._status
+        if k == "run":
+            if st is LoopStatus.SAFETY_STOP:
+                raise RuntimeError(f"safety stop ({self._reason}): reset before running again")
+            if st is LoopStatus.STOPPED:
+                if not self._fresh:
+                    raise RuntimeError("the movement was stopped: reset before running again")
+                self._fresh = False
+                self._u = self._u_target = 1.0
+            self._status = LoopStatus.RUNNING
+            self._u_target = 1.0
+        elif k == "pause":
+            if st in (LoopStatus.RUNNING, LoopStatus.FINISHED):
+                self._status = LoopStatus.PAUSED
+                self._u_target = 0.0
+        elif k == "stop":
+            if st in _ACTIVE or (st is LoopStatus.STOPPED and self._fresh):
+                self._begin_brake(LoopStatus.STOPPED, "stopped by request")
+                self._fresh = False
+        elif k == "reset":
+            self._apply_reset(*cmd.args)
+        elif k == "goal":
+            self._goal = cmd.args[0]
+            self.controller.set_goal(self._goal)
+            self._fdmp.refresh()
+            if st is LoopStatus.FINISHED:
+                self._status = LoopStatus.RUNNING
+        elif k == "start":
+            self._start = cmd.args[0]
+        elif k == "duration":
+            self._duration = cmd.args[0]
+            self.controller.set_duration(self._duration)
+            self._fdmp.refresh()
+        else:  # pragma: no cover
+            raise ValueError(f"unknown command {k!r}")
+
+    def _solve_start(self, start: NDArray[np.float64]) -> NDArray[np.float64]:
+        key = tuple(start.tolist())
+        cache = self._q_cache
+        if cache is not None and cache[0] == key:
+            return cache[1]
+        with self._reset_lock:
+            res = self._reset_ik.solve(start, self._reset_robot.home, 3000, tol=1e-5)
+        if not res.position_error <= self.config.start_tolerance_m:
+            raise ValueError(f"start {start.tolist()} is not reachable by {self.robot.name} "
+                             f"(IK error {res.position_error:.4f} m)")
+        self._q_cache = (key, res.q)
+        return res.q.copy()
+
+    def _apply_reset(self, q0: NDArray[np.float64], start: NDArray[np.float64], goal: NDArray[np.float64],
+                     duration: float, run: bool) -> None:
+        self._start, self._goal, self._duration = start, goal, duration
+        self.controller.reset(start, goal, duration)
+        self._fdmp.load()
+        self._q = q0.copy()
+        self._q_cmd = q0.copy()
+        self._qd = np.zeros(self.robot.nv)
+        self._qd_cmd = np.zeros(self.robot.nv)
+        self._braking = False
+        self._reason = None
+        self._status = LoopStatus.RUNNING if run else LoopStatus.STOPPED
+        self._fresh = not run
+        self._u = self._u_target = self._scale = 1.0
+        self._ct = [0.0, 0.0, 0.0]
+        self._cmd_err = 0.0
+        self._ref = self._start.tolist()
+        self._ref_vel = [0.0, 0.0, 0.0]
+        self._mv_max_err = 0.0
+        self._mv_min_ee = math.inf
+        self._mv_min_arm, self._mv_min_link = math.inf, ""
+        self._ee_hits = self._arm_hits = 0
+        self._in_ee_contact = self._in_arm_contact = False
+        self._mv_t0 = self._time
+        self._trail_n = 0
+        if self._est is not None:
+            self._load_estimate(self._est, frame_changed=True)
+
+    # ================================================================ the tick
+    def _realtime(self, stop: threading.Event, seconds: float | None) -> None:
+        period, spin = self.dt, self.config.spin_s
+        clock = time.perf_counter
+        with self._tick_lock:
+            origin = clock() - self._time  # loop time = clock() - origin
+        release = clock()
+        end = None if seconds is None else release + seconds - 0.5 * period
+        while not stop.is_set() and (end is None or release < end):
+            remaining = release - clock()
+            if remaining > spin:
+                time.sleep(remaining - spin)
+            while clock() < release:
+                pass
+            wake = clock() - release
+            with self._tick_lock:
+                self._tick(release - origin, release + period, wake)
+            release += period
+            late = clock() - release
+            if late > 0:  # overran into the next release: skip the releases already past
+                n = int(late // period) + 1
+                if n > 1 or late > 0.5 * period:
+                    with self._lock:
+                        self._skipped += n
+                    release += n * period
+        with self._tick_lock:
+            self._time = release - origin
+
+    def _tick(self, now: float, deadline: float | None, wake: float) -> None:
+        t0 = time.perf_counter()
+        if self._commands:
+            self._drain()
+        est = self.tracker.sample(now)
+        if est.seq != self._est_seq:
+            self._load_estimate(est)
+        self._est = est
+        if self.tracker.version != self._true_version:
+            self._load_true()
+        q_cand = None
+        if self._status in _ACTIVE:
+            reason = None
+            try:
+                if not est.age <= self.config.stale_limit_s:
+                    reason = f"stale obstacle estimate (age {est.age:.3f} s > {self.config.stale_limit_s:.3f} s)"
+                else:
+                    reason, q_cand = self._track()
+            except Exception as exc:  # a controlled stop, never a dead loop thread
+                reason = f"error in tick: {type(exc).__name__}: {exc}"
+            if reason is not None:
+                q_cand = None
+                self._begin_brake(LoopStatus.SAFETY_STOP, reason)
+        if self._braking:
+            q_cand = self._brake_candidate()
+        self._command(self._q_cmd if q_cand is None else q_cand)
+        self._measure(self._q)
+        missed = deadline is not None and time.perf_counter() > deadline
+        self._publish(now, missed, time.perf_counter() - t0, deadline is not None, wake)
+
+    def _load_true(self) -> None:
+        version, true = self.tracker.true_state()
+        self._true_version, self._true = version, MappingProxyType(true)
+        self._true_list = list(true.values())
+        self._spheres = sphere_params(self._true_list)
+        self._sphere_list = [] if self._spheres is None else \
+            list(zip(self._spheres[0].tolist(), self._spheres[1].tolist(), strict=True))
+
+    def _track(self) -> tuple[str | None, NDArray[np.float64] | None]:
+        """Coupling -> DMP -> IK; returns (fault reason, joint candidate)."""
+        # time scale (pause / resume ramp, smoothstep)
+        ramp = self.config.pause_ramp_s
+        if self._u != self._u_target:
+            step = self.dt / ramp if ramp > 0 else 1.0
+            self._u = min(self._u + step, 1.0) if self._u_target > self._u else max(self._u - step, 0.0)
+            u = self._u
+            self._scale = u * u * (3.0 - 2.0 * u)
+        scale = self._scale / (1.0 + self.config.phase_stop_gain * self._cmd_err)
+        ct = self._coupling()
+        if ct is None:
+            return "non-finite coupling output", None
+        self._ct = ct
+        if scale > 0.0:
+            if self._fast:
+                fd = self._fdmp
+                fd.step(ct, self.dt * scale)
+                ref, vel = fd.to_world(fd.y), fd.to_world(fd.yd, True)
+                dmp_time = fd.time
+            else:
+                self.controller.dt = self.dt * scale
+                out = self.controller.step(np.asarray(ct))
+                self.controller.dt = self.dt
+                ref, vel, dmp_time = out.position.tolist(), out.velocity.tolist(), self.controller.time
+            if not all(map(math.isfinite, ref)):
+                return "non-finite DMP reference", None
+            self._ref = ref
+            self._ref_vel = [scale * vel[0], scale * vel[1], scale * vel[2]]
+            if self._status is LoopStatus.RUNNING and dmp_time >= self._duration - 1e-9 and \
+                    math.sqrt(sum(v * v for v in self._ref_vel)) < self.config.settle_speed:
+                self._status = LoopStatus.FINISHED
+        else:
+            self._ref_vel = [0.0, 0.0, 0.0]
+        q_new = self._ik.step(self._q_cmd, np.array(self._ref), self.dt)
+        if not np.isfinite(q_new).all():
+            return "non-finite IK result", None
+        return None, q_new
+
+    def _state_local(self) -> tuple[list[float], list[float], list[float]]:
+        if self._fast:
+            fd = self._fdmp
+            return fd.y, fd.yd, fd.goal
+        s = self.controller.state
+        return s.y[0].tolist(), s.yd[0].tolist(), s.goal[0].tolist()
+
+    def _coupling(self) -> list[float] | None:
+        """C_t (3 floats, local frame), or None if the model's raw output is not finite."""
+        obstacles = self._est_local
+        if not obstacles or type(self.model) is NoCoupling:
+            return [0.0, 0.0, 0.0]
+        y, yd, goal = self._state_local()
+        post = self.post
+        duration = self._duration
+        t0 = t1 = t2 = 0.0
+        if self._fmlp is not None:
+            for obs in obstacles:
+                if post.drop_beyond_goal and goal[0] < obs.x_min:
+                    continue
+                c0, c1, c2 = self._fmlp(features_one(self._feat, y, yd, obs, duration)).tolist()
+                if not (math.isfinite(c0) and math.isfinite(c1) and math.isfinite(c2)):
+                    return None
+                if post.zero_x:
+                    c0 = 0.0
+                if post.fade_past_obstacle:
+                    past = y[0] - obs.x_max
+                    if past > 0.0:
+                        k = math.exp(-post.fade_gain * past * past)
+                        c0, c1, c2 = c0 * k, c1 * k, c2 * k
+                t0, t1, t2 = t0 + c0, t1 + c1, t2 + c2
+            return [t0, t1, t2]
+        p, v, g = np.array([y]), np.array([yd]), np.array([goal])
+        total = np.zeros(3)
+        for obs in obstacles:
+            raw = np.array(self.model.coupling_term(p, v, obs.points, duration), dtype=float).reshape(1, 3)
+            if not np.isfinite(raw).all():
+                return None
+            total += post.apply(raw, p, obs.points, g)[0]
+        return total.tolist()
+
+    def _load_estimate(self, est: ObstacleEstimate, frame_changed: bool = False) -> None:
+        """Map the estimate's points to the local frame (reusing the previous frame's unchanged ones)."""
+        frame = self.controller.frame
+        cache = {} if frame_changed else self._local_cache
+        new: dict[int, tuple[Obstacle, LocalObstacle]] = {}
+        local = []
+        for o in est.obstacles:
+            hit = cache.get(id(o))
+            lo = hit[1] if hit is not None and hit[0] is o else LocalObstacle(frame.points_to_local(o.points()))
+            new[id(o)] = (o, lo)
+            local.append(lo)
+        self._local_cache = new
+        self._est_local = local
+        self._est_seq = est.seq
+
+    def _begin_brake(self, status: LoopStatus, reason: str) -> None:
+        self._status, self._reason = status, reason
+        qd0 = self._qd_cmd.copy()
+        self._brake_qd0 = qd0
+        self._brake_T = float(np.max(np.abs(qd0) / self.a_max))
+        self._brake_k = 0
+        self._braking = True
+
+    def _brake_candidate(self) -> NDArray[np.float64]:
+        self._brake_k += 1
+        frac = 0.0 if self._brake_T <= 0 else max(0.0, 1.0 - self._brake_k * self.dt / self._brake_T)
+        if frac == 0.0:
+            self._braking = False
+        return self._q_cmd + self._brake_qd0 * (frac * self.dt)
+
+    def _command(self, q_cand: NDArray[np.float64]) -> None:
+        """The last line: clamp the command (acceleration, velocity, position) and move the joints."""
+        q_prev = self._q_cmd
+        dq = q_cand - q_prev
+        if self.config.clamp_acceleration:
+            base = self._qd_cmd * self.dt
+            dq = np.minimum(np.maximum(dq, base - self._adt2), base + self._adt2)
+        dq = np.minimum(np.maximum(dq, -self._vstep), self._vstep)
+        q_new = np.minimum(np.maximum(q_prev + dq, self._q_lo), self._q_hi)
+        self._qd_cmd = (q_new - q_prev) / self.dt
+        self._q_cmd = q_new
+        if self._servo_alpha is None:
+            self._q, self._qd = q_new, self._qd_cmd
+        else:
+            q = self._q + self._servo_alpha * (q_new - self._q)
+            self._qd = (q - self._q) / self.dt
+            self._q = q
+
+    def _measure(self, q: NDArray[np.float64]) -> None:
+        """Tracking error and clearances against the true obstacles (m)."""
+        model = self._pin_model
+        obstacles = self._true_list
+        arm_due = obstacles and (self._tick_count % self.config.arm_clearance_every == 0)
+        fast_arm = arm_due and self._fast and self._spheres is not None
+        if fast_arm:
+            ee, a, b = self._kin.segments(q)
+        else:
+            ee = self._kin.ee_position(q)
+        self._ee = ee
+        r = self._ref
+        e0, e1, e2 = ee[0] - r[0], ee[1] - r[1], ee[2] - r[2]
+        self._track_err = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+        if self._servo_alpha is None:
+            self._cmd_err = self._track_err
+        else:
+            pin.framesForwardKinematics(model, self._cmd_data, self._q_cmd)
+            c = self._cmd_data.oMf[self._ee_id].translation.tolist()
+            self._cmd_err = math.dist(c, r)
+        spheres = self._spheres
+        if not obstacles:
+            self._ee_clear, self._arm_clear, self._arm_link = math.inf, math.inf, ""
+            return
+        if spheres is not None:
+            self._ee_clear = min(math.dist(ee, c) - r for c, r in self._sphere_list)
+        else:
+            p = np.array(ee)
+            self._ee_clear = min(float(o.signed_distance(p)) for o in obstacles)
+        if arm_due:
+            if fast_arm:
+                dist, k = capsule_sphere_clearance(a, b, self._kin.radii, *spheres)  # type: ignore[misc]
+                self._arm_clear, self._arm_link = dist, self._kin.names[k]
+            else:
+                self._arm_clear, self._arm_link = min_clearance(self._robot, q, obstacles,
+                                                                self.config.clearance_spacing_m)
+
+    def _publish(self, now: float, missed: bool, duration: float, realtime: bool = False,
+                 wake: float = 0.0) -> None:
+        st = self._status
+        tracking = st in _ACTIVE
+        with self._lock:
+            if tracking and self._track_err > self._mv_max_err:
+                self._mv_max_err = self._track_err
+            ee_c, arm_c = self._ee_clear, self._arm_clear
+            if ee_c < self._mv_min_ee:
+                self._mv_min_ee = ee_c
+            if arm_c < self._mv_min_arm:
+                self._mv_min_arm, self._mv_min_link = arm_c, self._arm_link
+            if (ee_c <= 0.0) != self._in_ee_contact:
+                self._in_ee_contact = ee_c <= 0.0
+                self._ee_hits += self._in_ee_contact
+            if (arm_c <= 0.0) != self._in_arm_contact:
+                self._in_arm_contact = arm_c <= 0.0
+                self._arm_hits += self._in_arm_contact
+            n = self._tick_count
+            i = n % self.config.history
+            self._rec[i] = [now, duration, missed, self._track_err, ee_c, arm_c, _STATUS_CODE[st], *self._ct,
+                            *self._ref, *self._ee, *self._q.tolist(), *self._qd.tolist()]
+            if n % self.config.trail_every == 0:
+                self._trail[self._trail_n % self.config.trail_length] = self._ee
+                self._trail_n += 1
+            self._tick_count = n + 1
+            if realtime:
+                self._rt_ticks += 1
+                self._misses += missed
+                if wake > self._max_wake:
+                    self._max_wake = wake
+            fd = self._fdmp if self._fast else None
+            self._pub = (self._tick_count, now, st, self._reason, self._q, self._qd, self._q_cmd, self._ee,
+                         self._ref, self._ref_vel, self._start, self._goal, self._ct, self._scale,
+                         fd.time if fd is not None else self.controller.time, self._duration, self._true,
+                         self._est, self._ee_clear, self._arm_clear, self._arm_link, self._track_err,
+                         (self._mv_max_err, self._mv_min_ee, self._mv_min_arm, self._mv_min_link,
+                          self._ee_hits, self._arm_hits, now - self._mv_t0))
+
+    @staticmethod
+    def _snapshot_fields(pub: tuple[Any, ...]) -> dict[str, Any]:
+        """The snapshot fields from the raw values a tick published (no array is mutated after)."""
+        (tick, now, st, reason, q, qd, q_cmd, ee, ref, ref_vel, start, goal, ct, scale, dmp_time, duration,
+         true, est, ee_c, arm_c, arm_link, err, mv) = pub
+        mv_stats = MovementStats(mv[0], mv[1], mv[2], mv[3], mv[4], mv[5], math.dist(ee, list(goal)), mv[6])
+        return {
+            "tick": tick, "time": now, "status": st, "reason": reason,
+            "q": _ro(q), "qd": _ro(qd), "q_command": _ro(q_cmd), "ee_position": _ro(ee),
+            "reference": _ro(ref), "reference_velocity": _ro(ref_vel), "start": _ro(start),
+            "goal": _ro(goal), "coupling": _ro(ct), "time_scale": scale, "dmp_time": dmp_time,
+            "duration": duration, "obstacles_true": true,
+            "obstacles_estimated": MappingProxyType(est.as_dict() if est is not None else {}),
+            "estimate_age": est.age if est is not None else math.inf,
+            "estimate_seq": est.seq if est is not None else 0,
+            "ee_clearance": ee_c, "arm_clearance": arm_c, "arm_clearance_link": arm_link,
+            "tracking_error": err, "movement": mv_stats,
+        }
