@@ -49,7 +49,8 @@ class TrainingData:
         features: (M, 17) features (state of the previous sample).
         targets: (M, 3) C_t targets.
         p, v: (M, 3) the states the features were computed from, m and m/s.
-        obstacle_points: (M, P, 3) the obstacle's points (P fixed within one dataset), m.
+        clouds: each demonstration's obstacle points (P_k, 3), m; ``obstacle_points`` stacks them
+            per row, which needs the same P in every demonstration (the Rai-2014 features need it).
         duration: (M,) each demo's duration, s.
         demo_index: (M,) which demonstration each row came from.
     """
@@ -58,13 +59,22 @@ class TrainingData:
     targets: NDArray[np.float64]
     p: NDArray[np.float64]
     v: NDArray[np.float64]
-    obstacle_points: NDArray[np.float64]
+    clouds: list[NDArray[np.float64]]
     duration: NDArray[np.float64]
     demo_index: NDArray[np.int64]
 
     @property
     def n(self) -> int:
         return int(self.targets.shape[0])
+
+    @property
+    def obstacle_points(self) -> NDArray[np.float64]:
+        """(M, P, 3) the obstacle points of every row; ValueError if P differs between demonstrations."""
+        sizes = {c.shape[0] for c in self.clouds}
+        if len(sizes) > 1:
+            raise ValueError("the demonstrations describe their obstacles with different numbers of points "
+                             f"({sorted(sizes)}); per-row obstacle points (Rai-2014 features) need one number")
+        return np.stack(self.clouds)[self.demo_index]
 
 
 def _single_obstacle_points(demo: Demonstration) -> NDArray[np.float64]:
@@ -80,30 +90,23 @@ def training_data(primitive: Primitive, demos: Sequence[Demonstration]) -> Train
         raise ValueError("need at least one avoidance demonstration")
     frame = primitive.frame
     rows: dict[str, list[NDArray]] = {k: [] for k in ("features", "targets", "p", "v", "o", "T", "idx")}
-    n_points = None
     for k, demo in enumerate(demos):
         pts_world = _single_obstacle_points(demo)
         traj = as_trajectory(demo)
         ct, (y, yd, _) = coupling_term_targets(primitive, traj, frame=frame)
         pts = frame.points_to_local(pts_world)
-        if n_points is None:
-            n_points = pts.shape[0]
-        if pts.shape[0] != n_points:
-            # Rai-2014 features average over points, the NN's do not care: pad by repeating the centre.
-            raise ValueError("all training demonstrations must describe their obstacle with the same number of "
-                             f"points (demo {demo.name or k!r} has {pts.shape[0]}, the first had {n_points})")
         p, v = y[:-1], yd[:-1]
         m = p.shape[0]
         rows["features"].append(obstacle_features(p, v, pts, traj.duration))
         rows["targets"].append(ct[1:])
         rows["p"].append(p)
         rows["v"].append(v)
-        rows["o"].append(np.broadcast_to(pts, (m, *pts.shape)))
+        rows["o"].append(pts)
         rows["T"].append(np.full(m, traj.duration))
         rows["idx"].append(np.full(m, k))
     return TrainingData(
         features=np.concatenate(rows["features"]), targets=np.concatenate(rows["targets"]),
-        p=np.concatenate(rows["p"]), v=np.concatenate(rows["v"]), obstacle_points=np.concatenate(rows["o"]),
+        p=np.concatenate(rows["p"]), v=np.concatenate(rows["v"]), clouds=rows["o"],
         duration=np.concatenate(rows["T"]), demo_index=np.concatenate(rows["idx"]).astype(np.int64),
     )
 
