@@ -163,7 +163,7 @@ def _mp_setup(prim: Primitive, t_demo: np.ndarray, y_demo: np.ndarray):  # noqa:
 
     dmp = DMP(n_dims=3, execution_time=prim.duration, dt=prim.config.dt, n_weights_per_dim=prim.config.n_basis)
     dmp.imitate(t_demo, y_demo)
-    dmp.configure(start_y=y_demo[0], goal_y=y_demo[-1])
+    dmp.configure(start_y=prim.start.copy(), goal_y=prim.goal.copy())  # the same start and goal as ours
     return dmp
 
 
@@ -207,6 +207,8 @@ def _pydmps_setup(prim: Primitive, y_demo: np.ndarray):  # noqa: ANN202
     # pydmps runs a normalised time of 1 (tau = 1): one step of dt / T normalised is dt of real time.
     dmp = DMPs_discrete(n_dmps=3, n_bfs=prim.config.n_basis, dt=prim.config.dt / prim.duration)
     dmp.imitate_path(y_des=y_demo.T.copy())
+    dmp.y0, dmp.goal = prim.start.copy(), prim.goal.copy()  # the same start and goal as ours
+    dmp.reset_state()
     return dmp
 
 
