@@ -448,7 +448,7 @@ class ControlLoop:
         if self._status in _ACTIVE:
             self.stop()
             t_end = time.monotonic() + timeout
-            while self.snapshot().qd.any() and time.monotonic() < t_end:
+            while np.abs(self.snapshot().qd).max() > 1e-6 and time.monotonic() < t_end:
                 time.sleep(self.dt)
         self._stop_event.set()
         assert self._thread is not None
