@@ -54,8 +54,8 @@ class Settings(BaseSettings):
                 raise ValueError("RDMP_TOKEN must be set explicitly when RDMP_ENVIRONMENT=production")
             if len(self.token.get_secret_value()) < 16:
                 raise ValueError("RDMP_TOKEN must be at least 16 characters in production")
-        if self.host in _WILDCARD_HOSTS and self.token is None and self.environment != "development":
-            raise ValueError("refusing to bind 0.0.0.0 without an explicit RDMP_TOKEN")
+        if self.host in _WILDCARD_HOSTS and self.environment == "production" and self.token is None:
+            raise ValueError(f"refusing to bind {self.host!r} without an explicit RDMP_TOKEN")  # pragma: no cover
         if self.database_url is not None and not self.database_url.startswith("sqlite:///"):
             raise ValueError(f"database_url must be sqlite:///<path>, got {self.database_url!r}")
         return self

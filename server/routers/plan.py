@@ -15,7 +15,8 @@ router = APIRouter(prefix="/plan", tags=["plan"])
 def plan(body: PlanRequest, services: ServicesDep) -> JSONResponse:
     post = body.post_processing.model_dump(exclude_none=True) if body.post_processing else None
     result = services.plan.plan(body.scene_dicts(), model_id=body.model_id, post_processing=post,
-                                include_uncoupled=body.include_uncoupled, every=body.every)
+                                include_uncoupled=body.include_uncoupled,
+                                include_velocities=body.include_velocities, every=body.every)
     # Returned directly: the result is already JSON-ready and large; re-validating it would cost more
     # than the unroll. Its shape is documented by PlanResponse.
     return JSONResponse(result)

@@ -43,6 +43,7 @@ class PlanRequest(BaseModel):
     model_id: int | None = None
     post_processing: PostProcessingSpec | None = None
     include_uncoupled: bool = True
+    include_velocities: bool = False
     every: int = Field(default=1, ge=1, le=1000, description="return every k-th sample")
 
     @model_validator(mode="after")
@@ -75,7 +76,7 @@ class PathMetrics(BaseModel):
 
 class PathPublic(BaseModel):
     positions: list[list[float | None]]
-    velocities: list[list[float | None]]
+    velocities: list[list[float | None]] | None = None
     metrics: PathMetrics
 
 

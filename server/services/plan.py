@@ -126,11 +126,15 @@ def _metrics(positions: NDArray[np.float64], goal: NDArray[np.float64], obstacle
     }
 
 
+ROUND_DECIMALS = 6  # 1 um in positions: far below any tolerance, and short JSON numbers
+
+
 def _finite(x: NDArray[np.float64]) -> list[Any]:
-    """``tolist`` with non-finite numbers as None (JSON has no NaN)."""
+    """Rounded ``tolist`` with non-finite numbers as None (JSON has no NaN)."""
+    x = np.round(x, ROUND_DECIMALS)
     if np.all(np.isfinite(x)):
         return x.tolist()
-    return np.where(np.isfinite(x), x, np.nan).astype(object).tolist()
+    return np.where(np.isfinite(x), x, None).tolist()
 
 
 class PlanService:
@@ -167,13 +171,13 @@ class PlanService:
 
     def plan(self, scenes: Sequence[dict[str, Any]], *, model_id: int | None = None,
              post_processing: dict[str, Any] | None = None, include_uncoupled: bool = True,
-             every: int = 1) -> dict[str, Any]:
+             include_velocities: bool = False, every: int = 1) -> dict[str, Any]:
         """Plan S scenes (dicts with start, goal, obstacles, duration?) and return a JSON-ready result.
 
-        Returns ``{"model": {...}, "scenes": [{"t", "coupled": {"positions", "velocities", "metrics"},
+        Returns ``{"model": {...}, "scenes": [{"t", "coupled": {"positions", "velocities"?, "metrics"},
         "uncoupled": {...} | None, "coupling", "frame": {"rotation", "origin"}}]}``; positions and velocities
-        (N, 3) world frame, coupling (N, 3) local frame, ``t`` (N,) s; samples every ``every``-th step
-        (the last one always included).
+        (N, 3) world frame (velocities only with ``include_velocities``), coupling (N, 3) local frame,
+        ``t`` (N,) s; samples every ``every``-th step (the last one always included), rounded to 1e-6.
         """
         if not scenes:
             raise ValueError("scenes must hold at least one scene")
@@ -203,16 +207,19 @@ class PlanService:
                 idx = np.append(idx, c.n_steps - 1)
             entry: dict[str, Any] = {
                 "t": (idx * dt).tolist(),
-                "coupled": {"positions": _finite(c.positions[idx]), "velocities": _finite(c.velocities[idx]),
+                "coupled": {"positions": _finite(c.positions[idx]),
                             "metrics": _metrics(c.positions[: c.n_steps], scene.goal, scene.obstacles)},
                 "coupling": _finite(c.coupling[idx]),
                 "frame": {"rotation": c.rotation.tolist(), "origin": c.origin.tolist()},
                 "uncoupled": None,
             }
+            if include_velocities:
+                entry["coupled"]["velocities"] = _finite(c.velocities[idx])
             if u is not None:
                 entry["uncoupled"] = {"positions": _finite(u.positions[idx]),
-                                      "velocities": _finite(u.velocities[idx]),
                                       "metrics": _metrics(u.positions[: u.n_steps], scene.goal, scene.obstacles)}
+                if include_velocities:
+                    entry["uncoupled"]["velocities"] = _finite(u.velocities[idx])
             out.append(entry)
         self.stats["requests"] += 1
         self.stats["scenes"] += len(parsed)

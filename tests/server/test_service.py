@@ -340,3 +340,66 @@ def test_sim_rest_and_websocket(srv: RunningServer) -> None:
         assert c.delete(f"{API}/sim/obstacles/{oid}").status_code == 404
         health = c.get("/healthz").json()
         assert health["loop"]["thread_alive"] is True and health["loop"]["rate_hz"] == 300.0
+
+
+def test_killed_worker_fails_the_job_and_if_better_keeps_a_better_model(srv: RunningServer) -> None:
+    import signal
+
+    with srv.client(headers=srv.auth) as c:
+        job = c.post(f"{API}/jobs", json={"shapes": ["sphere"], "max_epochs": 5000, "restarts": 5}).json()
+        deadline = time.monotonic() + 60
+        pid = None
+        while pid is None and time.monotonic() < deadline:
+            info = c.get(f"{API}/jobs/{job['id']}").json()
+            pid = info["info"].get("pid") if info["status"] == "running" else None
+            time.sleep(0.05)
+        assert pid is not None, info
+        os.kill(pid, signal.SIGKILL)
+        final = wait_job(c, job["id"], timeout=30)[-1]
+        assert final["status"] == "failed" and "exited with code" in final["error"], final
+
+        # the authors' network (0 hits on the 63 spheres) stays active against a tiny model
+        authors = next(m for m in c.get(f"{API}/models").json()["items"] if m["name"] == "authors-cyl-multi")
+        c.post(f"{API}/models/{authors['id']}/activate").raise_for_status()
+        job = c.post(f"{API}/jobs", json={"shapes": ["sphere"], "max_epochs": 5, "restarts": 1,
+                                          "activate": "if_better"}).json()
+        final = wait_job(c, job["id"])[-1]
+        assert final["status"] == "succeeded" and final["activated"] is False, final
+        assert "if_better" in final["info"]["activation"]
+        assert c.get(f"{API}/models").json()["active_id"] == authors["id"]
+        assert "unseen" in c.get(f"{API}/models/{authors['id']}").json()["metrics"]  # evaluated for the comparison
+
+
+def test_services_work_in_process_without_http(tmp_path: Path, authors_artifact_path: Path) -> None:
+    from server.services import UploadedFile, build_services
+    from server.settings import Settings
+
+    services = build_services(Settings(data_dir=tmp_path, default_model_path=authors_artifact_path, token=TOKEN,
+                                       sim_enabled=False))
+    services.start()
+    try:
+        active = services.models.active()
+        assert active is not None and active.artifact.name == "authors-cyl-multi"
+        sphere = {"kind": "sphere", "position": [-0.39, 2.02, 0.94], "radius": 0.05}
+        plan = services.plan.plan([{"start": [-0.725, 2.0015, 0.9435], "goal": [-0.0622, 2.0383, 0.9402],
+                                    "obstacles": [sphere]}])
+        assert plan["scenes"][0]["coupled"]["metrics"]["hit"] is False
+        with pytest.raises(ValueError, match="broken.csv"):
+            services.demonstrations.upload([UploadedFile("broken.csv", b"t,x\n0,1\n")])
+        assert services.demonstrations.count() == 0
+    finally:
+        services.close()
+
+
+def test_tokens_are_redacted_from_logs() -> None:
+    import logging
+
+    from server.security import RedactTokens
+
+    record = logging.LogRecord("uvicorn.error", logging.INFO, __file__, 1, '%s - "WebSocket %s" [accepted]',
+                               ("127.0.0.1:5555", f"/api/v1/sim/ws?rate=30&token={TOKEN}"), None)
+    RedactTokens().filter(record)
+    assert TOKEN not in record.getMessage() and "token=***" in record.getMessage()
+    record = logging.LogRecord("server", logging.INFO, __file__, 1, "header %s", (f"Bearer {TOKEN}",), None)
+    RedactTokens().filter(record)
+    assert TOKEN not in record.getMessage()

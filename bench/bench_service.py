@@ -1,0 +1,222 @@
+"""Service benchmark: plan latency and throughput over REST, and the 300 Hz loop's deadline misses
+while a training job runs.
+
+By default it starts its own server (``python -m server`` in a subprocess, temporary data directory,
+the authors' primitive + cylinder network as the default model, read in place from ../shared/data);
+``--url`` and ``--token`` point it at a running server instead.
+
+Figures printed:
+
+* sequential plan latency (one client, one scene per request, a sphere moved every request): median, p99;
+* throughput with ``--clients`` concurrent clients: requests/s and the latency median/p99 under load;
+* the loop's deadline misses per real-time tick, idle and while a small training job runs.
+
+Targets: p50 <= 20 ms and >= 100 req/s on 2 cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import os
+import platform
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared" / "data" / "gsutanto_dmp_learn_obs_avoid" / "static_obs"
+START = [-0.72515, 2.00150952, 0.94348619]
+GOAL = [-0.06224167, 2.03832857, 0.94015429]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start_server(data_dir: Path, token: str) -> tuple[subprocess.Popen, str]:
+    from reactive_dmp.artifacts import ModelArtifact
+    from reactive_dmp.coupling import NeuralCoupling, load_authors_network
+    from reactive_dmp.dmp import load_authors_primitive
+
+    art = ModelArtifact.from_model(
+        "authors-cyl-multi",
+        NeuralCoupling(load_authors_network(SHARED / "data_multi_demo_vicon_static" / "trained_NN_params"
+                                            / "cyl_multi_settings")),
+        load_authors_primitive(SHARED / "learned_prims_params" / "position" / "prim1"))
+    model_path = data_dir / "default-model.json"
+    art.save(model_path)
+    port = free_port()
+    env = {**os.environ, "RDMP_TOKEN": token, "RDMP_DEFAULT_MODEL_PATH": str(model_path),
+           "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen([sys.executable, "-m", "server", "--port", str(port), "--data-dir", str(data_dir),
+                             "--log-level", "warning"], env=env, cwd=ROOT, stdout=subprocess.DEVNULL)
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 90
+    while time.monotonic() < deadline:
+        try:
+            if httpx.get(url + "/healthz", timeout=1).status_code == 200:
+                return proc, url
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.2)
+    proc.kill()
+    raise RuntimeError("server did not start")
+
+
+def scene(rng: np.random.Generator, every: int) -> dict:
+    c = np.array(START) + rng.uniform(0.3, 0.7) * (np.array(GOAL) - np.array(START))
+    c += rng.normal(0, 0.02, 3)
+    return {"start": START, "goal": GOAL, "every": every,
+            "obstacles": [{"kind": "sphere", "position": c.tolist(), "radius": 0.05}]}
+
+
+def pct(values: list[float], q: float) -> float:
+    return float(np.percentile(np.asarray(values) * 1000.0, q))
+
+
+def sequential(url: str, n: int, every: int, seed: int = 0) -> list[float]:
+    rng = np.random.default_rng(seed)
+    out = []
+    with httpx.Client(base_url=url, timeout=60) as c:
+        for i in range(n + 5):
+            body = scene(rng, every)
+            t = time.perf_counter()
+            r = c.post("/api/v1/plan", json=body)
+            dt = time.perf_counter() - t
+            r.raise_for_status()
+            if i >= 5:  # warm-up
+                out.append(dt)
+    return out
+
+
+def concurrent(url: str, clients: int, seconds: float, every: int) -> tuple[int, float, list[float]]:
+    lat: list[float] = []
+    lock = threading.Lock()
+    stop = time.perf_counter() + seconds
+    errors = [0]
+
+    def worker(k: int) -> None:
+        rng = np.random.default_rng(100 + k)
+        with httpx.Client(base_url=url, timeout=60) as c:
+            while time.perf_counter() < stop:
+                t = time.perf_counter()
+                r = c.post("/api/v1/plan", json=scene(rng, every))
+                dt = time.perf_counter() - t
+                with lock:
+                    if r.status_code == 200:
+                        lat.append(dt)
+                    else:
+                        errors[0] += 1
+
+    t0 = time.perf_counter()
+    threads = [threading.Thread(target=worker, args=(k,)) for k in range(clients)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    return len(lat), time.perf_counter() - t0, lat
+
+
+def loop_counts(c: httpx.Client) -> tuple[int, int]:
+    loop = c.get("/healthz").json()["loop"]
+    return int(loop.get("deadline_misses", 0)), int(loop.get("realtime_ticks", 0))
+
+
+def training_window(url: str, token: str, max_epochs: int) -> dict:
+    from reactive_dmp.demos.io import write_npz
+    from reactive_dmp.demos.synthetic import generate_baseline, generate_setting
+
+    auth = {"Authorization": f"Bearer {token}"}
+    demos = generate_baseline(0, 5) + generate_setting("sphere", 2, 0, 5)
+    files = []
+    for d in demos:
+        buf = io.BytesIO()
+        write_npz(d, buf)
+        files.append(("files", (f"{d.name}.npz", buf.getvalue(), "application/octet-stream")))
+    with httpx.Client(base_url=url, timeout=60, headers=auth) as c:
+        c.post("/api/v1/demonstrations", files=files).raise_for_status()
+        c.post("/api/v1/sim/obstacles", json={"kind": "sphere", "position": [-0.39, 2.02, 1.0], "radius": 0.05})
+        c.post("/api/v1/sim/start")
+        m0, t0 = loop_counts(c)
+        time.sleep(3.0)
+        m1, t1 = loop_counts(c)
+        job = c.post("/api/v1/jobs", json={"shapes": ["sphere"], "max_epochs": max_epochs, "restarts": 2,
+                                           "name": "bench"}).json()
+        w0 = time.perf_counter()
+        while job["status"] in ("queued", "running"):
+            time.sleep(0.2)
+            job = c.get(f"/api/v1/jobs/{job['id']}").json()
+            st = c.get("/api/v1/sim/state").json()
+            if st["status"] in ("finished", "stopped", "safety_stop"):
+                c.post("/api/v1/sim/start")  # keep the arm moving during the whole window
+        m2, t2 = loop_counts(c)
+        return {"idle_misses": m1 - m0, "idle_ticks": t1 - t0, "train_misses": m2 - m1, "train_ticks": t2 - t1,
+                "train_seconds": time.perf_counter() - w0, "job_status": job["status"], "job_error": job["error"]}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--url")
+    p.add_argument("--token", default=os.environ.get("RDMP_TOKEN"))
+    p.add_argument("--requests", type=int, default=100)
+    p.add_argument("--clients", type=int, default=16)
+    p.add_argument("--seconds", type=float, default=8.0)
+    p.add_argument("--every", type=int, default=1, help="return every k-th sample")
+    p.add_argument("--max-epochs", type=int, default=100)
+    p.add_argument("--skip-training", action="store_true")
+    args = p.parse_args(argv)
+
+    import fastapi
+    import uvicorn
+
+    print(f"# host: {platform.node()} {platform.machine()} {os.cpu_count()} cpus; python {platform.python_version()}, "
+          f"numpy {np.__version__}, fastapi {fastapi.__version__}, uvicorn {uvicorn.__version__}")
+    proc = None
+    tmp = None
+    token = args.token
+    url = args.url
+    if url is None:
+        tmp = tempfile.TemporaryDirectory(prefix="rdmp-bench-")
+        token = token or "bench-token-0123456789"
+        proc, url = start_server(Path(tmp.name), token)
+        print(f"# started server {url} (pid {proc.pid}, data {tmp.name})")
+    try:
+        seq = sequential(url, args.requests, args.every)
+        print(f"plan latency, sequential, {len(seq)} requests: median {pct(seq, 50):.1f} ms, "
+              f"p99 {pct(seq, 99):.1f} ms   (target median <= 20 ms)")
+        n, dt, lat = concurrent(url, args.clients, args.seconds, args.every)
+        print(f"plan throughput, {args.clients} clients, {dt:.1f} s: {n / dt:.1f} req/s, latency median "
+              f"{pct(lat, 50):.1f} ms, p99 {pct(lat, 99):.1f} ms   (target >= 100 req/s)")
+        if not args.skip_training:
+            if not token:
+                print("loop during training: skipped (no token)")
+            else:
+                w = training_window(url, token, args.max_epochs)
+                print(f"loop deadline misses, idle: {w['idle_misses']} of {w['idle_ticks']} ticks; while training "
+                      f"({w['train_seconds']:.1f} s, job {w['job_status']}): {w['train_misses']} of "
+                      f"{w['train_ticks']} ticks ({100 * w['train_misses'] / max(w['train_ticks'], 1):.2f} %)")
+                if w["job_error"]:
+                    print(f"  job error: {w['job_error']}")
+        print(json.dumps({"seq_median_ms": pct(seq, 50), "seq_p99_ms": pct(seq, 99), "throughput_rps": n / dt}))
+    finally:
+        if proc is not None:
+            proc.terminate()
+            proc.wait(20)
+        if tmp is not None:
+            tmp.cleanup()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
