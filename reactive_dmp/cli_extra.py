@@ -1,12 +1,45 @@
-"""Subcommands that belong to other parts of the project (demos, experiments, simulation, service).
+"""Subcommands that belong to other parts of the project (demos, experiments, simulation, benchmarks).
 
-Each registers lazily so ``reactive-dmp --help`` stays fast and the core works without them.
+Each imports its implementation only when run, so ``reactive-dmp --help`` stays fast.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # noqa: SLF001
+def _demos_generate(args: argparse.Namespace) -> int:
+    from .demos import demos_generate_main
+
+    demos_generate_main(args.out, seed=args.seed, n_settings=args.settings, n_demos=args.demos,
+                        n_baseline=args.baseline, shapes=tuple(args.shapes))
+    return 0
+
+
+def _optional(module: str, sub: argparse._SubParsersAction) -> None:
+    """Let a package add its own subcommand through ``register_cli(subparsers)``, if it has one."""
+    try:
+        mod = importlib.import_module(module)
+    except ImportError:
+        return
+    register = getattr(mod, "register_cli", None)
+    if register is not None:
+        register(sub)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
     """Add the optional subcommands to the parser."""
+    demos = sub.add_parser("demos", help="demonstration datasets")
+    demos_sub = demos.add_subparsers(dest="what", required=True)
+    gen = demos_sub.add_parser("generate", help="write the synthetic human-like dataset")
+    gen.add_argument("--out", required=True, help="output directory")
+    gen.add_argument("--seed", type=int, default=0)
+    gen.add_argument("--settings", type=int, default=40, help="settings per shape")
+    gen.add_argument("--demos", type=int, default=15, help="demonstrations per setting")
+    gen.add_argument("--baseline", type=int, default=21, help="baseline (obstacle-free) demonstrations")
+    gen.add_argument("--shapes", nargs="+", default=["sphere", "cube", "cylinder"])
+    gen.set_defaults(func=_demos_generate)
+    _optional("reactive_dmp.experiments.cli", sub)
+    _optional("reactive_dmp.control.cli", sub)
+    _optional("bench.cli", sub)

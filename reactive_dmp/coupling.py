@@ -230,6 +230,7 @@ class NeuralCoupling:
     """The learned coupling term: a :class:`MinMaxMLP` on the 17 features (local frame)."""
 
     name = "nn"
+    accepts_prepared_obstacles = True  # coupling_term takes a features.ObstacleBatch as well as raw points
 
     def __init__(self, params: MinMaxMLP) -> None:
         if params.n_inputs != N_FEATURES or params.layer_sizes[-1] != N_OUTPUTS:

@@ -83,8 +83,10 @@ def coupled_term(model: CouplingModel, post: PostProcessing, p: NDArray, v: NDAr
     total = np.zeros_like(p)
     if isinstance(model, NoCoupling):
         return total
+    prepared = getattr(model, "accepts_prepared_obstacles", False)
     for pts in obstacles_local:
-        ct = np.array(model.coupling_term(p, v, pts, duration), dtype=float)
+        arg = pts.points if isinstance(pts, ObstacleBatch) and not prepared else pts
+        ct = np.array(model.coupling_term(p, v, arg, duration), dtype=float)
         total += post.apply(ct, p, pts, goal_local)
     return total
 

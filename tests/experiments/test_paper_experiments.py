@@ -1,0 +1,73 @@
+"""The experiments harness on a reduced dataset: every table, the JSON and the figures are produced."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from reactive_dmp.experiments.paper import ExperimentConfig, run_experiments, score_unrolls
+from tests.conftest import SHARED_DATA
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory):
+    out = tmp_path_factory.mktemp("exp")
+    cfg = ExperimentConfig(n_settings=1, n_demos=3, n_baseline=4, train_options={"max_epochs": 60, "restarts": 1})
+    results = run_experiments("all", out, cfg, real_data_dir=SHARED_DATA, progress=None, command="test")
+    return out, results
+
+
+def test_all_outputs_written(report):
+    out, results = report
+    for name in ("report.md", "results.json", "fig5_nmse_histograms.png"):
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    assert sorted(p.name for p in out.glob("unroll_*.png")) == [
+        "unroll_cube_setting41.png", "unroll_cylinder_setting81.png", "unroll_sphere_setting1.png"]
+    data = json.loads((out / "results.json").read_text())
+    assert set(data) >= {"per_setting", "multi_setting", "unseen", "real_samples", "commit", "config"}
+    md = (out / "report.md").read_text()
+    for heading in ("Per setting (Table I)", "Multi setting (Table II)", "Unseen settings (Table III)",
+                    "823 real samples"):
+        assert heading in md
+    assert "(paper)" in md and "(ours)" in md
+
+
+def test_tables_are_consistent_with_scenarios(report):
+    _, results = report
+    ps = results["per_setting"]
+    assert len(ps["scenarios"]) == 3
+    table = ps["table"]
+    assert set(table) == {"Initial", "Rai-2014", "Neural network", "Demonstrations"}
+    nn_min = min(r["nn"]["min_distance"] for r in ps["scenarios"])
+    assert table["Neural network"]["obstacle_distance_min"] == pytest.approx(nn_min)
+    hits = sum(r["initial"]["min_distance"] <= 0 for r in ps["scenarios"])
+    assert table["Initial"]["hits"] == hits
+    # the demonstrations clear their obstacles' true surfaces by construction (the paper's virtual
+    # sphere can be larger than a cube or cylinder, so its hits may not be 0)
+    assert table["Demonstrations"]["true_shape_hits"] == 0
+    assert table["Demonstrations"]["clearance_min_m"] > 0.01
+    assert set(results["unseen"]) == {"Initial", "sphere", "cube", "cylinder", "all shapes"}
+    assert results["unseen"]["Initial"]["n"] == 63
+    real = results["real_samples"]
+    assert real["n"] == 823 and len(real["ours"]["nmse_test"]) == 3
+
+
+def test_score_unrolls_measures_the_virtual_sphere(authors_primitive):
+    from reactive_dmp.obstacles import Sphere
+
+    c = 0.5 * (authors_primitive.start + authors_primitive.goal)
+    s = score_unrolls(authors_primitive, None, Sphere(position=c, radius=0.05), [authors_primitive.duration])
+    assert s["min_distance"][0] < 0  # the straight baseline runs through a sphere on its path
+    assert s["min_clearance"][0] < 0
+    far = score_unrolls(authors_primitive, None, Sphere(position=c + [0, 0.5, 0], radius=0.05), [1.6, 2.0])
+    assert np.all(far["min_distance"] > 5) and far["positions"].shape[0] == 2
+    # the virtual sphere of the 35-point cloud is 34/35 of the true radius
+    assert far["min_clearance"][0] == pytest.approx(0.05 * (far["min_distance"][0] * 34 / 35 + 34 / 35) - 0.05,
+                                                    abs=1e-3)
+
+
+def test_unknown_experiment_is_refused(tmp_path):
+    with pytest.raises(ValueError, match="per-setting"):
+        run_experiments("everything", tmp_path)
