@@ -79,7 +79,7 @@ def create_app(settings: Settings | None = None, *, services: Services | None = 
     app.state.settings = settings
     app.state.token = token
     install_error_handlers(app)
-    max_body = settings.max_upload_bytes * min(settings.max_upload_files, 64) + 1024 * 1024
+    max_body = min(settings.max_request_bytes, settings.max_upload_bytes * settings.max_upload_files + 1024 * 1024)
     app.add_middleware(BodyLimitMiddleware, max_bytes=max_body)
     api = APIRouter(prefix=API_PREFIX)
     for r in (demonstrations.router, models.router, jobs.router, plan.router, sim.router):

@@ -37,6 +37,7 @@ class Settings(BaseSettings):
     token: SecretStr | None = None
     max_upload_bytes: int = Field(default=8 * 1024 * 1024, gt=0, description="per uploaded file")
     max_upload_files: int = Field(default=200, gt=0, description="per batch")
+    max_request_bytes: int = Field(default=64 * 1024 * 1024, gt=0, description="any request body")
     max_zip_bytes: int = Field(default=2 * 1024 * 1024, gt=0, description="uncompressed total of a network zip")
     default_model_path: Path = Field(default=PROJECT_ROOT / "models" / "default.json")
     sim_rate_hz: float = Field(default=300.0, gt=0, le=2000)

@@ -63,7 +63,7 @@ class PlanRequest(BaseModel):
 
 class ObstacleMetrics(BaseModel):
     min_normalized_distance: float | None
-    min_clearance: float
+    min_clearance: float | None
 
 
 class PathMetrics(BaseModel):

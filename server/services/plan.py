@@ -46,6 +46,11 @@ class Scene:
     goal: NDArray[np.float64]
     obstacles: list[Obstacle]
     duration: float
+    points: list[NDArray[np.float64]] = field(default_factory=list)  # each obstacle's (P, 3) feature points
+
+    def __post_init__(self) -> None:
+        if not self.points:
+            self.points = [o.points() for o in self.obstacles]
 
 
 @dataclass
@@ -105,23 +110,25 @@ def parse_scene(data: dict[str, Any], primitive_duration: float, label: str = "s
     return Scene(start, goal, obstacles, duration)
 
 
-def _metrics(positions: NDArray[np.float64], goal: NDArray[np.float64], obstacles: Sequence[Obstacle]
-             ) -> dict[str, Any]:
+def _metrics(positions: NDArray[np.float64], scene: Scene) -> dict[str, Any]:
     per = []
-    for obs in obstacles:
-        pts = obs.points()
+    for obs, pts in zip(scene.obstacles, scene.points, strict=True):
         try:
             c, r = virtual_sphere(pts)
             dn = float(np.min(normalized_distance(positions, c, r)))
         except ValueError:
             dn = float("nan")
-        per.append({"min_normalized_distance": dn, "min_clearance": float(np.min(obs.signed_distance(positions)))})
-    clearance = min((p["min_clearance"] for p in per), default=None)
+        clear = float(np.min(obs.signed_distance(positions)))
+        per.append({"min_normalized_distance": dn if np.isfinite(dn) else None,
+                    "min_clearance": clear if np.isfinite(clear) else None})
+    clearances = [p["min_clearance"] for p in per if p["min_clearance"] is not None]
+    normalized = [p["min_normalized_distance"] for p in per if p["min_normalized_distance"] is not None]
+    clearance = min(clearances, default=None)
     return {
         "obstacles": per,
         "min_clearance": clearance,
-        "min_normalized_distance": min((p["min_normalized_distance"] for p in per), default=None),
-        "goal_distance": float(goal_distance(positions[-1], goal)),
+        "min_normalized_distance": min(normalized, default=None),
+        "goal_distance": float(goal_distance(positions[-1], scene.goal)),
         "hit": bool(clearance is not None and clearance <= 0.0),
     }
 
@@ -208,7 +215,7 @@ class PlanService:
             entry: dict[str, Any] = {
                 "t": (idx * dt).tolist(),
                 "coupled": {"positions": _finite(c.positions[idx]),
-                            "metrics": _metrics(c.positions[: c.n_steps], scene.goal, scene.obstacles)},
+                            "metrics": _metrics(c.positions[: c.n_steps], scene)},
                 "coupling": _finite(c.coupling[idx]),
                 "frame": {"rotation": c.rotation.tolist(), "origin": c.origin.tolist()},
                 "uncoupled": None,
@@ -217,7 +224,7 @@ class PlanService:
                 entry["coupled"]["velocities"] = _finite(c.velocities[idx])
             if u is not None:
                 entry["uncoupled"] = {"positions": _finite(u.positions[idx]),
-                                      "metrics": _metrics(u.positions[: u.n_steps], scene.goal, scene.obstacles)}
+                                      "metrics": _metrics(u.positions[: u.n_steps], scene)}
                 if include_velocities:
                     entry["uncoupled"]["velocities"] = _finite(u.velocities[idx])
             out.append(entry)
@@ -249,7 +256,7 @@ class PlanService:
         return fut
 
     def _submit(self, model_id: int, art: ModelArtifact, post: PostProcessing, coupled: bool, scene: Scene) -> Future:
-        layout = tuple(o.points().shape[0] for o in scene.obstacles) if coupled else ()
+        layout = tuple(p.shape[0] for p in scene.points) if coupled else ()
         key = (id(art), model_id, post if coupled else None, coupled, layout)
         item = _Item(key, art, post, coupled, scene)
         with self._cv:
@@ -283,7 +290,7 @@ class PlanService:
             goals = np.stack([it.scene.goal for it in group])
             durations = np.array([it.scene.duration for it in group])
             n_obs = len(first.scene.obstacles) if first.coupled else 0
-            obstacle_points = [np.stack([it.scene.obstacles[k].points() for it in group]) for k in range(n_obs)]
+            obstacle_points = [np.stack([it.scene.points[k] for it in group]) for k in range(n_obs)]
             model = first.artifact.coupling_model() if first.coupled else NoCoupling()
             r = rollout(first.artifact.primitive, starts, goals, durations=durations, obstacle_points=obstacle_points,
                         model=model, post=first.post)

@@ -166,6 +166,16 @@ def test_limits_and_validation_messages(server_factory, authors_artifact_path) -
         r = c.post(f"{API}/demonstrations", content=b"x" * 2_000_000,
                    headers={"Content-Type": "multipart/form-data; boundary=abc"})
         assert r.status_code == 413
+
+        def chunks():  # noqa: ANN202 - no Content-Length: the limit is enforced while streaming
+            yield (b'--abc\r\nContent-Disposition: form-data; name="files"; filename="a.csv"\r\n'
+                   b"Content-Type: text/csv\r\n\r\n")
+            for _ in range(50):
+                yield b"x" * 100_000
+
+        r = c.post(f"{API}/demonstrations", content=chunks(),
+                   headers={"Content-Type": "multipart/form-data; boundary=abc"})
+        assert r.status_code == 413 and "exceeds" in r.json()["detail"]
         r = c.post(f"{API}/plan", json={"start": [0, 0], "goal": [1, 0, 0]})
         assert r.status_code == 422 and "start" in r.json()["detail"]
         r = c.post(f"{API}/plan", json={"start": [0, 0, 0], "goal": [1, 0, 0], "obstacles": [{"kind": "torus"}]})
@@ -403,3 +413,13 @@ def test_tokens_are_redacted_from_logs() -> None:
     record = logging.LogRecord("server", logging.INFO, __file__, 1, "header %s", (f"Bearer {TOKEN}",), None)
     RedactTokens().filter(record)
     assert TOKEN not in record.getMessage()
+
+
+def test_degenerate_obstacles(srv: RunningServer) -> None:
+    with srv.client() as c:
+        # a point cloud of identical points has no virtual sphere: its normalised distance is null, not NaN
+        r = c.post(f"{API}/plan", json={"start": [-0.725, 2.0015, 0.9435], "goal": [-0.0622, 2.0383, 0.9402],
+                                        "obstacles": [{"kind": "points", "points": [[-0.4, 2.02, 1.3]] * 4}]})
+        assert r.status_code == 200, r.text
+        m = r.json()["scenes"][0]["coupled"]["metrics"]
+        assert m["obstacles"][0]["min_normalized_distance"] is None and m["min_clearance"] > 0
