@@ -1,8 +1,8 @@
 """Benchmark of the simulated control loop (``reactive_dmp.control.ControlLoop``).
 
-1. Tick cost in simulated time (as fast as possible), the library path (``LoopConfig(fast=False)``:
-   ``DMPController.step``, batched features/network/post-processing, sampled whole-arm clearance)
-   against the optimised single-state path (``fast=True``), at 300 Hz: median and p99 tick time.
+1. Tick cost in simulated time (as fast as possible) with the sampled whole-arm clearance
+   (``LoopConfig(fast=False)``) against the exact one-pass sphere clearance (``fast=True``), at
+   300 Hz: median and p99 tick time. Both use the library's single-state DMP/coupling path.
 2. Real time, 10 s at 300 Hz and at 1 kHz on the monotonic clock: deadline misses (target <= 0.1 %),
    median / p99 tick time (target <= 100 us median, IK included), worst wake-up latency.
 
@@ -103,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     _header()
     print(f"\n1) tick cost, simulated time, {args.sim_seconds:g} s at 300 Hz, {args.robot}, unseen:25")
-    for fast, label in ((False, "before: library path (fast=False)"), (True, "after:  fast path  (fast=True) ")):
+    for fast, label in ((False, "sampled arm clearance (fast=False)"), (True, "exact sphere clearance (fast=True)")):
         d = _sim_ticks(args.robot, fast, args.sim_seconds, args.profile)
         print(f"   {label}  median {1e6 * np.median(d):6.1f} us   p99 {1e6 * np.percentile(d, 99):7.1f} us"
               f"   mean {1e6 * d.mean():6.1f} us   ({d.size} ticks)")

@@ -134,16 +134,30 @@ class MinMaxMLP:
         return (a - self.y_ymin) / self.y_gain + self.y_offset
 
     def forward_one(self, features: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Numpy inference for one feature vector (n_in,) -> (n_out,): the control loop's path."""
-        a = (features - self.x_offset) * self.x_gain + self.x_ymin
-        last = len(self.weights) - 1
-        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            a = w @ a + b
+        """Numpy inference for one feature vector (n_in,) -> (n_out,): the control loop's path.
+
+        The input scaling is folded into the first layer and the output unscaling into one
+        multiply-add (computed once; the parameters are not to be changed after construction).
+        """
+        folded = self.__dict__.get("_folded")
+        if folded is None:
+            # W ((x - xo) * xg + xmin) + b  ==  (W * xg) x + (b + W (xmin - xo * xg))
+            w0 = self.weights[0] * self.x_gain
+            b0 = self.biases[0] + self.weights[0] @ (self.x_ymin - self.x_offset * self.x_gain)
+            folded = ([w0, *self.weights[1:]], [b0, *self.biases[1:]], 1.0 / self.y_gain,
+                      self.y_offset - self.y_ymin / self.y_gain)
+            self.__dict__["_folded"] = folded
+        ws, bs, out_scale, out_shift = folded
+        a = features
+        last = len(ws) - 1
+        for i, (w, b) in enumerate(zip(ws, bs, strict=True)):
+            a = w @ a
+            a += b
             if i < last:
                 np.maximum(a, 0.0, out=a)
             elif self.output_activation == "tanh":
                 np.tanh(a, out=a)
-        return (a - self.y_ymin) / self.y_gain + self.y_offset
+        return a * out_scale + out_shift
 
     # --- serialisation: plain JSON, never pickle --------------------------------------------------
 

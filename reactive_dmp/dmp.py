@@ -437,3 +437,61 @@ def dmp_step(cfg: DMPConfig, weights: NDArray, s: DMPState, coupling: NDArray | 
         s.y, s.z, s.yd, s.ydd = (np.where(a3, y, s.y), np.where(a3, z, s.z), np.where(a3, yd, s.yd),
                                  np.where(a3, ydd, s.ydd))
         s.x, s.v, s.g = np.where(active, x, s.x), np.where(active, v, s.v), np.where(a3, g, s.g)
+
+
+class DMPStateOne:
+    """One movement's DMP state as Python floats, local frame (see :class:`DMPState` for the fields).
+
+    The control loop steps a single movement each tick; on one state, plain floats are several
+    times cheaper than (1, 3) arrays. :func:`dmp_step_one` advances it with the same equations as
+    :func:`dmp_step`.
+    """
+
+    __slots__ = ("y", "z", "yd", "ydd", "g", "goal", "x", "v", "tau_r", "amplitude")
+
+    def __init__(self, start: Sequence[float], goal: Sequence[float], duration: float, amplitude: float = 1.0):
+        self.y = [float(c) for c in start]
+        self.z = [0.0, 0.0, 0.0]
+        self.yd = [0.0, 0.0, 0.0]
+        self.ydd = [0.0, 0.0, 0.0]
+        self.g = list(self.y)
+        self.goal = [float(c) for c in goal]
+        self.x, self.v = 1.0, 0.0
+        self.tau_r = float(tau_reciprocal(duration))
+        self.amplitude = float(amplitude)
+
+    def as_batch(self) -> DMPState:
+        """A batch-of-one :class:`DMPState` copy of this state."""
+        return DMPState(y=np.array([self.y]), z=np.array([self.z]), yd=np.array([self.yd]),
+                        ydd=np.array([self.ydd]), g=np.array([self.g]), goal=np.array([self.goal]),
+                        x=np.array([self.x]), v=np.array([self.v]), tau_r=np.array([self.tau_r]),
+                        amplitude=np.array([self.amplitude]))
+
+
+def dmp_step_one(cfg: DMPConfig, weights: NDArray, s: DMPStateOne, coupling: Sequence[float], dt: float) -> None:
+    """:func:`dmp_step` for one state (``coupling``: 3 floats, local frame), in place."""
+    c, d = cfg.basis()
+    x, v = s.x, s.v
+    e = x - c
+    psi = np.exp(-0.5 * d * (e * e))
+    gate = v if cfg.canonical_order == 2 else x
+    f0, f1, f2 = ((weights @ psi) * (gate * s.amplitude / float(psi.sum()))).tolist()
+    tr, az, bz = s.tau_r, cfg.alpha_z, cfg.beta_z
+    y, z, yd, g = s.y, s.z, s.yd, s.g
+    c0, c1, c2 = coupling
+    y = [y[0] + yd[0] * dt, y[1] + yd[1] * dt, y[2] + yd[2] * dt]
+    zd = [tr * (az * (bz * (g[0] - y[0]) - z[0]) + f0 + c0), tr * (az * (bz * (g[1] - y[1]) - z[1]) + f1 + c1),
+          tr * (az * (bz * (g[2] - y[2]) - z[2]) + f2 + c2)]
+    s.y = y
+    s.ydd = [tr * zd[0], tr * zd[1], tr * zd[2]]
+    s.yd = [tr * z[0], tr * z[1], tr * z[2]]
+    s.z = [z[0] + zd[0] * dt, z[1] + zd[1] * dt, z[2] + zd[2] * dt]
+    if cfg.canonical_order == 2:
+        xd = tr * v
+        vd = tr * cfg.alpha_v * (cfg.beta_v * (0.0 - x) - v)
+        s.x, s.v = x + xd * dt, v + vd * dt
+    else:
+        s.x = x - tr * cfg.alpha_s * x * dt
+    k = tr * cfg.alpha_g
+    gl = s.goal
+    s.g = [g[0] + k * (gl[0] - g[0]) * dt, g[1] + k * (gl[1] - g[1]) * dt, g[2] + k * (gl[2] - g[2]) * dt]

@@ -13,7 +13,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .coupling import CouplingModel, NoCoupling
-from .dmp import DMPState, Primitive, dmp_step, forcing_sequence, n_steps, tau_reciprocal
+from .dmp import DMPState, DMPStateOne, Primitive, dmp_step, dmp_step_one, forcing_sequence, n_steps, tau_reciprocal
 from .features import ObstacleBatch
 from .frames import FrameRule, LocalFrame, as_point
 from .postprocess import PostProcessing
@@ -178,11 +178,16 @@ class StepOutput:
     finished: bool
 
 
+class NonFiniteCoupling(ValueError):
+    """The coupling model returned NaN or Inf (raised by ``DMPController.coupling(check_finite=True)``)."""
+
+
 class DMPController:
     """Steps one coupled DMP at a time, for a control loop (not thread-safe: guard it from outside).
 
     The local frame is fixed when a movement starts (``reset``): a goal moved during the movement is
-    expressed in that frame, so the remaining motion does not swing round with it.
+    expressed in that frame, so the remaining motion does not swing round with it. The state is kept
+    as floats (:class:`reactive_dmp.dmp.DMPStateOne`); ``state`` gives a batch-of-one copy.
     """
 
     def __init__(self, primitive: Primitive, *, model: CouplingModel | None = None,
@@ -205,22 +210,32 @@ class DMPController:
         amplitude = 1.0
         if self.primitive.config.scale_amplitude:
             amplitude = float(np.linalg.norm(goal - start)) / self.primitive.amplitude
-        self.state = DMPState.initial(self.frame.points_to_local(start)[None],
-                                      self.frame.points_to_local(goal)[None], self.duration, amplitude)
+        self._s = DMPStateOne(self.frame.points_to_local(start).tolist(), self.frame.points_to_local(goal).tolist(),
+                              self.duration, amplitude)
         self.time = 0.0
         self.step_index = 0
         self.start_world, self.goal_world = start, goal
         self._update_local_obstacles()
 
+    @property
+    def state(self) -> DMPState:
+        """A batch-of-one copy of the current state, local frame."""
+        return self._s.as_batch()
+
+    def local_state(self) -> tuple[list[float], list[float], list[float]]:
+        """(position, velocity, goal G) of the current state, local frame."""
+        return list(self._s.y), list(self._s.yd), list(self._s.goal)
+
     def set_goal(self, goal: ArrayLike) -> None:
         """Move the goal G (world frame) during the movement; g follows through its filter."""
         self.goal_world = as_point(goal, "goal")
-        self.state.goal = self.frame.points_to_local(self.goal_world)[None]
+        self._s.goal = self.frame.points_to_local(self.goal_world).tolist()
 
     def set_duration(self, duration: float) -> None:
         """Change the movement's duration T (s) from now on (temporal scaling)."""
+        tau_r = float(tau_reciprocal(duration))
         self.duration = float(duration)
-        self.state.tau_r = np.atleast_1d(tau_reciprocal(self.duration)).astype(float)
+        self._s.tau_r = tau_r
 
     def set_obstacles(self, obstacle_points: Sequence[ArrayLike]) -> None:
         """Replace the obstacle estimate: one (P, 3) world-frame point array per obstacle."""
@@ -239,29 +254,37 @@ class DMPController:
     def finished(self) -> bool:
         return self.step_index >= n_steps(self.duration, self.dt)
 
-    def coupling(self) -> NDArray[np.float64]:
-        """The post-processed C_t (3,) for the current state, local frame."""
+    def coupling(self, *, check_finite: bool = False) -> NDArray[np.float64]:
+        """The post-processed C_t (3,) for the current state, local frame.
+
+        With ``check_finite`` a NaN or Inf from the model raises :class:`NonFiniteCoupling` before
+        post-processing could hide it (the control loop stops the arm on it).
+        """
         total = np.zeros(3)
-        if isinstance(self.model, NoCoupling):
+        if isinstance(self.model, NoCoupling) or not self._obstacles_local:
             return total
-        s = self.state
-        y, yd, goal = s.y[0], s.yd[0], s.goal[0]
+        s, post = self._s, self.post
+        y, yd, goal = np.array(s.y), np.array(s.yd), np.array(s.goal)
         one = getattr(self.model, "coupling_term_one", None)
         for pts, centroid, x_min, x_max in self._obstacles_local:
+            if post.drop_beyond_goal and goal[0] < x_min:
+                continue  # post-processing would zero it: skip the model
             if one is not None:
                 ct = np.array(one(y, yd, pts, centroid, self.duration), dtype=float)
             else:
-                ct = np.array(self.model.coupling_term(s.y, s.yd, pts[None], self.duration)[0], dtype=float)
-            total += self.post.apply_one(ct, y, x_min, x_max, goal)
+                ct = np.array(self.model.coupling_term(y[None], yd[None], pts[None], self.duration)[0], dtype=float)
+            if check_finite and not np.all(np.isfinite(ct)):
+                raise NonFiniteCoupling(f"coupling model {self.model.name!r} returned {ct.tolist()}")
+            total += post.apply_one(ct, y, x_min, x_max, goal)
         return total
 
     def step(self, coupling: ArrayLike | None = None) -> StepOutput:
         """Advance one step. ``coupling`` (3,), local frame, overrides the model's term if given."""
         ct = self.coupling() if coupling is None else np.asarray(coupling, dtype=float).reshape(3)
-        dmp_step(self.primitive.config, self.primitive.weights, self.state, ct[None], self.dt)
+        s = self._s
+        dmp_step_one(self.primitive.config, self.primitive.weights, s, ct.tolist(), self.dt)
         self.step_index += 1
         self.time += self.dt
-        s = self.state
         rot = self.frame.rotation
-        return StepOutput(position=rot @ s.y[0] + self.frame.origin, velocity=rot @ s.yd[0],
-                          acceleration=rot @ s.ydd[0], coupling=ct, time=self.time, finished=self.finished)
+        return StepOutput(position=rot @ s.y + self.frame.origin, velocity=rot @ s.yd,
+                          acceleration=rot @ s.ydd, coupling=ct, time=self.time, finished=self.finished)

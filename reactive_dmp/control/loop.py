@@ -44,23 +44,15 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
-from ..coupling import CouplingModel, NeuralCoupling, NoCoupling
+from ..coupling import CouplingModel, NoCoupling
 from ..dmp import Primitive
 from ..frames import as_point
 from ..obstacles import Obstacle
-from ..planning import DMPController
+from ..planning import DMPController, NonFiniteCoupling
 from ..postprocess import PostProcessing
 from ..robot import DLSIK, IKConfig, RobotModel
 from ..robot.clearance import min_clearance
-from ._fast import (
-    CapsuleKinematics,
-    FastDMP,
-    FastMLP,
-    LocalObstacle,
-    capsule_sphere_clearance,
-    features_one,
-    sphere_params,
-)
+from ._fast import CapsuleKinematics, capsule_sphere_clearance, sphere_params
 from .tracker import ObstacleEstimate, ObstacleTracker
 
 __all__ = ["ControlLoop", "LoopConfig", "LoopSnapshot", "LoopStatus", "MovementStats", "TickStats"]
@@ -103,7 +95,8 @@ class LoopConfig:
         clearance_spacing_m: sample spacing for the whole-arm clearance of non-sphere obstacles, m.
         settle_speed: reference speed below which a movement past its duration counts as finished, m/s.
         spin_s: busy-wait before each release in real time (sleep until then), s.
-        fast: use the single-state fast paths (``False``: the library's batched functions).
+        fast: with spheres only, compute the whole-arm clearance exactly from one kinematics pass
+            (``False``: the library's sampled ``robot.clearance.min_clearance``).
         start_tolerance_m: largest accepted IK error of the start pose at ``reset``, m.
     """
 
@@ -295,9 +288,6 @@ class ControlLoop:
 
         self.controller = DMPController(primitive, model=self.model, post=self.post, dt=self.dt)
         self._fast = cfg.fast
-        self._fdmp = FastDMP(self.controller)
-        self._fmlp = FastMLP(self.model.params) if cfg.fast and type(self.model) is NeuralCoupling else None
-        self._feat = np.empty(17)
 
         self._lock = threading.Lock()
         self._tick_lock = threading.Lock()
@@ -344,8 +334,6 @@ class ControlLoop:
         self._ref_vel = [0.0, 0.0, 0.0]
         self._est: ObstacleEstimate | None = None
         self._est_seq = -1
-        self._est_local: list[LocalObstacle] = []
-        self._local_cache: dict[int, tuple[Obstacle, LocalObstacle]] = {}
         self._true_version = -1
         self._true: Mapping[str, Obstacle] = MappingProxyType({})
         self._true_list: list[Obstacle] = []
@@ -589,7 +577,6 @@ class ControlLoop:
         elif k == "goal":
             self._goal = cmd.args[0]
             self.controller.set_goal(self._goal)
-            self._fdmp.refresh()
             if st is LoopStatus.FINISHED:
                 self._status = LoopStatus.RUNNING
         elif k == "start":
@@ -597,7 +584,6 @@ class ControlLoop:
         elif k == "duration":
             self._duration = cmd.args[0]
             self.controller.set_duration(self._duration)
-            self._fdmp.refresh()
         else:  # pragma: no cover
             raise ValueError(f"unknown command {k!r}")
 
@@ -618,7 +604,6 @@ class ControlLoop:
                      duration: float, run: bool) -> None:
         self._start, self._goal, self._duration = start, goal, duration
         self.controller.reset(start, goal, duration)
-        self._fdmp.load()
         self._q = q0.copy()
         self._q_cmd = q0.copy()
         self._qd = np.zeros(self.robot.nv)
@@ -640,7 +625,7 @@ class ControlLoop:
         self._mv_t0 = self._time
         self._trail_n = 0
         if self._est is not None:
-            self._load_estimate(self._est, frame_changed=True)
+            self._load_estimate(self._est)
 
     # ================================================================ the tick
     def _realtime(self, stop: threading.Event, seconds: float | None) -> None:
@@ -723,16 +708,10 @@ class ControlLoop:
             return "non-finite coupling output", None
         self._ct = ct
         if scale > 0.0:
-            if self._fast:
-                fd = self._fdmp
-                fd.step(ct, self.dt * scale)
-                ref, vel = fd.to_world(fd.y), fd.to_world(fd.yd, True)
-                dmp_time = fd.time
-            else:
-                self.controller.dt = self.dt * scale
-                out = self.controller.step(np.asarray(ct))
-                self.controller.dt = self.dt
-                ref, vel, dmp_time = out.position.tolist(), out.velocity.tolist(), self.controller.time
+            self.controller.dt = self.dt * scale
+            out = self.controller.step(np.asarray(ct))
+            self.controller.dt = self.dt
+            ref, vel, dmp_time = out.position.tolist(), out.velocity.tolist(), self.controller.time
             if not all(map(math.isfinite, ref)):
                 return "non-finite DMP reference", None
             self._ref = ref
@@ -747,60 +726,16 @@ class ControlLoop:
             return "non-finite IK result", None
         return None, q_new
 
-    def _state_local(self) -> tuple[list[float], list[float], list[float]]:
-        if self._fast:
-            fd = self._fdmp
-            return fd.y, fd.yd, fd.goal
-        s = self.controller.state
-        return s.y[0].tolist(), s.yd[0].tolist(), s.goal[0].tolist()
-
     def _coupling(self) -> list[float] | None:
         """C_t (3 floats, local frame), or None if the model's raw output is not finite."""
-        obstacles = self._est_local
-        if not obstacles or type(self.model) is NoCoupling:
-            return [0.0, 0.0, 0.0]
-        y, yd, goal = self._state_local()
-        post = self.post
-        duration = self._duration
-        t0 = t1 = t2 = 0.0
-        if self._fmlp is not None:
-            for obs in obstacles:
-                if post.drop_beyond_goal and goal[0] < obs.x_min:
-                    continue
-                c0, c1, c2 = self._fmlp(features_one(self._feat, y, yd, obs, duration)).tolist()
-                if not (math.isfinite(c0) and math.isfinite(c1) and math.isfinite(c2)):
-                    return None
-                if post.zero_x:
-                    c0 = 0.0
-                if post.fade_past_obstacle:
-                    past = y[0] - obs.x_max
-                    if past > 0.0:
-                        k = math.exp(-post.fade_gain * past * past)
-                        c0, c1, c2 = c0 * k, c1 * k, c2 * k
-                t0, t1, t2 = t0 + c0, t1 + c1, t2 + c2
-            return [t0, t1, t2]
-        p, v, g = np.array([y]), np.array([yd]), np.array([goal])
-        total = np.zeros(3)
-        for obs in obstacles:
-            raw = np.array(self.model.coupling_term(p, v, obs.points, duration), dtype=float).reshape(1, 3)
-            if not np.isfinite(raw).all():
-                return None
-            total += post.apply(raw, p, obs.points, g)[0]
-        return total.tolist()
+        try:
+            return self.controller.coupling(check_finite=True).tolist()
+        except NonFiniteCoupling:
+            return None
 
-    def _load_estimate(self, est: ObstacleEstimate, frame_changed: bool = False) -> None:
-        """Map the estimate's points to the local frame (reusing the previous frame's unchanged ones)."""
-        frame = self.controller.frame
-        cache = {} if frame_changed else self._local_cache
-        new: dict[int, tuple[Obstacle, LocalObstacle]] = {}
-        local = []
-        for o in est.obstacles:
-            hit = cache.get(id(o))
-            lo = hit[1] if hit is not None and hit[0] is o else LocalObstacle(frame.points_to_local(o.points()))
-            new[id(o)] = (o, lo)
-            local.append(lo)
-        self._local_cache = new
-        self._est_local = local
+    def _load_estimate(self, est: ObstacleEstimate) -> None:
+        """Hand the new estimate to the DMP controller (which maps it to the movement's local frame)."""
+        self.controller.set_obstacles([o.points() for o in est.obstacles])
         self._est_seq = est.seq
 
     def _begin_brake(self, status: LoopStatus, reason: str) -> None:
@@ -904,10 +839,9 @@ class ControlLoop:
                 self._misses += missed
                 if wake > self._max_wake:
                     self._max_wake = wake
-            fd = self._fdmp if self._fast else None
             self._pub = (self._tick_count, now, st, self._reason, self._q, self._qd, self._q_cmd, self._ee,
                          self._ref, self._ref_vel, self._start, self._goal, self._ct, self._scale,
-                         fd.time if fd is not None else self.controller.time, self._duration, self._true,
+                         self.controller.time, self._duration, self._true,
                          self._est, self._ee_clear, self._arm_clear, self._arm_link, self._track_err,
                          (self._mv_max_err, self._mv_min_ee, self._mv_min_arm, self._mv_min_link,
                           self._ee_hits, self._arm_hits, now - self._mv_t0))

@@ -125,9 +125,9 @@ def test_single_state_path_equals_the_batched_one(authors_network):
 
     rng = np.random.default_rng(3)
     post = PostProcessing()
-    for _ in range(50):
+    for k in range(60):
         p, v = rng.normal(size=3) * 0.3, rng.normal(size=3)
-        pts = rng.normal(size=(35, 3)) * 0.1
+        pts = rng.normal(size=((1, 2, 35)[k % 3], 3)) * 0.1
         f_one = obstacle_features_one(p, v, pts, pts.mean(axis=0), 1.3)
         np.testing.assert_allclose(f_one, obstacle_features(p[None], v[None], pts, 1.3)[0], atol=1e-14)
         np.testing.assert_allclose(authors_network.params.forward_one(f_one),
@@ -136,3 +136,5 @@ def test_single_state_path_equals_the_batched_one(authors_network):
         goal = np.array([rng.uniform(-0.5, 1.0), 0, 0])
         np.testing.assert_allclose(post.apply_one(ct.copy(), p, pts[:, 0].min(), pts[:, 0].max(), goal),
                                    post.apply(ct[None].copy(), p[None], pts, goal)[0], atol=1e-15)
+    still = obstacle_features_one(np.zeros(3), np.zeros(3), np.ones((3, 3)), np.ones(3), 1.6)
+    assert still[16] == -1.0
