@@ -42,4 +42,4 @@ def register(sub: argparse._SubParsersAction) -> None:
     gen.set_defaults(func=_demos_generate)
     _optional("reactive_dmp.experiments.cli", sub)
     _optional("reactive_dmp.control.cli", sub)
-    _optional("bench.cli", sub)
+    _optional("reactive_dmp.cli_bench", sub)
