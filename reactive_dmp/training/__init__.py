@@ -3,7 +3,7 @@
 Public API:
 
 - :func:`train_coupling_network` -> :class:`TrainingResult` (REFERENCE §5), :class:`TrainingCancelled`,
-  :func:`nmse_per_axis`.
+  :func:`reactive_dmp.metrics.nmse`.
 - :func:`rai2014_features`, :func:`fit_rai2014` -> :class:`Rai2014Coupling` (REFERENCE §7).
 
 All arrays are in the DMP's local frame, SI units; coupling terms in the units of the forcing term.
@@ -11,7 +11,7 @@ All arrays are in the DMP's local frame, SI units; coupling terms in the units o
 
 from .adam import AdamConfig
 from .lm import LMConfig
-from .nn import TrainingCancelled, TrainingResult, nmse_per_axis, train_coupling_network
+from .nn import TrainingCancelled, TrainingResult, train_coupling_network
 from .rai2014 import Rai2014Coupling, fit_rai2014, rai2014_features
 
 __all__ = [
@@ -21,7 +21,6 @@ __all__ = [
     "TrainingCancelled",
     "TrainingResult",
     "fit_rai2014",
-    "nmse_per_axis",
     "rai2014_features",
     "train_coupling_network",
 ]

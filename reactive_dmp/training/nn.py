@@ -31,41 +31,19 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..coupling import MinMaxMLP, NeuralCoupling
+from ..metrics import nmse
 from ._mlp import INIT_METHODS, Layout, init_theta
 from .adam import AdamConfig, train_adam
 from .lm import LMConfig, train_lm
 
 ALGORITHMS = ("lm", "adam")
 MIN_SAMPLES = 10
-#: Variance below which an axis counts as constant in :func:`nmse_per_axis`.
-VAR_FLOOR = 1e-12
 
 ProgressCallback = Callable[[float, dict[str, Any]], None]
 
 
 class TrainingCancelled(Exception):
     """Raised by :func:`train_coupling_network` when its ``cancel()`` callable returns True."""
-
-
-def nmse_per_axis(pred: ArrayLike, target: ArrayLike) -> NDArray[np.float64]:
-    """Normalised mean squared error per output axis.
-
-    Args:
-        pred, target: (N, K) arrays.
-
-    Returns:
-        (K,) ``mean((pred - target)^2, axis=0) / var(target, axis=0)``; an axis whose target
-        variance is below :data:`VAR_FLOOR` is divided by ``VAR_FLOOR`` instead (so a constant
-        target fitted exactly gives 0 and anything else a large, finite number).
-    """
-    pred, target = np.asarray(pred, dtype=float), np.asarray(target, dtype=float)
-    if pred.shape != target.shape or pred.ndim != 2:
-        raise ValueError(f"pred {pred.shape} and target {target.shape} must be equal (N, K) shapes")
-    if pred.shape[0] == 0:
-        raise ValueError("nmse of an empty set")
-    mse = np.mean((pred - target) ** 2, axis=0)
-    var = np.var(target, axis=0)
-    return mse / np.maximum(var, VAR_FLOOR)
 
 
 @dataclass
@@ -305,8 +283,8 @@ def train_coupling_network(
                                    x_offset=scaler.x_offset, x_gain=scaler.x_gain, y_offset=scaler.y_offset,
                                    y_gain=scaler.y_gain, x_ymin=scaler.x_ymin, y_ymin=scaler.y_ymin,
                                    output_activation=output_activation)
-                nm_tr = nmse_per_axis(params.forward(x_fit), y_fit)
-                nm_te = nmse_per_axis(params.forward(x_test), y_test)
+                nm_tr = nmse(params.forward(x_fit), y_fit)
+                nm_te = nmse(params.forward(x_test), y_test)
                 attempts.append({"restart": r, "epochs": hist.epochs, "best_epoch": hist.best_epoch,
                                  "stop_reason": hist.stop_reason, "nmse_train": nm_tr.tolist(),
                                  "nmse_test": nm_te.tolist(), "seconds": time.perf_counter() - t_r})

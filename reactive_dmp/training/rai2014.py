@@ -39,7 +39,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..coupling import write_json_atomic
-from .nn import MIN_SAMPLES, nmse_per_axis, split_indices
+from ..metrics import nmse
+from .nn import MIN_SAMPLES, split_indices
 
 FORMAT = "reactive_dmp.rai2014/1"
 REFERENCE_DURATION = 0.5  # s
@@ -347,12 +348,12 @@ def fit_rai2014(
     model = Rai2014Coupling(betas=b_grid, ks=k_grid, k3s=k3_grid, axes=axes)
     meta: dict[str, Any] = {
         "n_train": int(tr.size), "n_test": int(te.size), "seed": int(seed),
-        "nmse_train": nmse_per_axis(model.predict_features(phi[tr]), y[tr]).tolist(),
+        "nmse_train": nmse(model.predict_features(phi[tr]), y[tr]).tolist(),
         "kept": [int(ax.kept.size) for ax in axes], "nonzero": [ax.n_nonzero for ax in axes],
         "condition_number": [_finite_or_none(ax.condition_number) for ax in axes],
         "max_condition": float(max_condition), "threshold_lambda": float(threshold_lambda),
     }
     if te.size:
-        meta["nmse_test"] = nmse_per_axis(model.predict_features(phi[te]), y[te]).tolist()
+        meta["nmse_test"] = nmse(model.predict_features(phi[te]), y[te]).tolist()
     model.metadata = meta
     return model

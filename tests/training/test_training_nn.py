@@ -9,8 +9,9 @@ import pytest
 import torch
 
 from reactive_dmp.coupling import MinMaxMLP, NeuralCoupling, load_authors_network
+from reactive_dmp.metrics import nmse
 from reactive_dmp.torch_nets import MinMaxMLPModule
-from reactive_dmp.training import LMConfig, TrainingCancelled, nmse_per_axis, train_coupling_network
+from reactive_dmp.training import LMConfig, TrainingCancelled, train_coupling_network
 
 
 @pytest.fixture(scope="module")
@@ -29,7 +30,7 @@ def test_lm_fits_real_data(lm_result, real_xy) -> None:
     assert np.intersect1d(r.train_index, r.test_index).size == 0
     # The reported NMSE is that of the returned network.
     X, Y = real_xy
-    np.testing.assert_allclose(nmse_per_axis(r.params.forward(X[r.test_index]), Y[r.test_index]), r.nmse_test)
+    np.testing.assert_allclose(nmse(r.params.forward(X[r.test_index]), Y[r.test_index]), r.nmse_test)
     meta = r.params.metadata
     assert meta["algorithm"] == "lm" and meta["seed"] == 0 and meta["restarts_used"] == r.restarts_used
     assert len(r.train_mse) == len(r.val_mse) == r.epochs + 1
@@ -121,16 +122,16 @@ def test_adam_trains_and_is_repeatable(real_xy) -> None:
 def test_authors_network_nmse_on_real_samples(real_xy, authors_net_dir) -> None:
     X, Y = real_xy
     net = load_authors_network(authors_net_dir)
-    nm = nmse_per_axis(net.forward(X), Y)
+    nm = nmse(net.forward(X), Y)
     print(f"\nauthors' cyl_multi_settings net on the 823 samples: NMSE {np.round(nm, 3)}")
     assert nm.shape == (3,) and np.all(np.isfinite(nm))
 
 
 def test_nmse_guards_constant_target() -> None:
     t = np.column_stack([np.ones(5), np.arange(5.0)])
-    nm = nmse_per_axis(t, t)
+    nm = nmse(t, t)
     assert np.all(nm == 0)
-    assert np.isfinite(nmse_per_axis(t + 1.0, t)).all()
+    assert np.isfinite(nmse(t + 1.0, t)).all()
 
 
 @pytest.mark.parametrize(
