@@ -192,12 +192,18 @@ def main(argv: list[str] | None = None) -> int:
         proc, url = start_server(Path(tmp.name), token)
         print(f"# started server {url} (pid {proc.pid}, data {tmp.name})")
     try:
+        probe = httpx.Client(base_url=url, timeout=30)
+        m0, t0 = loop_counts(probe)
         seq = sequential(url, args.requests, args.every)
+        m1, t1 = loop_counts(probe)
         print(f"plan latency, sequential, {len(seq)} requests: median {pct(seq, 50):.1f} ms, "
-              f"p99 {pct(seq, 99):.1f} ms   (target median <= 20 ms)")
+              f"p99 {pct(seq, 99):.1f} ms   (target median <= 20 ms); loop misses {m1 - m0} of {t1 - t0} ticks")
         n, dt, lat = concurrent(url, args.clients, args.seconds, args.every)
+        m2, t2 = loop_counts(probe)
         print(f"plan throughput, {args.clients} clients, {dt:.1f} s: {n / dt:.1f} req/s, latency median "
-              f"{pct(lat, 50):.1f} ms, p99 {pct(lat, 99):.1f} ms   (target >= 100 req/s)")
+              f"{pct(lat, 50):.1f} ms, p99 {pct(lat, 99):.1f} ms   (target >= 100 req/s); "
+              f"loop misses {m2 - m1} of {t2 - t1} ticks")
+        probe.close()
         if not args.skip_training:
             if not token:
                 print("loop during training: skipped (no token)")

@@ -43,8 +43,14 @@ class Settings(BaseSettings):
     sim_rate_hz: float = Field(default=300.0, gt=0, le=2000)
     sim_enabled: bool = True
     sim_autostart: bool = False
+    switch_interval_s: float | None = Field(
+        default=0.0005, gt=0, le=0.1,
+        description="sys.setswitchinterval while the loop runs: a shorter GIL slice lets the 300 Hz loop "
+                    "thread preempt request threads sooner (None keeps Python's 5 ms)")
     max_ws_rate_hz: float = Field(default=60.0, gt=0, le=240)
     max_plan_scenes: int = Field(default=256, gt=0)
+    plan_workers: int = Field(default=1, ge=0, le=16,
+                              description="worker processes for rollouts (0 = in the server process)")
     plan_batch_window_ms: float = Field(default=2.0, ge=0, le=50)
     training_max_epochs: int | None = Field(default=None, gt=0, description="cap on a job's epochs, None = library")
 

@@ -8,6 +8,7 @@ usable in-process without HTTP: the frontend binds to the same ``Services`` obje
 from __future__ import annotations
 
 import logging
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -48,6 +49,9 @@ class Services:
         self.models.load_active_from_db()
         self.training.start()
         if self.simulation is not None:
+            if self.settings.switch_interval_s is not None:
+                self.extras["previous_switch_interval"] = sys.getswitchinterval()
+                sys.setswitchinterval(self.settings.switch_interval_s)
             self.simulation.start()
 
     def _register_default_model(self) -> None:
@@ -70,6 +74,8 @@ class Services:
     def close(self) -> None:
         if self.simulation is not None:
             self.simulation.close()
+            if "previous_switch_interval" in self.extras:
+                sys.setswitchinterval(self.extras.pop("previous_switch_interval"))
         self.training.close()
         self.plan.close()
         self.storage.close()
@@ -102,7 +108,7 @@ def build_services(settings: Settings) -> Services:
         models=registry,
         training=TrainingService(storage, registry, max_epochs_cap=settings.training_max_epochs),
         plan=PlanService(registry, max_scenes=settings.max_plan_scenes,
-                         batch_window_s=settings.plan_batch_window_ms / 1000.0),
+                         batch_window_s=settings.plan_batch_window_ms / 1000.0, workers=settings.plan_workers),
     )
     if settings.sim_enabled:
         try:

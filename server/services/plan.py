@@ -11,11 +11,13 @@ endpoints while an obstacle is dragged.
 
 from __future__ import annotations
 
+import multiprocessing as mp
 import threading
 import time
 from collections import OrderedDict
 from collections.abc import Sequence
-from concurrent.futures import Future
+from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -29,7 +31,7 @@ from reactive_dmp.obstacles import Obstacle, obstacle_from_dict
 from reactive_dmp.planning import rollout
 from reactive_dmp.postprocess import PostProcessing
 
-from .errors import Conflict
+from .errors import Conflict, Unavailable
 from .models import ActiveModel, ModelRegistry
 
 MAX_DURATION_S = 20.0
@@ -147,10 +149,18 @@ def _finite(x: NDArray[np.float64]) -> list[Any]:
 class PlanService:
     """Plans scenes with the active (or a given) model; thread-safe, usable without HTTP."""
 
-    def __init__(self, registry: ModelRegistry, *, max_scenes: int = 256, batch_window_s: float = 0.002) -> None:
+    def __init__(self, registry: ModelRegistry, *, max_scenes: int = 256, batch_window_s: float = 0.002,
+                 workers: int = 0) -> None:
         self.registry = registry
         self.max_scenes = max_scenes
         self.batch_window_s = batch_window_s
+        self.workers = int(workers)
+        self._pool: ProcessPoolExecutor | None = None
+        self._pool_lock = threading.Lock()
+        self._slots = threading.Semaphore(max(self.workers, 1))
+        self._art_json: OrderedDict[int, tuple[ModelArtifact, dict[str, Any]]] = OrderedDict()
+        if self.workers > 0:
+            self._get_pool()
         self._queue: list[_Item] = []
         self._cv = threading.Condition()
         self._closed = False
@@ -165,6 +175,35 @@ class PlanService:
             self._closed = True
             self._cv.notify_all()
         self._thread.join(2.0)
+        with self._pool_lock:
+            pool, self._pool = self._pool, None
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
+
+    def _get_pool(self) -> ProcessPoolExecutor:
+        with self._pool_lock:
+            if self._pool is None:
+                from ..plan_worker import warm_up
+
+                self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=mp.get_context("spawn"))
+                for _ in range(self.workers):
+                    self._pool.submit(warm_up)
+            return self._pool
+
+    def _drop_pool(self, pool: ProcessPoolExecutor) -> None:
+        with self._pool_lock:
+            if self._pool is pool:
+                self._pool = None
+        pool.shutdown(wait=False, cancel_futures=True)
+
+    def _artifact_json(self, art: ModelArtifact) -> dict[str, Any]:
+        found = self._art_json.get(id(art))
+        if found is None or found[0] is not art:
+            found = (art, art.to_json_dict())
+            self._art_json[id(art)] = found
+            while len(self._art_json) > 16:
+                self._art_json.popitem(last=False)
+        return found[1]
 
     # --- public ------------------------------------------------------------------------------------
 
@@ -275,15 +314,20 @@ class PlanService:
                     return
             if self.batch_window_s > 0:
                 time.sleep(self.batch_window_s)
+            # wait for a free worker: requests arriving meanwhile join this batch
+            self._slots.acquire()
             with self._cv:
                 items, self._queue = self._queue, []
             groups: dict[tuple[Any, ...], list[_Item]] = {}
             for it in items:
                 groups.setdefault(it.key, []).append(it)
-            for group in groups.values():
+            for k, group in enumerate(groups.values()):
+                if k > 0:
+                    self._slots.acquire()
                 self._run_group(group)
 
     def _run_group(self, group: list[_Item]) -> None:
+        """Run one batched rollout (in the worker process when there is one); releases a slot when done."""
         first = group[0]
         try:
             starts = np.stack([it.scene.start for it in group])
@@ -291,16 +335,43 @@ class PlanService:
             durations = np.array([it.scene.duration for it in group])
             n_obs = len(first.scene.obstacles) if first.coupled else 0
             obstacle_points = [np.stack([it.scene.points[k] for it in group]) for k in range(n_obs)]
+            if self.workers > 0:
+                from ..plan_worker import run_rollout
+
+                pool = self._get_pool()
+                fut = pool.submit(run_rollout, (first.key[1], id(first.artifact)), self._artifact_json(first.artifact),
+                                  first.coupled, first.post.to_dict(), starts, goals, durations, obstacle_points)
+                fut.add_done_callback(lambda f: self._deliver(group, f, pool))
+                return
             model = first.artifact.coupling_model() if first.coupled else NoCoupling()
             r = rollout(first.artifact.primitive, starts, goals, durations=durations, obstacle_points=obstacle_points,
                         model=model, post=first.post)
-            self.stats["rollouts"] += 1
+            arrays = {"positions": r.positions, "velocities": r.velocities, "coupling": r.coupling,
+                      "n_steps": r.n_steps, "rotations": r.rotations, "origins": r.origins}
         except Exception as exc:
+            self._slots.release()
             for it in group:
                 it.future.set_exception(exc)
             return
+        self._slots.release()
+        self._split(group, arrays)
+
+    def _deliver(self, group: list[_Item], fut: Future, pool: ProcessPoolExecutor) -> None:
+        self._slots.release()
+        exc = fut.exception()
+        if exc is not None:
+            if isinstance(exc, BrokenProcessPool):
+                self._drop_pool(pool)
+                exc = Unavailable("the planning worker process died; retry the request")
+            for it in group:
+                it.future.set_exception(exc)
+            return
+        self._split(group, fut.result())
+
+    def _split(self, group: list[_Item], r: dict[str, Any]) -> None:
+        self.stats["rollouts"] += 1
         for i, it in enumerate(group):
-            n = int(r.n_steps[i])
-            it.future.set_result(_Unroll(positions=r.positions[i, :n], velocities=r.velocities[i, :n],
-                                         coupling=r.coupling[i, :n], n_steps=n, rotation=r.rotations[i],
-                                         origin=r.origins[i]))
+            n = int(r["n_steps"][i])
+            it.future.set_result(_Unroll(positions=r["positions"][i, :n], velocities=r["velocities"][i, :n],
+                                         coupling=r["coupling"][i, :n], n_steps=n, rotation=r["rotations"][i],
+                                         origin=r["origins"][i]))
