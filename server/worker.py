@@ -81,9 +81,11 @@ def _train(db_path: str, job_id: int, params: dict[str, Any], queue: Any, cancel
             pending.clear()
 
     options: dict[str, Any] = {}
-    for key in ("max_epochs", "restarts"):
+    for key in ("max_epochs", "restarts", "candidates", "augment"):
         if params.get(key) is not None:
             options[key] = int(params[key])
+    if params.get("select") is not None:
+        options["select"] = str(params["select"])
     if params.get("algorithm", "nn") != "rai2014":
         options["num_threads"] = 1
     artifact = train_from_demonstrations(

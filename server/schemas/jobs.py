@@ -23,6 +23,10 @@ class JobCreate(BaseModel):
     name: str | None = Field(default=None, max_length=100)
     max_epochs: int | None = Field(default=None, ge=1, le=10000)
     restarts: int | None = Field(default=None, ge=1, le=20)
+    select: Literal["first", "closed_loop"] | None = Field(
+        default=None, description="network selection of train_from_demonstrations (default: the library's)")
+    candidates: int | None = Field(default=None, ge=1, le=20, description="closed-loop selection: max trainings")
+    augment: int | None = Field(default=None, ge=0, le=20, description="input-noise copies of the training rows")
     primitive: Literal["auto", "fit", "active"] = Field(
         default="auto", description="fit the baseline from stored baseline demos, take the active model's, "
                                     "or auto (fit when baseline demos exist)")

@@ -125,6 +125,12 @@ class SimulationService:
                 loop.run()
             except RuntimeError:
                 loop.reset(run=True)
+        # ControlLoop queues commands for its thread and stops waiting after ~1 s; on a loaded machine
+        # the reply could precede the command, so wait (briefly) until the loop shows it.
+        deadline = time.monotonic() + 3.0
+        while loop.status not in (LoopStatus.RUNNING, LoopStatus.FINISHED, LoopStatus.SAFETY_STOP) and \
+                time.monotonic() < deadline:
+            time.sleep(0.005)
         return self.summary()
 
     def pause(self) -> dict[str, Any]:

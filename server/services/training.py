@@ -48,6 +48,9 @@ class JobParams:
     max_epochs: int | None = None
     restarts: int | None = None
     primitive: str = "auto"
+    select: str | None = None
+    candidates: int | None = None
+    augment: int | None = None
 
     def check(self) -> None:
         if self.algorithm not in ALGORITHMS:
