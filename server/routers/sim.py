@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING, Any
 from fastapi import APIRouter, Query, WebSocket, WebSocketDisconnect, status
 
 from ..deps import RequireToken, ServicesDep
-from ..schemas.sim import ObstacleCreated, PointBody, SimObstacleCreate, SimObstacleUpdate
+from ..schemas.sim import CouplingBody, DurationBody, ObstacleCreated, PointBody, SimObstacleCreate, SimObstacleUpdate
 from ..security import tokens_equal
 from ..services import Services, Unavailable
 
@@ -55,6 +55,21 @@ def put_goal(body: PointBody, services: ServicesDep) -> dict[str, Any]:
 @router.put("/start", dependencies=[RequireToken], summary="Move the start (applies at the next reset)")
 def put_start(body: PointBody, services: ServicesDep) -> dict[str, Any]:
     return _sim(services).set_start(body.position)
+
+
+@router.put("/duration", dependencies=[RequireToken], summary="Change the movement's duration T (s)")
+def put_duration(body: DurationBody, services: ServicesDep) -> dict[str, Any]:
+    return _sim(services).set_duration(body.duration)
+
+
+@router.get("/coupling", summary="Whether the loop applies the coupling term, and its post-processing")
+def get_coupling(services: ServicesDep) -> dict[str, Any]:
+    return _sim(services).coupling()
+
+
+@router.put("/coupling", dependencies=[RequireToken], summary="Switch the coupling term / post-processing steps")
+def put_coupling(body: CouplingBody, services: ServicesDep) -> dict[str, Any]:
+    return _sim(services).set_coupling(body.enabled, body.post_processing)
 
 
 @router.post("/obstacles", status_code=status.HTTP_201_CREATED, response_model=ObstacleCreated,

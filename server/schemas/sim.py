@@ -37,3 +37,13 @@ class SimState(BaseModel):
 class ObstacleCreated(BaseModel):
     id: str
     obstacle: dict[str, Any]
+
+
+class DurationBody(BaseModel):
+    duration: float = Field(gt=0, description="movement duration T, s")
+
+
+class CouplingBody(BaseModel):
+    enabled: bool | None = Field(default=None, description="coupling term on/off")
+    post_processing: dict[str, bool | float] | None = Field(
+        default=None, description="zero_x, fade_past_obstacle, drop_beyond_goal, finite_only, fade_gain")

@@ -13,12 +13,15 @@ import logging
 import math
 import threading
 import time
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
 
 from reactive_dmp.control import ControlLoop, LoopConfig, LoopStatus, ObstacleTracker
+from reactive_dmp.coupling import NoCoupling
 from reactive_dmp.obstacles import obstacle_from_dict
+from reactive_dmp.postprocess import PostProcessing
 from reactive_dmp.robot import RobotModel
 
 from .errors import Conflict, NotFound
@@ -57,6 +60,10 @@ class SimulationService:
         self._start_point: np.ndarray | None = None
         self._goal_point: np.ndarray | None = None
         self._state_cache: tuple[float, dict[str, Any], ControlLoop | None] | None = None
+        self._coupling_enabled = True
+        self._post_flags: dict[str, Any] = {}
+        self._duration: float | None = None
+        self._artifact: Any = None
         registry.subscribe(self._on_active_model)
 
     # --- life cycle --------------------------------------------------------------------------------
@@ -98,13 +105,20 @@ class SimulationService:
             art = active.artifact
             loop = ControlLoop(self._robot, art.primitive, model=art.coupling_model(), post=art.post_processing,
                                tracker=self.tracker, config=LoopConfig(rate_hz=self.rate_hz),
-                               start=self._start_point, goal=self._goal_point)
+                               start=self._start_point, goal=self._goal_point, duration=self._duration)
         except ValueError as exc:
             self._error = f"cannot build the loop for model {active.id}: {exc}"
             log.error("%s", self._error)
             return
+        self._apply_coupling(loop, art)
         loop.start()
         self._loop, self._model_id, self._error = loop, active.id, None
+        self._artifact = art
+
+    def _apply_coupling(self, loop: ControlLoop, art: Any) -> None:
+        """The coupling switch and post-processing flags on a loop (its public ``model`` / ``post``)."""
+        loop.post = replace(art.post_processing, **self._post_flags)
+        loop.model = art.coupling_model() if self._coupling_enabled else NoCoupling()
 
     def _require(self) -> ControlLoop:
         loop = self._loop
@@ -154,6 +168,36 @@ class SimulationService:
         loop.reset(start=p)
         self._start_point = p
         return self.summary()
+
+    def set_duration(self, duration: float) -> dict[str, Any]:
+        """The movement's duration T (s), from now on (kept across model swaps)."""
+        d = float(duration)
+        if not (math.isfinite(d) and 0.05 <= d <= 60.0):
+            raise ValueError(f"duration must lie in [0.05, 60] s, got {duration}")
+        self._require().set_duration(d)
+        self._duration = d
+        return self.summary()
+
+    def set_coupling(self, enabled: bool | None = None, post_processing: dict[str, Any] | None = None
+                     ) -> dict[str, Any]:
+        """Switch the coupling term on/off and post-processing steps for the loop (kept across model swaps)."""
+        flags = dict(post_processing or {})
+        try:
+            replace(PostProcessing(), **flags)
+        except TypeError as exc:
+            raise ValueError(f"post_processing: {exc}") from exc
+        with self._lock:
+            if enabled is not None:
+                self._coupling_enabled = bool(enabled)
+            self._post_flags.update(flags)
+            loop = self._require()
+            self._apply_coupling(loop, self._artifact)
+        return self.coupling()
+
+    def coupling(self) -> dict[str, Any]:
+        loop = self._loop
+        return {"enabled": self._coupling_enabled,
+                "post_processing": None if loop is None else loop.post.to_dict()}
 
     def add_obstacle(self, spec: dict[str, Any], obstacle_id: str | None = None) -> tuple[str, dict[str, Any]]:
         obstacle = obstacle_from_dict(spec)
@@ -235,7 +279,8 @@ class SimulationService:
             "q": _vec(s.q), "qd": _vec(s.qd), "joint_names": list(getattr(loop.robot, "joint_names", []) or []),
             "ee_position": _vec(s.ee_position), "reference": _vec(s.reference),
             "reference_velocity": _vec(s.reference_velocity), "start": _vec(s.start), "goal": _vec(s.goal),
-            "coupling": _vec(s.coupling), "time_scale": _num(s.time_scale), "dmp_time": _num(s.dmp_time),
+            "coupling": _vec(s.coupling), "coupling_enabled": self._coupling_enabled,
+            "time_scale": _num(s.time_scale), "dmp_time": _num(s.dmp_time),
             "duration": _num(s.duration),
             "obstacles": {k: o.to_dict() for k, o in s.obstacles_true.items()},
             "estimate_age": _num(s.estimate_age), "estimate_seq": s.estimate_seq,

@@ -345,6 +345,13 @@ def test_sim_rest_and_websocket(srv: RunningServer) -> None:
             assert "rate must lie" in json.loads(ws.recv(timeout=10))["detail"]
 
         assert c.put(f"{API}/sim/goal", json={"position": [-0.06, 2.04, 0.94]}).status_code == 200
+        assert c.put(f"{API}/sim/duration", json={"duration": 2.0}).status_code == 200
+        r = c.put(f"{API}/sim/coupling", json={"enabled": False, "post_processing": {"zero_x": False}})
+        assert r.status_code == 200 and r.json() == {**r.json(), "enabled": False}
+        assert r.json()["post_processing"]["zero_x"] is False
+        assert c.put(f"{API}/sim/coupling", json={"post_processing": {"bogus": True}}).status_code == 422
+        assert c.put(f"{API}/sim/coupling", json={"enabled": True, "post_processing": {"zero_x": True}}).json()[
+            "enabled"] is True
         assert c.post(f"{API}/sim/pause").status_code == 200
         assert c.delete(f"{API}/sim/obstacles/{oid}").status_code == 204
         assert c.delete(f"{API}/sim/obstacles/{oid}").status_code == 404
