@@ -1,0 +1,176 @@
+"""A meshcat view of the same control loop (a lighter alternative to the viser scene).
+
+``meshcat.Visualizer()`` starts its own server process, which serves its page offline. The arm is
+drawn from the URDF's visual shapes (boxes, cylinders, spheres), each placed every frame at its link's
+pose from pinocchio forward kinematics of the loop's joint angles; obstacles, the trail and the
+goal are drawn too. ``stop()`` ends the meshcat server process by its own PID.
+
+Read-only: there is no GUI here; drive the loop through the REST API.
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+import threading
+import time
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from reactive_dmp.frames import quat_wxyz_to_matrix
+
+from ._bridge import SimBridge
+
+if TYPE_CHECKING:
+    from server.services import Services
+
+log = logging.getLogger(__name__)
+
+UPDATE_HZ = 30.0
+
+
+def _pose(position: Any, wxyz: Any) -> NDArray[np.float64]:
+    m = np.eye(4)
+    m[:3, :3] = quat_wxyz_to_matrix(np.asarray(wxyz, float))
+    m[:3, 3] = np.asarray(position, float)
+    return m
+
+
+class MeshcatView:
+    """Draws the loop's arm and obstacles in meshcat at ``UPDATE_HZ`` (start it with ``start_scene``)."""
+
+    def __init__(self, services: Services, *, update_hz: float = UPDATE_HZ) -> None:
+        import meshcat
+
+        self.bridge = SimBridge(services)
+        self.update_hz = float(update_hz)
+        self.vis = meshcat.Visualizer()
+        self.url: str = self.vis.url()
+        self._stop = threading.Event()
+        self._links = self._build_arm()
+        self._obstacles: dict[str, tuple[Any, ...]] = {}
+        import meshcat.geometry as g
+
+        self.vis["goal"].set_object(g.Sphere(0.015), g.MeshLambertMaterial(color=0x285ADC))
+        self.frames = 0
+        self._thread = threading.Thread(target=self._run, name="rdmp-meshcat", daemon=True)
+        self._thread.start()
+
+    @property
+    def server_pid(self) -> int | None:
+        proc = getattr(self.vis.window, "server_proc", None)
+        return None if proc is None else proc.pid
+
+    def stop(self) -> None:
+        """Stop updating and end the meshcat server process (by its PID)."""
+        self._stop.set()
+        self._thread.join(5.0)
+        proc = getattr(self.vis.window, "server_proc", None)
+        if proc is not None and proc.poll() is None:
+            proc.terminate()
+            try:
+                proc.wait(5.0)
+            except Exception:  # noqa: BLE001 - last resort
+                proc.kill()
+                proc.wait(5.0)
+
+    # --- drawing -----------------------------------------------------------------------------------
+
+    def _build_arm(self) -> list[tuple[str, int, NDArray[np.float64]]]:
+        """One meshcat object per URDF visual; returns (path, pinocchio frame id, link-from-visual)."""
+        import meshcat.geometry as g
+        import yourdfpy
+
+        robot = self.bridge.robot()
+        self._model = robot.model
+        self._data = robot.model.createData()
+        urdf = yourdfpy.URDF.load(io.StringIO(robot.urdf or ""), build_scene_graph=False, load_meshes=False)
+        links = []
+        for link in urdf.robot.links:
+            if not self._model.existFrame(link.name):
+                continue
+            fid = self._model.getFrameId(link.name)
+            for i, visual in enumerate(link.visuals):
+                geom = visual.geometry
+                if geom.box is not None:
+                    shape: Any = g.Box(list(geom.box.size))
+                    fix = np.eye(4)
+                elif geom.cylinder is not None:
+                    shape = g.Cylinder(float(geom.cylinder.length), float(geom.cylinder.radius))
+                    fix = np.eye(4)  # meshcat cylinders lie along y; URDF ones along z
+                    fix[:3, :3] = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])
+                elif geom.sphere is not None:
+                    shape, fix = g.Sphere(float(geom.sphere.radius)), np.eye(4)
+                else:
+                    continue
+                rgba = (0.8, 0.8, 0.85, 1.0)
+                if visual.material is not None and visual.material.color is not None:
+                    rgba = tuple(visual.material.color.rgba)
+                color = int(rgba[0] * 255) << 16 | int(rgba[1] * 255) << 8 | int(rgba[2] * 255)
+                path = f"robot/{link.name}/{i}"
+                self.vis[path].set_object(shape, g.MeshLambertMaterial(color=color))
+                origin = np.eye(4) if visual.origin is None else np.asarray(visual.origin, float)
+                links.append((path, fid, origin @ fix))
+        return links
+
+    def _draw_arm(self, q: NDArray[np.float64]) -> None:
+        import pinocchio as pin
+
+        pin.framesForwardKinematics(self._model, self._data, np.asarray(q, float))
+        for path, fid, local in self._links:
+            self.vis[path].set_transform(self._data.oMf[fid].homogeneous @ local)
+
+    def _draw_obstacles(self) -> None:
+        import meshcat.geometry as g
+
+        _, current = self.bridge.obstacles()
+        for key in [k for k in self._obstacles if k not in current]:
+            self.vis[f"obstacles/{key}"].delete()
+            del self._obstacles[key]
+        for key, obstacle in current.items():
+            d = obstacle.to_dict()
+            sig = tuple(sorted((k, str(v)) for k, v in d.items()))
+            if self._obstacles.get(key) == sig:
+                continue
+            node = self.vis[f"obstacles/{key}"]
+            mat = g.MeshLambertMaterial(color=0xC84632, opacity=0.8)
+            fix = np.eye(4)
+            if d["kind"] == "sphere":
+                node.set_object(g.Sphere(float(d["radius"])), mat)
+            elif d["kind"] in ("box", "cube"):
+                node.set_object(g.Box(list(d["size"])), mat)
+            elif d["kind"] == "cylinder":
+                node.set_object(g.Cylinder(float(d["height"]), float(d["radius"])), mat)
+                fix[:3, :3] = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])
+            else:
+                pts = obstacle.points().T.astype(np.float32)
+                node.set_object(g.PointCloud(pts, size=0.01))
+                self._obstacles[key] = sig
+                continue
+            node.set_transform(_pose(d["position"], d.get("wxyz", (1, 0, 0, 0))) @ fix)
+            self._obstacles[key] = sig
+
+    def _run(self) -> None:
+        import meshcat.geometry as g
+
+        period = 1.0 / self.update_hz
+        trail_n = -1
+        while not self._stop.is_set():
+            t = time.monotonic()
+            try:
+                snap = self.bridge.snapshot()
+                if snap is not None:
+                    self._draw_arm(snap.q)
+                    trail = np.asarray(snap.trail, float)
+                    if trail.shape[0] >= 2 and trail.shape[0] != trail_n:
+                        trail_n = trail.shape[0]
+                        self.vis["trail"].set_object(g.Line(g.PointsGeometry(trail.T.astype(np.float32)),
+                                                            g.LineBasicMaterial(color=0xFA8C00)))
+                    self.vis["goal"].set_transform(_pose(snap.goal, (1, 0, 0, 0)))
+                self._draw_obstacles()
+                self.frames += 1
+            except Exception:  # keep drawing
+                log.exception("meshcat update failed")
+            self._stop.wait(max(0.0, period - (time.monotonic() - t)))

@@ -1,0 +1,70 @@
+"""docker/Dockerfile and docker/compose.yaml start what scripts/demo.sh starts (no Docker engine here)."""
+
+from __future__ import annotations
+
+import re
+import shlex
+from pathlib import Path
+
+import yaml
+
+ROOT = Path(__file__).resolve().parents[2]
+DOCKERFILE = ROOT / "docker" / "Dockerfile"
+COMPOSE = ROOT / "docker" / "compose.yaml"
+DEMO = ROOT / "scripts" / "demo.sh"
+
+
+def _instructions(text: str) -> list[tuple[str, str]]:
+    joined = re.sub(r"\\\n", " ", text)
+    out = []
+    for line in joined.splitlines():
+        line = line.strip()
+        if line and not line.startswith("#"):
+            word, _, rest = line.partition(" ")
+            out.append((word.upper(), rest.strip()))
+    return out
+
+
+def _demo_command() -> list[str]:
+    line = next(ln for ln in DEMO.read_text().splitlines() if ln.startswith("exec "))
+    return shlex.split(line)[1:]
+
+
+def test_dockerfile_installs_and_starts_the_demo() -> None:
+    ins = _instructions(DOCKERFILE.read_text())
+    assert ins[0] == ("FROM", "python:3.11-slim")
+    runs = [rest for word, rest in ins if word == "RUN"]
+    torch_i = next(i for i, r in enumerate(runs) if "torch==2.13.0" in r)
+    project_i = next(i for i, r in enumerate(runs) if re.search(r"pip install (/app|\.)\b", r))
+    assert torch_i < project_i, "torch (CPU) must be installed before the project"
+    exposed = {p for word, rest in ins if word == "EXPOSE" for p in rest.split()}
+    assert {"8000", "8080"} <= exposed
+    health = next(rest for word, rest in ins if word == "HEALTHCHECK")
+    assert "/healthz" in health and ":8000" in health
+    cmd = next(rest for word, rest in ins if word == "CMD")
+    import json
+
+    argv = json.loads(cmd)
+    demo = _demo_command()
+    assert argv[:4] == ["python", "-m", "server", "--scene"]
+    assert demo[0].endswith("python") and demo[1:4] == ["-m", "server", "--scene"]
+    assert "8000" in argv and "RDMP_SCENE_PORT=8080" in DOCKERFILE.read_text()
+
+
+def test_compose_matches_the_dockerfile_and_demo() -> None:
+    doc = yaml.safe_load(COMPOSE.read_text())
+    (name, svc), = doc["services"].items()
+    assert svc["build"]["dockerfile"] == "docker/Dockerfile"
+    assert {"8000:8000", "8080:8080"} <= set(svc["ports"])
+    assert svc["command"][:4] == ["python", "-m", "server", "--scene"]
+    assert str(svc["environment"]["RDMP_SCENE_PORT"]) == "8080"
+    assert any("/healthz" in part for part in svc["healthcheck"]["test"])
+    assert "RDMP_TOKEN" not in svc["environment"], "an empty token must not be passed"
+
+
+def test_demo_script_sets_up_and_prints_both_urls() -> None:
+    text = DEMO.read_text()
+    assert "scripts/setup-venv.sh" in text
+    assert 'RDMP_PORT="${RDMP_PORT:-8000}"' in text and 'RDMP_SCENE_PORT="${RDMP_SCENE_PORT:-8080}"' in text
+    assert "/docs" in text and "scene:" in text
+    assert DEMO.stat().st_mode & 0o111, "scripts/demo.sh must be executable"

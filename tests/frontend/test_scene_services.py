@@ -1,0 +1,144 @@
+"""The scene and the meshcat view bound to in-process services (no browser)."""
+
+from __future__ import annotations
+
+import socket
+import time
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+import pytest
+
+from tests.browser.conftest import wait_until
+from tests.server.conftest import TOKEN, free_port
+
+pytestmark = pytest.mark.timeout(120)
+
+
+@pytest.fixture(scope="module")
+def services(tmp_path_factory: pytest.TempPathFactory, authors_primitive: Any, authors_network: Any) -> Iterator[Any]:
+    from reactive_dmp.artifacts import ModelArtifact
+    from server.services import build_services
+    from server.settings import Settings
+
+    root = tmp_path_factory.mktemp("scene-unit")
+    art = ModelArtifact.from_model("authors", authors_network, authors_primitive)
+    art.save(root / "model.json")
+    settings = Settings(data_dir=root / "data", token=TOKEN, default_model_path=root / "model.json",
+                        scene_port=free_port())
+    svc = build_services(settings)
+    svc.start()
+    yield svc
+    svc.close()
+
+
+@pytest.fixture(scope="module")
+def scene(services: Any) -> Iterator[Any]:
+    from frontend import start_scene
+
+    handle = start_scene(services, services.settings)
+    yield handle.scene
+    handle.stop()
+
+
+def _port_free(port: int) -> bool:
+    with socket.socket() as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+def test_stop_frees_the_port(services: Any) -> None:
+    from frontend import start_scene
+
+    settings = services.settings.model_copy(update={"scene_port": free_port()})
+    handle = start_scene(services, settings)
+    port = handle.scene.server.get_port()
+    assert handle.url.endswith(f":{port}") and not _port_free(port)
+    handle.stop()
+    wait_until(lambda: _port_free(port), timeout=10)
+
+
+def test_model_selector_activates_for_the_api_too(services: Any, scene: Any) -> None:
+    first = services.models.active().id
+    rec = services.models.register(services.models.artifact(first), origin="test:copy")
+    wait_until(lambda: any(o.startswith(f"{rec.id}:") for o in scene.gui_model.options), timeout=5)
+    scene.gui_model.value = next(o for o in scene.gui_model.options if o.startswith(f"{rec.id}:"))
+    assert services.models.active().id == rec.id
+    wait_until(lambda: services.simulation.summary()["model_id"] == rec.id, timeout=10)
+    scene.gui_model.value = next(o for o in scene.gui_model.options if o.startswith(f"{first}:"))
+    assert services.models.active().id == first
+
+
+def test_coupling_switches_reach_the_loop(services: Any, scene: Any) -> None:
+    from reactive_dmp.coupling import NoCoupling
+
+    wait_until(lambda: scene.bridge.loop is scene._loop_ref, timeout=5)
+    scene.gui_coupling.value = False
+    assert type(services.simulation.loop.model) is NoCoupling
+    scene.gui_post["zero_x"].value = False
+    assert services.simulation.loop.post.zero_x is False
+    scene.gui_coupling.value = True
+    scene.gui_post["zero_x"].value = True
+    assert type(services.simulation.loop.model) is not NoCoupling
+    assert services.simulation.loop.post.zero_x is True
+
+
+def test_teleop_records_a_demonstration_with_the_obstacles(services: Any, scene: Any) -> None:
+    key, _ = services.simulation.add_obstacle({"kind": "sphere", "position": [-0.4, 2.1, 1.05], "radius": 0.04})
+    try:
+        scene.gui_teleop.value = True
+        session = scene._teleop
+        assert session is not None and scene.target_gizmo.visible
+        start = session.ee_position
+        scene._toggle_recording()
+        for k in range(1, 31):  # a 0.3 m reach along x over ~1.5 s, with a bump
+            s = k / 30
+            session.set_target(start + np.array([0.3 * s, 0.0, 0.05 * np.sin(np.pi * s)]))
+            time.sleep(0.05)
+        time.sleep(0.4)
+        n0 = services.demonstrations.count()
+        record = scene.save_teleop_demo()
+        assert record is not None, scene.gui_message.content
+        assert services.demonstrations.count() == n0 + 1
+        assert record.source == "teleop" and record.shape == "sphere" and record.n_samples > 50
+        _, demo = services.demonstrations.get(record.id)
+        assert np.linalg.norm(demo.positions[-1] - demo.positions[0]) > 0.2
+    finally:
+        scene.gui_teleop.value = False
+        services.simulation.remove_obstacle(key)
+    assert scene._teleop is None
+
+
+def test_meshcat_view_draws_and_ends_its_server(services: Any) -> None:
+    from frontend.meshcat_view import MeshcatView
+
+    view = MeshcatView(services)
+    try:
+        assert view.url.startswith("http://")
+        pid = view.server_pid
+        assert pid is not None
+        wait_until(lambda: view.frames > 3, timeout=20)
+    finally:
+        view.stop()
+    proc = view.vis.window.server_proc
+    assert proc.poll() is not None, "the meshcat server process is still running"
+
+
+def test_viewer_choice(monkeypatch: pytest.MonkeyPatch) -> None:
+    from frontend.scene import _viewer_choice
+
+    class S:
+        scene_viewer = None
+
+    monkeypatch.delenv("RDMP_SCENE_VIEWER", raising=False)
+    assert _viewer_choice(S()) == "viser"
+    monkeypatch.setenv("RDMP_SCENE_VIEWER", "meshcat")
+    assert _viewer_choice(S()) == "meshcat"
+    S.scene_viewer = "bogus"
+    with pytest.raises(ValueError, match="viser"):
+        _viewer_choice(S())
+
