@@ -111,6 +111,28 @@ def training_data(primitive: Primitive, demos: Sequence[Demonstration]) -> Train
     )
 
 
+def augment_states(primitive: Primitive, demos: Sequence[Demonstration], data: TrainingData, *, copies: int,
+                   position_std: float, velocity_std: float, seed: int) -> tuple[NDArray, NDArray]:
+    """Input-noise augmentation: ``copies`` noisy copies of every training row, targets unchanged.
+
+    Each copy perturbs the state (p, v) the features come from (local frame; Gaussian, ``position_std``
+    m and ``velocity_std`` m/s per axis) and recomputes all 17 features from the perturbed state, so
+    the features stay mutually consistent. Keeping the target means: a state off the demonstration
+    gets the coupling term of the demonstrated state it is near, i.e. the DMP's own spring-damper
+    (alpha_z * beta_z, alpha_z) pulls it back towards the demonstration rather than the network
+    extrapolating there (training with input noise is a Tikhonov-type regulariser, Bishop 1995).
+    Returns the extra (features, targets).
+    """
+    rng = np.random.default_rng([int(seed), 17])
+    xs, ys = [], []
+    for _ in range(int(copies)):
+        p = data.p + rng.standard_normal(data.p.shape) * position_std
+        v = data.v + rng.standard_normal(data.v.shape) * velocity_std
+        xs.append(obstacle_features(p, v, data.obstacle_points, data.duration))
+        ys.append(data.targets)
+    return np.concatenate(xs), np.concatenate(ys)
+
+
 def _data_summary(baseline: Sequence[Demonstration], demos: Sequence[Demonstration], data: TrainingData) -> dict:
     return {
         "n_baseline_demos": len(baseline), "n_demos": len(demos), "n_samples": data.n,
@@ -129,6 +151,12 @@ def train_from_demonstrations(
     progress: ProgressCallback | bool | None = None,
     cancel: Callable[[], bool] | None = None,
     primitive: Primitive | None = None,
+    select: str = "closed_loop",
+    candidates: int = 3,
+    clearance_margin: float = 0.005,
+    goal_tolerance: float = 0.02,
+    augment: int = 2,
+    augment_std: tuple[float, float] = (0.01, 0.05),
     **train_options: Any,
 ) -> ModelArtifact:
     """Train a coupling model from demonstrations and wrap it as an artifact.
@@ -141,10 +169,25 @@ def train_from_demonstrations(
         seed: makes the training repeatable.
         progress: ``progress(fraction, info)`` called during training; True shows a terminal bar.
         cancel: polled during training; returning True raises ``TrainingCancelled``.
+        select: how the network is chosen. ``"first"``: one call of the trainer with ``seed`` (the
+            paper's procedure: up to 5 restarts, the first that meets the NMSE rule). ``"closed_loop"``
+            (default): the same, then the net is unrolled in closed loop on the training settings
+            themselves (see :func:`closed_loop_check`); if it touches an obstacle (clearance below
+            ``clearance_margin``, m) or ends farther than ``goal_tolerance`` (m) from the goal, the
+            trainer is run again with the next candidate seed (``seed + 1000 * j``), up to
+            ``candidates`` trainings, and the best by :func:`closed_loop_check` is kept. It uses the
+            training demonstrations only; when the first net passes, the result equals ``"first"``.
+            Ignored for ``"rai2014"``.
+        augment: number of input-noise copies of the training rows (:func:`augment_states`); 0 = none.
+        augment_std: (position m, velocity m/s) standard deviations of that noise.
         train_options: passed to the trainer (e.g. ``max_epochs``, ``restarts``).
     """
     if algorithm not in ("nn", "nn-adam", "rai2014"):
         raise ValueError(f"algorithm must be 'nn', 'nn-adam' or 'rai2014', got {algorithm!r}")
+    if select not in ("first", "closed_loop"):
+        raise ValueError(f"select must be 'first' or 'closed_loop', got {select!r}")
+    if int(candidates) < 1:
+        raise ValueError(f"candidates must be >= 1, got {candidates}")
     primitive = primitive or baseline_primitive(baseline_demos)
     data = training_data(primitive, demos)
     summary = _data_summary(baseline_demos, demos, data)
@@ -164,16 +207,104 @@ def train_from_demonstrations(
     else:
         from .training.nn import train_coupling_network
 
-        result = train_coupling_network(data.features, data.targets, seed=seed,
-                                        algorithm="adam" if algorithm == "nn-adam" else "lm",
-                                        progress=progress if progress is not None else False, cancel=cancel,
-                                        **train_options)
+        X, Y = data.features, data.targets
+        if augment:
+            xa, ya = augment_states(primitive, demos, data, copies=augment, position_std=augment_std[0],
+                                    velocity_std=augment_std[1], seed=seed)
+            X, Y = np.concatenate([X, xa]), np.concatenate([Y, ya])
+        n_cand = 1 if select == "first" else int(candidates)
+        best: tuple[tuple, Any, dict[str, Any] | None, int] | None = None
+        checks: list[dict[str, Any]] = []
+        for j in range(n_cand):
+            cand_seed = int(seed) + 1000 * j
+            prog = progress if progress is not None else False
+            if callable(progress) and n_cand > 1:
+                def prog(frac: float, info: dict[str, Any], j: int = j) -> None:
+                    progress(min(1.0, (j + frac) / n_cand), {**info, "candidate": j})
+            result = train_coupling_network(X, Y, seed=cand_seed,
+                                            algorithm="adam" if algorithm == "nn-adam" else "lm",
+                                            progress=prog, cancel=cancel, **train_options)
+            if select == "first":
+                best = ((), result, None, cand_seed)
+                break
+            check = closed_loop_check(primitive, demos, result.coupling(), clearance_margin=clearance_margin,
+                                      goal_tolerance=goal_tolerance)
+            checks.append({"seed": cand_seed, **{k: v for k, v in check.items() if k != "per_setting"}})
+            key = (not check["passed"], check["n_failed"], -check["clearance_min"])
+            if best is None or key < best[0]:
+                best = (key, result, check, cand_seed)
+            if check["passed"]:
+                break
+        assert best is not None
+        _, result, check, kept_seed = best
         model = result.coupling()
         s = result.summary()
         metrics = {"nmse_train": s["nmse_train"], "nmse_test": s["nmse_test"], "accepted": s["accepted"]}
-        training = {"algorithm": algorithm, "seed": seed, "data": summary, "result": s}
+        if augment:
+            # The trainer's split mixes clean and noisy rows: report NMSE on the clean rows of each part.
+            from .metrics import nmse as nmse_per_axis
+
+            n0 = data.n
+            for part, idx in (("train", result.train_index), ("test", result.test_index)):
+                clean = idx[idx < n0]
+                metrics[f"nmse_{part}"] = nmse_per_axis(result.params.forward(data.features[clean]),
+                                                        data.targets[clean]).tolist()
+            metrics["nmse_augmented"] = {"train": s["nmse_train"], "test": s["nmse_test"]}
+        training = {"algorithm": algorithm, "seed": seed, "data": summary, "result": s, "select": select,
+                    "augment": {"copies": int(augment), "std": list(map(float, augment_std))}}
+        if check is not None:
+            metrics["closed_loop"] = {k: v for k, v in check.items() if k != "per_setting"}
+            training["closed_loop_candidates"] = checks
+            training["kept_seed"] = kept_seed
     return ModelArtifact.from_model(name or f"{algorithm}-seed{seed}", model, primitive, training=training,
                                     metrics=metrics)
+
+
+def closed_loop_check(primitive: Primitive, demos: Sequence[Demonstration], model: Any, *,
+                      clearance_margin: float = 0.005, goal_tolerance: float = 0.02) -> dict[str, Any]:
+    """Unroll ``model`` in closed loop on the settings of ``demos`` (training data only).
+
+    Per setting (the distinct obstacles among the demos): one unroll from the baseline start to its
+    goal per demo duration (as the per-setting experiment scores them), the paper's post-processing.
+    A setting fails when the smallest true-surface clearance (``signed_distance``, m) is at most
+    ``clearance_margin`` or when the paper's normalised virtual-sphere distance d_n is <= 0, or when
+    an unroll ends farther than ``goal_tolerance`` (m) from the goal.
+
+    Returns ``passed``, ``n_failed``, ``clearance_min`` (m), ``d_n_min``, ``goal_max`` (m) and
+    ``per_setting`` (setting -> the same numbers).
+    """
+    from .metrics import normalized_distance, virtual_sphere
+    from .planning import rollout
+
+    groups: dict[str, list[Demonstration]] = {}
+    for d in demos:
+        groups.setdefault(str(d.setting), []).append(d)
+    per: dict[str, dict[str, float]] = {}
+    for setting, ds in groups.items():
+        # One obstacle per setting: demos that share a setting name but not an obstacle get split.
+        by_obst: dict[bytes, list[Demonstration]] = {}
+        for d in ds:
+            by_obst.setdefault(np.round(d.obstacles[0].points(), 6).tobytes(), []).append(d)
+        for n, group in enumerate(by_obst.values()):
+            ob = group[0].obstacles[0]
+            pts = ob.points()
+            dur = np.array([float(d.duration) for d in group])
+            ro = rollout(primitive, starts=np.broadcast_to(primitive.start, (dur.size, 3)),
+                         goals=np.broadcast_to(primitive.goal, (dur.size, 3)), durations=dur,
+                         obstacle_points=[pts], model=model)
+            valid = np.arange(ro.positions.shape[1])[None, :] < ro.n_steps[:, None]
+            clear = np.where(valid, ob.signed_distance(ro.positions), np.inf).min()
+            c, r = virtual_sphere(pts)
+            dn = np.where(valid, normalized_distance(ro.positions, c, r), np.inf).min()
+            goal = float(np.linalg.norm(ro.final_positions() - primitive.goal, axis=1).max())
+            key = setting if len(by_obst) == 1 else f"{setting}#{n}"
+            per[key] = {"clearance": float(clear), "d_n": float(dn), "goal": goal,
+                        "failed": bool(clear <= clearance_margin or dn <= 0.0 or goal > goal_tolerance)}
+    n_failed = sum(v["failed"] for v in per.values())
+    return {"passed": n_failed == 0, "n_failed": int(n_failed),
+            "clearance_min": float(min(v["clearance"] for v in per.values())),
+            "d_n_min": float(min(v["d_n"] for v in per.values())),
+            "goal_max": float(max(v["goal"] for v in per.values())), "per_setting": per}
 
 
 def evaluate_unseen(artifact: ModelArtifact) -> dict[str, Any]:
