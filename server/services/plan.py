@@ -1,7 +1,9 @@
 """PlanService: coupled and uncoupled unrolls for start/goal/obstacle scenes, with their metrics.
 
 Every request takes one reference to its model (the active one, or a given id) at its start. The
-unrolls themselves are ``reactive_dmp.planning.rollout``; concurrent requests are merged into one
+unrolls themselves are ``reactive_dmp.planning.rollout`` (a single scene: the library's single-state
+``DMPController`` path, same samples, faster), run in a worker process (``workers``; 0 = in this
+process) so they never hold this process's GIL against the 300 Hz loop; concurrent requests are merged into one
 batched rollout by a small micro-batcher (scenes that share model, post-processing and obstacle
 layout are stacked along the batch axis), which is what makes throughput scale: one rollout of 32
 scenes costs about twice one of a single scene. Uncoupled unrolls depend only on (primitive, start,
@@ -25,10 +27,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from reactive_dmp.artifacts import ModelArtifact
-from reactive_dmp.coupling import NoCoupling
 from reactive_dmp.metrics import goal_distance, normalized_distance, virtual_sphere
 from reactive_dmp.obstacles import Obstacle, obstacle_from_dict
-from reactive_dmp.planning import rollout
 from reactive_dmp.postprocess import PostProcessing
 
 from .errors import Conflict, Unavailable
@@ -343,11 +343,10 @@ class PlanService:
                                   first.coupled, first.post.to_dict(), starts, goals, durations, obstacle_points)
                 fut.add_done_callback(lambda f: self._deliver(group, f, pool))
                 return
-            model = first.artifact.coupling_model() if first.coupled else NoCoupling()
-            r = rollout(first.artifact.primitive, starts, goals, durations=durations, obstacle_points=obstacle_points,
-                        model=model, post=first.post)
-            arrays = {"positions": r.positions, "velocities": r.velocities, "coupling": r.coupling,
-                      "n_steps": r.n_steps, "rotations": r.rotations, "origins": r.origins}
+            from ..plan_worker import rollout_arrays
+
+            arrays = rollout_arrays(first.artifact, first.coupled, first.post, starts, goals, durations,
+                                    obstacle_points)
         except Exception as exc:
             self._slots.release()
             for it in group:

@@ -12,6 +12,7 @@ import zipfile
 from pathlib import Path
 
 import httpx
+import numpy as np
 import pytest
 
 from tests.conftest import AUTHORS_NETWORK_DIR, PROJECT_ROOT
@@ -401,6 +402,15 @@ def test_services_work_in_process_without_http(tmp_path: Path, authors_artifact_
         plan = services.plan.plan([{"start": [-0.725, 2.0015, 0.9435], "goal": [-0.0622, 2.0383, 0.9402],
                                     "obstacles": [sphere]}])
         assert plan["scenes"][0]["coupled"]["metrics"]["hit"] is False
+        # a single scene takes the single-state path, a batch the batched rollout: the same samples
+        scene = {"start": [-0.725, 2.0015, 0.9435], "goal": [-0.0622, 2.0383, 0.9402], "obstacles": [sphere]}
+        batch = services.plan.plan([scene, {**scene, "start": [-0.72, 2.0, 0.95]}])
+        for key in ("coupled", "uncoupled"):
+            a = np.asarray(plan["scenes"][0][key]["positions"])
+            b = np.asarray(batch["scenes"][0][key]["positions"])
+            assert a.shape == b.shape and np.abs(a - b).max() <= 2e-6
+        ct_single, ct_batch = plan["scenes"][0]["coupling"], batch["scenes"][0]["coupling"]
+        assert np.abs(np.asarray(ct_single) - np.asarray(ct_batch)).max() < 1e-4
         with pytest.raises(ValueError, match="broken.csv"):
             services.demonstrations.upload([UploadedFile("broken.csv", b"t,x\n0,1\n")])
         assert services.demonstrations.count() == 0
