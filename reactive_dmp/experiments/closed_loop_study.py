@@ -58,7 +58,9 @@ VARIANTS: dict[str, Variant] = {
                           {"select": "first", "augment": 2}),
     "trim2-aug": Variant("2 mm trim + 2 input-noise copies (1 cm, 5 cm/s)", {"trim_threshold": 0.002},
                          {"select": "first", "augment": 2}),
-    "default": Variant("the defaults now: 2 mm trim, 2 noise copies, closed-loop selection among 3 seeds"),
+    "default": Variant("the defaults now: 1.5 cm trim, 2 noise copies, closed-loop selection among 3 seeds"),
+    "trim2-default": Variant("2 mm trim + the training defaults (2 noise copies, closed-loop selection)",
+                             {"trim_threshold": 0.002}),
 }
 
 
