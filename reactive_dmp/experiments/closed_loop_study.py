@@ -31,7 +31,6 @@ import numpy as np
 from ..demos.synthetic import DemonstratorConfig, generate_baseline, generate_setting, setting_templates
 from ..dmp import DMPState, coupling_term_targets, dmp_step, forcing_sequence, tau_reciprocal
 from ..learning import as_trajectory, baseline_primitive, closed_loop_check, train_from_demonstrations
-from ..planning import rollout
 
 CATEGORIES = ("on_path", "beside", "above", "below", "near_start", "near_goal")
 SHAPES = ("sphere", "cube", "cylinder")
