@@ -69,12 +69,8 @@ __all__ = [
     "setting_templates",
 ]
 
-# Means over the authors' 21 baseline demos (data/.../static_obs/data_multi_demo_vicon_static/
-# baseline_mean_{start_position,goal_position,tau}.txt; the same start/goal as the published primitive,
-# learned_prims_params/position/prim1/{start,goal}_global). World frame of the Vicon setup, m; s.
-AUTHORS_START = np.array([-0.72515, 2.00150952380952, 0.94348619047619])
-AUTHORS_GOAL = np.array([-0.0622416666666667, 2.03832857142857, 0.940154285714286])
-AUTHORS_TAU = 1.60887619047619
+# The paper's start, goal and duration (means over the authors' 21 baseline demos).
+from ..paper_setup import AUTHORS_GOAL, AUTHORS_START, AUTHORS_TAU  # noqa: E402
 
 # Object sizes after the authors' objects (vicon_objects/*.txt, marker coordinates in mm): the sphere's
 # markers fit a sphere of radius 61 mm; the cube is about 0.1 m; the cylinder's marker ring has a radius

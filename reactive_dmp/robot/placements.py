@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..paper_setup import AUTHORS_GOAL, AUTHORS_START
 from .model import CapsuleSpec, yaw_transform
 
 __all__ = [
@@ -34,9 +35,9 @@ __all__ = [
     "WAM_HOME",
 ]
 
-PAPER_START = np.array([-0.72515, 2.0015, 0.9435])
+PAPER_START = AUTHORS_START
 """(3,) the paper's movement start, world (Vicon) frame, m."""
-PAPER_GOAL = np.array([-0.0622, 2.0383, 0.9402])
+PAPER_GOAL = AUTHORS_GOAL
 """(3,) the paper's movement goal, world (Vicon) frame, m."""
 
 WAM_DEFAULT_BASE = yaw_transform(-0.39, 1.52, 0.70, np.pi / 2)
