@@ -44,6 +44,7 @@ from scipy.optimize import brentq
 
 from ..frames import LocalFrame, matrix_to_quat_wxyz
 from ..obstacles import Box, Cylinder, Obstacle, Sphere
+from ..paper_setup import AUTHORS_GOAL, AUTHORS_START, AUTHORS_TAU  # the paper's mean start, goal, duration
 from .preprocess import CONTROL_RATE_HZ, TRIM_THRESHOLD_M, preprocess_arrays
 from .types import Dataset, Demonstration
 from .validate import check_against_baseline, validate_demonstration
@@ -69,8 +70,6 @@ __all__ = [
     "setting_templates",
 ]
 
-# The paper's start, goal and duration (means over the authors' 21 baseline demos).
-from ..paper_setup import AUTHORS_GOAL, AUTHORS_START, AUTHORS_TAU  # noqa: E402
 
 # Object sizes after the authors' objects (vicon_objects/*.txt, marker coordinates in mm): the sphere's
 # markers fit a sphere of radius 61 mm; the cube is about 0.1 m; the cylinder's marker ring has a radius
