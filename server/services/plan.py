@@ -13,6 +13,7 @@ endpoints while an obstacle is dragged.
 
 from __future__ import annotations
 
+import logging
 import multiprocessing as mp
 import threading
 import time
@@ -31,8 +32,10 @@ from reactive_dmp.metrics import goal_distance, normalized_distance, virtual_sph
 from reactive_dmp.obstacles import Obstacle, obstacle_from_dict
 from reactive_dmp.postprocess import PostProcessing
 
-from .errors import Conflict, Unavailable
+from .errors import Conflict
 from .models import ActiveModel, ModelRegistry
+
+log = logging.getLogger(__name__)
 
 MAX_DURATION_S = 20.0
 MAX_OBSTACLES = 16
@@ -339,10 +342,15 @@ class PlanService:
                 from ..plan_worker import run_rollout
 
                 pool = self._get_pool()
-                fut = pool.submit(run_rollout, (first.key[1], id(first.artifact)), self._artifact_json(first.artifact),
-                                  first.coupled, first.post.to_dict(), starts, goals, durations, obstacle_points)
-                fut.add_done_callback(lambda f: self._deliver(group, f, pool))
-                return
+                try:
+                    fut = pool.submit(run_rollout, (first.key[1], id(first.artifact)),
+                                      self._artifact_json(first.artifact), first.coupled, first.post.to_dict(),
+                                      starts, goals, durations, obstacle_points)
+                except BrokenProcessPool as exc:
+                    self._fall_back(pool, exc)
+                else:
+                    fut.add_done_callback(lambda f: self._deliver(group, f, pool))
+                    return
             from ..plan_worker import rollout_arrays
 
             arrays = rollout_arrays(first.artifact, first.coupled, first.post, starts, goals, durations,
@@ -360,12 +368,21 @@ class PlanService:
         exc = fut.exception()
         if exc is not None:
             if isinstance(exc, BrokenProcessPool):
-                self._drop_pool(pool)
-                exc = Unavailable("the planning worker process died; retry the request")
+                self._fall_back(pool, exc)
+                self._slots.acquire()
+                self._run_group(group)
+                return
             for it in group:
                 it.future.set_exception(exc)
             return
         self._split(group, fut.result())
+
+    def _fall_back(self, pool: ProcessPoolExecutor, exc: BaseException) -> None:
+        """The worker died (killed, or a spawn child that cannot start, e.g. from a script without a
+        ``__main__`` guard): plan in this process from now on rather than failing every request."""
+        log.warning("planning worker process died (%s); planning in the server process from now on", exc)
+        self._drop_pool(pool)
+        self.workers = 0
 
     def _split(self, group: list[_Item], r: dict[str, Any]) -> None:
         self.stats["rollouts"] += 1

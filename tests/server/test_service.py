@@ -411,6 +411,15 @@ def test_services_work_in_process_without_http(tmp_path: Path, authors_artifact_
             assert a.shape == b.shape and np.abs(a - b).max() <= 2e-6
         ct_single, ct_batch = plan["scenes"][0]["coupling"], batch["scenes"][0]["coupling"]
         assert np.abs(np.asarray(ct_single) - np.asarray(ct_batch)).max() < 1e-4
+        # a killed planning worker: the service plans in-process from then on
+        pool = services.plan._pool
+        assert pool is not None
+        for proc in list(pool._processes.values()):
+            proc.kill()
+            proc.join(10)
+        again = services.plan.plan([scene])
+        assert again["scenes"][0]["coupled"]["positions"] == plan["scenes"][0]["coupled"]["positions"]
+        assert services.plan.workers == 0
         with pytest.raises(ValueError, match="broken.csv"):
             services.demonstrations.upload([UploadedFile("broken.csv", b"t,x\n0,1\n")])
         assert services.demonstrations.count() == 0
