@@ -3,7 +3,8 @@
 Each robot tracks a target moving on a 5 cm circle around the paper's start (one tick per call,
 dt = 1/300 s), with and without the held-orientation secondary task. Prints hardware and versions.
 
-Run: ``python bench/bench_ik.py [--ticks N]``
+Run: ``python bench/bench_ik.py [--ticks N]``, or through the suite: ``python -m bench --only ik``
+(:func:`run` returns the figures; no target is set for IK alone).
 """
 
 from __future__ import annotations
@@ -40,6 +41,23 @@ def bench(
             err = max(err, float(np.linalg.norm(robot.ee_position(q) - t)))
     us = times * 1e6
     return float(np.median(us)), float(np.percentile(us, 99)), err
+
+
+TARGETS: dict[str, tuple[str, float]] = {}
+
+
+def run(quick: bool = False, ticks: int = 6000) -> dict[str, float]:
+    """Suite entry: per robot and orientation mode, median / p99 us per call and worst error (mm)."""
+    ticks = 600 if quick else ticks
+    figures: dict[str, float] = {}
+    for robot in (RobotModel.wam(), RobotModel.panda()):
+        for hold in (True, False):
+            med, p99, err = bench(robot, IKConfig(hold_orientation=hold), ticks)
+            key = f"{robot.name}_{'held' if hold else 'free'}"
+            figures[f"{key}_median_us"] = med
+            figures[f"{key}_p99_us"] = p99
+            figures[f"{key}_max_err_mm"] = err * 1e3
+    return figures
 
 
 def main() -> None:

@@ -9,7 +9,8 @@
 Scene: the Barrett WAM (or ``--robot panda``), the authors' primitive and cylinder network, unseen
 setting 25 (sphere on the path); the movement is restarted whenever it finishes.
 
-Run: ``.venv/bin/python bench/bench_loop.py [--seconds 10] [--rates 300 1000] [--profile]``.
+Run: ``.venv/bin/python bench/bench_loop.py [--seconds 10] [--rates 300 1000] [--profile]``, or through
+the suite: ``python -m bench --only loop`` (:func:`run` returns the figures, :data:`TARGETS` the goals).
 """
 
 from __future__ import annotations
@@ -91,6 +92,33 @@ def _realtime(robot: str, rate: float, seconds: float) -> dict:
         if loop.status.value in ("finished", "stopped"):
             loop.reset(run=True)
     return loop.summary()
+
+
+TARGETS: dict[str, tuple[str, float]] = {
+    **{f"realtime_{r}hz_miss_pct": ("<=", 0.1) for r in (300, 1000)},
+    **{f"realtime_{r}hz_tick_median_us": ("<=", 100.0) for r in (300, 1000)},
+}
+
+
+def run(quick: bool = False, seconds: float = 10.0, sim_seconds: float = 5.0,
+        rates: tuple[float, ...] = (300.0, 1000.0), robot: str = "wam") -> dict[str, float]:
+    """Suite entry: the same two measurements as :func:`main` (quick: 1 s real time, 0.5 s simulated)."""
+    if quick:
+        seconds, sim_seconds = 1.0, 0.5
+    figures: dict[str, float] = {}
+    for fast, tag in ((False, "sampled"), (True, "exact")):
+        d = _sim_ticks(robot, fast, sim_seconds, False)
+        figures[f"sim_tick_{tag}_clearance_median_us"] = 1e6 * float(np.median(d))
+        figures[f"sim_tick_{tag}_clearance_p99_us"] = 1e6 * float(np.percentile(d, 99))
+    for rate in rates:
+        s = _realtime(robot, rate, seconds)
+        key = f"realtime_{rate:.0f}hz"
+        figures[f"{key}_ticks"] = float(s["realtime_ticks"])
+        figures[f"{key}_miss_pct"] = 100.0 * s["miss_rate"]
+        figures[f"{key}_tick_median_us"] = 1e6 * s["tick_median_s"]
+        figures[f"{key}_tick_p99_us"] = 1e6 * s["tick_p99_s"]
+        figures[f"{key}_max_wake_latency_us"] = 1e6 * s["max_wake_latency_s"]
+    return figures
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -12,6 +12,9 @@ Figures printed:
 * the loop's deadline misses per real-time tick, idle and while a small training job runs.
 
 Targets: p50 <= 20 ms and >= 100 req/s on 2 cores.
+
+Through the suite: ``python -m bench --only service`` (:func:`run` starts its own server and returns the
+figures; quick: 20 requests, 2 s of concurrent load, no training window).
 """
 
 from __future__ import annotations
@@ -163,6 +166,40 @@ def training_window(url: str, token: str, max_epochs: int) -> dict:
         m2, t2 = loop_counts(c)
         return {"idle_misses": m1 - m0, "idle_ticks": t1 - t0, "train_misses": m2 - m1, "train_ticks": t2 - t1,
                 "train_seconds": time.perf_counter() - w0, "job_status": job["status"], "job_error": job["error"]}
+
+
+TARGETS: dict[str, tuple[str, float]] = {
+    "plan_seq_median_ms": ("<=", 20.0),
+    "plan_throughput_rps": (">=", 100.0),
+}
+
+
+def run(quick: bool = False, requests: int = 100, clients: int = 16, seconds: float = 8.0, every: int = 1,
+        max_epochs: int = 100) -> dict[str, float]:
+    """Suite entry: the measurements of :func:`main` on a server of its own, as figures."""
+    if quick:
+        requests, seconds = 20, 2.0
+    token = "bench-token-0123456789"
+    figures: dict[str, float] = {}
+    with tempfile.TemporaryDirectory(prefix="rdmp-bench-") as tmp:
+        proc, url = start_server(Path(tmp), token)
+        try:
+            seq = sequential(url, requests, every)
+            figures["plan_seq_median_ms"] = pct(seq, 50)
+            figures["plan_seq_p99_ms"] = pct(seq, 99)
+            n, dt, lat = concurrent(url, clients, seconds, every)
+            figures["plan_throughput_rps"] = n / dt
+            figures["plan_concurrent_median_ms"] = pct(lat, 50)
+            figures["plan_concurrent_p99_ms"] = pct(lat, 99)
+            if not quick:
+                w = training_window(url, token, max_epochs)
+                figures["loop_idle_miss_pct"] = 100 * w["idle_misses"] / max(w["idle_ticks"], 1)
+                figures["loop_training_miss_pct"] = 100 * w["train_misses"] / max(w["train_ticks"], 1)
+                figures["training_window_s"] = w["train_seconds"]
+        finally:
+            proc.terminate()
+            proc.wait(20)
+    return figures
 
 
 def main(argv: list[str] | None = None) -> int:
