@@ -97,6 +97,15 @@ class SimBridge:
     # --- coupling switches -------------------------------------------------------------------------
 
     def coupling_settings(self) -> tuple[bool, dict[str, bool]]:
+        """(coupling on, {post-processing step: on}): the service's (``SimulationService.coupling()``)
+        when it has them, so a switch made through REST shows in the scene too; else the scene's own."""
+        read = getattr(self.sim, "coupling", None)
+        if callable(read):
+            state = read()
+            post = state.get("post_processing") or {}
+            with self._lock:
+                flags = {k: bool(post.get(k, self._post[k])) for k in POST_STEPS}
+            return bool(state.get("enabled", True)), flags
         with self._lock:
             return self._coupling, dict(self._post)
 
@@ -114,6 +123,10 @@ class SimBridge:
             if enabled is not None:
                 self._coupling = bool(enabled)
             self._post.update({k: bool(v) for k, v in post.items()})
+        hook = getattr(self.sim, "set_coupling", None)
+        if callable(hook):
+            hook(enabled=enabled, post_processing={k: bool(v) for k, v in post.items()})
+            return
         self.apply_to_loop()
 
     def post_processing(self, base: PostProcessing | None = None) -> PostProcessing:
@@ -123,11 +136,10 @@ class SimBridge:
 
     def apply_to_loop(self) -> None:
         """Apply the current switches to the current loop (idempotent; call after a loop rebuild)."""
-        enabled, flags = self.coupling_settings()
-        hook = getattr(self.sim, "set_coupling", None)
-        if callable(hook):
-            hook(enabled=enabled, post_processing=flags)
-            return
+        if callable(getattr(self.sim, "set_coupling", None)):
+            return  # the service keeps its switches across loop rebuilds itself
+        with self._lock:
+            enabled, flags = self._coupling, dict(self._post)
         loop = self.loop
         if loop is None:
             return

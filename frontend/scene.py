@@ -699,8 +699,18 @@ class ReactiveScene:
                 self._draw_plots(snap)
         if k % int(self.update_hz) == 0:
             self._refresh_models()
+            self._sync_switches()
         if k % max(1, int(self.update_hz / 2)) == 0:
             self._refresh_job()
+
+    def _sync_switches(self) -> None:
+        """Show switches changed elsewhere (REST) in the GUI."""
+        enabled, flags = self.bridge.coupling_settings()
+        if self.gui_coupling.value != enabled:
+            self.gui_coupling.value = enabled
+        for k, cb in self.gui_post.items():
+            if cb.value != flags[k]:
+                cb.value = flags[k]
 
     def _draw_trail(self, snap: Any) -> None:
         trail = np.asarray(snap.trail, float)

@@ -48,7 +48,6 @@ class TeleopSession:
         self._recording = False
         self._t: list[float] = []
         self._p: list[NDArray[np.float64]] = []
-        self._t0 = 0.0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="rdmp-teleop", daemon=True)
         self._thread.start()
@@ -90,7 +89,6 @@ class TeleopSession:
     def start_recording(self) -> None:
         with self._lock:
             self._t, self._p = [], []
-            self._t0 = time.monotonic()
             self._recording = True
 
     def stop_recording(self) -> None:
@@ -128,8 +126,8 @@ class TeleopSession:
             ee = self.robot.ee_position(q_new)
             with self._lock:
                 self._q = q_new
-                if self._recording:
-                    self._t.append(time.monotonic() - self._t0)
+                if self._recording:  # nominal time stamps: each IK step is one dt of motion
+                    self._t.append(len(self._t) * self.dt)
                     self._p.append(ee)
             next_t += self.dt
             delay = next_t - time.monotonic()

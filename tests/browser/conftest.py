@@ -95,6 +95,6 @@ def page(browser: Any, live: RunningServer) -> Iterator[Any]:
 def open_scene(pg: Any, live: RunningServer) -> None:
     n = len(live.scene.server.get_clients())
     pg.goto(live.scene_url, wait_until="domcontentloaded")
-    pg.wait_for_selector("canvas", timeout=30_000)
+    pg.wait_for_selector("canvas", state="attached", timeout=30_000)
     wait_until(lambda: len(live.scene.server.get_clients()) > n, timeout=30)
     pg.wait_for_timeout(1500)  # first frames (software WebGL)
