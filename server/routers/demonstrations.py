@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, File, Form, Query, Request, UploadFile, status
+from fastapi import APIRouter, File, Form, Query, UploadFile, status
 from starlette.concurrency import run_in_threadpool
 
 from ..deps import Limit, Offset, RequireToken, ServicesDep
@@ -32,7 +32,6 @@ def public(rec: DemoRecord) -> DemonstrationPublic:
 @router.post("", status_code=status.HTTP_201_CREATED, response_model=DemonstrationsCreated,
              dependencies=[RequireToken], summary="Upload one or many demonstration files (all or nothing)")
 async def upload(
-    request: Request,
     services: ServicesDep,
     files: Annotated[list[UploadFile], File(description="reference 10-column text, CSV, NPZ or JSON files")],
     setting: Annotated[str | None, Form()] = None,

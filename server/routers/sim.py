@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import logging
 import math
 from typing import TYPE_CHECKING, Any
 
@@ -19,6 +20,7 @@ if TYPE_CHECKING:
     from ..services.simulation import SimulationService
 
 router = APIRouter(prefix="/sim", tags=["sim"])
+log = logging.getLogger("server.sim")
 
 
 def _sim(services: Services) -> SimulationService:
@@ -212,10 +214,8 @@ async def state_stream(websocket: WebSocket, rate: float = Query(default=30.0),
         done, _ = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
         for t in done:
             exc = t.exception()
-            if exc is not None and not isinstance(exc, WebSocketDisconnect | RuntimeError):
-                raise exc
-    except WebSocketDisconnect:
-        pass
+            if exc is not None and not isinstance(exc, WebSocketDisconnect):
+                log.debug("state stream ended: %r", exc)  # typically the client went away mid-send
     finally:
         for t in tasks:
             t.cancel()

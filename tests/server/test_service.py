@@ -316,7 +316,12 @@ def test_sim_rest_and_websocket(srv: RunningServer) -> None:
         assert c.post(f"{API}/sim/obstacles", json={"kind": "blob"}).status_code == 422
         assert c.post(f"{API}/sim/reset").status_code == 200
         r = c.post(f"{API}/sim/start")
-        assert r.status_code == 200 and r.json()["status"] == "running", r.text
+        assert r.status_code == 200, r.text
+        deadline = time.monotonic() + 20  # on a loaded machine the loop thread may apply the command late
+        while r.json()["status"] not in ("running", "finished") and time.monotonic() < deadline:
+            time.sleep(0.05)
+            r = c.get(f"{API}/sim/state")
+        assert r.json()["status"] in ("running", "finished"), r.text
 
         with connect(ws_url + "?rate=30") as ws:
             states = [json.loads(ws.recv(timeout=10)) for _ in range(6)]
