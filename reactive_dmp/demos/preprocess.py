@@ -49,13 +49,17 @@ Arrays = tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], ND
 
 
 def trim_still_ends(t: ArrayLike, positions: ArrayLike, threshold: float = TRIM_THRESHOLD_M, *,
-                    name: str | None = None) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+                    name: str | None = None, detect_window: int = 1
+                    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Drop the still start and end (the 1.5 cm rule).
 
     Args:
         t: (N,) s.
         positions: (N, 3) m, world frame.
         threshold: displacement (m) from the first (last) sample that marks the start (end) of motion.
+        detect_window: samples of a moving average the displacement is measured on (1 = the raw
+            samples, the reference rule). A threshold of a few mm needs a window of several samples,
+            or marker noise alone crosses it while the hand is still.
 
     Returns:
         (t, positions) of the kept samples i0..i1 inclusive, where i0 is the first sample at least
@@ -63,8 +67,18 @@ def trim_still_ends(t: ArrayLike, positions: ArrayLike, threshold: float = TRIM_
     """
     tt = np.asarray(t, dtype=float)
     p = np.asarray(positions, dtype=float)
-    moved_from_start = np.linalg.norm(p - p[0], axis=1) >= threshold
-    moved_from_end = np.linalg.norm(p - p[-1], axis=1) >= threshold
+    w = int(detect_window)
+    if w < 1:
+        raise ValueError(f"detect_window must be at least 1, got {w}")
+    if w > 1 and len(p) > w:
+        kernel = np.ones(w) / w
+        smooth = np.column_stack([np.convolve(p[:, k], kernel, mode="same") for k in range(3)])
+        half = w // 2
+        smooth[:half], smooth[-half:] = p[:w].mean(axis=0), p[-w:].mean(axis=0)  # no zero-padding edges
+    else:
+        smooth = p
+    moved_from_start = np.linalg.norm(smooth - smooth[0], axis=1) >= threshold
+    moved_from_end = np.linalg.norm(smooth - smooth[-1], axis=1) >= threshold
     if not moved_from_start.any() or not moved_from_end.any():
         raise DemonstrationError(f"never moves {threshold * 100:g} cm from its end points: nothing to trim to",
                                  name=name, field="positions")
@@ -107,7 +121,7 @@ def butterworth_smooth(positions: ArrayLike, *, order: int = FILTER_ORDER, wn: f
 
 
 def preprocess_arrays(t: ArrayLike, positions: ArrayLike, *, trim: bool = True,
-                      trim_threshold: float = TRIM_THRESHOLD_M, resample: bool = True,
+                      trim_threshold: float = TRIM_THRESHOLD_M, trim_window: int = 1, resample: bool = True,
                       rate_hz: float = CONTROL_RATE_HZ, smooth: bool = True, order: int = FILTER_ORDER,
                       wn: float = FILTER_WN, pad_factor: float = FILTER_PAD_FACTOR,
                       derivatives: bool = True, zero_time: bool = True, name: str | None = None) -> Arrays:
@@ -126,7 +140,7 @@ def preprocess_arrays(t: ArrayLike, positions: ArrayLike, *, trim: bool = True,
     tt = np.asarray(t, dtype=float)
     p = np.asarray(positions, dtype=float)
     if trim:
-        tt, p = trim_still_ends(tt, p, trim_threshold, name=name)
+        tt, p = trim_still_ends(tt, p, trim_threshold, name=name, detect_window=trim_window)
     if resample:
         tt, p = resample_uniform(tt, p, rate_hz)
     if smooth:

@@ -118,6 +118,7 @@ class DemonstratorConfig:
     min_clearance: float = 0.01
     nominal_margin: float = 0.05
     trim_threshold: float = TRIM_THRESHOLD_M
+    trim_window: int = 1
 
     @property
     def frame(self) -> LocalFrame:
@@ -367,7 +368,8 @@ def _sample_demo(reach: _Reach, h: float, cfg: DemonstratorConfig) -> tuple[NDAr
 
 def _final_demo(reach: _Reach, h: float, cfg: DemonstratorConfig) -> tuple[NDArray[np.float64], ...]:
     t_raw, p_raw = _sample_demo(reach, h, cfg)
-    return preprocess_arrays(t_raw, p_raw, rate_hz=cfg.rate_hz, trim_threshold=cfg.trim_threshold)
+    return preprocess_arrays(t_raw, p_raw, rate_hz=cfg.rate_hz, trim_threshold=cfg.trim_threshold,
+                             trim_window=cfg.trim_window)
 
 
 def _setting_rng(seed: int, shape: str, index: int) -> np.random.Generator:
