@@ -76,6 +76,29 @@ def load_average() -> list[float] | None:
         return None
 
 
+def busy_processes(limit: int = 5, min_cpu: float = 20.0) -> list[str]:
+    """Other processes using >= ``min_cpu`` % CPU right now (``ps``), to record a shared machine."""
+    try:
+        out = subprocess.run(["ps", "-eo", "pid=,pcpu=,args=", "--sort=-pcpu"], capture_output=True, text=True,
+                             timeout=10, check=True).stdout
+    except (OSError, subprocess.SubprocessError):
+        return []
+    busy = []
+    for line in out.splitlines():
+        parts = line.split(None, 2)
+        if len(parts) < 3 or int(parts[0]) == os.getpid():
+            continue
+        try:
+            cpu = float(parts[1])
+        except ValueError:
+            continue
+        if cpu >= min_cpu:
+            busy.append(f"{parts[2][:80]} ({cpu:.0f} % CPU)")
+        if len(busy) >= limit:
+            break
+    return busy
+
+
 def _git(*args: str, strip: bool = True) -> str | None:
     try:
         out = subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True, timeout=10, check=True)
@@ -225,6 +248,8 @@ def write_markdown(path: Path, env: dict[str, Any], results: dict[str, Any], com
         f"- machine: {machine_line(env)}",
         f"- load average (1/5/15 min) before: {env.get('load_before')}, after: {env.get('load_after')}"
         + (" (the machine was shared with other running work)" if env.get("shared") else ""),
+        "- other busy processes at the start: " + ("; ".join(f"`{p}`" for p in env.get("busy_processes") or [])
+                                                    or "none seen"),
         "- python " + v["python"] + ", " + ", ".join(f"{k} {val}" for k, val in v.items() if k != "python"),
         f"- date: {env['date_utc']}; git commit {env['git_commit']}"
         + (f" (working tree had uncommitted changes in: {', '.join(env['git_dirty_files'])})"
@@ -273,6 +298,7 @@ def main(argv: list[str] | None = None) -> int:
     env = environment()
     env["quick"] = bool(args.quick)
     env["load_before"] = load_average()
+    env["busy_processes"] = busy_processes()
     print(f"machine: {machine_line(env)}")
     print(f"python {env['versions']['python']}, numpy {env['versions']['numpy']}, "
           f"torch {env['versions']['torch']}; load {env['load_before']}; commit {env['git_commit']}")

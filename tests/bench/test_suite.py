@@ -39,7 +39,7 @@ def test_quick_core_and_peers(tmp_path: Path) -> None:
     assert env["cpu_model"] and env["versions"]["python"] and env["versions"]["numpy"]
     machine = [line for line in md.splitlines() if line.startswith("- machine: ")]
     assert machine and env["cpu_model"] in machine[0]
-    assert "git commit" in md and "load average" in md and "numpy " in md
+    assert "git commit" in md and "load average" in md and "other busy processes" in md and "numpy " in md
     assert "| core | coupled_step_median_us |" in md
 
 
