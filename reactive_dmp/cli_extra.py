@@ -43,3 +43,4 @@ def register(sub: argparse._SubParsersAction) -> None:
     _optional("reactive_dmp.experiments.cli", sub)
     _optional("reactive_dmp.control.cli", sub)
     _optional("reactive_dmp.cli_bench", sub)
+    _optional("reactive_dmp.default_model", sub)

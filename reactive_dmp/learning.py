@@ -128,7 +128,12 @@ def augment_states(primitive: Primitive, demos: Sequence[Demonstration], data: T
     for _ in range(int(copies)):
         p = data.p + rng.standard_normal(data.p.shape) * position_std
         v = data.v + rng.standard_normal(data.v.shape) * velocity_std
-        xs.append(obstacle_features(p, v, data.obstacle_points, data.duration))
+        x = np.empty_like(data.features)
+        for k, cloud in enumerate(data.clouds):  # per demonstration: point counts may differ between shapes
+            rows = np.flatnonzero(data.demo_index == k)
+            if rows.size:
+                x[rows] = obstacle_features(p[rows], v[rows], cloud, data.duration[rows])
+        xs.append(x)
         ys.append(data.targets)
     return np.concatenate(xs), np.concatenate(ys)
 
@@ -157,6 +162,7 @@ def train_from_demonstrations(
     goal_tolerance: float = 0.02,
     augment: int = 2,
     augment_std: tuple[float, float] = (0.01, 0.05),
+    row_stride: int = 1,
     **train_options: Any,
 ) -> ModelArtifact:
     """Train a coupling model from demonstrations and wrap it as an artifact.
@@ -180,6 +186,8 @@ def train_from_demonstrations(
             Ignored for ``"rai2014"``.
         augment: number of input-noise copies of the training rows (:func:`augment_states`); 0 = none.
         augment_std: (position m, velocity m/s) standard deviations of that noise.
+        row_stride: train on every ``row_stride``-th sample of each demonstration (neighbouring samples
+            at 300 Hz are nearly identical; a stride keeps large multi-setting sets affordable).
         train_options: passed to the trainer (e.g. ``max_epochs``, ``restarts``).
     """
     if algorithm not in ("nn", "nn-adam", "rai2014"):
@@ -188,8 +196,15 @@ def train_from_demonstrations(
         raise ValueError(f"select must be 'first' or 'closed_loop', got {select!r}")
     if int(candidates) < 1:
         raise ValueError(f"candidates must be >= 1, got {candidates}")
+    if int(row_stride) < 1:
+        raise ValueError(f"row_stride must be >= 1, got {row_stride}")
     primitive = primitive or baseline_primitive(baseline_demos)
     data = training_data(primitive, demos)
+    if row_stride > 1:
+        keep = np.arange(0, data.n, int(row_stride))
+        data = TrainingData(features=data.features[keep], targets=data.targets[keep], p=data.p[keep],
+                            v=data.v[keep], clouds=data.clouds, duration=data.duration[keep],
+                            demo_index=data.demo_index[keep])
     summary = _data_summary(baseline_demos, demos, data)
     if algorithm == "rai2014":
         from .training.rai2014 import fit_rai2014
