@@ -283,6 +283,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                         help="write results.json and BENCHMARKS.md into DIR "
                              "(default: bench/results.json and ./BENCHMARKS.md)")
     parser.add_argument("--strict", action="store_true", help="exit 1 if a target is missed or a bench errors")
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["--"]:  # ``reactive-dmp bench -- --quick`` passes the separator through
+        argv = argv[1:]
     args = parser.parse_args(argv)
     names = [n.strip() for item in args.only for n in item.split(",") if n.strip()]
     unknown = [n for n in names if n not in REGISTRY]

@@ -102,3 +102,8 @@ def test_unknown_bench_name_is_refused() -> None:
 
 def test_registry_lists_the_suite() -> None:
     assert set(suite.REGISTRY) == {"peers", "core", "ik", "loop", "training", "service"}
+
+
+def test_leading_separator_is_accepted() -> None:
+    args = suite.parse_args(["--", "--quick", "--only", "core,peers"])
+    assert args.quick and args.names == ["core", "peers"]
