@@ -71,6 +71,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["bench"]:  # every further argument belongs to the suite (python -m bench)
+        from .cli_bench import run_suite
+
+        return run_suite(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

@@ -10,10 +10,17 @@ from pathlib import Path
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 
 
-def _bench(args: argparse.Namespace) -> int:
+def run_suite(argv: list[str]) -> int:
+    """Run ``python -m bench ARGV`` in the source checkout."""
     if not (PROJECT_ROOT / "bench" / "__main__.py").is_file():
-        raise ValueError("the benchmark suite lives in bench/ of a source checkout, which this install lacks")
-    return subprocess.call([sys.executable, "-m", "bench", *args.bench_args], cwd=PROJECT_ROOT)
+        print("error: the benchmark suite lives in bench/ of a source checkout, which this install lacks",
+              file=sys.stderr)
+        return 2
+    return subprocess.call([sys.executable, "-m", "bench", *argv], cwd=PROJECT_ROOT)
+
+
+def _bench(args: argparse.Namespace) -> int:
+    return run_suite(args.bench_args)
 
 
 def register_cli(sub: argparse._SubParsersAction) -> None:
