@@ -72,6 +72,26 @@ class ObstacleBatch:
         self.x_max = pts[:, :, 0].max(axis=1)
 
 
+def _nearest_indices(dist2: NDArray[np.float64]) -> NDArray[np.int64]:
+    """Indices (B, min(3, P)) of the 3 smallest distances per row, ascending, ties by index (stable).
+
+    A partial selection then a sort of the three is what a full stable sort gives, except when the 3rd
+    and 4th distances tie; those rows fall back to the full stable sort.
+    """
+    n_pts = dist2.shape[1]
+    if n_pts <= N_NEAREST + 1:
+        return np.argsort(dist2, axis=1, kind="stable")[:, :N_NEAREST]
+    part = np.argpartition(dist2, N_NEAREST, axis=1)
+    rows = np.arange(dist2.shape[0])[:, None]
+    top = part[:, :N_NEAREST]
+    d_top = dist2[rows, top]
+    order = top[rows, np.lexsort((top, d_top), axis=1)]
+    tie = dist2[rows[:, 0], part[:, N_NEAREST]] <= d_top.max(axis=1)
+    if np.any(tie):
+        order[tie] = np.argsort(dist2[tie], axis=1, kind="stable")[:, :N_NEAREST]
+    return order
+
+
 def obstacle_features(
     p: ArrayLike, v: ArrayLike, obstacle_points: ArrayLike | ObstacleBatch, duration: ArrayLike
 ) -> NDArray[np.float64]:
@@ -95,7 +115,7 @@ def obstacle_features(
     b, n_pts = o.shape[0], o.shape[1]
     rel = o - p[:, None, :]  # (B, P, 3)
     dist2 = np.einsum("bpk,bpk->bp", rel, rel)
-    order = np.argsort(dist2, axis=1, kind="stable")[:, :N_NEAREST]
+    order = _nearest_indices(dist2)
     if n_pts < N_NEAREST:
         order = np.concatenate([order, np.repeat(order[:, -1:], N_NEAREST - n_pts, axis=1)], axis=1)
     nearest = rel[np.arange(b)[:, None], order]  # (B, 3, 3): [point j, axis]

@@ -160,7 +160,7 @@ class LocalFrame:
 def batch_local_frames(
     starts: ArrayLike, goals: ArrayLike, rule: FrameRule = "reference"
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Local frames for many movements.
+    """Local frames for many movements at once (vectorised :func:`local_axes`).
 
     Returns:
         rotations (S, 3, 3) to the world frame from each local frame, and origins (S, 3), m.
@@ -169,8 +169,42 @@ def batch_local_frames(
     goals = np.asarray(goals, dtype=float).reshape(-1, 3)
     if starts.shape != goals.shape:
         raise ValueError(f"starts {starts.shape} and goals {goals.shape} must have the same shape")
-    frames = [LocalFrame.from_start_goal(s, g, rule) for s, g in zip(starts, goals, strict=True)]
-    return np.stack([f.rotation for f in frames]), np.stack([f.origin for f in frames])
+    if not (np.all(np.isfinite(starts)) and np.all(np.isfinite(goals))):
+        raise ValueError("starts and goals must be finite")
+    s = starts.shape[0]
+    if rule == "identity":
+        return np.broadcast_to(np.eye(3), (s, 3, 3)).copy(), np.zeros((s, 3))
+    diff = goals - starts
+    dist = np.linalg.norm(diff, axis=1)
+    if np.any(dist < _MIN_SEPARATION):
+        k = int(np.argmax(dist < _MIN_SEPARATION))
+        raise ValueError(f"start and goal coincide (scene {k}): the local frame's x-axis (start -> goal) is undefined")
+    x = diff / dist[:, None]
+    if rule == "paper":
+        z = _WORLD_Z - (x @ _WORLD_Z)[:, None] * x
+        zn = np.linalg.norm(z, axis=1)
+        if np.any(zn < 1e-9):
+            raise ValueError("start -> goal is vertical: the paper's frame rule is singular, use 'reference'")
+        z = z / zn[:, None]
+        y = np.cross(z, x)
+        return np.stack([x, y, z], axis=2), starts.copy()
+    if rule != "reference":
+        raise ValueError(f"rule must be 'reference', 'paper' or 'identity', got {rule!r}")
+    theta = np.arccos(np.clip(x @ _WORLD_Z, -1.0, 1.0))
+    centres = np.linspace(0.0, np.pi, 5)
+    precision = 1.0 / (np.diff(centres) * 0.55) ** 2
+    precision = np.append(precision, precision[-1])
+    weights = np.exp(-0.5 * (theta[:, None] - centres) ** 2 * precision)  # (S, 5)
+    zx = np.cross(_WORLD_Z, x)
+    basis = np.stack([np.broadcast_to(_WORLD_Y, x.shape), zx, np.broadcast_to(_WORLD_Z, x.shape), -zx,
+                      np.broadcast_to(-_WORLD_Y, x.shape)], axis=2)  # (S, 3, 5)
+    anchor = np.einsum("skb,sb->sk", basis, weights) / weights.sum(axis=1)[:, None]
+    anchor /= np.linalg.norm(anchor, axis=1)[:, None]
+    y = np.cross(anchor, x)
+    y /= np.linalg.norm(y, axis=1)[:, None]
+    z = np.cross(x, y)
+    z /= np.linalg.norm(z, axis=1)[:, None]
+    return np.stack([x, y, z], axis=2), starts.copy()
 
 
 # --- quaternion conventions -------------------------------------------------------------------------

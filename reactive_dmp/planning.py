@@ -15,7 +15,7 @@ from numpy.typing import ArrayLike, NDArray
 from .coupling import CouplingModel, NoCoupling
 from .dmp import DMPState, DMPStateOne, Primitive, dmp_step, dmp_step_one, forcing_sequence, n_steps, tau_reciprocal
 from .features import ObstacleBatch
-from .frames import FrameRule, LocalFrame, as_point
+from .frames import FrameRule, LocalFrame, as_point, batch_local_frames
 from .postprocess import PostProcessing
 
 
@@ -130,9 +130,7 @@ def rollout(
     dur = np.broadcast_to(np.asarray(primitive.duration if durations is None else durations, float), (s_count,))
     tau_reciprocal(dur)
     rule = frame_rule or primitive.frame_rule
-    frames = [LocalFrame.from_start_goal(a, b, rule) for a, b in zip(starts_a, goals_a, strict=True)]
-    rot = np.stack([f.rotation for f in frames])
-    org = np.stack([f.origin for f in frames])
+    rot, org = batch_local_frames(starts_a, goals_a, rule)
     obstacles = _obstacle_batches(obstacle_points, s_count)
     obstacles_local = [ObstacleBatch(np.einsum("spk,skj->spj", o - org[:, None, :], rot)) for o in obstacles]
     start_l = np.einsum("sk,skj->sj", starts_a - org, rot)

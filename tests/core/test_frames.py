@@ -110,3 +110,22 @@ def test_quaternion_agrees_with_pinocchio():
     q /= np.linalg.norm(q)
     x, y, z, w = wxyz_to_xyzw(q)
     np.testing.assert_allclose(pin.Quaternion(w, x, y, z).toRotationMatrix(), quat_wxyz_to_matrix(q), atol=1e-12)
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.lists(st.tuples(point, point), min_size=1, max_size=6), st.sampled_from(["reference", "paper", "identity"]))
+def test_batched_frames_equal_one_at_a_time(pairs, rule):
+    from reactive_dmp.frames import batch_local_frames
+
+    pairs = [(a, b) for a, b in pairs if np.linalg.norm(b - a) > 1e-3
+             and (rule != "paper" or abs((b - a)[2]) < 0.999 * np.linalg.norm(b - a))]
+    if not pairs:
+        return
+    starts, goals = np.array([a for a, _ in pairs]), np.array([b for _, b in pairs])
+    rot, org = batch_local_frames(starts, goals, rule)
+    for k, (a, b) in enumerate(pairs):
+        f = LocalFrame.from_start_goal(a, b, rule)
+        np.testing.assert_allclose(rot[k], f.rotation, atol=1e-12)
+        np.testing.assert_allclose(org[k], f.origin, atol=0)
+    with pytest.raises(ValueError, match="coincide"):
+        batch_local_frames(np.zeros((2, 3)), np.array([[1.0, 0, 0], [0, 0, 0]]), "reference")

@@ -138,3 +138,13 @@ def test_single_state_path_equals_the_batched_one(authors_network):
                                    post.apply(ct[None].copy(), p[None], pts, goal)[0], atol=1e-15)
     still = obstacle_features_one(np.zeros(3), np.zeros(3), np.ones((3, 3)), np.ones(3), 1.6)
     assert still[16] == -1.0
+
+
+def test_nearest_points_match_a_stable_sort_even_with_ties():
+    from reactive_dmp.features import _nearest_indices
+
+    rng = np.random.default_rng(5)
+    d = rng.uniform(size=(200, 35))
+    d[:50, :8] = 0.01  # 8-way ties among the nearest (a point on a sphere's axis sees a whole ring)
+    d[50:80, 3] = d[50:80, 7] = 0.0  # tie between the 3rd/4th smallest
+    np.testing.assert_array_equal(_nearest_indices(d), np.argsort(d, axis=1, kind="stable")[:, :3])
