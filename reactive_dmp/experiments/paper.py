@@ -56,6 +56,10 @@ class ExperimentConfig:
     n_demos: int = 15
     n_baseline: int = 21
     train_options: dict[str, Any] = field(default_factory=dict)
+    # Multi-setting sets are 40x larger and the paper reports NMSE 0.15-0.2 there, so its per-setting
+    # acceptance rule (NMSE < 0.1, up to 5 restarts) would only burn restarts: one training, and every
+    # third sample (neighbouring samples at 300 Hz are nearly identical).
+    multi_setting_options: dict[str, Any] = field(default_factory=lambda: {"restarts": 1, "row_stride": 3})
     rai2014: bool = True
     all_shapes_model: bool = True
 
@@ -189,7 +193,7 @@ def multi_setting(dataset: Dataset, primitive: Primitive, cfg: ExperimentConfig,
         demos = [d for v in settings.values() for d in v]
         t0 = time.perf_counter()
         art = train_from_demonstrations([], demos, seed=cfg.seed, primitive=primitive, progress=False,
-                                        name=f"multi-{shape}", **cfg.train_options)
+                                        name=f"multi-{shape}", **{**cfg.train_options, **cfg.multi_setting_options})
         elapsed = time.perf_counter() - t0
         base_scores, nn_scores = [], []
         for v in settings.values():
@@ -426,7 +430,7 @@ def run_experiments(which: str, out_dir: str | Path, cfg: ExperimentConfig | Non
             groups = {k: v for k, v in dataset.by_setting().items() if k != "baseline"}
             demos = [d for v in groups.values() for d in v]
             art = train_from_demonstrations([], demos, seed=cfg.seed, primitive=primitive, progress=False,
-                                            name="multi-all", **cfg.train_options)
+                                            name="multi-all", **{**cfg.train_options, **cfg.multi_setting_options})
             models["all shapes"] = art.coupling_model()
         un = unseen_settings(primitive, models)
         results["unseen"] = un
