@@ -15,7 +15,7 @@ from typing import Any
 
 from fastapi import APIRouter, FastAPI
 
-from .errors import BodyLimitMiddleware, install_error_handlers
+from .errors import BodyLimitMiddleware, document_errors, install_error_handlers
 from .routers import demonstrations, health, jobs, models, plan, sim
 from .security import install_log_redaction
 from .services import Services, build_services
@@ -86,4 +86,5 @@ def create_app(settings: Settings | None = None, *, services: Services | None = 
         api.include_router(r)
     app.include_router(api)
     app.include_router(health.router)
+    document_errors(app)
     return app

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import Depends, Query, Request
+from fastapi import Depends, Path, Query, Request
 
 from .security import check_bearer
 from .services import Services
@@ -24,5 +24,8 @@ SettingsDep = Annotated[Settings, Depends(get_settings)]
 #: Add to a route's ``dependencies`` (or as a parameter) to require ``Authorization: Bearer <token>``.
 RequireToken = Depends(check_bearer)
 Authorized = Annotated[None, Depends(check_bearer)]
-Offset = Annotated[int, Query(ge=0, description="items to skip")]
+#: SQLite integers are 64-bit: larger ids and offsets are refused at the boundary (422), not by the driver (500).
+MAX_SQL_INT = 2**63 - 1
+Offset = Annotated[int, Query(ge=0, le=MAX_SQL_INT, description="items to skip")]
+ResourceId = Annotated[int, Path(ge=0, le=MAX_SQL_INT, description="resource id")]
 Limit = Annotated[int, Query(ge=1, le=1000, description="page size")]

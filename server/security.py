@@ -5,11 +5,16 @@ from __future__ import annotations
 import hmac
 import logging
 import re
+from typing import Annotated
 
-from fastapi import HTTPException, Request, status
+from fastapi import Depends, HTTPException, Request, status
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 _TOKEN_IN_TEXT = re.compile(r"(token=)[^&\s\"']+", re.IGNORECASE)
 _BEARER_IN_TEXT = re.compile(r"(Bearer\s+)[A-Za-z0-9._~+/=-]+", re.IGNORECASE)
+#: ``"token": "..."`` in a logged JSON message, e.g. the WebSocket auth frame that uvicorn/websockets
+#: log at debug level ("< TEXT '{"type": "auth", "token": ...}'")
+_JSON_TOKEN_IN_TEXT = re.compile(r"""(["']token["']\s*:\s*["'])[^"']*""", re.IGNORECASE)
 
 
 def tokens_equal(given: str, expected: str) -> bool:
@@ -17,7 +22,14 @@ def tokens_equal(given: str, expected: str) -> bool:
     return hmac.compare_digest(given.encode("utf-8"), expected.encode("utf-8"))
 
 
-def check_bearer(request: Request) -> None:
+#: Declares the bearer scheme in the OpenAPI document (so clients and API fuzzers know which operations
+#: need the token); ``auto_error=False`` because ``check_bearer`` gives its own, more precise, errors.
+BEARER_SCHEME = HTTPBearer(auto_error=False, scheme_name="bearer",
+                           description="the service token: `Authorization: Bearer <token>`")
+
+
+def check_bearer(request: Request,
+                 _declared: Annotated[HTTPAuthorizationCredentials | None, Depends(BEARER_SCHEME)] = None) -> None:
     """401 when the Authorization header is missing or not a bearer token, 403 when the token is wrong."""
     expected: str = request.app.state.token
     header = request.headers.get("authorization")
@@ -33,6 +45,7 @@ def check_bearer(request: Request) -> None:
 
 
 def redact(text: str) -> str:
+    text = _JSON_TOKEN_IN_TEXT.sub(r"\1***", text)
     return _BEARER_IN_TEXT.sub(r"\1***", _TOKEN_IN_TEXT.sub(r"\1***", text))
 
 

@@ -7,7 +7,7 @@ from typing import Annotated
 from fastapi import APIRouter, File, Form, Query, UploadFile, status
 from starlette.concurrency import run_in_threadpool
 
-from ..deps import Limit, Offset, RequireToken, ServicesDep
+from ..deps import Limit, Offset, RequireToken, ResourceId, ServicesDep
 from ..schemas.demonstrations import (
     DemonstrationCreate,
     DemonstrationList,
@@ -72,11 +72,11 @@ def list_demos(services: ServicesDep, offset: Offset = 0, limit: Limit = 100,
 
 
 @router.get("/{demo_id}", response_model=DemonstrationWithData, summary="One demonstration with its data")
-def get_demo(demo_id: int, services: ServicesDep) -> DemonstrationWithData:
+def get_demo(demo_id: ResourceId, services: ServicesDep) -> DemonstrationWithData:
     rec, data = services.demonstrations.get_json(demo_id)
     return DemonstrationWithData(**public(rec).model_dump(), data=data)
 
 
 @router.delete("/{demo_id}", status_code=status.HTTP_204_NO_CONTENT, dependencies=[RequireToken])
-def delete_demo(demo_id: int, services: ServicesDep) -> None:
+def delete_demo(demo_id: ResourceId, services: ServicesDep) -> None:
     services.demonstrations.delete(demo_id)

@@ -6,7 +6,7 @@ from typing import Annotated, Literal
 
 from fastapi import APIRouter, Query, status
 
-from ..deps import Limit, Offset, RequireToken, ServicesDep
+from ..deps import Limit, Offset, RequireToken, ResourceId, ServicesDep
 from ..schemas.jobs import JobCreate, JobDetail, JobList, JobPublic
 from ..services import JobParams
 from ..storage import JobRecord
@@ -40,10 +40,10 @@ def list_jobs(services: ServicesDep, offset: Offset = 0, limit: Limit = 100,
 
 
 @router.get("/{job_id}", response_model=JobDetail, summary="Status, progress and loss curve")
-def get_job(job_id: int, services: ServicesDep) -> JobDetail:
+def get_job(job_id: ResourceId, services: ServicesDep) -> JobDetail:
     return detail(services.training.get(job_id))
 
 
 @router.post("/{job_id}/cancel", response_model=JobDetail, dependencies=[RequireToken])
-def cancel_job(job_id: int, services: ServicesDep) -> JobDetail:
+def cancel_job(job_id: ResourceId, services: ServicesDep) -> JobDetail:
     return detail(services.training.cancel(job_id))

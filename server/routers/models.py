@@ -8,7 +8,7 @@ from fastapi import APIRouter, File, Form, UploadFile, status
 from fastapi.responses import FileResponse
 from starlette.concurrency import run_in_threadpool
 
-from ..deps import RequireToken, ServicesDep
+from ..deps import MAX_SQL_INT, RequireToken, ResourceId, ServicesDep
 from ..schemas.models import ModelCard, ModelList, ModelPublic
 from ..services import PayloadTooLarge
 from ..services.models import read_network_zip
@@ -31,26 +31,26 @@ def list_models(services: ServicesDep) -> ModelList:
 
 
 @router.get("/{model_id}", response_model=ModelCard, summary="A model's card (everything but the weights)")
-def get_card(model_id: int, services: ServicesDep) -> ModelCard:
+def get_card(model_id: ResourceId, services: ServicesDep) -> ModelCard:
     rec = services.models.record(model_id)
     return ModelCard(**public(rec).model_dump(), card=rec.card)
 
 
 @router.get("/{model_id}/artifact", summary="Download the model artifact (JSON)")
-def download(model_id: int, services: ServicesDep) -> FileResponse:
+def download(model_id: ResourceId, services: ServicesDep) -> FileResponse:
     rec = services.models.record(model_id)
     return FileResponse(rec.artifact_path, media_type="application/json", filename=f"model-{rec.id}.json")
 
 
 @router.post("/{model_id}/activate", response_model=ModelPublic, dependencies=[RequireToken])
-def activate(model_id: int, services: ServicesDep) -> ModelPublic:
+def activate(model_id: ResourceId, services: ServicesDep) -> ModelPublic:
     services.models.activate(model_id)
     return public(services.models.record(model_id))
 
 
 @router.delete("/{model_id}", status_code=status.HTTP_204_NO_CONTENT, dependencies=[RequireToken],
                responses={409: {"description": "the model is active"}})
-def delete(model_id: int, services: ServicesDep) -> None:
+def delete(model_id: ResourceId, services: ServicesDep) -> None:
     services.models.delete(model_id)
 
 
@@ -61,7 +61,8 @@ async def import_model(
     services: ServicesDep,
     files: Annotated[list[UploadFile], File()],
     name: Annotated[str | None, Form(max_length=100)] = None,
-    primitive_from: Annotated[int | None, Form(description="model whose primitive an authors' network uses "
+    primitive_from: Annotated[int | None, Form(ge=0, le=MAX_SQL_INT,
+                                               description="model whose primitive an authors' network uses "
                                                            "(default the active model)")] = None,
     activate: Annotated[bool, Form()] = False,
 ) -> ModelPublic:

@@ -40,7 +40,8 @@ class PlanRequest(BaseModel):
     obstacles: list[ObstacleSpec] = Field(default_factory=list)
     duration: float | None = Field(default=None, gt=0)
     scenes: list[SceneSpec] | None = None
-    model_id: int | None = None
+    model_id: int | None = Field(default=None, ge=0, le=2**63 - 1,
+                                 description="model to plan with (default the active one)")
     post_processing: PostProcessingSpec | None = None
     include_uncoupled: bool = True
     include_velocities: bool = False

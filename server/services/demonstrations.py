@@ -5,9 +5,12 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
+
+import numpy as np
 
 from reactive_dmp.demos.io import (
     demonstration_from_json,
@@ -23,6 +26,58 @@ from ..storage import DemoRecord, NewDemo, Storage
 from .errors import NotFound, PayloadTooLarge
 
 SHAPES = ("none", "sphere", "cube", "box", "cylinder", "points", "mixed")
+#: Uncompressed total of one NPZ upload (its arrays), bytes: a demonstration of 100,000 samples with
+#: positions, velocities and accelerations is 7 MB; anything far larger is an archive bomb.
+MAX_NPZ_UNCOMPRESSED = 32 * 1024 * 1024
+MAX_NPZ_MEMBERS = 32
+
+
+def check_file_name(name: str, label: str = "files") -> str:
+    """A client file name must be a plain name: no directories, no '..', no control characters.
+
+    Names are only labels here (nothing is written under them), but one that tries to climb out of a
+    folder is refused rather than stored, so no later export can be tricked by it.
+    """
+    if not name or name in (".", "..") or "/" in name or "\\" in name or any(ord(ch) < 32 for ch in name):
+        raise DemonstrationError(f"file name {name!r} must be a plain file name (no path, no control characters)",
+                                 field=label)
+    if len(name) > 255:
+        raise DemonstrationError("file name is longer than 255 characters", field=label)
+    return name
+
+
+def check_npz_limits(data: bytes, label: str, max_total: int = MAX_NPZ_UNCOMPRESSED) -> None:
+    """Refuse an NPZ whose arrays would need more than ``max_total`` bytes, before numpy allocates them.
+
+    Both the zip members' declared sizes and each ``.npy`` header's shape x itemsize are bounded (a
+    header may declare far more elements than the member holds: numpy would allocate them all first).
+    """
+    try:
+        zf = zipfile.ZipFile(io.BytesIO(data))
+    except zipfile.BadZipFile:
+        return  # not a zip: the library reports what it is
+    with zf:
+        infos = zf.infolist()
+        if len(infos) > MAX_NPZ_MEMBERS:
+            raise PayloadTooLarge(f"{label}: NPZ holds {len(infos)} arrays, at most {MAX_NPZ_MEMBERS} allowed")
+        total = sum(info.file_size for info in infos)
+        if total > max_total:
+            raise PayloadTooLarge(f"{label}: NPZ arrays total {total} bytes uncompressed, at most {max_total} allowed")
+        for info in infos:
+            if not info.filename.endswith(".npy"):
+                continue
+            try:
+                with zf.open(info) as fh:
+                    version = np.lib.format.read_magic(fh)
+                    read = np.lib.format.read_array_header_1_0 if version == (1, 0) else \
+                        np.lib.format.read_array_header_2_0
+                    shape, _, dtype = read(fh)
+            except Exception:  # noqa: BLE001 - malformed headers are reported by the library's loader
+                continue
+            declared = int(np.prod(shape, dtype=object)) * max(int(dtype.itemsize), 1)
+            if declared > max_total or declared > info.file_size:
+                raise PayloadTooLarge(f"{label}: array {info.filename[:-4]!r} declares {declared} bytes "
+                                      f"(shape {tuple(shape)}), more than it holds or than {max_total} allowed")
 
 
 @dataclass
@@ -87,10 +142,16 @@ class DemonstrationService:
         for f in files:
             if len(f.data) > self.max_file_bytes:
                 raise PayloadTooLarge(f"{f.filename}: {len(f.data)} bytes, at most {self.max_file_bytes} per file")
+            check_file_name(f.filename)
             if not f.data:
                 raise DemonstrationError("is empty", name=f.filename)
-            demo = load_demonstration(f.data, name=f.filename or "upload", obstacles=obstacles, setting=setting,
-                                      source=source)
+            if f.data[:4] == b"PK\x03\x04":
+                check_npz_limits(f.data, f.filename)
+            try:
+                demo = load_demonstration(f.data, name=f.filename or "upload", obstacles=obstacles, setting=setting,
+                                          source=source)
+            except ArithmeticError as exc:  # e.g. OverflowError from time stamps near 1e308
+                raise DemonstrationError(f"numbers out of range ({exc})", name=f.filename) from exc
             self._check_shape(demo, shape, f.filename)
             if not demo.name:
                 demo.name = f.filename or "upload"
@@ -108,7 +169,10 @@ class DemonstrationService:
                                  field="shape")
 
     def parse_json(self, body: dict[str, Any], *, name: str | None = None) -> Demonstration:
-        demo = demonstration_from_json(body, name=name or str(body.get("name") or "<json>"))
+        try:
+            demo = demonstration_from_json(body, name=name or str(body.get("name") or "<json>"))
+        except ArithmeticError as exc:  # e.g. OverflowError from time stamps near 1e308
+            raise DemonstrationError(f"numbers out of range ({exc})", name=name or "<json>") from exc
         if "shape" in body and body["shape"] is not None:
             self._check_shape(demo, str(body["shape"]), name or demo.name or "<json>")
         return demo

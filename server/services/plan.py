@@ -38,6 +38,9 @@ from .models import ActiveModel, ModelRegistry
 log = logging.getLogger(__name__)
 
 MAX_DURATION_S = 20.0
+#: Start and goal must lie within this distance of the world origin on every axis (m): far beyond any
+#: arm's reach, and small enough that the local frame and the unroll stay finite (1e300 would not).
+MAX_COORDINATE_M = 100.0
 MAX_OBSTACLES = 16
 MAX_OBSTACLE_POINTS = 4096
 _CACHE_SIZE = 512
@@ -89,6 +92,9 @@ def parse_scene(data: dict[str, Any], primitive_duration: float, label: str = "s
             raise ValueError(f"{label}.{key} must be 3 numbers: {exc}") from exc
         if arr.shape != (3,) or not np.all(np.isfinite(arr)):
             raise ValueError(f"{label}.{key} must be 3 finite numbers (world frame, m), got {data[key]!r}")
+        if np.max(np.abs(arr)) > MAX_COORDINATE_M:
+            raise ValueError(f"{label}.{key} must lie within {MAX_COORDINATE_M:g} m of the origin on every axis "
+                             f"(world frame, m), got {arr.tolist()}")
         return arr
 
     start, goal = point("start"), point("goal")
