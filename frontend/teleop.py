@@ -104,16 +104,20 @@ class TeleopSession:
         """The recorded motion as a Demonstration (world frame, m, s; source ``"teleop"``).
 
         Raises:
-            ValueError: fewer than 2 samples recorded.
+            ValueError: fewer than 2 samples recorded, or a motion too short to keep after trimming.
         """
+        from reactive_dmp.demos.preprocess import preprocess
         from reactive_dmp.demos.types import Demonstration
 
         with self._lock:
             t, p = np.array(self._t), np.array(self._p)
         if t.shape[0] < 2:
             raise ValueError("nothing recorded: start recording and move the target first")
-        return Demonstration(t=t - t[0], positions=p, obstacles=list(obstacles), setting=setting, source="teleop",
-                             name=name, meta={"recorded_by": "frontend.teleop", "rate_hz": 1.0 / self.dt})
+        raw = Demonstration(t=t - t[0], positions=p, obstacles=list(obstacles), setting=setting, source="teleop",
+                            name=name, meta={"recorded_by": "frontend.teleop", "rate_hz": 1.0 / self.dt})
+        # A recording is a raw capture like a human's: trim the still ends, resample to the control rate
+        # and low-pass it (the reference preprocessing), so target jumps do not become absurd accelerations.
+        return preprocess(raw)
 
     # --- thread ------------------------------------------------------------------------------------
 
