@@ -14,6 +14,13 @@ _ARTIFACTS: OrderedDict[Any, Any] = OrderedDict()
 _MAX_CACHED = 8
 
 
+def init_worker(parent_pid: int) -> None:
+    """Process-pool initializer: exit when the server process is gone (see ``worker.exit_with_parent``)."""
+    from .worker import exit_with_parent
+
+    exit_with_parent(parent_pid)
+
+
 def warm_up() -> bool:
     """Import the library (called once when the worker starts)."""
     import reactive_dmp.planning  # noqa: F401

@@ -16,17 +16,34 @@ state never leaks in.
 from __future__ import annotations
 
 import os
+import threading
 import time
 import traceback
 from typing import Any
 
 PROGRESS_INTERVAL_S = 0.2
 MAX_LOSS_POINTS = 5000
+PARENT_POLL_S = 0.5
+
+
+def exit_with_parent(parent_pid: int) -> None:
+    """End this process when the server that started it is gone (``kill -9`` of the server leaves the
+    worker orphaned: nothing would read its results, and it would train on, holding a CPU). Also the
+    initializer of the planning worker processes, which would otherwise wait forever for work."""
+
+    def watch() -> None:
+        while True:
+            time.sleep(PARENT_POLL_S)
+            if os.getppid() != parent_pid:
+                os._exit(3)
+
+    threading.Thread(target=watch, name="rdmp-parent-watch", daemon=True).start()
 
 
 def run_job(db_path: str, job_id: int, params: dict[str, Any], queue: Any, cancel_event: Any,
-            primitive_json: dict[str, Any] | None = None) -> None:
-    """Entry point of the worker process (its arguments must be picklable)."""
+            primitive_json: dict[str, Any] | None = None, parent_pid: int | None = None) -> None:
+    """Entry point of the worker process (its arguments must be picklable); ``parent_pid``: the server's."""
+    exit_with_parent(parent_pid if parent_pid is not None else os.getppid())
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     os.environ.setdefault("MKL_NUM_THREADS", "1")

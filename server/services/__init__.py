@@ -45,6 +45,7 @@ class Services:
 
     def start(self) -> None:
         """Register the shipped default model on first start, load the active model, start background work."""
+        self.models.sweep_orphans()  # leftovers of a crash: never visible, never mistaken for models
         self._register_default_model()
         self.models.load_active_from_db()
         self.training.start()

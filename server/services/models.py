@@ -112,6 +112,23 @@ class ModelRegistry:
         self._active: ActiveModel | None = None
         self._listeners: list[Callable[[ActiveModel | None], None]] = []
 
+    # --- start-up ----------------------------------------------------------------------------------
+
+    def sweep_orphans(self) -> list[str]:
+        """Remove what a crash can leave in ``artifacts/``: temporary files of an interrupted atomic
+        write, and artifact files whose database row was never committed (a ``kill -9`` between the
+        file and the row). Called at start-up, before anything registers; returns the removed names."""
+        referenced = {Path(r.artifact_path).name for r in self.storage.list_models()}
+        removed = []
+        for path in self.artifacts_dir.iterdir():
+            orphan = path.suffix == ".json" and path.name not in referenced
+            if path.is_file() and (path.name.endswith(".tmp") or orphan):
+                path.unlink(missing_ok=True)
+                removed.append(path.name)
+        if removed:
+            log.warning("removed %d leftover file(s) from %s: %s", len(removed), self.artifacts_dir, removed)
+        return removed
+
     # --- loading -----------------------------------------------------------------------------------
 
     def load_active_from_db(self) -> ActiveModel | None:

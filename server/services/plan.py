@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import logging
 import multiprocessing as mp
+import os
 import threading
 import time
 from collections import OrderedDict
@@ -192,9 +193,10 @@ class PlanService:
     def _get_pool(self) -> ProcessPoolExecutor:
         with self._pool_lock:
             if self._pool is None:
-                from ..plan_worker import warm_up
+                from ..plan_worker import init_worker, warm_up
 
-                self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=mp.get_context("spawn"))
+                self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=mp.get_context("spawn"),
+                                                 initializer=init_worker, initargs=(os.getpid(),))
                 for _ in range(self.workers):
                     self._pool.submit(warm_up)
             return self._pool

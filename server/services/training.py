@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import multiprocessing as mp
+import os
 import queue as queue_mod
 import threading
 import time
@@ -228,7 +229,8 @@ class TrainingService:
         q = self._ctx.Queue()
         cancel = self._ctx.Event()
         proc = self._ctx.Process(target=run_job, name=f"rdmp-train-{job.id}", daemon=True,
-                                 args=(str(self.storage.path), job.id, job.params, q, cancel, primitive_json))
+                                 args=(str(self.storage.path), job.id, job.params, q, cancel, primitive_json,
+                                       os.getpid()))
         self.storage.update_job(job.id, status="running", started_at=time.time(), progress=0.0,
                                 info={"stage": "starting worker"})
         run = _Running(job.id, proc, q, cancel)
