@@ -236,7 +236,10 @@ def real_samples(data_dir: Path | None, cfg: ExperimentConfig) -> dict[str, Any]
     from ..training.nn import train_coupling_network
 
     x, y = np.loadtxt(x_path), np.loadtxt(y_path)
-    result = train_coupling_network(x, y, seed=cfg.seed, **cfg.train_options)
+    # Only the trainer's own options apply: these are bare feature/target rows, no demonstrations.
+    trainer_keys = ("max_epochs", "restarts", "hidden", "algorithm", "num_threads", "nmse_threshold")
+    result = train_coupling_network(x, y, seed=cfg.seed, **{k: v for k, v in cfg.train_options.items()
+                                                            if k in trainer_keys})
     out = {"n": int(x.shape[0]), "ours": {"nmse_train": result.nmse_train.tolist(),
                                           "nmse_test": result.nmse_test.tolist()}}
     net_dir = static / "data_multi_demo_vicon_static" / "trained_NN_params" / "cyl_multi_settings"
