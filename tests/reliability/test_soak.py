@@ -1,0 +1,31 @@
+"""Soak, bounded: the service (its own process, the 300 Hz loop running) with 4 WebSocket clients and
+5 plan requests/s for exactly 60 s (``bench/bench_soak.py``; run it longer as a benchmark). No errors,
+resident memory growth after the warm-up < 10 %, and no deadline-miss spike: no 5 s window misses
+more than 20 % of its ticks, and the whole run less than 10 % (measured on the 2-core VM: about 4 %
+overall, at most about 5 % in a window, while the test process itself runs the clients)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from bench.bench_soak import WS_CLIENTS, WS_RATE_HZ, soak
+
+DURATION_S = 60.0
+MAX_RSS_GROWTH = 0.10
+MAX_MISS_RATE = 0.10
+MAX_WINDOW_MISS_RATE = 0.20
+
+
+def test_soak_60s(tmp_path: Path, authors_artifact_path: Path) -> None:
+    result = soak(DURATION_S, data_dir=tmp_path / "data", model=authors_artifact_path)
+    print(f"\nsoak: {result}")
+    assert result["duration_s"] >= DURATION_S
+    assert result["errors"] == []
+    assert result["plan_requests"] >= 0.9 * DURATION_S / 0.2, result["plan_requests"]
+    assert len(result["ws_states"]) == WS_CLIENTS
+    assert min(result["ws_states"]) >= 0.8 * WS_RATE_HZ * DURATION_S, result["ws_states"]
+    assert result["ws_acks"] > 0  # the authorised client's control messages were applied
+    assert result["rss_growth"] < MAX_RSS_GROWTH, result
+    assert result["realtime_ticks"] >= 0.8 * 300 * DURATION_S, result["realtime_ticks"]
+    assert result["miss_rate"] < MAX_MISS_RATE, result
+    assert result["miss_rate_max_window"] < MAX_WINDOW_MISS_RATE, result["miss_rate_windows"]
