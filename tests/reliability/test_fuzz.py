@@ -59,20 +59,22 @@ def test_schemathesis_all_operations(fuzz_server) -> None:  # noqa: ANN001
     statuses: Counter[int] = Counter()
     failures: dict[str, str] = {}
     t0 = time.monotonic()
+    def fuzz(op, mode):  # noqa: ANN001, ANN202 - binds this operation's label in the test below
+        @settings(max_examples=EXAMPLES, deadline=None, database=None, derandomize=True,
+                  suppress_health_check=list(HealthCheck), phases=[Phase.explicit, Phase.generate])
+        @given(case=op.as_strategy(generation_mode=mode))
+        def run(case) -> None:  # noqa: ANN001
+            counts[op.label] += 1
+            response = case.call_and_validate(headers=fuzz_server.auth, checks=CHECKS,
+                                              additional_checks=[no_token_in_response], timeout=60)
+            statuses[response.status_code] += 1
+
+        return run
+
     for op in operations:
         for mode in (GenerationMode.POSITIVE, GenerationMode.NEGATIVE):
-
-            @settings(max_examples=EXAMPLES, deadline=None, database=None, derandomize=True,
-                      suppress_health_check=list(HealthCheck), phases=[Phase.explicit, Phase.generate])
-            @given(case=op.as_strategy(generation_mode=mode))
-            def run(case, label: str = op.label) -> None:  # noqa: ANN001
-                counts[label] += 1
-                response = case.call_and_validate(headers=fuzz_server.auth, checks=CHECKS,
-                                                  additional_checks=[no_token_in_response], timeout=60)
-                statuses[response.status_code] += 1
-
             try:
-                run()
+                fuzz(op, mode)()
             except Unsatisfiable:
                 pass  # no parameters to make invalid (e.g. GET /healthz in negative mode)
             except Exception as exc:  # collect every operation's minimal failing case, then report all
