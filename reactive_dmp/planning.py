@@ -6,6 +6,7 @@ post-processing run in each movement's local frame (REFERENCE §8).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -246,7 +247,8 @@ class DMPController:
         self._obstacles_local = []
         for o in self._obstacles_world:
             pts = self.frame.points_to_local(o)
-            self._obstacles_local.append((pts, pts.mean(axis=0), float(pts[:, 0].min()), float(pts[:, 0].max())))
+            self._obstacles_local.append((pts, pts.mean(axis=0).tolist(), float(pts[:, 0].min()),
+                                          float(pts[:, 0].max())))
 
     @property
     def finished(self) -> bool:
@@ -258,23 +260,25 @@ class DMPController:
         With ``check_finite`` a NaN or Inf from the model raises :class:`NonFiniteCoupling` before
         post-processing could hide it (the control loop stops the arm on it).
         """
-        total = np.zeros(3)
         if isinstance(self.model, NoCoupling) or not self._obstacles_local:
-            return total
+            return np.zeros(3)
         s, post = self._s, self.post
-        y, yd, goal = np.array(s.y), np.array(s.yd), np.array(s.goal)
+        y, yd, goal = s.y, s.yd, s.goal
         one = getattr(self.model, "coupling_term_one", None)
+        t0 = t1 = t2 = 0.0
         for pts, centroid, x_min, x_max in self._obstacles_local:
             if post.drop_beyond_goal and goal[0] < x_min:
                 continue  # post-processing would zero it: skip the model
             if one is not None:
-                ct = np.array(one(y, yd, pts, centroid, self.duration), dtype=float)
+                ct = one(y, yd, pts, centroid, self.duration).tolist()
             else:
-                ct = np.array(self.model.coupling_term(y[None], yd[None], pts[None], self.duration)[0], dtype=float)
-            if check_finite and not np.all(np.isfinite(ct)):
-                raise NonFiniteCoupling(f"coupling model {self.model.name!r} returned {ct.tolist()}")
-            total += post.apply_one(ct, y, x_min, x_max, goal)
-        return total
+                ct = np.asarray(self.model.coupling_term(np.array([y]), np.array([yd]), pts[None],
+                                                         self.duration), dtype=float).reshape(-1, 3)[0].tolist()
+            if check_finite and not all(math.isfinite(c) for c in ct):
+                raise NonFiniteCoupling(f"coupling model {self.model.name!r} returned {ct}")
+            c0, c1, c2 = post.apply_one(ct, y, x_min, x_max, goal)
+            t0, t1, t2 = t0 + c0, t1 + c1, t2 + c2
+        return np.array([t0, t1, t2])
 
     def step(self, coupling: ArrayLike | None = None) -> StepOutput:
         """Advance one step. ``coupling`` (3,), local frame, overrides the model's term if given."""
@@ -283,6 +287,6 @@ class DMPController:
         dmp_step_one(self.primitive.config, self.primitive.weights, s, ct.tolist(), self.dt)
         self.step_index += 1
         self.time += self.dt
-        rot = self.frame.rotation
-        return StepOutput(position=rot @ s.y + self.frame.origin, velocity=rot @ s.yd,
-                          acceleration=rot @ s.ydd, coupling=ct, time=self.time, finished=self.finished)
+        world = self.frame.rotation @ np.array((s.y, s.yd, s.ydd)).T  # columns: position, velocity, accel.
+        return StepOutput(position=world[:, 0] + self.frame.origin, velocity=world[:, 1],
+                          acceleration=world[:, 2], coupling=ct, time=self.time, finished=self.finished)
