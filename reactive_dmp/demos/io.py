@@ -393,10 +393,13 @@ def read_npz(src: Source, *, name: str | None = None, validate: bool = True,
     with archive:
         for key in archive.files:
             try:
-                arrays[key] = archive[key]
+                member = archive[key]
             except ValueError as exc:
                 raise DemonstrationError(f"holds an object array, refused (pickled data is never loaded: {exc})",
                                          name=label, field=key) from exc
+            if not isinstance(member, np.ndarray):  # numpy hands back raw bytes for a non-.npy member
+                raise DemonstrationError("is not a .npy array member of the archive", name=label, field=key)
+            arrays[key] = member
     for key, arr in arrays.items():
         if arr.dtype.kind not in "biufU":
             raise DemonstrationError(f"has unsupported dtype {arr.dtype}", name=label, field=key)

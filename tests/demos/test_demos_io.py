@@ -174,3 +174,23 @@ def test_box_obstacle_in_json_round_trip(tmp_path, demo) -> None:
     assert isinstance(demo.obstacles[0], Box)
     save_demonstration(demo, tmp_path / "d.json")
     assert load_demonstration(tmp_path / "d.json").obstacles[0].to_dict() == demo.obstacles[0].to_dict()
+
+
+def test_npz_with_a_non_array_member_is_refused():
+    import io as _io
+    import zipfile
+
+    import numpy as np
+    import pytest
+
+    from reactive_dmp.demos import load_demonstration
+
+    buf = _io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as z:
+        for name, arr in (("t.npy", np.linspace(0, 1, 50)), ("positions.npy", np.zeros((50, 3)))):
+            b = _io.BytesIO()
+            np.save(b, arr)
+            z.writestr(name, b.getvalue())
+        z.writestr("notes.txt", b"not an array")
+    with pytest.raises(ValueError, match="not a .npy array member"):
+        load_demonstration(buf.getvalue(), format="npz", name="x.npz")
