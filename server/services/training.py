@@ -270,8 +270,12 @@ class TrainingService:
                         continue
                 final = self._handle(run, msg)
         except Exception as exc:
-            log.exception("training monitor failed")
-            self._finish(run.job_id, "failed", error=f"monitor error: {exc}")
+            if self._closed:  # the service is shutting down and its database may be closed already
+                log.info("training monitor for job %s stopped at shutdown; the next start marks it interrupted",
+                         run.job_id)
+            else:
+                log.exception("training monitor failed")
+                self._finish(run.job_id, "failed", error=f"monitor error: {exc}")
         finally:
             run.process.join(5.0)
             if run.process.is_alive():
