@@ -41,28 +41,24 @@ def percentiles(samples_s: list[float]) -> tuple[float, float]:
     return float(np.median(a)), float(np.percentile(a, 99))
 
 
-def bench_step(prim, net, n: int = 20000) -> dict:
-    ctl = DMPController(prim, model=net)
-    obstacle = reference_sphere_points(0.5 * (prim.start + prim.goal), 0.05)
-    ctl.set_obstacles([obstacle])
+def _step_times(ctl: DMPController, n: int) -> list[float]:
+    """Seconds per ``ctl.step()`` over n steps, starting a new movement whenever one finishes."""
     times = []
-    steps_per_run = 484
-    for i in range(n):
-        if i % steps_per_run == 0:
+    ctl.reset()
+    for _ in range(n):
+        if ctl.finished:
             ctl.reset()
         t0 = time.perf_counter()
         ctl.step()
         times.append(time.perf_counter() - t0)
-    dmp_only = DMPController(prim)
-    plain = []
-    for i in range(n):
-        if i % steps_per_run == 0:
-            dmp_only.reset()
-        t0 = time.perf_counter()
-        dmp_only.step()
-        plain.append(time.perf_counter() - t0)
-    med, p99 = percentiles(times)
-    dmed, dp99 = percentiles(plain)
+    return times
+
+
+def bench_step(prim, net, n: int = 20000) -> dict:
+    coupled = DMPController(prim, model=net)
+    coupled.set_obstacles([reference_sphere_points(0.5 * (prim.start + prim.goal), 0.05)])
+    med, p99 = percentiles(_step_times(coupled, n))
+    dmed, dp99 = percentiles(_step_times(DMPController(prim), n))
     return {"coupled_step_median_us": med, "coupled_step_p99_us": p99,
             "dmp_step_median_us": dmed, "dmp_step_p99_us": dp99}
 
