@@ -22,7 +22,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .features import N_FEATURES, obstacle_features, obstacle_features_one
+from .features import N_FEATURES, obstacle_features
 
 N_OUTPUTS = 3
 
@@ -133,32 +133,6 @@ class MinMaxMLP:
                 np.tanh(a, out=a)
         return (a - self.y_ymin) / self.y_gain + self.y_offset
 
-    def forward_one(self, features: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Numpy inference for one feature vector (n_in,) -> (n_out,): the control loop's path.
-
-        The input scaling is folded into the first layer and the output unscaling into one
-        multiply-add (computed once; the parameters are not to be changed after construction).
-        """
-        folded = self.__dict__.get("_folded")
-        if folded is None:
-            # W ((x - xo) * xg + xmin) + b  ==  (W * xg) x + (b + W (xmin - xo * xg))
-            w0 = self.weights[0] * self.x_gain
-            b0 = self.biases[0] + self.weights[0] @ (self.x_ymin - self.x_offset * self.x_gain)
-            folded = ([w0, *self.weights[1:]], [b0, *self.biases[1:]], 1.0 / self.y_gain,
-                      self.y_offset - self.y_ymin / self.y_gain)
-            self.__dict__["_folded"] = folded
-        ws, bs, out_scale, out_shift = folded
-        a = features
-        last = len(ws) - 1
-        for i, (w, b) in enumerate(zip(ws, bs, strict=True)):
-            a = w @ a
-            a += b
-            if i < last:
-                np.maximum(a, 0.0, out=a)
-            elif self.output_activation == "tanh":
-                np.tanh(a, out=a)
-        return a * out_scale + out_shift
-
     # --- serialisation: plain JSON, never pickle --------------------------------------------------
 
     def to_json_dict(self) -> dict[str, Any]:
@@ -260,10 +234,15 @@ class NeuralCoupling:
         """``obstacle_points`` may also be a prepared :class:`reactive_dmp.features.ObstacleBatch`."""
         return self.params.forward(obstacle_features(p, v, obstacle_points, duration))
 
-    def coupling_term_one(self, p: NDArray, v: NDArray, points: NDArray, centroid: NDArray,
-                          duration: float) -> NDArray[np.float64]:
-        """C_t (3,) for one state (p, v (3,)) and one obstacle (points (P, 3), centroid (3,)), local frame."""
-        return self.params.forward_one(obstacle_features_one(p, v, points, centroid, duration))
+    def packed_network(self):  # noqa: ANN201 - reactive_dmp._fused.PackedNet
+        """The network in the compiled kernel's layout (:mod:`reactive_dmp._fused`), built once; None if
+        it is too wide for that path."""
+        cached = self.__dict__.get("_packed")
+        if cached is None or cached[0] is not self.params:
+            from ._fused import PackedNet
+
+            cached = self.__dict__["_packed"] = (self.params, PackedNet.from_mlp(self.params))
+        return cached[1]
 
     def torch_module(self):  # noqa: ANN201 - torch is imported lazily
         """An equivalent ``torch.nn.Module`` (float64), e.g. for training or GPU inference."""

@@ -18,9 +18,6 @@ index  feature
 
 from __future__ import annotations
 
-import math
-from collections.abc import Sequence
-
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -135,34 +132,4 @@ def obstacle_features(
     cos = np.full(b, -1.0)
     cos[moving] = np.einsum("bk,bk->b", n1[moving], v[moving]) / denom[moving]
     out[:, 16] = cos
-    return out
-
-
-def obstacle_features_one(p: Sequence[float], v: Sequence[float], points: NDArray[np.float64],
-                          centroid: Sequence[float], duration: float) -> NDArray[np.float64]:
-    """The 17 features of one state (p, v: 3 floats) against one obstacle (points (P, 3), centroid 3).
-
-    Same numbers as :func:`obstacle_features` for a batch of one, with less overhead per call: this is
-    the control loop's path, called every tick (local frame, m; no input checks). Scalars are
-    computed on Python floats, which beats numpy on three-element vectors.
-    """
-    p0, p1, p2 = p
-    v0, v1, v2 = v
-    rel = points - (p0, p1, p2)
-    d2 = np.einsum("pk,pk->p", rel, rel)
-    order = np.argsort(d2, kind="stable")[:N_NEAREST]
-    if order.size < N_NEAREST:
-        order = np.concatenate([order, np.repeat(order[-1:], N_NEAREST - order.size)])
-    nearest = rel[order]
-    o0, o1, o2 = centroid[0] - p0, centroid[1] - p1, centroid[2] - p2
-    n1x, n1y, n1z = nearest[0].tolist()
-    s = duration / REFERENCE_DURATION
-    out = np.empty(N_FEATURES)
-    out[3:12] = nearest.T.ravel()
-    denom = math.sqrt(n1x * n1x + n1y * n1y + n1z * n1z) * math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
-    cos = (n1x * v0 + n1y * v1 + n1z * v2) / denom if denom > 0 else -1.0
-    out[0], out[1], out[2] = o0, o1, o2
-    out[12], out[13], out[14] = v0 * s, v1 * s, v2 * s
-    out[15] = math.sqrt(o0 * o0 + o1 * o1 + o2 * o2)
-    out[16] = cos
     return out

@@ -6,16 +6,17 @@ post-processing run in each movement's local frame (REFERENCE §8).
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from . import _fused
 from .coupling import CouplingModel, NoCoupling
-from .dmp import DMPState, DMPStateOne, Primitive, dmp_step, dmp_step_one, forcing_sequence, n_steps, tau_reciprocal
-from .features import ObstacleBatch
+from .dmp import DMPState, Primitive, dmp_step, forcing_sequence, n_steps, tau_reciprocal
+from .features import REFERENCE_DURATION, ObstacleBatch
 from .frames import FrameRule, LocalFrame, as_point, batch_local_frames
 from .postprocess import PostProcessing
 
@@ -103,6 +104,7 @@ def rollout(
     post: PostProcessing | None = None,
     dt: float | None = None,
     frame_rule: FrameRule | None = None,
+    backend: Backend = "auto",
 ) -> Rollout:
     """Unroll the primitive for S scenes at once.
 
@@ -116,6 +118,8 @@ def rollout(
         post: post-processing steps; default all on.
         dt: integration step, s; default the primitive's.
         frame_rule: override the primitive's local-frame rule ("identity" = no local frame).
+        backend: "numpy" (the reference implementation, any model), "compiled" (the fused numba
+            kernel; the learned network or no coupling only) or "auto" (compiled where it applies).
 
     Returns:
         The batch of unrolls (world frame), with ``N = max_s round(T_s/dt) + 1`` samples.
@@ -141,9 +145,54 @@ def rollout(
         amplitude = np.linalg.norm(goals_a - starts_a, axis=1) / primitive.amplitude
     steps = np.array([n_steps(T, dt) for T in dur], dtype=np.int64)
     n_max = int(steps.max())
-    state = DMPState.initial(start_l, goal_l, dur, amplitude)
     model = model or NoCoupling()
     post = post or PostProcessing()
+    if _use_compiled(model, backend):
+        net = None if isinstance(model, NoCoupling) or not obstacles_local else _packed(model)
+        pts, meta, offsets = _fused.pack_obstacles([o.points for o in obstacles_local], s_count)
+        unique_dur, which = np.unique(dur, return_inverse=True)
+        forcing = np.stack([forcing_sequence(cfg, primitive.weights, T, dt, n_max) for T in unique_dur])
+        pos, world, vel, acc, cts = _fused.unroll(
+            _fused.initial_states(start_l, goal_l, tau_reciprocal(dur), np.broadcast_to(amplitude, (s_count,))),
+            steps, dur / REFERENCE_DURATION, forcing, which, pts, meta, offsets, net,
+            _fused.params(cfg, post, net is not None), dt, rot, org)
+    else:
+        pos, vel, acc, cts = _unroll_numpy(primitive, dt, dur, steps, start_l, goal_l, amplitude, obstacles_local,
+                                           model, post)
+        world = np.einsum("snk,sjk->snj", pos, rot) + org[:, None, :]
+        vel, acc = np.einsum("snk,sjk->snj", vel, rot), np.einsum("snk,sjk->snj", acc, rot)
+    return Rollout(t=np.arange(n_max) * dt, positions=world, velocities=vel, accelerations=acc, coupling=cts,
+                   n_steps=steps, rotations=rot, origins=org, positions_local=pos)
+
+Backend = Literal["auto", "numpy", "compiled"]
+
+
+def _use_compiled(model: CouplingModel, backend: Backend) -> bool:
+    supported = isinstance(model, NoCoupling) or _packed(model) is not None
+    if backend == "numpy":
+        return False
+    if backend == "compiled":
+        if not supported:
+            raise ValueError(f"backend='compiled' supports the learned network and no coupling, not {model.name!r}")
+        return True
+    if backend != "auto":
+        raise ValueError(f"backend must be 'auto', 'numpy' or 'compiled', got {backend!r}")
+    return supported and _fused.enabled()
+
+
+def _packed(model: CouplingModel) -> _fused.PackedNet | None:
+    """The model's network in the compiled kernel's layout, if it has one."""
+    pack = getattr(model, "packed_network", None)
+    return None if pack is None else pack()
+
+
+def _unroll_numpy(primitive: Primitive, dt: float, dur: NDArray, steps: NDArray, start_l: NDArray, goal_l: NDArray,
+                  amplitude: ArrayLike, obstacles_local: list[ObstacleBatch], model: CouplingModel,
+                  post: PostProcessing) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+    """The reference unroll (local frame): position, velocity, acceleration and C_t, each (S, N, 3)."""
+    cfg = primitive.config
+    s_count, n_max = start_l.shape[0], int(steps.max())
+    state = DMPState.initial(start_l, goal_l, dur, amplitude)
     pos = np.empty((s_count, n_max, 3))
     vel = np.empty_like(pos)
     acc = np.empty_like(pos)
@@ -156,13 +205,7 @@ def rollout(
         ct = coupled_term(model, post, state.y, state.yd, obstacles_local, state.goal, dur)
         dmp_step(cfg, primitive.weights, state, ct, dt, None if uniform else i < steps, forcing[which, i])
         pos[:, i], vel[:, i], acc[:, i], cts[:, i] = state.y, state.yd, state.ydd, ct
-    return Rollout(
-        t=np.arange(n_max) * dt,
-        positions=np.einsum("snk,sjk->snj", pos, rot) + org[:, None, :],
-        velocities=np.einsum("snk,sjk->snj", vel, rot),
-        accelerations=np.einsum("snk,sjk->snj", acc, rot),
-        coupling=cts, n_steps=steps, rotations=rot, origins=org, positions_local=pos,
-    )
+    return pos, vel, acc, cts
 
 
 @dataclass
@@ -185,32 +228,56 @@ class DMPController:
     """Steps one coupled DMP at a time, for a control loop (not thread-safe: guard it from outside).
 
     The local frame is fixed when a movement starts (``reset``): a goal moved during the movement is
-    expressed in that frame, so the remaining motion does not swing round with it. The state is kept
-    as floats (:class:`reactive_dmp.dmp.DMPStateOne`); ``state`` gives a batch-of-one copy.
+    expressed in that frame, so the remaining motion does not swing round with it. With the learned
+    network (or no coupling) each step is one call of the compiled kernel (:mod:`reactive_dmp._fused`);
+    any other model computes its term through ``coupling_term`` on a batch of one.
     """
 
     def __init__(self, primitive: Primitive, *, model: CouplingModel | None = None,
                  post: PostProcessing | None = None, dt: float | None = None) -> None:
         self.primitive = primitive
-        self.model: CouplingModel = model or NoCoupling()
-        self.post = post or PostProcessing()
         self.dt = primitive.config.dt if dt is None else float(dt)
+        c, d = primitive.config.basis()
+        self._dmp = _fused.PackedDMP(primitive.weights, c, d)
+        self.duration = primitive.duration
+        self.set_coupling(model, post)
+        self._out = np.zeros((4, 3))
+        self._ct_in = np.zeros(3)
         self._obstacles_world: list[NDArray[np.float64]] = []
         self.reset()
+
+    def set_coupling(self, model: CouplingModel | None, post: PostProcessing | None = None) -> None:
+        """Use this coupling model and post-processing from the next step on (the state is kept)."""
+        self._model: CouplingModel = model or NoCoupling()
+        self._post = post or PostProcessing()
+        self._net = _packed(self._model)
+        self._uncoupled = isinstance(self._model, NoCoupling)
+        self._p = _fused.params(self.primitive.config, self._post, self._net is not None,
+                                self.duration / REFERENCE_DURATION)
+
+    @property
+    def model(self) -> CouplingModel:
+        return self._model
+
+    @property
+    def post(self) -> PostProcessing:
+        return self._post
 
     def reset(self, start: ArrayLike | None = None, goal: ArrayLike | None = None,
               duration: float | None = None) -> None:
         """Start a new movement (world frame, m; duration s)."""
         start = as_point(self.primitive.start if start is None else start, "start")
         goal = as_point(self.primitive.goal if goal is None else goal, "goal")
-        self.duration = float(self.primitive.duration if duration is None else duration)
-        tau_reciprocal(self.duration)
+        duration = float(self.primitive.duration if duration is None else duration)
+        tau_r = float(tau_reciprocal(duration))
         self.frame = LocalFrame.from_start_goal(start, goal, self.primitive.frame_rule)
         amplitude = 1.0
         if self.primitive.config.scale_amplitude:
             amplitude = float(np.linalg.norm(goal - start)) / self.primitive.amplitude
-        self._s = DMPStateOne(self.frame.points_to_local(start).tolist(), self.frame.points_to_local(goal).tolist(),
-                              self.duration, amplitude)
+        to_local = self.frame.points_to_local
+        self._st = _fused.initial_states(to_local(start)[None], to_local(goal)[None], np.array([tau_r]),
+                                         np.array([amplitude]))[0]
+        self._set_duration(duration)
         self.time = 0.0
         self.step_index = 0
         self.start_world, self.goal_world = start, goal
@@ -219,22 +286,34 @@ class DMPController:
     @property
     def state(self) -> DMPState:
         """A batch-of-one copy of the current state, local frame."""
-        return self._s.as_batch()
+        st = self._st
+
+        def row(k: int) -> NDArray[np.float64]:
+            return st[None, k:k + 3].copy()
+
+        return DMPState(y=row(_fused.S_Y), z=row(_fused.S_Z), yd=row(_fused.S_YD), ydd=row(_fused.S_YDD),
+                        g=row(_fused.S_G), goal=row(_fused.S_GOAL), x=st[[_fused.S_X]].copy(),
+                        v=st[[_fused.S_V]].copy(), tau_r=st[[_fused.S_TAU]].copy(), amplitude=st[[_fused.S_AMP]].copy())
 
     def local_state(self) -> tuple[list[float], list[float], list[float]]:
         """(position, velocity, goal G) of the current state, local frame."""
-        return list(self._s.y), list(self._s.yd), list(self._s.goal)
+        st = self._st
+        return (st[_fused.S_Y:_fused.S_Y + 3].tolist(), st[_fused.S_YD:_fused.S_YD + 3].tolist(),
+                st[_fused.S_GOAL:_fused.S_GOAL + 3].tolist())
 
     def set_goal(self, goal: ArrayLike) -> None:
         """Move the goal G (world frame) during the movement; g follows through its filter."""
         self.goal_world = as_point(goal, "goal")
-        self._s.goal = self.frame.points_to_local(self.goal_world).tolist()
+        self._st[_fused.S_GOAL:_fused.S_GOAL + 3] = self.frame.points_to_local(self.goal_world)
 
     def set_duration(self, duration: float) -> None:
         """Change the movement's duration T (s) from now on (temporal scaling)."""
-        tau_r = float(tau_reciprocal(duration))
-        self.duration = float(duration)
-        self._s.tau_r = tau_r
+        self._st[_fused.S_TAU] = float(tau_reciprocal(duration))
+        self._set_duration(float(duration))
+
+    def _set_duration(self, duration: float) -> None:
+        self.duration = duration
+        self._p[_fused.P_DUR_SCALE] = duration / REFERENCE_DURATION
 
     def set_obstacles(self, obstacle_points: Sequence[ArrayLike]) -> None:
         """Replace the obstacle estimate: one (P, 3) world-frame point array per obstacle."""
@@ -243,12 +322,10 @@ class DMPController:
         self._update_local_obstacles()
 
     def _update_local_obstacles(self) -> None:
-        # (points, centroid, x_min, x_max) per obstacle, local frame: what every step needs.
-        self._obstacles_local = []
-        for o in self._obstacles_world:
-            pts = self.frame.points_to_local(o)
-            self._obstacles_local.append((pts, pts.mean(axis=0).tolist(), float(pts[:, 0].min()),
-                                          float(pts[:, 0].max())))
+        local = [self.frame.points_to_local(o)[None] for o in self._obstacles_world]
+        pts, meta, self._offsets = _fused.pack_obstacles(local, 1)
+        self._pts, self._meta = pts[0], meta[0]
+        self._local_batches = [ObstacleBatch(o) for o in local]
 
     @property
     def finished(self) -> bool:
@@ -260,33 +337,47 @@ class DMPController:
         With ``check_finite`` a NaN or Inf from the model raises :class:`NonFiniteCoupling` before
         post-processing could hide it (the control loop stops the arm on it).
         """
-        if isinstance(self.model, NoCoupling) or not self._obstacles_local:
-            return np.zeros(3)
-        s, post = self._s, self.post
-        y, yd, goal = s.y, s.yd, s.goal
-        one = getattr(self.model, "coupling_term_one", None)
-        t0 = t1 = t2 = 0.0
-        for pts, centroid, x_min, x_max in self._obstacles_local:
-            if post.drop_beyond_goal and goal[0] < x_min:
+        ct = np.zeros(3)
+        if self._uncoupled or not self._obstacles_world:
+            return ct
+        if self._net is not None:
+            net = self._net
+            bad = _fused.coupling_one(self._st, self._pts, self._meta, self._offsets, net.W, net.B,
+                        net.sizes,
+                                      net.out_scale, net.out_shift, net.tanh_out, self._p, ct)
+            if bad and check_finite:
+                raise NonFiniteCoupling(f"coupling model {self.model.name!r} returned a non-finite term")
+            return ct
+        st = self._st
+        p = st[None, _fused.S_Y:_fused.S_Y + 3].copy()
+        v = st[None, _fused.S_YD:_fused.S_YD + 3].copy()
+        goal = st[None, _fused.S_GOAL:_fused.S_GOAL + 3].copy()
+        for batch in self._local_batches:
+            if self.post.drop_beyond_goal and goal[0, 0] < batch.x_min[0]:
                 continue  # post-processing would zero it: skip the model
-            if one is not None:
-                ct = one(y, yd, pts, centroid, self.duration).tolist()
-            else:
-                ct = np.asarray(self.model.coupling_term(np.array([y]), np.array([yd]), pts[None],
-                                                         self.duration), dtype=float).reshape(-1, 3)[0].tolist()
-            if check_finite and not all(math.isfinite(c) for c in ct):
-                raise NonFiniteCoupling(f"coupling model {self.model.name!r} returned {ct}")
-            c0, c1, c2 = post.apply_one(ct, y, x_min, x_max, goal)
-            t0, t1, t2 = t0 + c0, t1 + c1, t2 + c2
-        return np.array([t0, t1, t2])
+            raw = np.array(self.model.coupling_term(p, v, batch.points, self.duration), dtype=float).reshape(1, 3)
+            if check_finite and not np.all(np.isfinite(raw)):
+                raise NonFiniteCoupling(f"coupling model {self.model.name!r} returned {raw[0].tolist()}")
+            ct += self.post.apply(raw, p, batch, goal)[0]
+        return ct
 
     def step(self, coupling: ArrayLike | None = None) -> StepOutput:
         """Advance one step. ``coupling`` (3,), local frame, overrides the model's term if given."""
-        ct = self.coupling() if coupling is None else np.asarray(coupling, dtype=float).reshape(3)
-        s = self._s
-        dmp_step_one(self.primitive.config, self.primitive.weights, s, ct.tolist(), self.dt)
+        if coupling is None and self._net is None and not self._uncoupled:
+            coupling = self.coupling()
+        use_in = coupling is not None
+        if use_in:
+            self._ct_in[:] = np.asarray(coupling, dtype=float).reshape(3)
+        net = self._net or _NO_NET
+        out, d = self._out, self._dmp
+        _fused.step_one(self._st, self._ct_in, use_in, self._pts, self._meta, self._offsets, net.W, net.B,
+                        net.sizes,
+                        net.out_scale, net.out_shift, net.tanh_out, d.weights, d.centers, d.widths, self._p,
+                        self.dt, self.frame.rotation, self.frame.origin, out)
         self.step_index += 1
         self.time += self.dt
-        world = self.frame.rotation @ np.array((s.y, s.yd, s.ydd)).T  # columns: position, velocity, accel.
-        return StepOutput(position=world[:, 0] + self.frame.origin, velocity=world[:, 1],
-                          acceleration=world[:, 2], coupling=ct, time=self.time, finished=self.finished)
+        return StepOutput(position=out[0].copy(), velocity=out[1].copy(), acceleration=out[2].copy(),
+                          coupling=out[3].copy(), time=self.time, finished=self.finished)
+
+
+_NO_NET = _fused.PackedNet.none()

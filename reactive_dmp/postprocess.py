@@ -15,8 +15,6 @@ them); it is not part of the paper and can be switched off.
 
 from __future__ import annotations
 
-import math
-from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -68,20 +66,3 @@ class PostProcessing:
         if self.finite_only:
             ct[~np.isfinite(ct)] = 0.0
         return ct
-
-    def apply_one(self, ct: Sequence[float], p: Sequence[float], x_min: float, x_max: float,
-                  goal: Sequence[float]) -> list[float]:
-        """:meth:`apply` for one coupling term ct (3 floats) at p (3,), obstacle extent [x_min, x_max]
-        along local x and goal (3,), local frame; returns the post-processed term as 3 floats."""
-        c0, c1, c2 = (float(c) for c in ct)
-        if self.zero_x:
-            c0 = 0.0
-        if self.fade_past_obstacle and p[0] > x_max:
-            past = p[0] - x_max
-            k = math.exp(-self.fade_gain * past * past)
-            c0, c1, c2 = c0 * k, c1 * k, c2 * k
-        if self.drop_beyond_goal and goal[0] < x_min:
-            c0 = c1 = c2 = 0.0
-        if self.finite_only:
-            c0, c1, c2 = (c if math.isfinite(c) else 0.0 for c in (c0, c1, c2))
-        return [c0, c1, c2]

@@ -258,8 +258,8 @@ class ControlLoop:
         self.config = cfg
         self.robot = robot
         self.primitive = primitive
-        self.model: CouplingModel = model or NoCoupling()
-        self.post = post or PostProcessing()
+        self._model: CouplingModel = model or NoCoupling()
+        self._post = post or PostProcessing()
         self.tracker = tracker if tracker is not None else ObstacleTracker()
         self.dt = 1.0 / cfg.rate_hz
         self._robot = robot.copy()  # used by the tick only
@@ -286,7 +286,7 @@ class ControlLoop:
         tc = cfg.servo_time_constant_s
         self._servo_alpha = None if tc is None else 1.0 - math.exp(-self.dt / tc)
 
-        self.controller = DMPController(primitive, model=self.model, post=self.post, dt=self.dt)
+        self.controller = DMPController(primitive, model=self._model, post=self._post, dt=self.dt)
         self._fast = cfg.fast
 
         self._lock = threading.Lock()
@@ -355,6 +355,28 @@ class ControlLoop:
             self._publish(0.0, False, 0.0)
 
     # ================================================================ public commands
+    @property
+    def model(self) -> CouplingModel:
+        """The coupling model; assigning one takes effect from the next tick (e.g. coupling on/off)."""
+        return self._model
+
+    @model.setter
+    def model(self, model: CouplingModel | None) -> None:
+        with self._tick_lock:
+            self._model = model or NoCoupling()
+            self.controller.set_coupling(self._model, self._post)
+
+    @property
+    def post(self) -> PostProcessing:
+        """The post-processing steps; assigning takes effect from the next tick."""
+        return self._post
+
+    @post.setter
+    def post(self, post: PostProcessing | None) -> None:
+        with self._tick_lock:
+            self._post = post or PostProcessing()
+            self.controller.set_coupling(self._model, self._post)
+
     def run(self) -> None:
         """Start the movement (after ``reset``) or resume from pause. RuntimeError after a stop."""
         self._submit(_Command("run"))

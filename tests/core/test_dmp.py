@@ -128,25 +128,3 @@ def test_primitive_json_round_trip(authors_primitive):
     np.testing.assert_array_equal(rollout(again).positions, rollout(authors_primitive).positions)
     with pytest.raises(ValueError, match="primitive"):
         Primitive.from_json_dict({"format": "something else"})
-
-
-def test_single_state_step_equals_the_batched_step(authors_primitive):
-    """``dmp_step_one`` (the controller's float path) and ``dmp_step`` agree, also with changing dt."""
-    from reactive_dmp.dmp import DMPState, DMPStateOne, dmp_step, dmp_step_one
-
-    cfg, w = authors_primitive.config, authors_primitive.weights
-    start, goal = np.zeros(3), np.array([0.66, 0.0, 0.0])
-    one = DMPStateOne(start.tolist(), goal.tolist(), 1.6)
-    batch = DMPState.initial(start[None], goal[None], 1.6)
-    rng = np.random.default_rng(0)
-    for k in range(600):
-        ct = rng.normal(size=3) * 5
-        dt = 1 / 300 if k < 300 else rng.uniform(0.001, 0.004)
-        dmp_step_one(cfg, w, one, ct.tolist(), dt)
-        dmp_step(cfg, w, batch, ct[None], dt)
-        if k == 200:
-            one.goal = [0.6, 0.1, 0.0]
-            batch.goal = np.array([[0.6, 0.1, 0.0]])
-    again = one.as_batch()
-    for name in ("y", "yd", "ydd", "z", "g", "x", "v"):
-        np.testing.assert_allclose(getattr(again, name), getattr(batch, name), atol=1e-10, err_msg=name)

@@ -120,26 +120,6 @@ def test_post_processing_steps_are_independent():
     np.testing.assert_array_equal(guard.apply(np.array([[np.nan, np.inf, 1.0]]), before, obs, goal), [[0, 0, 1]])
 
 
-def test_single_state_path_equals_the_batched_one(authors_network):
-    from reactive_dmp.features import obstacle_features_one
-
-    rng = np.random.default_rng(3)
-    post = PostProcessing()
-    for k in range(60):
-        p, v = rng.normal(size=3) * 0.3, rng.normal(size=3)
-        pts = rng.normal(size=((1, 2, 35)[k % 3], 3)) * 0.1
-        f_one = obstacle_features_one(p, v, pts, pts.mean(axis=0), 1.3)
-        np.testing.assert_allclose(f_one, obstacle_features(p[None], v[None], pts, 1.3)[0], atol=1e-14)
-        np.testing.assert_allclose(authors_network.params.forward_one(f_one),
-                                   authors_network.predict(f_one[None])[0], atol=1e-12)
-        ct = rng.normal(size=3)
-        goal = np.array([rng.uniform(-0.5, 1.0), 0, 0])
-        np.testing.assert_allclose(post.apply_one(ct.copy(), p, pts[:, 0].min(), pts[:, 0].max(), goal),
-                                   post.apply(ct[None].copy(), p[None], pts, goal)[0], atol=1e-15)
-    still = obstacle_features_one(np.zeros(3), np.zeros(3), np.ones((3, 3)), np.ones(3), 1.6)
-    assert still[16] == -1.0
-
-
 def test_nearest_points_match_a_stable_sort_even_with_ties():
     from reactive_dmp.features import _nearest_indices
 

@@ -3,8 +3,8 @@ obstacles and coupling-model outputs (NaN, Inf, huge values included), the comma
 simulated WAM stay finite and within their position and velocity limits; a tracker that goes stale
 brings the arm to a stop (``safety_stop``) within its acceleration limits, and it stays stopped.
 
-The fake model implements only ``coupling_term`` (no ``coupling_term_one``), so the controller's general
-path is exercised."""
+The fake model implements only ``coupling_term`` (no ``packed_network``: not the compiled path), so the
+controller's general path is exercised."""
 
 from __future__ import annotations
 
