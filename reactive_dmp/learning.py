@@ -18,7 +18,16 @@ from numpy.typing import NDArray
 
 from .artifacts import ModelArtifact
 from .demos.types import Demonstration
-from .dmp import DMPConfig, Primitive, Trajectory, coupling_term_targets, fit_primitive
+from .dmp import (
+    DMPConfig,
+    Primitive,
+    Trajectory,
+    _phase_weights,
+    _simulate_phase_goal,
+    coupling_term_targets,
+    fit_primitive,
+    tau_reciprocal,
+)
 from .features import obstacle_features
 from .frames import FrameRule
 
@@ -84,8 +93,50 @@ def _single_obstacle_points(demo: Demonstration) -> NDArray[np.float64]:
     return demo.obstacles[0].points()
 
 
-def training_data(primitive: Primitive, demos: Sequence[Demonstration]) -> TrainingData:
-    """C_t targets and one-step-shifted features of every avoidance demonstration."""
+TARGET_GOALS = ("reference", "unroll")
+
+
+def coupling_targets(primitive: Primitive, traj: Trajectory, *, goal_init: str = "unroll"
+                     ) -> tuple[NDArray[np.float64], tuple[NDArray, NDArray, NDArray]]:
+    """C_t targets of one demonstration in the primitive's local frame (REFERENCE §3), with a choice of
+    the goal filter's initial value g0.
+
+    ``C_t = a/tau_r^2 - alpha_z*(beta_z*(g - y) - v/tau_r) - f_baseline(x, v)``, G = the baseline's goal,
+    the demonstration's own duration; g(t) follows the goal filter from g0:
+
+    * ``"reference"``: g0 makes the target continuous at t = 0 (REFERENCE §1/§3,
+      ``g0 = ((a0/tau_r^2)/alpha_z + v0/tau_r)/beta_z + y0``; :func:`reactive_dmp.dmp.coupling_term_targets`).
+      A trimmed demo starts moving (the 1.5 cm rule), so this g0 lies well ahead of y0 - across the path
+      too, for a demo that starts its detour at once (about 0.1 m up for an over-the-top detour) - and
+      the spring term ``alpha_z*beta_z*(g0 - y0)`` that pushes the demo at its onset is booked to the
+      goal, not to C_t. The unroll starts with g0 = y0, so it never gets that push: in closed loop a
+      net trained on these targets starts its detour late and low.
+    * ``"unroll"`` (default): g0 = y0, the demonstration's first position, as the unroll sets it. The
+      onset push is then part of C_t, so replaying C_t from the demo's state with the unroll's goal
+      filter reproduces the demo.
+
+    Returns C_t (N, 3) and the demo's (positions, velocities, accelerations) in the local frame, each (N, 3).
+    """
+    if goal_init not in TARGET_GOALS:
+        raise ValueError(f"goal_init must be one of {TARGET_GOALS}, got {goal_init!r}")
+    frame = primitive.frame
+    if goal_init == "reference":
+        return coupling_term_targets(primitive, traj, frame=frame)
+    cfg = primitive.config
+    y = frame.points_to_local(traj.positions)
+    yd = frame.vectors_to_local(traj.velocities)
+    ydd = frame.vectors_to_local(traj.accelerations)
+    tau_r = float(tau_reciprocal(traj.duration))
+    x, v, g = _simulate_phase_goal(cfg, y.shape[0], traj.dt, tau_r, y[0], frame.points_to_local(primitive.goal))
+    residual = ydd / tau_r**2 - cfg.alpha_z * (cfg.beta_z * (g - y) - yd / tau_r)
+    f = _phase_weights(cfg, x, v) @ primitive.weights.T
+    return residual - f, (y, yd, ydd)
+
+
+def training_data(primitive: Primitive, demos: Sequence[Demonstration], *, goal_init: str = "unroll"
+                  ) -> TrainingData:
+    """C_t targets (:func:`coupling_targets`, ``goal_init``) and one-step-shifted features of every
+    avoidance demonstration."""
     if not demos:
         raise ValueError("need at least one avoidance demonstration")
     frame = primitive.frame
@@ -93,7 +144,7 @@ def training_data(primitive: Primitive, demos: Sequence[Demonstration]) -> Train
     for k, demo in enumerate(demos):
         pts_world = _single_obstacle_points(demo)
         traj = as_trajectory(demo)
-        ct, (y, yd, _) = coupling_term_targets(primitive, traj, frame=frame)
+        ct, (y, yd, _) = coupling_targets(primitive, traj, goal_init=goal_init)
         pts = frame.points_to_local(pts_world)
         p, v = y[:-1], yd[:-1]
         m = p.shape[0]
@@ -163,6 +214,7 @@ def train_from_demonstrations(
     augment: int = 2,
     augment_std: tuple[float, float] = (0.01, 0.05),
     row_stride: int = 1,
+    target_goal: str = "unroll",
     **train_options: Any,
 ) -> ModelArtifact:
     """Train a coupling model from demonstrations and wrap it as an artifact.
@@ -188,6 +240,8 @@ def train_from_demonstrations(
         augment_std: (position m, velocity m/s) standard deviations of that noise.
         row_stride: train on every ``row_stride``-th sample of each demonstration (neighbouring samples
             at 300 Hz are nearly identical; a stride keeps large multi-setting sets affordable).
+        target_goal: the goal filter's start in the C_t targets, ``"unroll"`` (g0 = the demo's first
+            position, as the unroll) or ``"reference"`` (continuity at t = 0); see :func:`coupling_targets`.
         train_options: passed to the trainer (e.g. ``max_epochs``, ``restarts``).
     """
     if algorithm not in ("nn", "nn-adam", "rai2014"):
@@ -199,7 +253,7 @@ def train_from_demonstrations(
     if int(row_stride) < 1:
         raise ValueError(f"row_stride must be >= 1, got {row_stride}")
     primitive = primitive or baseline_primitive(baseline_demos)
-    data = training_data(primitive, demos)
+    data = training_data(primitive, demos, goal_init=target_goal)
     if row_stride > 1:
         keep = np.arange(0, data.n, int(row_stride))
         data = TrainingData(features=data.features[keep], targets=data.targets[keep], p=data.p[keep],
@@ -216,7 +270,7 @@ def train_from_demonstrations(
         from .metrics import nmse
 
         metrics = {"nmse_train": nmse(pred, data.targets).tolist()}
-        training = {"algorithm": "rai2014", "seed": seed, "data": summary}
+        training = {"algorithm": "rai2014", "seed": seed, "data": summary, "target_goal": target_goal}
         if callable(progress):
             progress(1.0, {"stage": "done"})
     else:
@@ -266,6 +320,7 @@ def train_from_demonstrations(
                                                         data.targets[clean]).tolist()
             metrics["nmse_augmented"] = {"train": s["nmse_train"], "test": s["nmse_test"]}
         training = {"algorithm": algorithm, "seed": seed, "data": summary, "result": s, "select": select,
+                    "target_goal": target_goal,
                     "augment": {"copies": int(augment), "std": list(map(float, augment_std))}}
         if check is not None:
             metrics["closed_loop"] = {k: v for k, v in check.items() if k != "per_setting"}

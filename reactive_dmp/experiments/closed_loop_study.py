@@ -13,8 +13,11 @@ experiment does (:func:`reactive_dmp.learning.closed_loop_check`). Columns:
 * ``nmse``: mean test NMSE over y and z (median over the sample); ``t``: median training time (s).
 
 Also an *oracle* check that the C_t targets and the unroll agree: replaying a demo's own C_t target
-open loop from the demo's initial state must reproduce the demo (<1 mm); from rest (how the unroll
-starts) it deviates by the lag the demo's initial velocity causes.
+open loop from the demo's initial position and velocity, with the unroll's goal filter (g0 = y0), must
+reproduce the demo. The reference targets (g0 chosen for continuity) do not - they leave the onset
+push of a demo that starts moving to the goal filter; the ``"unroll"`` targets (the default) do
+(:func:`reactive_dmp.learning.coupling_targets`). From rest it deviates by the lag the demo's
+initial velocity causes.
 
 Run: ``python -m reactive_dmp.experiments.closed_loop_study [--variants a,b] [--demos 15] [--round 0]``
 """
@@ -29,8 +32,8 @@ from typing import Any
 import numpy as np
 
 from ..demos.synthetic import DemonstratorConfig, generate_baseline, generate_setting, setting_templates
-from ..dmp import DMPState, coupling_term_targets, dmp_step, forcing_sequence, tau_reciprocal
-from ..learning import as_trajectory, baseline_primitive, closed_loop_check, train_from_demonstrations
+from ..dmp import DMPState, dmp_step, forcing_sequence, tau_reciprocal
+from ..learning import as_trajectory, baseline_primitive, closed_loop_check, coupling_targets, train_from_demonstrations
 
 CATEGORIES = ("on_path", "beside", "above", "below", "near_start", "near_goal")
 SHAPES = ("sphere", "cube", "cylinder")
@@ -45,7 +48,8 @@ class Variant:
     train: dict[str, Any] = field(default_factory=dict)
 
 
-_OLD = {"select": "first", "augment": 0}  # the trainer called once, no augmentation (before this study)
+# the trainer called once, no augmentation, the reference targets (before this study)
+_OLD = {"select": "first", "augment": 0, "target_goal": "reference"}
 VARIANTS: dict[str, Variant] = {
     "paper-trim15": Variant("reference preprocessing (1.5 cm trim), one LM training, paper's acceptance",
                             {"trim_threshold": 0.015}, dict(_OLD)),
@@ -57,7 +61,10 @@ VARIANTS: dict[str, Variant] = {
                           {"select": "first", "augment": 2}),
     "trim2-aug": Variant("2 mm trim + 2 input-noise copies (1 cm, 5 cm/s)", {"trim_threshold": 0.002},
                          {"select": "first", "augment": 2}),
-    "default": Variant("the defaults now: 1.5 cm trim, 2 noise copies, closed-loop selection among 3 seeds"),
+    "default": Variant("the defaults now: 1.5 cm trim, 2 noise copies, closed-loop selection among 3 seeds, "
+                       "unroll-consistent targets"),
+    "reference-targets": Variant("the defaults with the reference targets (g0 for continuity)", {},
+                                 {"target_goal": "reference"}),
     "trim2-default": Variant("2 mm trim + the training defaults (2 noise copies, closed-loop selection)",
                              {"trim_threshold": 0.002}),
 }
@@ -75,13 +82,15 @@ def sample_settings(shapes: tuple[str, ...] = SHAPES, rounds: tuple[int, ...] = 
     return out
 
 
-def oracle_check(primitive, demos, n: int = 3) -> list[dict[str, float]]:
-    """Replay each demo's C_t target open loop: from the demo's own initial state and from rest."""
+def oracle_check(primitive, demos, n: int = 3, goal_init: str = "unroll") -> list[dict[str, float]]:
+    """Replay each demo's C_t target (:func:`coupling_targets` with ``goal_init``) open loop with the
+    unroll's goal filter (g0 = y0): from the demo's own initial position and velocity, and from rest
+    at the baseline start (how the unroll starts)."""
     frame, cfg = primitive.frame, primitive.config
     out = []
     for d in demos[:n]:
         traj = as_trajectory(d)
-        ct, (y, yd, ydd) = coupling_term_targets(primitive, traj, frame=frame)
+        ct, (y, yd, _) = coupling_targets(primitive, traj, goal_init=goal_init)
         tr = float(tau_reciprocal(traj.duration))
         row = {"v0": float(np.linalg.norm(yd[0]))}
         for mode in ("demo_state", "rest"):
@@ -89,12 +98,11 @@ def oracle_check(primitive, demos, n: int = 3) -> list[dict[str, float]]:
                                   frame.points_to_local(primitive.goal)[None], traj.duration)
             if mode == "demo_state":
                 st.yd, st.z = yd[:1].copy(), yd[:1] / tr
-                st.g = (((ydd[0] / tr**2) / cfg.alpha_z + yd[0] / tr) / cfg.beta_z + y[0])[None]
             fs = forcing_sequence(cfg, primitive.weights, traj.duration, cfg.dt, y.shape[0])
             ys = np.empty_like(y)
             for i in range(y.shape[0]):
-                dmp_step(cfg, primitive.weights, st, ct[i][None], cfg.dt, forcing=fs[i][None])
                 ys[i] = st.y[0]
+                dmp_step(cfg, primitive.weights, st, ct[i][None], cfg.dt, forcing=fs[i][None])
             row[f"dev_{mode}"] = float(np.abs(ys - y).max())
         out.append(row)
     return out
@@ -160,12 +168,11 @@ def main(argv: list[str] | None = None) -> None:
     a = ap.parse_args(argv)
     settings = sample_settings(tuple(a.shapes.split(",")), tuple(int(r) for r in a.rounds.split(",")))
     if a.oracle:
-        for trim in (0.015, 0.002):
-            dcfg = DemonstratorConfig(trim_threshold=trim)
-            prim = baseline_primitive(generate_baseline(seed=a.seed, config=dcfg))
-            demos = generate_setting("sphere", 1, seed=a.seed, n_demos=3, config=dcfg)
-            for r in oracle_check(prim, demos):
-                print(f"oracle trim {trim * 100:.1f} cm: demo v0 {r['v0']:.3f} m/s, replay from demo state "
+        prim = baseline_primitive(generate_baseline(seed=a.seed))
+        demos = generate_setting("sphere", 0, seed=a.seed, n_demos=3)
+        for goal_init in ("reference", "unroll"):
+            for r in oracle_check(prim, demos, goal_init=goal_init):
+                print(f"oracle, {goal_init} targets: demo v0 {r['v0']:.3f} m/s, replay from the demo's state "
                       f"max dev {r['dev_demo_state'] * 1000:.2f} mm, from rest {r['dev_rest'] * 1000:.1f} mm")
     results = []
     for name in a.variants.split(","):

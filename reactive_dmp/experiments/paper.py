@@ -142,7 +142,7 @@ def per_setting(dataset: Dataset, primitive: Primitive, cfg: ExperimentConfig, p
         art = train_from_demonstrations([], demos, seed=cfg.seed, primitive=primitive, progress=False,
                                         **cfg.train_options)
         t_nn = time.perf_counter() - t0
-        data = training_data(primitive, demos)
+        data = training_data(primitive, demos, goal_init=cfg.train_options.get("target_goal", "unroll"))
         obstacle = demos[0].obstacles[0]
         durations = _demo_durations(demos)
         row: dict[str, Any] = {"setting": setting, "shape": demos[0].shape,
