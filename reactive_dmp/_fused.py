@@ -9,8 +9,7 @@ coupling model); ``tests/core/test_fused.py`` holds this kernel to them.
 Why compiled: the numpy path spends its time in per-call overhead on arrays of 3 to 35 elements (about
 30 us a single step, 2 us a scene-step batched); fused loops over plain floats do the same arithmetic
 in well under a microsecond and release the GIL, so the 300 Hz loop thread and the request threads
-never wait on an unroll. Without numba (or with ``NUMBA_DISABLE_JIT=1``) the same functions run as
-plain Python: correct, slow.
+never wait on an unroll (see :mod:`reactive_dmp._jit`).
 
 Packed layouts (all float64 unless said; local frame, m, s):
 
@@ -33,27 +32,11 @@ import threading
 import numpy as np
 from numpy.typing import NDArray
 
-try:
-    import numba as _numba
+from ._jit import HAVE_NUMBA, enabled, prange
+from ._jit import jit as _jit
 
-    def _jit(**kw):  # noqa: ANN202
-        return _numba.njit(cache=True, nogil=True, **kw)
-
-    prange = _numba.prange
-    HAVE_NUMBA = True
-except ImportError:  # plain Python: the same code, interpreted
-    def _jit(**kw):  # noqa: ANN202, ARG001
-        return lambda fn: fn
-
-    prange = range
-    HAVE_NUMBA = False
-
-
-
-def enabled() -> bool:
-    """Whether the kernels run compiled (numba is installed and its JIT not disabled)."""
-    return HAVE_NUMBA and not _numba.config.DISABLE_JIT
-
+__all__ = ["enabled", "unroll", "step_one", "coupling_one", "PackedNet", "PackedDMP", "params", "initial_states",
+           "pack_obstacles"]
 
 # Lets LLVM vectorise the network's dot products (reordered sums: differences of order 1e-16 relative).
 # No 'nnan'/'ninf': the finite checks on the network's output must stay.

@@ -15,6 +15,7 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
+from .._jit import jit
 from ..obstacles import Sphere
 
 
@@ -90,12 +91,20 @@ def capsule_sphere_clearance(a: NDArray[np.float64], b: NDArray[np.float64], rad
     """
     if centres.shape[0] == 0:
         return math.inf, -1
-    ab = b - a  # (L, 3)
-    ac = centres[:, None, :] - a[None]  # (K, L, 3)
-    den = (ab * ab).sum(-1)
-    t = (ac * ab).sum(-1) / np.maximum(den, 1e-18)  # (K, L)
-    t = np.minimum(np.maximum(t, 0.0), 1.0)
-    diff = ac - t[..., None] * ab
-    dist = np.sqrt((diff * diff).sum(-1)) - sphere_radii[:, None] - radii[None]
-    k = int(np.argmin(dist))
-    return float(dist.flat[k]), k % a.shape[0]
+    return _capsule_sphere(a, b, radii, centres, sphere_radii)
+
+
+@jit()
+def _capsule_sphere(a, b, radii, centres, sphere_radii):  # compiled: the tick calls it every time
+    best, best_k = math.inf, -1
+    for k in range(a.shape[0]):
+        ab0, ab1, ab2 = b[k, 0] - a[k, 0], b[k, 1] - a[k, 1], b[k, 2] - a[k, 2]
+        den = max(ab0 * ab0 + ab1 * ab1 + ab2 * ab2, 1e-18)
+        for j in range(centres.shape[0]):
+            ac0, ac1, ac2 = centres[j, 0] - a[k, 0], centres[j, 1] - a[k, 1], centres[j, 2] - a[k, 2]
+            t = min(max((ac0 * ab0 + ac1 * ab1 + ac2 * ab2) / den, 0.0), 1.0)
+            d0, d1, d2 = ac0 - t * ab0, ac1 - t * ab1, ac2 - t * ab2
+            dist = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2) - sphere_radii[j] - radii[k]
+            if dist < best:
+                best, best_k = dist, k
+    return best, best_k

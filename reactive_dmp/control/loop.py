@@ -31,6 +31,7 @@ serialises ticks with commands applied while no loop thread runs.
 from __future__ import annotations
 
 import math
+import os
 import threading
 import time
 from collections import deque
@@ -95,6 +96,10 @@ class LoopConfig:
         clearance_spacing_m: sample spacing for the whole-arm clearance of non-sphere obstacles, m.
         settle_speed: reference speed below which a movement past its duration counts as finished, m/s.
         spin_s: busy-wait before each release in real time (sleep until then), s.
+        realtime_priority: run the real-time ticks under Linux ``SCHED_FIFO`` at this priority (1-99),
+            as a robot's control thread runs, so that other work on the machine cannot delay a tick;
+            ``None`` keeps the normal scheduler. Needs the privilege to (root or CAP_SYS_NICE); without
+            it the loop runs normally and ``summary()["scheduler"]`` says so.
         fast: with spheres only, compute the whole-arm clearance exactly from one kinematics pass
             (``False``: the library's sampled ``robot.clearance.min_clearance``).
         start_tolerance_m: largest accepted IK error of the start pose at ``reset``, m.
@@ -115,6 +120,7 @@ class LoopConfig:
     clearance_spacing_m: float = 0.01
     settle_speed: float = 1e-3
     spin_s: float = 2e-4
+    realtime_priority: int | None = None
     fast: bool = True
     start_tolerance_m: float = 1e-3
 
@@ -129,6 +135,9 @@ class LoopConfig:
         for name in ("history", "trail_length", "trail_every", "arm_clearance_every"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"LoopConfig.{name} must be at least 1, got {getattr(self, name)}")
+        prio = self.realtime_priority
+        if prio is not None and not (isinstance(prio, int) and 1 <= prio <= 99):
+            raise ValueError(f"LoopConfig.realtime_priority must be an integer in 1..99 or None, got {prio!r}")
         tc = self.servo_time_constant_s
         if tc is not None and not (math.isfinite(tc) and tc > 0):
             raise ValueError(f"LoopConfig.servo_time_constant_s must be positive or None, got {tc}")
@@ -287,6 +296,7 @@ class ControlLoop:
         self._servo_alpha = None if tc is None else 1.0 - math.exp(-self.dt / tc)
 
         self.controller = DMPController(primitive, model=self._model, post=self._post, dt=self.dt)
+        self._scheduler = "not run in real time"
         self._fast = cfg.fast
 
         self._lock = threading.Lock()
@@ -546,7 +556,7 @@ class ControlLoop:
             "max_tracking_error_m": mv.max_tracking_error, "goal_distance_m": mv.goal_distance,
             "tick_median_s": tk.median_s, "tick_p99_s": tk.p99_s, "tick_max_s": tk.max_s,
             "realtime_ticks": tk.realtime_ticks, "deadline_misses": tk.misses, "miss_rate": tk.miss_rate,
-            "max_wake_latency_s": tk.max_wake_latency_s,
+            "max_wake_latency_s": tk.max_wake_latency_s, "scheduler": self._scheduler,
         }
 
     # ================================================================ commands (internal)
@@ -651,6 +661,29 @@ class ControlLoop:
 
     # ================================================================ the tick
     def _realtime(self, stop: threading.Event, seconds: float | None) -> None:
+        restore = self._enter_realtime_scheduler()
+        try:
+            self._realtime_ticks(stop, seconds)
+        finally:
+            if restore is not None:
+                os.sched_setscheduler(0, *restore)
+
+    def _enter_realtime_scheduler(self) -> tuple[int, os.sched_param] | None:
+        """Switch this thread to SCHED_FIFO if configured; returns the policy to restore (or None)."""
+        prio = self.config.realtime_priority
+        if prio is None or not hasattr(os, "sched_setscheduler"):
+            self._scheduler = "normal"
+            return None
+        old = (os.sched_getscheduler(0), os.sched_getparam(0))
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+        except OSError as exc:
+            self._scheduler = f"normal (SCHED_FIFO refused: {exc.strerror})"
+            return None
+        self._scheduler = f"SCHED_FIFO {prio}"
+        return old
+
+    def _realtime_ticks(self, stop: threading.Event, seconds: float | None) -> None:
         period, spin = self.dt, self.config.spin_s
         clock = time.perf_counter
         with self._tick_lock:

@@ -33,6 +33,7 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
+from .._jit import jit
 from .model import RobotModel
 
 __all__ = ["DLSIK", "IKConfig", "IKResult", "ik_step", "solve"]
@@ -96,22 +97,7 @@ class IKResult:
 
 
 _NULL_EPS = 1e-3  # m/rad; regularises the (otherwise exact) position null-space projector
-
-
-def _inv_sym3(a: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Inverse of a symmetric positive definite (3, 3) matrix by cofactors (faster than LAPACK here)."""
-    m00, m01, m02, _, m11, m12, _, _, m22 = a.ravel().tolist()
-    c00 = m11 * m22 - m12 * m12
-    c01 = m02 * m12 - m01 * m22
-    c02 = m01 * m12 - m02 * m11
-    c11 = m00 * m22 - m02 * m02
-    c12 = m01 * m02 - m00 * m12
-    c22 = m00 * m11 - m01 * m01
-    k = 1.0 / (m00 * c00 + m01 * c01 + m02 * c02)
-    c01 *= k
-    c02 *= k
-    c12 *= k
-    return np.array((c00 * k, c01, c02, c01, c11 * k, c12, c02, c12, c22 * k)).reshape(3, 3)
+_NO_ROTATION = np.zeros(3)
 
 
 class DLSIK:
@@ -130,9 +116,6 @@ class DLSIK:
         self._model = robot.model
         self._data = robot.model.createData()
         self._fid = robot.ee_frame_id
-        self._lam2 = self.config.damping**2 * np.eye(3)
-        self._lam2_r = self.config.orientation_damping**2 * np.eye(3)
-        self._eps2 = _NULL_EPS**2 * np.eye(3)
         self._lo = robot.q_lower.copy()
         self._hi = robot.q_upper.copy()
         self._vmax = robot.v_max.copy()
@@ -167,7 +150,6 @@ class DLSIK:
             if not dt > 0:
                 raise ValueError(f"dt must be positive, got {dt}")
             self._dt = dt
-            self._inv_vstep = 1.0 / (self._vmax * dt)
             self._k_post = min(1.0, cfg.posture_rate * dt)
             self._k_rot = min(1.0, cfg.orientation_rate * dt)
             self._k_lim = cfg.limit_rate * dt / cfg.limit_margin if cfg.limit_margin > 0 else 0.0
@@ -179,92 +161,16 @@ class DLSIK:
         norm = math.sqrt(e_p @ e_p)
         if norm > cfg.max_position_step:
             e_p *= cfg.max_position_step / norm
-        jp = jac[:3]
         if target_rot is None and cfg.hold_orientation:
             target_rot = self.home_rotation
+        e_r = _NO_ROTATION
         if target_rot is not None:
-            jr = jac[3:]
             e_r = pin.log3(np.asarray(target_rot, dtype=float) @ pose.rotation.T) * self._k_rot
-        else:
-            jr = e_r = None
-        # posture and joint-limit repulsion, a joint-space step (rad)
-        z = (self._home - q) * self._k_post
-        if self._k_lim:
-            z += (np.maximum(0.0, self._lo_m - q) - np.maximum(0.0, q - self._hi_m)) * self._k_lim
-        active = None
-        dq_fix = None
-        for attempt in range(cfg.limit_passes + 1):
-            dq_p, dq_n = self._solve(jp, e_p, jr, e_r, z, active, dq_fix)
-            q_new = q + self._velocity_bound(dq_p, dq_n)
-            clipped = np.minimum(np.maximum(q_new, lo), hi)
-            if attempt == cfg.limit_passes:
-                break
-            over = clipped != q_new
-            if not over.any():
-                break
-            # lock the offending joints at their limits and re-solve the tasks with the others
-            keep = ~over if active is None else (active > 0) & ~over
-            active = keep.astype(float)
-            dq_fix = np.where(keep, 0.0, clipped - q)
-        return clipped
-
-    def _solve(
-        self,
-        jp: NDArray[np.float64],
-        e_p: NDArray[np.float64],
-        jr: NDArray[np.float64] | None,
-        e_r: NDArray[np.float64] | None,
-        z: NDArray[np.float64],
-        active: NDArray[np.float64] | None,
-        dq_fix: NDArray[np.float64] | None,
-    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Prioritised DLS step: ``(dq_p, dq_n)``, (nv,) each, the position part and the null-space part.
-
-        Recursive form ``dq_k = dq_{k-1} + (J_k N_{k-1})^+ (e_k - J_k dq_{k-1})`` starting from the
-        posture step, equal to projecting each lower level into the null space of the higher ones.
-        The position step uses the damped pseudo-inverse, but its null-space projector ``N_1`` the
-        (nearly) exact one: a damped ``N_1`` would let the lower tasks leak into the position by
-        ``lambda^2 / (sigma^2 + lambda^2)`` along weak directions and stall it near singularities.
-        With ``active`` (0/1 per joint), inactive joints are locked and move by ``dq_fix`` (counted in
-        ``dq_p``) instead.
-        """
-        if active is not None:
-            e_p = e_p - jp @ dq_fix
-            jp = jp * active
-            z = z * active
-            if jr is not None:
-                e_r = e_r - jr @ dq_fix
-                jr = jr * active
-        a = jp @ jp.T
-        jp_pinv = jp.T @ _inv_sym3(a + self._lam2)  # (n, 3) damped, for the position step
-        jp_proj = jp.T @ _inv_sym3(a + self._eps2)  # (n, 3) ~exact, for the null-space projector N_1
-        dq_p = jp_pinv @ e_p
-        dq_n = z - jp_proj @ (jp @ z)
-        if jr is not None:
-            jrn = jr - (jr @ jp_proj) @ jp  # J_r N_1
-            dq_n += jrn.T @ (_inv_sym3(jrn @ jrn.T + self._lam2_r) @ (e_r - jr @ (dq_p + dq_n)))
-        if active is not None:
-            return dq_p * active + dq_fix, dq_n * active
-        return dq_p, dq_n
-
-    def _velocity_bound(self, dq_p: NDArray[np.float64], dq_n: NDArray[np.float64]) -> NDArray[np.float64]:
-        """``dq_p + alpha dq_n`` within ``v_max dt``, keeping the position part first.
-
-        The position step ``dq_p`` is scaled down uniformly if it alone is too fast (and the
-        null-space step dropped); otherwise ``alpha`` in [0, 1] is the largest that fits.
-        """
-        inv = self._inv_vstep
-        dq = dq_p + dq_n
-        if (np.abs(dq) * inv).max() <= 1.0:
-            return dq
-        s = (np.abs(dq_p) * inv).max()
-        if s >= 1.0:
-            return dq_p / s
-        vstep = self._vmax * self._dt
-        with np.errstate(divide="ignore", invalid="ignore"):
-            alpha = (np.copysign(vstep, dq_n) - dq_p) / dq_n
-        alpha = np.nanmin(np.where(dq_n == 0.0, np.inf, alpha))
-        return dq_p + min(1.0, float(alpha)) * dq_n
+        q_new = np.empty_like(q)
+        _ik_tick(q, jac, e_p, target_rot is not None, e_r, lo, hi, self._lo_m, self._hi_m,
+                 self._home, self._vmax * dt, self._k_post, self._k_lim, cfg.damping**2, cfg.orientation_damping**2,
+                 _NULL_EPS**2, cfg.limit_passes, q_new)
+        return q_new
 
     def solve(
         self,
@@ -359,3 +265,178 @@ def solve(
 ) -> IKResult:
     """Offline IK to a fixed ee position (and optional rotation); see ``DLSIK.solve``."""
     return _solver(robot, config).solve(target, q0, iters, target_rot=target_rot, tol=tol)
+
+
+# --- the tick's arithmetic, compiled (reactive_dmp._jit): a 7-joint DLS is dozens of 3-vector and
+# 3x3 operations, where numpy's per-call overhead was most of the control loop's tick time
+
+
+@jit()
+def _inv3(a00, a01, a02, a11, a12, a22, out):
+    """Inverse of the symmetric positive definite 3x3 matrix [[a00 a01 a02] [. a11 a12] [. . a22]]."""
+    c00 = a11 * a22 - a12 * a12
+    c01 = a02 * a12 - a01 * a22
+    c02 = a01 * a12 - a02 * a11
+    c11 = a00 * a22 - a02 * a02
+    c12 = a01 * a02 - a00 * a12
+    c22 = a00 * a11 - a01 * a01
+    k = 1.0 / (a00 * c00 + a01 * c01 + a02 * c02)
+    out[0, 0], out[0, 1], out[0, 2] = c00 * k, c01 * k, c02 * k
+    out[1, 0], out[1, 1], out[1, 2] = c01 * k, c11 * k, c12 * k
+    out[2, 0], out[2, 1], out[2, 2] = c02 * k, c12 * k, c22 * k
+
+
+@jit()
+def _gram_inv(j, lam2, out):
+    """out = (j j^T + lam2 I)^-1 for j (3, n)."""
+    g = np.zeros((3, 3))
+    for r in range(3):
+        for c in range(r, 3):
+            acc = 0.0
+            for k in range(j.shape[1]):
+                acc += j[r, k] * j[c, k]
+            g[r, c] = acc
+    _inv3(g[0, 0] + lam2, g[0, 1], g[0, 2], g[1, 1] + lam2, g[1, 2], g[2, 2] + lam2, out)
+
+
+@jit()
+def _solve_levels(jp, e_p, jr, e_r, has_rot, z, lam2, lam2_r, eps2, dq_p, dq_n):
+    """The prioritised DLS step (the module docstring's levels 1-3): dq_p, dq_n (n,) in place.
+
+    ``dq_p = J_p^+ e_p`` with the damped pseudo-inverse; ``dq_n = N_1 z`` plus, with the orientation
+    task, ``(J_r N_1)^+ (e_r - J_r (dq_p + N_1 z))``; ``N_1`` uses the (nearly) exact projector, as a
+    damped one lets the lower tasks leak into the position along weak directions.
+    """
+    n = jp.shape[1]
+    inv_d = np.empty((3, 3))
+    inv_e = np.empty((3, 3))
+    _gram_inv(jp, lam2, inv_d)
+    _gram_inv(jp, eps2, inv_e)
+    proj = np.empty((n, 3))  # J_p^T inv_e (explicit loops: no BLAS call for 7x3)
+    for k in range(n):
+        for c in range(3):
+            proj[k, c] = jp[0, k] * inv_e[0, c] + jp[1, k] * inv_e[1, c] + jp[2, k] * inv_e[2, c]
+    jz = np.zeros(3)
+    for r in range(3):
+        for k in range(n):
+            jz[r] += jp[r, k] * z[k]
+    for k in range(n):
+        dq_p[k] = ((jp[0, k] * inv_d[0, 0] + jp[1, k] * inv_d[1, 0] + jp[2, k] * inv_d[2, 0]) * e_p[0]
+                   + (jp[0, k] * inv_d[0, 1] + jp[1, k] * inv_d[1, 1] + jp[2, k] * inv_d[2, 1]) * e_p[1]
+                   + (jp[0, k] * inv_d[0, 2] + jp[1, k] * inv_d[1, 2] + jp[2, k] * inv_d[2, 2]) * e_p[2])
+        dq_n[k] = z[k] - (proj[k, 0] * jz[0] + proj[k, 1] * jz[1] + proj[k, 2] * jz[2])
+    if not has_rot:
+        return
+    # jrn = J_r N_1 = J_r - (J_r proj) J_p
+    jr_proj = np.zeros((3, 3))
+    for r in range(3):
+        for c in range(3):
+            for k in range(n):
+                jr_proj[r, c] += jr[r, k] * proj[k, c]
+    jrn = np.empty((3, n))
+    for r in range(3):
+        for k in range(n):
+            jrn[r, k] = jr[r, k] - (jr_proj[r, 0] * jp[0, k] + jr_proj[r, 1] * jp[1, k]
+                                     + jr_proj[r, 2] * jp[2, k])
+    inv_r = np.empty((3, 3))
+    _gram_inv(jrn, lam2_r, inv_r)
+    res = np.empty(3)
+    for r in range(3):
+        acc = e_r[r]
+        for k in range(n):
+            acc -= jr[r, k] * (dq_p[k] + dq_n[k])
+        res[r] = acc
+    w = np.empty(3)
+    for r in range(3):
+        w[r] = inv_r[r, 0] * res[0] + inv_r[r, 1] * res[1] + inv_r[r, 2] * res[2]
+    for k in range(n):
+        dq_n[k] += jrn[0, k] * w[0] + jrn[1, k] * w[1] + jrn[2, k] * w[2]
+
+
+@jit()
+def _velocity_bound(dq_p, dq_n, vstep, out):
+    """out = ``dq_p + alpha dq_n`` within ``|dq| <= vstep``, keeping the position part first.
+
+    The position step ``dq_p`` is scaled down uniformly if it alone is too fast (and the null-space
+    step dropped); otherwise ``alpha`` in [0, 1] is the largest that fits.
+    """
+    n = dq_p.shape[0]
+    worst = 0.0
+    for k in range(n):
+        worst = max(worst, abs(dq_p[k] + dq_n[k]) / vstep[k])
+    if worst <= 1.0:
+        for k in range(n):
+            out[k] = dq_p[k] + dq_n[k]
+        return
+    s = 0.0
+    for k in range(n):
+        s = max(s, abs(dq_p[k]) / vstep[k])
+    if s >= 1.0:
+        for k in range(n):
+            out[k] = dq_p[k] / s
+        return
+    alpha = 1.0
+    for k in range(n):
+        if dq_n[k] != 0.0:
+            a = (math.copysign(vstep[k], dq_n[k]) - dq_p[k]) / dq_n[k]
+            if a < alpha:  # a NaN compares False: skipped, like nanmin
+                alpha = a
+    for k in range(n):
+        out[k] = dq_p[k] + alpha * dq_n[k]
+
+
+@jit()
+def _ik_tick(q, jac, e_p, has_rot, e_r, lo, hi, lo_m, hi_m, home, vstep, k_post, k_lim, lam2, lam2_r, eps2,
+             passes, q_new):
+    """One DLS tick from the (clipped) q, the frame Jacobian jac (6, n) and the position error e_p (already
+    clipped to the step), into q_new; joints pushed past a limit are locked there and the tasks
+    re-solved with the others, up to ``passes`` times, then clipped."""
+    n = q.shape[0]
+    z = np.empty(n)
+    for k in range(n):
+        z[k] = (home[k] - q[k]) * k_post
+        if k_lim != 0.0:
+            z[k] += (max(0.0, lo_m[k] - q[k]) - max(0.0, q[k] - hi_m[k])) * k_lim
+    jp = jac[:3].copy()
+    jr = jac[3:].copy()
+    jp_a, jr_a = jp.copy(), jr.copy()
+    ep_a, er_a, z_a = e_p.copy(), e_r.copy(), z.copy()
+    active = np.ones(n)
+    dq_fix = np.zeros(n)
+    locked = False
+    dq_p, dq_n, dq = np.empty(n), np.empty(n), np.empty(n)
+    for attempt in range(passes + 1):
+        if locked:  # locked joints move by dq_fix (onto their limit); the tasks use the others
+            for r in range(3):
+                fp = 0.0
+                fr = 0.0
+                for k in range(n):
+                    fp += jp[r, k] * dq_fix[k]
+                    fr += jr[r, k] * dq_fix[k]
+                ep_a[r] = e_p[r] - fp
+                er_a[r] = e_r[r] - fr
+                for k in range(n):
+                    jp_a[r, k] = jp[r, k] * active[k]
+                    jr_a[r, k] = jr[r, k] * active[k]
+            for k in range(n):
+                z_a[k] = z[k] * active[k]
+        _solve_levels(jp_a, ep_a, jr_a, er_a, has_rot, z_a, lam2, lam2_r, eps2, dq_p, dq_n)
+        if locked:
+            for k in range(n):
+                dq_p[k] = dq_p[k] * active[k] + dq_fix[k]
+                dq_n[k] = dq_n[k] * active[k]
+        _velocity_bound(dq_p, dq_n, vstep, dq)
+        over = False
+        for k in range(n):
+            raw = q[k] + dq[k]
+            q_new[k] = min(max(raw, lo[k]), hi[k])
+            if q_new[k] != raw:
+                over = True
+        if attempt == passes or not over:
+            break
+        for k in range(n):  # lock the offending joints at their limits
+            raw = q[k] + dq[k]
+            keep = q_new[k] == raw and active[k] > 0.0
+            active[k] = 1.0 if keep else 0.0
+            dq_fix[k] = 0.0 if keep else q_new[k] - q[k]
+        locked = True

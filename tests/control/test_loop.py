@@ -286,3 +286,33 @@ def test_unreachable_start_is_refused(wam, authors_primitive):
     with pytest.raises(ValueError, match="not reachable"):
         loop.reset(start=[5.0, 5.0, 5.0])
     assert math.isfinite(loop.snapshot().ee_position.sum())
+
+
+def test_switching_coupling_off_while_running_reaches_the_controller(wam, authors_primitive, authors_network):
+    """``loop.model = NoCoupling()`` (the scene's and the API's coupling switch) changes the very next
+    ticks: the coupling term drops to zero and the arm heads into the obstacle it was avoiding."""
+    from reactive_dmp.coupling import NoCoupling
+    from reactive_dmp.postprocess import PostProcessing
+
+    loop = _loop(wam, authors_primitive, authors_network, "unseen:25")
+    loop.run()
+    loop.run_for(0.5)
+    assert np.abs(loop.snapshot().coupling).max() > 1.0
+    loop.model = NoCoupling()
+    loop.run_for(0.1)
+    np.testing.assert_array_equal(loop.snapshot().coupling, np.zeros(3))
+    loop.model = authors_network
+    loop.post = PostProcessing(zero_x=False)
+    loop.run_for(0.05)
+    assert loop.snapshot().coupling[0] != 0.0  # the local-x component is no longer zeroed
+
+
+def test_realtime_priority_is_used_or_reported(wam, authors_primitive):
+    loop = _loop(wam, authors_primitive, realtime_priority=10)
+    loop.run()
+    loop.run_for(0.1, realtime=True)
+    sched = loop.summary()["scheduler"]
+    assert sched == "SCHED_FIFO 10" or sched.startswith("normal (SCHED_FIFO refused")
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER  # the calling thread got its policy back
+    with pytest.raises(ValueError, match="realtime_priority"):
+        LoopConfig(realtime_priority=0)

@@ -7,7 +7,7 @@ import functools
 import numpy as np
 import pinocchio as pin
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from reactive_dmp.robot import DLSIK, IKConfig, RobotModel, ik_step, solve
@@ -43,12 +43,16 @@ def _run_ticks(
 @pytest.mark.parametrize("hold", [True, False])
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(seed=st.integers(0, 2**31 - 1))
+@example(seed=39916800)
 def test_reaches_random_reachable_targets_within_limits(name: str, hold: bool, seed: int) -> None:
     robot = _robot(name)
     q_goal = _near_home(robot, seed, 0.6)
     target = robot.ee_position(q_goal)
     config = IKConfig(hold_orientation=hold)
-    q = _run_ticks(robot, target, robot.home, 0.02, 300, config)
+    # 6 s at the control loop's 300 Hz. (At 0.02 s pseudo-ticks, the orientation hold's null-space steps
+    # are large enough that their second-order effect on the position can park the arm 1.5 mm off
+    # against its joint limits: hypothesis found seed 39916800 on the Panda.)
+    q = _run_ticks(robot, target, robot.home, 1 / 300, 1800, config)
     assert np.linalg.norm(robot.ee_position(q) - target) < 1e-3
 
 
