@@ -381,3 +381,28 @@ class DMPController:
 
 
 _NO_NET = _fused.PackedNet.none()
+
+
+_warm = False
+
+
+def warm_up_kernels() -> None:
+    """Compile (or load from numba's cache) the kernels every unroll and control step uses, so that the
+    first request or tick does not pay for it (seconds on a fresh install); cheap after the first call."""
+    global _warm
+    if _warm:
+        return
+    from .coupling import MinMaxMLP, NeuralCoupling
+    from .dmp import DMPConfig
+
+    net = NeuralCoupling(MinMaxMLP([np.zeros((3, 17))], [np.zeros(3)], np.zeros(17), np.ones(17), np.zeros(3),
+                                   np.ones(3)))
+    prim = Primitive(np.zeros((3, DMPConfig().n_basis)), 0.1, np.zeros(3), np.array([0.1, 0.0, 0.0]))
+    pts = np.array([[0.05, 0.01, 0.0]])
+    for s in (1, _fused.PARALLEL_MIN_SCENES):
+        rollout(prim, starts=np.zeros((s, 3)), obstacle_points=[pts], model=net)
+    ctl = DMPController(prim, model=net)
+    ctl.set_obstacles([pts])
+    ctl.coupling()
+    ctl.step()
+    _warm = True

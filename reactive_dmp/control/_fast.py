@@ -17,6 +17,7 @@ from numpy.typing import NDArray
 
 from .._jit import jit
 from ..obstacles import Sphere
+from ..robot._kinematics import ChainTables, forward_kinematics
 
 
 def sphere_params(obstacles: list[object]) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
@@ -57,6 +58,10 @@ class CapsuleKinematics:
         self._off_b = np.array([c.offset_b for c in caps], dtype=float).reshape(-1, 3)
         self.radii = np.array([c.radius for c in caps], dtype=float)
         self.names = tuple(c.name for c in caps)
+        self._tables = ChainTables.from_model(self.model, frames)  # None: pinocchio does the kinematics
+        if self._tables is not None:
+            nj, nf = self.model.njoints, len(frames)
+            self._buf = (np.empty((nj, 3, 3)), np.empty((nj, 3)), np.empty((nf, 3, 3)), np.empty((nf, 3)))
 
     def ee_position(self, q: NDArray[np.float64]) -> list[float]:
         """(3,) ee position at ``q``, world frame, m."""
@@ -66,6 +71,12 @@ class CapsuleKinematics:
 
     def segments(self, q: NDArray[np.float64]) -> tuple[list[float], NDArray[np.float64], NDArray[np.float64]]:
         """``(ee position (3,), a (L, 3), b (L, 3))`` at ``q``, world frame, m."""
+        if self._tables is not None:
+            o_rot, o_pos, f_rot, f_pos = self._buf
+            a, b = np.empty((self._ia.shape[0], 3)), np.empty((self._ia.shape[0], 3))
+            _segments(q, *self._tables.args(), o_rot, o_pos, f_rot, f_pos, self._ia, self._ib, self._off_a,
+                      self._off_b, a, b)
+            return f_pos[0].tolist(), a, b
         pin, model, data = self._pin, self.model, self.data
         pin.forwardKinematics(model, data, q)
         update = pin.updateFramePlacement
@@ -108,3 +119,17 @@ def _capsule_sphere(a, b, radii, centres, sphere_radii):  # compiled: the tick c
             if dist < best:
                 best, best_k = dist, k
     return best, best_k
+
+
+@jit()
+def _segments(q, parent, rot, pos, axis, kind, idx_q, frame_joint, frame_rot, frame_pos, o_rot, o_pos, f_rot,
+              f_pos, ia, ib, off_a, off_b, a, b):
+    forward_kinematics(q, parent, rot, pos, axis, kind, idx_q, frame_joint, frame_rot, frame_pos, o_rot, o_pos,
+                       f_rot, f_pos)
+    for k in range(ia.shape[0]):
+        fa, fb = ia[k], ib[k]
+        for r in range(3):
+            a[k, r] = f_pos[fa, r] + f_rot[fa, r, 0] * off_a[k, 0] + f_rot[fa, r, 1] * off_a[k, 1] \
+                + f_rot[fa, r, 2] * off_a[k, 2]
+            b[k, r] = f_pos[fb, r] + f_rot[fb, r, 0] * off_b[k, 0] + f_rot[fb, r, 1] * off_b[k, 1] \
+                + f_rot[fb, r, 2] * off_b[k, 2]

@@ -49,7 +49,7 @@ from ..coupling import CouplingModel, NoCoupling
 from ..dmp import Primitive
 from ..frames import as_point
 from ..obstacles import Obstacle
-from ..planning import DMPController, NonFiniteCoupling
+from ..planning import DMPController, NonFiniteCoupling, warm_up_kernels
 from ..postprocess import PostProcessing
 from ..robot import DLSIK, IKConfig, RobotModel
 from ..robot.clearance import min_clearance
@@ -295,6 +295,7 @@ class ControlLoop:
         tc = cfg.servo_time_constant_s
         self._servo_alpha = None if tc is None else 1.0 - math.exp(-self.dt / tc)
 
+        warm_up_kernels()  # the first real-time tick must not wait for numba
         self.controller = DMPController(primitive, model=self._model, post=self._post, dt=self.dt)
         self._scheduler = "not run in real time"
         self._fast = cfg.fast
@@ -365,6 +366,12 @@ class ControlLoop:
             self._publish(0.0, False, 0.0)
 
     # ================================================================ public commands
+    @property
+    def scheduler(self) -> str:
+        """How the real-time ticks are scheduled: "SCHED_FIFO <priority>", "normal" (with the reason if
+        SCHED_FIFO was asked for and refused), or "not run in real time"."""
+        return self._scheduler
+
     @property
     def model(self) -> CouplingModel:
         """The coupling model; assigning one takes effect from the next tick (e.g. coupling on/off)."""
@@ -556,7 +563,7 @@ class ControlLoop:
             "max_tracking_error_m": mv.max_tracking_error, "goal_distance_m": mv.goal_distance,
             "tick_median_s": tk.median_s, "tick_p99_s": tk.p99_s, "tick_max_s": tk.max_s,
             "realtime_ticks": tk.realtime_ticks, "deadline_misses": tk.misses, "miss_rate": tk.miss_rate,
-            "max_wake_latency_s": tk.max_wake_latency_s, "scheduler": self._scheduler,
+            "max_wake_latency_s": tk.max_wake_latency_s, "scheduler": self.scheduler,
         }
 
     # ================================================================ commands (internal)

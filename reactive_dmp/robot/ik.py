@@ -34,6 +34,7 @@ import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
 from .._jit import jit
+from ._kinematics import ChainTables, forward_kinematics, frame_jacobian, log3
 from .model import RobotModel
 
 __all__ = ["DLSIK", "IKConfig", "IKResult", "ik_step", "solve"]
@@ -98,6 +99,7 @@ class IKResult:
 
 _NULL_EPS = 1e-3  # m/rad; regularises the (otherwise exact) position null-space projector
 _NO_ROTATION = np.zeros(3)
+_IDENTITY = np.eye(3)
 
 
 class DLSIK:
@@ -125,6 +127,8 @@ class DLSIK:
         self._hi_m = self._hi - self.config.limit_margin
         self._lwa = pin.LOCAL_WORLD_ALIGNED
         self._dt = -1.0
+        # the whole tick in one compiled call where the chain allows it (else pinocchio + the kernel)
+        self._tables = ChainTables.from_model(self._model, [self._fid])
 
     def step(
         self,
@@ -154,6 +158,16 @@ class DLSIK:
             self._k_rot = min(1.0, cfg.orientation_rate * dt)
             self._k_lim = cfg.limit_rate * dt / cfg.limit_margin if cfg.limit_margin > 0 else 0.0
         lo, hi = self._lo, self._hi
+        if target_rot is None and cfg.hold_orientation:
+            target_rot = self.home_rotation
+        if self._tables is not None:
+            q_new = np.empty(self._lo.shape[0])
+            _ik_step_chain(np.asarray(q, dtype=float), np.asarray(target_pos, dtype=float), target_rot is not None,
+                           _IDENTITY if target_rot is None else np.asarray(target_rot, dtype=float), lo, hi,
+                           self._lo_m, self._hi_m, self._home, self._vmax * dt, self._k_post, self._k_lim,
+                           self._k_rot, cfg.damping**2, cfg.orientation_damping**2, _NULL_EPS**2,
+                           cfg.max_position_step, cfg.limit_passes, *self._tables.args(), q_new)
+            return q_new
         q = np.minimum(np.maximum(np.asarray(q, dtype=float), lo), hi)
         jac = pin.computeFrameJacobian(self._model, self._data, q, self._fid, self._lwa)
         pose = self._data.oMf[self._fid]
@@ -161,8 +175,6 @@ class DLSIK:
         norm = math.sqrt(e_p @ e_p)
         if norm > cfg.max_position_step:
             e_p *= cfg.max_position_step / norm
-        if target_rot is None and cfg.hold_orientation:
-            target_rot = self.home_rotation
         e_r = _NO_ROTATION
         if target_rot is not None:
             e_r = pin.log3(np.asarray(target_rot, dtype=float) @ pose.rotation.T) * self._k_rot
@@ -440,3 +452,40 @@ def _ik_tick(q, jac, e_p, has_rot, e_r, lo, hi, lo_m, hi_m, home, vstep, k_post,
             active[k] = 1.0 if keep else 0.0
             dq_fix[k] = 0.0 if keep else q_new[k] - q[k]
         locked = True
+
+
+@jit()
+def _ik_step_chain(q_in, target, has_rot, target_rot, lo, hi, lo_m, hi_m, home, vstep, k_post, k_lim, k_rot, lam2,
+                   lam2_r, eps2, max_step, passes, parent, rot, pos, axis, kind, idx_q, frame_joint, frame_rot,
+                   frame_pos, q_new):
+    """``DLSIK.step`` in one call: clip, kinematics (:mod:`._kinematics`, frame 0 the ee), errors, tick."""
+    n = q_in.shape[0]
+    q = np.empty(n)
+    for k in range(n):
+        q[k] = min(max(q_in[k], lo[k]), hi[k])
+    nj = parent.shape[0]
+    o_rot, o_pos = np.empty((nj, 3, 3)), np.empty((nj, 3))
+    f_rot, f_pos = np.empty((frame_joint.shape[0], 3, 3)), np.empty((frame_joint.shape[0], 3))
+    forward_kinematics(q, parent, rot, pos, axis, kind, idx_q, frame_joint, frame_rot, frame_pos, o_rot, o_pos,
+                       f_rot, f_pos)
+    jac = np.empty((6, n))
+    frame_jacobian(0, parent, axis, kind, idx_q, frame_joint, o_rot, o_pos, f_pos, jac)
+    e_p = np.empty(3)
+    for r in range(3):
+        e_p[r] = target[r] - f_pos[0, r]
+    norm = math.sqrt(e_p[0] * e_p[0] + e_p[1] * e_p[1] + e_p[2] * e_p[2])
+    if norm > max_step:
+        for r in range(3):
+            e_p[r] *= max_step / norm
+    e_r = np.zeros(3)
+    if has_rot:
+        m = np.empty((3, 3))  # target_rot @ R^T
+        for r in range(3):
+            for c in range(3):
+                m[r, c] = (target_rot[r, 0] * f_rot[0, c, 0] + target_rot[r, 1] * f_rot[0, c, 1]
+                           + target_rot[r, 2] * f_rot[0, c, 2])
+        log3(m, e_r)
+        for r in range(3):
+            e_r[r] *= k_rot
+    _ik_tick(q, jac, e_p, has_rot, e_r, lo, hi, lo_m, hi_m, home, vstep, k_post, k_lim, lam2, lam2_r, eps2, passes,
+             q_new)

@@ -21,3 +21,23 @@ def test_capsule_sphere_clearance_matches_sampled_clearance(wam):
         if sampled - exact < 1e-4:
             assert wam.capsule_names[k] == link
     assert sphere_params([]) is not None and sphere_params([object()]) is None
+
+
+def test_compiled_capsule_segments_match_the_robot_model(wam, panda):
+    """``CapsuleKinematics.segments`` (one compiled kinematics pass) against ``RobotModel.capsule_segments``
+    and pinocchio's ee placement, and its pinocchio fallback against both."""
+    from reactive_dmp.control._fast import CapsuleKinematics
+
+    rng = np.random.default_rng(4)
+    for robot in (wam, panda):
+        kin = CapsuleKinematics(robot)
+        fallback = CapsuleKinematics(robot)
+        fallback._tables = None
+        for _ in range(20):
+            q = robot.random_configuration(rng)
+            a_ref, b_ref = robot.capsule_segments(q)
+            for k in (kin, fallback):
+                ee, a, b = k.segments(q)
+                np.testing.assert_allclose(a, a_ref, atol=1e-12)
+                np.testing.assert_allclose(b, b_ref, atol=1e-12)
+                np.testing.assert_allclose(ee, robot.ee_position(q), atol=1e-12)

@@ -165,3 +165,21 @@ def test_config_validation() -> None:
         ik_step(_robot("wam"), _robot("wam").home, np.zeros(3), 0.0)
     with pytest.raises(ValueError, match="target"):
         solve(_robot("wam"), np.zeros(2))
+
+
+@pytest.mark.parametrize("name", ["wam", "panda"])
+def test_compiled_chain_and_pinocchio_paths_take_the_same_steps(name: str) -> None:
+    """DLSIK runs the whole tick compiled when the chain allows it (every joint 1-DoF), else pinocchio's
+    kinematics plus the same solve: both give the same steps, with and without the orientation task."""
+    robot = _robot(name)
+    rng = np.random.default_rng(7)
+    for config in (IKConfig(), IKConfig(hold_orientation=False)):
+        fast, ref = DLSIK(robot, config), DLSIK(robot, config)
+        assert fast._tables is not None
+        ref._tables = None
+        for i in range(200):
+            q = rng.uniform(robot.q_lower - 0.1, robot.q_upper + 0.1)
+            target = robot.ee_position(q) + rng.normal(size=3) * rng.choice([1e-3, 1e-2, 0.1])
+            rot = None if i % 3 else robot.forward_kinematics(rng.uniform(robot.q_lower, robot.q_upper))[1]
+            dt = rng.choice([1 / 300, 1 / 1000])
+            np.testing.assert_allclose(fast.step(q, target, dt, rot), ref.step(q, target, dt, rot), atol=1e-9)
