@@ -187,7 +187,8 @@ class SimBridge:
         scene: dict[str, Any] = {"start": start.tolist(), "goal": goal.tolist(), "obstacles": obstacles}
         if duration is not None:
             scene["duration"] = float(duration)
-        out = self.services.plan.plan([scene], post_processing=flags, include_uncoupled=True, every=every)
+        out = self.services.plan.plan([scene], post_processing=flags, include_uncoupled=True, every=every,
+                                      arrays=True)
         entry = out["scenes"][0]
         entry["model"] = out["model"]
         return entry

@@ -22,39 +22,22 @@ def init_worker(parent_pid: int) -> None:
 
 
 def warm_up() -> bool:
-    """Import the library (called once when the worker starts)."""
-    import reactive_dmp.planning  # noqa: F401
+    """Import the library and load its compiled kernels (called once when the worker starts)."""
+    from reactive_dmp.planning import warm_up_kernels
 
+    warm_up_kernels()
     return True
 
 
 def rollout_arrays(art: Any, coupled: bool, post: Any, starts: Any, goals: Any, durations: Any,
                    obstacle_points: list[Any]) -> dict[str, Any]:
-    """Unroll S scenes with the artifact's primitive (and model when ``coupled``).
-
-    S > 1: one batched ``reactive_dmp.planning.rollout``. S = 1: the library's single-state path
-    (``DMPController.step``, the one the control loop uses), which gives the same samples as
-    ``rollout`` (to rounding) in about half the time. Returns arrays shaped like ``Rollout``'s
-    (positions, velocities: world frame; coupling: local frame).
-    """
-    import numpy as np
-
+    """Unroll S scenes with the artifact's primitive (and model when ``coupled``): one batched
+    ``reactive_dmp.planning.rollout`` (the compiled kernel for the learned network). Returns arrays
+    shaped like ``Rollout``'s (positions, velocities: world frame; coupling: local frame)."""
     from reactive_dmp.coupling import NoCoupling
-    from reactive_dmp.dmp import n_steps
-    from reactive_dmp.planning import DMPController, rollout
+    from reactive_dmp.planning import rollout
 
     model = art.coupling_model() if coupled else NoCoupling()
-    if len(starts) == 1:
-        ctl = DMPController(art.primitive, model=model, post=post)
-        ctl.reset(starts[0], goals[0], float(durations[0]))
-        ctl.set_obstacles([pts[0] for pts in obstacle_points])
-        n = n_steps(float(durations[0]), ctl.dt)
-        pos, vel, cts = np.empty((1, n, 3)), np.empty((1, n, 3)), np.empty((1, n, 3))
-        for i in range(n):
-            out = ctl.step()
-            pos[0, i], vel[0, i], cts[0, i] = out.position, out.velocity, out.coupling
-        return {"positions": pos, "velocities": vel, "coupling": cts, "n_steps": np.array([n]),
-                "rotations": ctl.frame.rotation[None], "origins": ctl.frame.origin[None]}
     r = rollout(art.primitive, starts, goals, durations=durations, obstacle_points=obstacle_points, model=model,
                 post=post)
     return {"positions": r.positions, "velocities": r.velocities, "coupling": r.coupling, "n_steps": r.n_steps,

@@ -41,6 +41,10 @@ class Settings(BaseSettings):
     max_zip_bytes: int = Field(default=2 * 1024 * 1024, gt=0, description="uncompressed total of a network zip")
     default_model_path: Path = Field(default=PROJECT_ROOT / "models" / "default.json")
     sim_rate_hz: float = Field(default=300.0, gt=0, le=2000)
+    sim_realtime_priority: int | None = Field(
+        default=50, ge=1, le=99,
+        description="SCHED_FIFO priority of the loop thread (needs root or CAP_SYS_NICE, else the normal "
+                    "scheduler is kept and /api/v1/sim says so); None = the normal scheduler")
     sim_enabled: bool = True
     sim_autostart: bool = False
     switch_interval_s: float | None = Field(
@@ -51,7 +55,10 @@ class Settings(BaseSettings):
     max_plan_scenes: int = Field(default=256, gt=0)
     plan_workers: int = Field(default=1, ge=0, le=16,
                               description="worker processes for rollouts (0 = in the server process)")
-    plan_batch_window_ms: float = Field(default=2.0, ge=0, le=50)
+    plan_batch_window_ms: float = Field(
+        default=0.0, ge=0, le=50,
+        description="wait this long before running a batch; 0 = run at once (requests arriving while a "
+                    "batch runs still join the next one)")
     training_max_epochs: int | None = Field(default=None, gt=0, description="cap on a job's epochs, None = library")
 
     @model_validator(mode="after")

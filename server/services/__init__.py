@@ -116,7 +116,8 @@ def build_services(settings: Settings) -> Services:
             from .simulation import SimulationService
 
             services.simulation = SimulationService(registry, rate_hz=settings.sim_rate_hz,
-                                                    autostart=settings.sim_autostart)
+                                                    autostart=settings.sim_autostart,
+                                                    realtime_priority=settings.sim_realtime_priority)
         except ImportError as exc:
             services.startup_notes.append(f"simulation unavailable: {exc}")
             log.warning("simulation unavailable: %s", exc)

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
+import orjson
 from numpy.typing import NDArray
 
 from reactive_dmp.artifacts import ModelArtifact
@@ -148,18 +149,27 @@ def _metrics(positions: NDArray[np.float64], scene: Scene) -> dict[str, Any]:
 ROUND_DECIMALS = 6  # 1 um in positions: far below any tolerance, and short JSON numbers
 
 
-def _finite(x: NDArray[np.float64]) -> list[Any]:
-    """Rounded ``tolist`` with non-finite numbers as None (JSON has no NaN)."""
+def _finite(x: NDArray[np.float64], arrays: bool = False) -> list[Any] | NDArray[np.float64]:
+    """Rounded ``tolist`` with non-finite numbers as None (JSON has no NaN); with ``arrays`` the rounded
+    array itself (non-finite numbers kept: :func:`json_bytes` writes them as null)."""
     x = np.round(x, ROUND_DECIMALS)
+    if arrays:
+        return x
     if np.all(np.isfinite(x)):
         return x.tolist()
     return np.where(np.isfinite(x), x, None).tolist()
 
 
+def json_bytes(result: dict[str, Any]) -> bytes:
+    """``plan(..., arrays=True)``'s result as JSON (orjson: numpy arrays written directly, NaN/Inf as
+    null), several times faster than ``json.dumps`` of the lists."""
+    return orjson.dumps(result, option=orjson.OPT_SERIALIZE_NUMPY)
+
+
 class PlanService:
     """Plans scenes with the active (or a given) model; thread-safe, usable without HTTP."""
 
-    def __init__(self, registry: ModelRegistry, *, max_scenes: int = 256, batch_window_s: float = 0.002,
+    def __init__(self, registry: ModelRegistry, *, max_scenes: int = 256, batch_window_s: float = 0.0,
                  workers: int = 0) -> None:
         self.registry = registry
         self.max_scenes = max_scenes
@@ -171,6 +181,10 @@ class PlanService:
         self._art_json: OrderedDict[int, tuple[ModelArtifact, dict[str, Any]]] = OrderedDict()
         if self.workers > 0:
             self._get_pool()
+        else:  # plans run in this process: load the compiled kernels now, not in the first request
+            from reactive_dmp.planning import warm_up_kernels
+
+            threading.Thread(target=warm_up_kernels, name="rdmp-plan-warm-up", daemon=True).start()
         self._queue: list[_Item] = []
         self._cv = threading.Condition()
         self._closed = False
@@ -228,13 +242,14 @@ class PlanService:
 
     def plan(self, scenes: Sequence[dict[str, Any]], *, model_id: int | None = None,
              post_processing: dict[str, Any] | None = None, include_uncoupled: bool = True,
-             include_velocities: bool = False, every: int = 1) -> dict[str, Any]:
+             include_velocities: bool = False, every: int = 1, arrays: bool = False) -> dict[str, Any]:
         """Plan S scenes (dicts with start, goal, obstacles, duration?) and return a JSON-ready result.
 
         Returns ``{"model": {...}, "scenes": [{"t", "coupled": {"positions", "velocities"?, "metrics"},
         "uncoupled": {...} | None, "coupling", "frame": {"rotation", "origin"}}]}``; positions and velocities
         (N, 3) world frame (velocities only with ``include_velocities``), coupling (N, 3) local frame,
         ``t`` (N,) s; samples every ``every``-th step (the last one always included), rounded to 1e-6.
+        With ``arrays`` the (N, 3) entries are numpy arrays (for :func:`json_bytes` or in-process users).
         """
         if not scenes:
             raise ValueError("scenes must hold at least one scene")
@@ -264,19 +279,19 @@ class PlanService:
                 idx = np.append(idx, c.n_steps - 1)
             entry: dict[str, Any] = {
                 "t": (idx * dt).tolist(),
-                "coupled": {"positions": _finite(c.positions[idx]),
+                "coupled": {"positions": _finite(c.positions[idx], arrays),
                             "metrics": _metrics(c.positions[: c.n_steps], scene)},
-                "coupling": _finite(c.coupling[idx]),
+                "coupling": _finite(c.coupling[idx], arrays),
                 "frame": {"rotation": c.rotation.tolist(), "origin": c.origin.tolist()},
                 "uncoupled": None,
             }
             if include_velocities:
-                entry["coupled"]["velocities"] = _finite(c.velocities[idx])
+                entry["coupled"]["velocities"] = _finite(c.velocities[idx], arrays)
             if u is not None:
-                entry["uncoupled"] = {"positions": _finite(u.positions[idx]),
+                entry["uncoupled"] = {"positions": _finite(u.positions[idx], arrays),
                                       "metrics": _metrics(u.positions[: u.n_steps], scene)}
                 if include_velocities:
-                    entry["uncoupled"]["velocities"] = _finite(u.velocities[idx])
+                    entry["uncoupled"]["velocities"] = _finite(u.velocities[idx], arrays)
             out.append(entry)
         self.stats["requests"] += 1
         self.stats["scenes"] += len(parsed)

@@ -44,9 +44,10 @@ class SimulationService:
     """Run/pause/reset the simulated arm, move the goal and obstacles, read its state."""
 
     def __init__(self, registry: ModelRegistry, *, rate_hz: float = 300.0, autostart: bool = False,
-                 trail_points: int = 200) -> None:
+                 trail_points: int = 200, realtime_priority: int | None = None) -> None:
         self.registry = registry
         self.rate_hz = float(rate_hz)
+        self.realtime_priority = realtime_priority
         self.autostart = autostart
         self.trail_points = trail_points
         self.tracker = ObstacleTracker()
@@ -104,7 +105,8 @@ class SimulationService:
                 self._robot = RobotModel.wam()
             art = active.artifact
             loop = ControlLoop(self._robot, art.primitive, model=art.coupling_model(), post=art.post_processing,
-                               tracker=self.tracker, config=LoopConfig(rate_hz=self.rate_hz),
+                               tracker=self.tracker,
+                               config=LoopConfig(rate_hz=self.rate_hz, realtime_priority=self.realtime_priority),
                                start=self._start_point, goal=self._goal_point, duration=self._duration)
         except ValueError as exc:
             self._error = f"cannot build the loop for model {active.id}: {exc}"
@@ -304,4 +306,5 @@ class SimulationService:
         return {"enabled": True, "ok": loop.running_thread, "thread_alive": loop.running_thread,
                 "status": s.status.value, "rate_hz": self.rate_hz, "model_id": self._model_id,
                 "deadline_misses": s.ticks.misses, "realtime_ticks": s.ticks.realtime_ticks,
-                "miss_rate": _num(s.ticks.miss_rate), "tick_p99_s": _num(s.ticks.p99_s)}
+                "miss_rate": _num(s.ticks.miss_rate), "tick_p99_s": _num(s.ticks.p99_s),
+                "scheduler": loop.scheduler}
