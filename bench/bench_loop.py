@@ -4,7 +4,16 @@
    (``LoopConfig(fast=False)``) against the exact one-pass sphere clearance (``fast=True``), at
    300 Hz: median and p99 tick time. Both use the library's single-state DMP/coupling path.
 2. Real time, 10 s at 300 Hz and at 1 kHz on the monotonic clock: deadline misses (target <= 0.1 %),
-   median / p99 tick time (target <= 100 us median, IK included), worst wake-up latency.
+   median / p99 tick time (target <= 100 us median, IK included), worst wake-up latency, in two
+   configurations of ``LoopConfig``:
+
+   * ``shared``: as the service runs it beside its request threads: sleep until 200 us before each
+     release, then spin, under SCHED_FIFO priority 50 (where permitted);
+   * ``dedicated``: the loop owns a core, as a robot's control thread does: it busy-waits between
+     ticks (``spin_s`` = the period; normal scheduler, since a SCHED_FIFO thread that never sleeps is
+     stopped for 50 ms a second by Linux's real-time throttling). On this VM a thread that sleeps,
+     even for 50 us, comes back to cold caches and every call in the tick costs several times its
+     warm time (a small numpy call: 0.9 us warm, 3 us after a 50 us sleep, 19 us after 3 ms).
 
 Scene: the Barrett WAM (or ``--robot panda``), the authors' primitive and cylinder network, unseen
 setting 25 (sphere on the path); the movement is restarted whenever it finishes.
@@ -84,8 +93,14 @@ def _sim_ticks(robot: str, fast: bool, seconds: float, profile: bool) -> np.ndar
     return loop.history()["duration"][-n:]
 
 
-def _realtime(robot: str, rate: float, seconds: float) -> dict:
-    loop = _make(robot, rate_hz=rate, history=int(seconds * rate) + 8)
+REALTIME_CONFIGS: dict[str, dict] = {
+    "shared": {"realtime_priority": 50},
+    "dedicated": {"spin_s": 1.0},
+}
+
+
+def _realtime(robot: str, rate: float, seconds: float, config: str = "shared") -> dict:
+    loop = _make(robot, rate_hz=rate, history=int(seconds * rate) + 8, **REALTIME_CONFIGS[config])
     t_end = time.monotonic() + seconds
     while time.monotonic() < t_end - 1e-3:
         loop.run_for(min(1.0, t_end - time.monotonic()), realtime=True)
@@ -95,8 +110,8 @@ def _realtime(robot: str, rate: float, seconds: float) -> dict:
 
 
 TARGETS: dict[str, tuple[str, float]] = {
-    **{f"realtime_{r}hz_miss_pct": ("<=", 0.1) for r in (300, 1000)},
-    **{f"realtime_{r}hz_tick_median_us": ("<=", 100.0) for r in (300, 1000)},
+    **{f"realtime_{c}_{r}hz_miss_pct": ("<=", 0.1) for r in (300, 1000) for c in REALTIME_CONFIGS},
+    **{f"realtime_{c}_{r}hz_tick_median_us": ("<=", 100.0) for r in (300, 1000) for c in REALTIME_CONFIGS},
 }
 
 
@@ -110,15 +125,19 @@ def run(quick: bool = False, seconds: float = 10.0, sim_seconds: float = 5.0,
         d = _sim_ticks(robot, fast, sim_seconds, False)
         figures[f"sim_tick_{tag}_clearance_median_us"] = 1e6 * float(np.median(d))
         figures[f"sim_tick_{tag}_clearance_p99_us"] = 1e6 * float(np.percentile(d, 99))
-    for rate in rates:
-        s = _realtime(robot, rate, seconds)
-        key = f"realtime_{rate:.0f}hz"
-        figures[f"{key}_ticks"] = float(s["realtime_ticks"])
-        figures[f"{key}_miss_pct"] = 100.0 * s["miss_rate"]
-        figures[f"{key}_tick_median_us"] = 1e6 * s["tick_median_s"]
-        figures[f"{key}_tick_p99_us"] = 1e6 * s["tick_p99_s"]
-        figures[f"{key}_max_wake_latency_us"] = 1e6 * s["max_wake_latency_s"]
+    for config in REALTIME_CONFIGS:
+        for rate in rates:
+            _realtime_figures(figures, config, rate, _realtime(robot, rate, seconds, config))
     return figures
+
+
+def _realtime_figures(figures: dict[str, float], config: str, rate: float, s: dict) -> None:
+    key = f"realtime_{config}_{rate:.0f}hz"
+    figures[f"{key}_ticks"] = float(s["realtime_ticks"])
+    figures[f"{key}_miss_pct"] = 100.0 * s["miss_rate"]
+    figures[f"{key}_tick_median_us"] = 1e6 * s["tick_median_s"]
+    figures[f"{key}_tick_p99_us"] = 1e6 * s["tick_p99_s"]
+    figures[f"{key}_max_wake_latency_us"] = 1e6 * s["max_wake_latency_s"]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -135,11 +154,11 @@ def main(argv: list[str] | None = None) -> int:
         d = _sim_ticks(args.robot, fast, args.sim_seconds, args.profile)
         print(f"   {label}  median {1e6 * np.median(d):6.1f} us   p99 {1e6 * np.percentile(d, 99):7.1f} us"
               f"   mean {1e6 * d.mean():6.1f} us   ({d.size} ticks)")
-    print(f"\n2) real time, {args.seconds:g} s per rate (monotonic clock, sleep + {200} us spin)")
-    for rate in args.rates:
-        s = _realtime(args.robot, rate, args.seconds)
+    print(f"\n2) real time, {args.seconds:g} s per rate and configuration (monotonic clock)")
+    for config, rate in ((c, r) for c in REALTIME_CONFIGS for r in args.rates):
+        s = _realtime(args.robot, rate, args.seconds, config)
         total = s["realtime_ticks"]
-        print(f"   {rate:6.0f} Hz: ticks {total}, deadline misses {s['deadline_misses']}"
+        print(f"   {config:9s} {rate:6.0f} Hz ({s['scheduler']}): ticks {total}, deadline misses {s['deadline_misses']}"
               f" ({100 * s['miss_rate']:.3f} %; target <= 0.1 %), tick median {1e6 * s['tick_median_s']:.1f} us"
               f" (target <= 100 us), p99 {1e6 * s['tick_p99_s']:.1f} us, max {1e6 * s['tick_max_s']:.0f} us,"
               f" worst wake-up latency {1e6 * s['max_wake_latency_s']:.0f} us")

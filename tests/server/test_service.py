@@ -363,6 +363,8 @@ def test_sim_rest_and_websocket(srv: RunningServer) -> None:
         assert c.delete(f"{API}/sim/obstacles/{oid}").status_code == 404
         health = c.get("/healthz").json()
         assert health["loop"]["thread_alive"] is True and health["loop"]["rate_hz"] == 300.0
+        # the loop thread asks for SCHED_FIFO (sim_realtime_priority) and says whether it got it
+        assert health["loop"]["scheduler"] == "SCHED_FIFO 50" or health["loop"]["scheduler"].startswith("normal")
 
 
 def test_killed_worker_fails_the_job_and_if_better_keeps_a_better_model(srv: RunningServer) -> None:
