@@ -9,7 +9,10 @@ Figures printed:
 
 * sequential plan latency (one client, one scene per request, a sphere moved every request): median, p99;
 * throughput with ``--clients`` concurrent clients: requests/s and the latency median/p99 under load;
-* the loop's deadline misses per real-time tick, idle and while a small training job runs.
+* the loop's deadline misses per real-time tick, idle and while a small training job runs;
+* the WebSocket state stream's delivered rate (asked for 60 Hz) with 1 and with 4 clients;
+* memory: resident set size of the service's process tree (server + plan and training workers) at
+  idle, and its peak while the training job runs (sampled every 50 ms from /proc).
 
 Targets: p50 <= 20 ms and >= 100 req/s on 2 cores.
 
@@ -131,12 +134,60 @@ def concurrent(url: str, clients: int, seconds: float, every: int) -> tuple[int,
     return len(lat), time.perf_counter() - t0, lat
 
 
+def tree_rss_mib(pid: int) -> float:
+    """Resident memory of ``pid`` and all its descendants (Linux /proc), MiB."""
+    children: dict[int, list[int]] = {}
+    rss: dict[int, int] = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+            status = (entry / "status").read_text()
+        except OSError:
+            continue
+        ppid = int(stat.rsplit(")", 1)[1].split()[1])
+        children.setdefault(ppid, []).append(int(entry.name))
+        for line in status.splitlines():
+            if line.startswith("VmRSS:"):
+                rss[int(entry.name)] = int(line.split()[1])
+    total, todo = 0, [pid]
+    while todo:
+        p = todo.pop()
+        total += rss.get(p, 0)
+        todo.extend(children.get(p, []))
+    return total / 1024.0
+
+
+def ws_rates(url: str, clients: int, seconds: float, rate: float = 60.0) -> list[float]:
+    """Messages per second each of ``clients`` WebSocket clients receives from /api/v1/sim/ws."""
+    import asyncio
+
+    import websockets
+
+    ws_url = url.replace("http://", "ws://") + f"/api/v1/sim/ws?rate={rate:g}"
+
+    async def one() -> float:
+        async with websockets.connect(ws_url, max_size=None) as ws:
+            await ws.recv()  # first state (connection set up)
+            n, t0 = 0, time.perf_counter()
+            while time.perf_counter() - t0 < seconds:
+                await ws.recv()
+                n += 1
+            return n / (time.perf_counter() - t0)
+
+    async def all_clients() -> list[float]:
+        return list(await asyncio.gather(*(one() for _ in range(clients))))
+
+    return asyncio.run(all_clients())
+
+
 def loop_counts(c: httpx.Client) -> tuple[int, int]:
     loop = c.get("/healthz").json()["loop"]
     return int(loop.get("deadline_misses", 0)), int(loop.get("realtime_ticks", 0))
 
 
-def training_window(url: str, token: str, max_epochs: int) -> dict:
+def training_window(url: str, token: str, max_epochs: int, server_pid: int | None = None) -> dict:
     from reactive_dmp.demos.io import write_npz
     from reactive_dmp.demos.synthetic import generate_baseline, generate_setting
 
@@ -157,15 +208,22 @@ def training_window(url: str, token: str, max_epochs: int) -> dict:
         job = c.post("/api/v1/jobs", json={"shapes": ["sphere"], "max_epochs": max_epochs, "restarts": 2,
                                            "name": "bench"}).json()
         w0 = time.perf_counter()
+        peak_rss, last_poll = 0.0, 0.0
         while job["status"] in ("queued", "running"):
-            time.sleep(0.2)
+            time.sleep(0.05)
+            if server_pid is not None:
+                peak_rss = max(peak_rss, tree_rss_mib(server_pid))
+            if time.perf_counter() - last_poll < 0.2:
+                continue
+            last_poll = time.perf_counter()
             job = c.get(f"/api/v1/jobs/{job['id']}").json()
             st = c.get("/api/v1/sim/state").json()
             if st["status"] in ("finished", "stopped", "safety_stop"):
                 c.post("/api/v1/sim/start")  # keep the arm moving during the whole window
         m2, t2 = loop_counts(c)
         return {"idle_misses": m1 - m0, "idle_ticks": t1 - t0, "train_misses": m2 - m1, "train_ticks": t2 - t1,
-                "train_seconds": time.perf_counter() - w0, "job_status": job["status"], "job_error": job["error"]}
+                "train_seconds": time.perf_counter() - w0, "job_status": job["status"], "job_error": job["error"],
+                "peak_rss_mib": peak_rss}
 
 
 TARGETS: dict[str, tuple[str, float]] = {
@@ -191,8 +249,15 @@ def run(quick: bool = False, requests: int = 100, clients: int = 16, seconds: fl
             figures["plan_throughput_rps"] = n / dt
             figures["plan_concurrent_median_ms"] = pct(lat, 50)
             figures["plan_concurrent_p99_ms"] = pct(lat, 99)
+            ws_seconds = 1.0 if quick else 3.0
+            figures["ws_state_hz_1_client"] = float(np.median(ws_rates(url, 1, ws_seconds)))
+            four = ws_rates(url, 4, ws_seconds)
+            figures["ws_state_hz_4_clients_min"] = float(min(four))
+            figures["ws_state_hz_4_clients_median"] = float(np.median(four))
+            figures["service_rss_idle_mib"] = tree_rss_mib(proc.pid)
             if not quick:
-                w = training_window(url, token, max_epochs)
+                w = training_window(url, token, max_epochs, proc.pid)
+                figures["service_rss_training_peak_mib"] = w["peak_rss_mib"]
                 figures["loop_idle_miss_pct"] = 100 * w["idle_misses"] / max(w["idle_ticks"], 1)
                 figures["loop_training_miss_pct"] = 100 * w["train_misses"] / max(w["train_ticks"], 1)
                 figures["training_window_s"] = w["train_seconds"]
@@ -241,11 +306,18 @@ def main(argv: list[str] | None = None) -> int:
               f"{pct(lat, 50):.1f} ms, p99 {pct(lat, 99):.1f} ms   (target >= 100 req/s); "
               f"loop misses {m2 - m1} of {t2 - t1} ticks")
         probe.close()
+        one, four = ws_rates(url, 1, 3.0), ws_rates(url, 4, 3.0)
+        print(f"WebSocket state stream at 60 Hz: 1 client {one[0]:.1f} Hz; "
+              f"4 clients {min(four):.1f}-{max(four):.1f} Hz")
+        if proc is not None:
+            print(f"service RSS (server + workers), idle: {tree_rss_mib(proc.pid):.0f} MiB")
         if not args.skip_training:
             if not token:
                 print("loop during training: skipped (no token)")
             else:
-                w = training_window(url, token, args.max_epochs)
+                w = training_window(url, token, args.max_epochs, proc.pid if proc is not None else None)
+                if proc is not None:
+                    print(f"service RSS peak while training: {w['peak_rss_mib']:.0f} MiB")
                 print(f"loop deadline misses, idle: {w['idle_misses']} of {w['idle_ticks']} ticks; while training "
                       f"({w['train_seconds']:.1f} s, job {w['job_status']}): {w['train_misses']} of "
                       f"{w['train_ticks']} ticks ({100 * w['train_misses'] / max(w['train_ticks'], 1):.2f} %)")

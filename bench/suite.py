@@ -40,6 +40,7 @@ REGISTRY: dict[str, str] = {
     "loop": "bench.bench_loop",
     "training": "bench.bench_training",
     "service": "bench.bench_service",
+    "scene": "bench.bench_scene",
 }
 
 VERSIONED = ("reactive-dmp", "numpy", "scipy", "torch", "pin", "scikit-learn", "fastapi",

@@ -101,7 +101,7 @@ def test_unknown_bench_name_is_refused() -> None:
 
 
 def test_registry_lists_the_suite() -> None:
-    assert set(suite.REGISTRY) == {"peers", "core", "ik", "loop", "training", "service"}
+    assert set(suite.REGISTRY) == {"peers", "core", "ik", "loop", "training", "service", "scene"}
 
 
 def test_leading_separator_is_accepted() -> None:
