@@ -295,7 +295,12 @@ class ControlLoop:
         tc = cfg.servo_time_constant_s
         self._servo_alpha = None if tc is None else 1.0 - math.exp(-self.dt / tc)
 
-        warm_up_kernels()  # the first real-time tick must not wait for numba
+        # the first real-time tick (or reset) must not wait for numba to compile or load a kernel
+        warm_up_kernels()
+        home = robot.home.copy()
+        self._ik.step(home, robot.ee_position(home), self.dt)
+        self._reset_ik.step(home, robot.ee_position(home), self.dt)
+        capsule_sphere_clearance(*self._kin.segments(home)[1:], self._kin.radii, np.zeros((1, 3)), np.ones(1))
         self.controller = DMPController(primitive, model=self._model, post=self._post, dt=self.dt)
         self._scheduler = "not run in real time"
         self._fast = cfg.fast
