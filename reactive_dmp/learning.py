@@ -163,7 +163,8 @@ def training_data(primitive: Primitive, demos: Sequence[Demonstration], *, goal_
 
 
 def augment_states(primitive: Primitive, demos: Sequence[Demonstration], data: TrainingData, *, copies: int,
-                   position_std: float, velocity_std: float, seed: int) -> tuple[NDArray, NDArray]:
+                   position_std: float, velocity_std: float, seed: int, stiffness: float = 1.0,
+                   size_jitter: float = 0.0) -> tuple[NDArray, NDArray]:
     """Input-noise augmentation: ``copies`` noisy copies of every training row, targets unchanged.
 
     Each copy perturbs the state (p, v) the features come from (local frame; Gaussian, ``position_std``
@@ -172,20 +173,38 @@ def augment_states(primitive: Primitive, demos: Sequence[Demonstration], data: T
     gets the coupling term of the demonstrated state it is near, i.e. the DMP's own spring-damper
     (alpha_z * beta_z, alpha_z) pulls it back towards the demonstration rather than the network
     extrapolating there (training with input noise is a Tikhonov-type regulariser, Bishop 1995).
+
+    ``stiffness`` k > 1 labels a perturbed state with the coupling term that makes the error to the
+    demonstrated state decay k times faster across the path (local y, z; C_t,x is zeroed at unroll):
+    ``C = C_t - alpha_z*beta_z*(k^2 - 1)*dp - alpha_z*(k - 1)*dv/tau_r`` (critically damped like the
+    DMP itself); k = 1 keeps the target.
     Returns the extra (features, targets).
     """
     rng = np.random.default_rng([int(seed), 17])
+    cfg = primitive.config
+    gain = float(stiffness)
+    tau_r = 0.5 / data.duration
     xs, ys = [], []
     for _ in range(int(copies)):
-        p = data.p + rng.standard_normal(data.p.shape) * position_std
-        v = data.v + rng.standard_normal(data.v.shape) * velocity_std
+        dp = rng.standard_normal(data.p.shape) * position_std
+        dv = rng.standard_normal(data.v.shape) * velocity_std
+        p, v = data.p + dp, data.v + dv
         x = np.empty_like(data.features)
         for k, cloud in enumerate(data.clouds):  # per demonstration: point counts may differ between shapes
             rows = np.flatnonzero(data.demo_index == k)
-            if rows.size:
+            if rows.size and size_jitter > 0:
+                c = cloud.mean(axis=0)
+                scale = rng.uniform(1.0 - size_jitter, 1.0 + size_jitter, rows.size)
+                clouds = c + scale[:, None, None] * (cloud - c)[None]
+                x[rows] = obstacle_features(p[rows], v[rows], clouds, data.duration[rows])
+            elif rows.size:
                 x[rows] = obstacle_features(p[rows], v[rows], cloud, data.duration[rows])
         xs.append(x)
-        ys.append(data.targets)
+        y = data.targets.copy()
+        if gain != 1.0:
+            y[:, 1:] -= (cfg.alpha_z * cfg.beta_z * (gain * gain - 1.0) * dp[:, 1:]
+                         + cfg.alpha_z * (gain - 1.0) * dv[:, 1:] / tau_r[:, None])
+        ys.append(y)
     return np.concatenate(xs), np.concatenate(ys)
 
 
@@ -213,6 +232,8 @@ def train_from_demonstrations(
     goal_tolerance: float = 0.02,
     augment: int = 2,
     augment_std: tuple[float, float] = (0.01, 0.05),
+    augment_stiffness: float = 1.0,
+    augment_size: float = 0.0,
     row_stride: int = 1,
     target_goal: str = "unroll",
     **train_options: Any,
@@ -238,6 +259,10 @@ def train_from_demonstrations(
             Ignored for ``"rai2014"``.
         augment: number of input-noise copies of the training rows (:func:`augment_states`); 0 = none.
         augment_std: (position m, velocity m/s) standard deviations of that noise.
+        augment_stiffness: how much faster than the DMP's own spring-damper the noisy rows' targets
+            pull back to the demonstration (:func:`augment_states`; 1 = the demo's target unchanged).
+        augment_size: relative half-range of the obstacle-size jitter of the noisy rows
+            (:func:`augment_states` ``size_jitter``); 0 = none.
         row_stride: train on every ``row_stride``-th sample of each demonstration (neighbouring samples
             at 300 Hz are nearly identical; a stride keeps large multi-setting sets affordable).
         target_goal: the goal filter's start in the C_t targets, ``"unroll"`` (g0 = the demo's first
@@ -279,7 +304,8 @@ def train_from_demonstrations(
         X, Y = data.features, data.targets
         if augment:
             xa, ya = augment_states(primitive, demos, data, copies=augment, position_std=augment_std[0],
-                                    velocity_std=augment_std[1], seed=seed)
+                                    velocity_std=augment_std[1], seed=seed, stiffness=augment_stiffness,
+                                    size_jitter=augment_size)
             X, Y = np.concatenate([X, xa]), np.concatenate([Y, ya])
         n_cand = 1 if select == "first" else int(candidates)
         best: tuple[tuple, Any, dict[str, Any] | None, int] | None = None
@@ -321,7 +347,8 @@ def train_from_demonstrations(
             metrics["nmse_augmented"] = {"train": s["nmse_train"], "test": s["nmse_test"]}
         training = {"algorithm": algorithm, "seed": seed, "data": summary, "result": s, "select": select,
                     "target_goal": target_goal,
-                    "augment": {"copies": int(augment), "std": list(map(float, augment_std))}}
+                    "augment": {"copies": int(augment), "std": list(map(float, augment_std)),
+                                "stiffness": float(augment_stiffness), "size_jitter": float(augment_size)}}
         if check is not None:
             metrics["closed_loop"] = {k: v for k, v in check.items() if k != "per_setting"}
             training["closed_loop_candidates"] = checks
