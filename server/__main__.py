@@ -3,12 +3,27 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+from pathlib import Path
 
 import uvicorn
 
 from .app import create_app
 from .settings import Settings
+
+
+def data_dir_problem(path: Path) -> str | None:
+    """Why the service could not keep its database, artifacts and token in ``path``, or None."""
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / f".write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        return (f"the data directory {str(path)!r} cannot be created or written ({exc.strerror or exc}); "
+                "choose another with --data-dir or RDMP_DATA_DIR")
+    return None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -27,6 +42,10 @@ def main(argv: list[str] | None = None) -> int:
         settings = Settings(**overrides)
     except ValueError as exc:
         print(f"refusing to start: {exc}", file=sys.stderr)
+        return 2
+    problem = data_dir_problem(settings.data_dir)
+    if problem is not None:
+        print(f"refusing to start: {problem}", file=sys.stderr)
         return 2
     app = create_app(settings)
     host = f"[{settings.host}]" if ":" in settings.host else settings.host

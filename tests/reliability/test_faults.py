@@ -172,3 +172,22 @@ def test_full_disk_and_read_only_database(server_factory, authors_artifact_path,
         # afterwards everything works again, and nothing was corrupted
         assert c.post(f"{API}/demonstrations", files=upload_files(demos)).status_code == 201
     assert integrity(srv.data_dir) == []
+
+
+def test_an_unusable_data_directory_is_refused_with_a_message(tmp_path: Path) -> None:
+    """A data directory that cannot be created or written (here: below a regular file, which no user,
+    root included, can make a directory in) stops the service at start with exit code 2 and a message
+    naming the directory, not a traceback."""
+    import subprocess
+    import sys
+
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a directory")
+    bad = blocker / "data"
+    root = Path(__file__).resolve().parents[2]
+    env = {**os.environ, "PYTHONPATH": str(root)}
+    r = subprocess.run([sys.executable, "-m", "server", "--port", "0", "--data-dir", str(bad)], cwd=root, env=env,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2, r.stderr
+    assert "refusing to start" in r.stderr and str(bad) in r.stderr
+    assert "Traceback" not in r.stderr
