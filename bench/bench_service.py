@@ -27,8 +27,6 @@ import io
 import json
 import os
 import platform
-import socket
-import subprocess
 import sys
 import tempfile
 import threading
@@ -39,45 +37,14 @@ import httpx
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-SHARED = ROOT.parent / "shared" / "data" / "gsutanto_dmp_learn_obs_avoid" / "static_obs"
+sys.path.insert(0, str(ROOT))
+
+from bench._common import default_model  # noqa: E402
+from server.testing import ServiceProcess  # noqa: E402
+
+MIB = 2.0**20
 START = [-0.72515, 2.00150952, 0.94348619]
 GOAL = [-0.06224167, 2.03832857, 0.94015429]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def start_server(data_dir: Path, token: str) -> tuple[subprocess.Popen, str]:
-    from reactive_dmp.artifacts import ModelArtifact
-    from reactive_dmp.coupling import NeuralCoupling, load_authors_network
-    from reactive_dmp.dmp import load_authors_primitive
-
-    art = ModelArtifact.from_model(
-        "authors-cyl-multi",
-        NeuralCoupling(load_authors_network(SHARED / "data_multi_demo_vicon_static" / "trained_NN_params"
-                                            / "cyl_multi_settings")),
-        load_authors_primitive(SHARED / "learned_prims_params" / "position" / "prim1"))
-    model_path = data_dir / "default-model.json"
-    art.save(model_path)
-    port = free_port()
-    env = {**os.environ, "RDMP_TOKEN": token, "RDMP_DEFAULT_MODEL_PATH": str(model_path),
-           "PYTHONPATH": str(ROOT)}
-    proc = subprocess.Popen([sys.executable, "-m", "server", "--port", str(port), "--data-dir", str(data_dir),
-                             "--log-level", "warning"], env=env, cwd=ROOT, stdout=subprocess.DEVNULL)
-    url = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 90
-    while time.monotonic() < deadline:
-        try:
-            if httpx.get(url + "/healthz", timeout=1).status_code == 200:
-                return proc, url
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.2)
-    proc.kill()
-    raise RuntimeError("server did not start")
 
 
 def scene(rng: np.random.Generator, every: int) -> dict:
@@ -134,31 +101,6 @@ def concurrent(url: str, clients: int, seconds: float, every: int) -> tuple[int,
     return len(lat), time.perf_counter() - t0, lat
 
 
-def tree_rss_mib(pid: int) -> float:
-    """Resident memory of ``pid`` and all its descendants (Linux /proc), MiB."""
-    children: dict[int, list[int]] = {}
-    rss: dict[int, int] = {}
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            stat = (entry / "stat").read_text()
-            status = (entry / "status").read_text()
-        except OSError:
-            continue
-        ppid = int(stat.rsplit(")", 1)[1].split()[1])
-        children.setdefault(ppid, []).append(int(entry.name))
-        for line in status.splitlines():
-            if line.startswith("VmRSS:"):
-                rss[int(entry.name)] = int(line.split()[1])
-    total, todo = 0, [pid]
-    while todo:
-        p = todo.pop()
-        total += rss.get(p, 0)
-        todo.extend(children.get(p, []))
-    return total / 1024.0
-
-
 def ws_rates(url: str, clients: int, seconds: float, rate: float = 60.0) -> list[float]:
     """Messages per second each of ``clients`` WebSocket clients receives from /api/v1/sim/ws."""
     import asyncio
@@ -187,7 +129,7 @@ def loop_counts(c: httpx.Client) -> tuple[int, int]:
     return int(loop.get("deadline_misses", 0)), int(loop.get("realtime_ticks", 0))
 
 
-def training_window(url: str, token: str, max_epochs: int, server_pid: int | None = None) -> dict:
+def training_window(url: str, token: str, max_epochs: int, svc: ServiceProcess | None = None) -> dict:
     from reactive_dmp.demos.io import write_npz
     from reactive_dmp.demos.synthetic import generate_baseline, generate_setting
 
@@ -211,8 +153,8 @@ def training_window(url: str, token: str, max_epochs: int, server_pid: int | Non
         peak_rss, last_poll = 0.0, 0.0
         while job["status"] in ("queued", "running"):
             time.sleep(0.05)
-            if server_pid is not None:
-                peak_rss = max(peak_rss, tree_rss_mib(server_pid))
+            if svc is not None:
+                peak_rss = max(peak_rss, svc.rss_bytes() / MIB)
             if time.perf_counter() - last_poll < 0.2:
                 continue
             last_poll = time.perf_counter()
@@ -240,7 +182,8 @@ def run(quick: bool = False, requests: int = 100, clients: int = 16, seconds: fl
     token = "bench-token-0123456789"
     figures: dict[str, float] = {}
     with tempfile.TemporaryDirectory(prefix="rdmp-bench-") as tmp:
-        proc, url = start_server(Path(tmp), token)
+        svc = _start(Path(tmp), token)
+        url = svc.base_url
         try:
             seq = sequential(url, requests, every)
             figures["plan_seq_median_ms"] = pct(seq, 50)
@@ -254,17 +197,23 @@ def run(quick: bool = False, requests: int = 100, clients: int = 16, seconds: fl
             four = ws_rates(url, 4, ws_seconds)
             figures["ws_state_hz_4_clients_min"] = float(min(four))
             figures["ws_state_hz_4_clients_median"] = float(np.median(four))
-            figures["service_rss_idle_mib"] = tree_rss_mib(proc.pid)
+            figures["service_rss_idle_mib"] = svc.rss_bytes() / MIB
             if not quick:
-                w = training_window(url, token, max_epochs, proc.pid)
+                w = training_window(url, token, max_epochs, svc)
                 figures["service_rss_training_peak_mib"] = w["peak_rss_mib"]
                 figures["loop_idle_miss_pct"] = 100 * w["idle_misses"] / max(w["idle_ticks"], 1)
                 figures["loop_training_miss_pct"] = 100 * w["train_misses"] / max(w["train_ticks"], 1)
                 figures["training_window_s"] = w["train_seconds"]
         finally:
-            proc.terminate()
-            proc.wait(20)
+            svc.stop()
     return figures
+
+
+def _start(tmp: Path, token: str) -> ServiceProcess:
+    """The service on a free port with a fresh data directory and the authors' model active."""
+    data = tmp / "data"
+    data.mkdir()
+    return ServiceProcess(data, default_model(tmp / "default-model.json"), token=token)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -284,15 +233,16 @@ def main(argv: list[str] | None = None) -> int:
 
     print(f"# host: {platform.node()} {platform.machine()} {os.cpu_count()} cpus; python {platform.python_version()}, "
           f"numpy {np.__version__}, fastapi {fastapi.__version__}, uvicorn {uvicorn.__version__}")
-    proc = None
+    svc = None
     tmp = None
     token = args.token
     url = args.url
     if url is None:
         tmp = tempfile.TemporaryDirectory(prefix="rdmp-bench-")
         token = token or "bench-token-0123456789"
-        proc, url = start_server(Path(tmp.name), token)
-        print(f"# started server {url} (pid {proc.pid}, data {tmp.name})")
+        svc = _start(Path(tmp.name), token)
+        url = svc.base_url
+        print(f"# started server {url} (pid {svc.proc.pid}, data {tmp.name})")
     try:
         probe = httpx.Client(base_url=url, timeout=30)
         m0, t0 = loop_counts(probe)
@@ -309,14 +259,14 @@ def main(argv: list[str] | None = None) -> int:
         one, four = ws_rates(url, 1, 3.0), ws_rates(url, 4, 3.0)
         print(f"WebSocket state stream at 60 Hz: 1 client {one[0]:.1f} Hz; "
               f"4 clients {min(four):.1f}-{max(four):.1f} Hz")
-        if proc is not None:
-            print(f"service RSS (server + workers), idle: {tree_rss_mib(proc.pid):.0f} MiB")
+        if svc is not None:
+            print(f"service RSS (server + workers), idle: {svc.rss_bytes() / MIB:.0f} MiB")
         if not args.skip_training:
             if not token:
                 print("loop during training: skipped (no token)")
             else:
-                w = training_window(url, token, args.max_epochs, proc.pid if proc is not None else None)
-                if proc is not None:
+                w = training_window(url, token, args.max_epochs, svc)
+                if svc is not None:
                     print(f"service RSS peak while training: {w['peak_rss_mib']:.0f} MiB")
                 print(f"loop deadline misses, idle: {w['idle_misses']} of {w['idle_ticks']} ticks; while training "
                       f"({w['train_seconds']:.1f} s, job {w['job_status']}): {w['train_misses']} of "
@@ -325,9 +275,8 @@ def main(argv: list[str] | None = None) -> int:
                     print(f"  job error: {w['job_error']}")
         print(json.dumps({"seq_median_ms": pct(seq, 50), "seq_p99_ms": pct(seq, 99), "throughput_rps": n / dt}))
     finally:
-        if proc is not None:
-            proc.terminate()
-            proc.wait(20)
+        if svc is not None:
+            svc.stop()
         if tmp is not None:
             tmp.cleanup()
     return 0

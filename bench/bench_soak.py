@@ -28,9 +28,6 @@ import argparse
 import json
 import os
 import platform
-import signal
-import socket
-import subprocess
 import sys
 import tempfile
 import threading
@@ -42,86 +39,17 @@ import httpx
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-SHARED = ROOT.parent / "shared" / "data" / "gsutanto_dmp_learn_obs_avoid" / "static_obs"
+sys.path.insert(0, str(ROOT))
+
+from bench._common import default_model  # noqa: E402
+from server.testing import ServiceProcess  # noqa: E402
+
 START = [-0.72515, 2.00150952, 0.94348619]
 GOAL = [-0.06217012, 2.03829895, 0.94018577]
 API = "/api/v1"
 WS_CLIENTS = 4
 WS_RATE_HZ = 30.0
 PLAN_PERIOD_S = 0.2
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def default_model(path: Path) -> Path:
-    """The authors' primitive + cylinder network as a project artifact at ``path``."""
-    from reactive_dmp.artifacts import ModelArtifact
-    from reactive_dmp.coupling import NeuralCoupling, load_authors_network
-    from reactive_dmp.dmp import load_authors_primitive
-
-    art = ModelArtifact.from_model(
-        "authors-cyl-multi",
-        NeuralCoupling(load_authors_network(SHARED / "data_multi_demo_vicon_static" / "trained_NN_params"
-                                            / "cyl_multi_settings")),
-        load_authors_primitive(SHARED / "learned_prims_params" / "position" / "prim1"))
-    art.save(path)
-    return path
-
-
-def _rss_bytes(pid: int) -> int:
-    """Resident memory of ``pid`` and its direct children (the planning / training workers), bytes."""
-    pids = [pid]
-    for task in Path(f"/proc/{pid}/task").iterdir():
-        try:
-            pids += [int(x) for x in (task / "children").read_text().split()]
-        except OSError:
-            pass
-    total = 0
-    for p in pids:
-        try:
-            for line in Path(f"/proc/{p}/status").read_text().splitlines():
-                if line.startswith("VmRSS:"):
-                    total += int(line.split()[1]) * 1024
-        except OSError:
-            pass
-    return total
-
-
-class _Service:
-    def __init__(self, data_dir: Path, model: Path, token: str) -> None:
-        self.port = _free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        env = {**os.environ, "RDMP_TOKEN": token, "RDMP_DATA_DIR": str(data_dir), "RDMP_PORT": str(self.port),
-               "RDMP_DEFAULT_MODEL_PATH": str(model), "RDMP_SIM_ENABLED": "true", "RDMP_SIM_AUTOSTART": "true",
-               "PYTHONPATH": str(ROOT)}
-        self.log = open(data_dir / "service.log", "wb")  # noqa: SIM115 - closed in stop()
-        self.proc = subprocess.Popen([sys.executable, "-m", "server", "--log-level", "warning"], cwd=ROOT, env=env,
-                                     stdout=self.log, stderr=subprocess.STDOUT, start_new_session=True)
-        deadline = time.monotonic() + 90
-        while True:
-            try:
-                if httpx.get(self.url + "/healthz", timeout=2).status_code == 200:
-                    return
-            except httpx.HTTPError:
-                pass
-            if self.proc.poll() is not None or time.monotonic() > deadline:
-                self.stop()
-                raise RuntimeError("service did not start: " + (data_dir / "service.log").read_text()[-2000:])
-            time.sleep(0.1)
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(30)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(10)
-        self.log.close()
 
 
 def _stream(url: str, token: str | None, stop: threading.Event, out: dict[str, Any]) -> None:
@@ -179,30 +107,31 @@ def soak(duration: float, *, warmup: float = 10.0, window: float = 5.0, data_dir
         data_dir = data_dir or Path(tmp) / "data"
         data_dir.mkdir(parents=True, exist_ok=True)
         model = model or default_model(Path(tmp) / "default.json")
-        svc = _Service(data_dir, model, token)
+        svc = ServiceProcess(data_dir, model, token=token, log_path=data_dir / "service.log",
+                             env={"RDMP_SIM_ENABLED": "true", "RDMP_SIM_AUTOSTART": "true"})
         try:
             return _load(svc, token, duration, warmup, window)
         finally:
             svc.stop()
 
 
-def _load(svc: _Service, token: str, duration: float, warmup: float, window: float) -> dict[str, Any]:
+def _load(svc: ServiceProcess, token: str, duration: float, warmup: float, window: float) -> dict[str, Any]:
     stop = threading.Event()
-    ws_url = svc.url.replace("http://", "ws://") + f"{API}/sim/ws?rate={WS_RATE_HZ}"
+    ws_url = svc.base_url.replace("http://", "ws://") + f"{API}/sim/ws?rate={WS_RATE_HZ}"
     streams: list[dict[str, Any]] = [{} for _ in range(WS_CLIENTS)]
     plans: dict[str, Any] = {}
     threads = [threading.Thread(target=_stream, args=(ws_url, token if i == 0 else None, stop, streams[i]),
                                 daemon=True) for i in range(WS_CLIENTS)]
-    threads.append(threading.Thread(target=_planner, args=(svc.url, stop, plans), daemon=True))
+    threads.append(threading.Thread(target=_planner, args=(svc.base_url, stop, plans), daemon=True))
     samples: list[dict[str, float]] = []
     t0 = time.monotonic()
     for t in threads:
         t.start()
-    with httpx.Client(base_url=svc.url, timeout=10) as c:
+    with httpx.Client(base_url=svc.base_url, timeout=10) as c:
         while True:
             now = time.monotonic() - t0
             loop = c.get("/healthz").json()["loop"]
-            samples.append({"t": now, "rss": float(_rss_bytes(svc.proc.pid)),
+            samples.append({"t": now, "rss": float(svc.rss_bytes()),
                             "misses": float(loop.get("deadline_misses", 0)),
                             "ticks": float(loop.get("realtime_ticks", 0))})
             if now >= duration:

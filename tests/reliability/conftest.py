@@ -10,11 +10,7 @@ a digest of every row, and the sha256 of every file under ``artifacts/``), so a 
 from __future__ import annotations
 
 import hashlib
-import os
-import signal
 import sqlite3
-import subprocess
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,7 +18,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from tests.conftest import PROJECT_ROOT
+from server import testing
 from tests.server.conftest import (  # noqa: F401  (fixtures re-exported for this package)
     TOKEN,
     RunningServer,
@@ -98,65 +94,10 @@ def integrity(data_dir: Path) -> list[str]:
     return problems
 
 
-class ServiceProcess:
-    """``python -m server`` in its own process group (so ``kill -9`` hits it like a crash would)."""
-
-    def __init__(self, data_dir: Path, default_model: Path, **env: str) -> None:
-        self.data_dir = data_dir
-        self.port = free_port()
-        self.base_url = f"http://127.0.0.1:{self.port}"
-        self.log_path = data_dir.parent / f"{data_dir.name}-service-{self.port}.log"
-        environ = {**os.environ, "RDMP_TOKEN": TOKEN, "RDMP_DATA_DIR": str(data_dir), "RDMP_PORT": str(self.port),
-                   "RDMP_DEFAULT_MODEL_PATH": str(default_model), "RDMP_SIM_ENABLED": "false",
-                   "PYTHONPATH": str(PROJECT_ROOT), **env}
-        self._log = open(self.log_path, "ab")  # noqa: SIM115 - closed in wait()/kill()
-        self.proc = subprocess.Popen([sys.executable, "-m", "server", "--log-level", "info"], cwd=PROJECT_ROOT,
-                                     env=environ, stdout=self._log, stderr=subprocess.STDOUT, start_new_session=True)
-        deadline = time.monotonic() + 90
-        while True:
-            try:
-                if httpx.get(self.base_url + "/healthz", timeout=2).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            if self.proc.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"service did not start: {self.log()}")
-            time.sleep(0.1)
-
-    @property
-    def auth(self) -> dict[str, str]:
-        return {"Authorization": f"Bearer {TOKEN}"}
-
-    def client(self, **kw) -> httpx.Client:  # noqa: ANN003
-        return httpx.Client(base_url=self.base_url, timeout=60.0, **kw)
-
-    def children(self) -> list[int]:
-        """PIDs of the service's child processes (training worker, planning worker)."""
-        out: list[int] = []
-        for task in Path(f"/proc/{self.proc.pid}/task").iterdir():
-            try:
-                out += [int(x) for x in (task / "children").read_text().split()]
-            except OSError:
-                pass
-        return out
-
-    def kill9(self) -> None:
-        os.kill(self.proc.pid, signal.SIGKILL)
-        self.proc.wait(30)
-        self._log.close()
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(30)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(10)
-        self._log.close()
-
-    def log(self) -> str:
-        return self.log_path.read_text(errors="replace") if self.log_path.exists() else ""
+def ServiceProcess(data_dir: Path, default_model: Path, **env: str) -> testing.ServiceProcess:  # noqa: N802
+    """``server.testing.ServiceProcess`` with this package's token, the loop off and info-level logs."""
+    return testing.ServiceProcess(data_dir, default_model, token=TOKEN, log_level="info",
+                                  env={"RDMP_SIM_ENABLED": "false", **env})
 
 
 def alive(pid: int) -> bool:
