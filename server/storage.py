@@ -68,37 +68,34 @@ JOB_STATUSES = ("queued", "running", "succeeded", "failed", "cancelled")
 FINAL_STATUSES = ("succeeded", "failed", "cancelled")
 
 
-@dataclass
-class DemoRecord:
+@dataclass(kw_only=True)
+class _DemoFields:
+    """The columns a demonstration row has from its insertion on."""
+
+    name: str
+    setting: str
+    shape: str
+    source: str
+    n_samples: int
+    duration_s: float
+    obstacles: list[dict[str, Any]]
+    meta: dict[str, Any]
+    sha256: str
+
+
+@dataclass(kw_only=True)
+class DemoRecord(_DemoFields):
     """A demonstration row without its data blob."""
 
     id: int
-    name: str
-    setting: str
-    shape: str
-    source: str
-    n_samples: int
-    duration_s: float
-    obstacles: list[dict[str, Any]]
-    meta: dict[str, Any]
-    sha256: str
     created_at: float
 
 
-@dataclass
-class NewDemo:
+@dataclass(kw_only=True)
+class NewDemo(_DemoFields):
     """What is inserted for one demonstration."""
 
-    name: str
-    setting: str
-    shape: str
-    source: str
-    n_samples: int
-    duration_s: float
-    obstacles: list[dict[str, Any]]
-    meta: dict[str, Any]
     data: bytes
-    sha256: str
 
 
 @dataclass
