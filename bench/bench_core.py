@@ -2,7 +2,8 @@
 
 Run: .venv/bin/python bench/bench_core.py [--repeats N], or as part of the suite: python -m bench --only core
 Targets (issue 2 / 7): coupled step <= 50 us median and <= 200 us p99 on one core; the 63-setting
-batched coupled unroll <= 0.1 s; >= 1 M coupled steps/s batched.
+batched coupled unroll <= 0.1 s; >= 1 M coupled steps/s batched (the compiled kernel, over all cores;
+its one-thread figure and the numpy reference path, ``rollout(backend="numpy")``, measured beside it).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")  # one core, as the targets say
 
+import numba  # noqa: E402
 import numpy as np  # noqa: E402
 
 from reactive_dmp.coupling import NeuralCoupling, load_authors_network  # noqa: E402
@@ -78,14 +80,29 @@ def bench_random_scenes(prim, net, n_scenes: int = 1000, repeats: int = 3) -> di
     mid = 0.5 * (prim.start + prim.goal)
     centers = mid + rng.uniform([-0.4, -0.08, -0.08], [0.4, 0.08, 0.08], size=(n_scenes, 3))
     pts = np.stack([reference_sphere_points(c, 0.05) for c in centers])
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        ro = rollout(prim, starts=np.broadcast_to(prim.start, (n_scenes, 3)), obstacle_points=[pts], model=net)
-        times.append(time.perf_counter() - t0)
-    steps = n_scenes * ro.positions.shape[1]
-    best = float(np.median(times))
-    return {"random1000_s_median": best, "coupled_steps_per_s": steps / best}
+    starts = np.broadcast_to(prim.start, (n_scenes, 3))
+
+    def timed(backend: str, reps: int) -> tuple[float, int]:
+        times = []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            ro = rollout(prim, starts=starts, obstacle_points=[pts], model=net, backend=backend)
+            times.append(time.perf_counter() - t0)
+        return float(np.median(times)), n_scenes * ro.positions.shape[1]
+
+    best, steps = timed("compiled", repeats)
+    out = {"random1000_s_median": best, "coupled_steps_per_s": steps / best}
+    threads = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        one, _ = timed("compiled", repeats)
+    finally:
+        numba.set_num_threads(threads)
+    numpy_s, _ = timed("numpy", 1)
+    out.update({"coupled_steps_per_s_1_thread": steps / one, "compiled_threads": float(threads),
+                "numpy_backend_random1000_s": numpy_s, "numpy_backend_coupled_steps_per_s": steps / numpy_s,
+                "compiled_vs_numpy_speedup": numpy_s / best})
+    return out
 
 
 def run(quick: bool = False, repeats: int = 7) -> dict[str, float]:
