@@ -188,12 +188,13 @@ def _dmp_step(st, ct, f, p, dt):
 
 
 @_jit()
-def step_one(st, ct_in, use_ct_in, pts, meta, offsets, net_W, net_B, net_sizes, out_scale, out_shift, tanh_out,
-             weights, centers, widths, p, dt, rot, origin, out):
+def step_one(st, ct_in, use_ct_in, hold_if_bad, pts, meta, offsets, net_W, net_B, net_sizes, out_scale, out_shift,
+             tanh_out, weights, centers, widths, p, dt, rot, origin, out):
     """One controller step: C_t (from the network, or ``ct_in`` when ``use_ct_in``), then the DMP.
 
     ``out`` (4, 3) receives the world-frame position, velocity and acceleration after the step and the
-    C_t used (local frame). Returns True if the network's raw output was not finite.
+    C_t used (local frame). Returns True if the network's raw output was not finite; then, with
+    ``hold_if_bad``, the state is left as it was.
     """
     scratch = np.empty((2, net_W.shape[2]))
     feat = np.empty(net_sizes[0])
@@ -204,6 +205,8 @@ def step_one(st, ct_in, use_ct_in, pts, meta, offsets, net_W, net_B, net_sizes, 
     else:
         bad = _coupling(st, pts, meta, offsets, net_W, net_B, net_sizes, out_scale, out_shift, tanh_out, p, scratch,
                         feat, ct)
+        if bad and hold_if_bad:
+            return bad
     f = np.empty(3)
     _forcing(st, weights, centers, widths, p, f)
     _dmp_step(st, ct, f, p, dt)

@@ -365,19 +365,34 @@ class DMPController:
         """Advance one step. ``coupling`` (3,), local frame, overrides the model's term if given."""
         if coupling is None and self._net is None and not self._uncoupled:
             coupling = self.coupling()
-        use_in = coupling is not None
-        if use_in:
+        if coupling is not None:
             self._ct_in[:] = np.asarray(coupling, dtype=float).reshape(3)
-        net = self._net or _NO_NET
-        out, d = self._out, self._dmp
-        _fused.step_one(self._st, self._ct_in, use_in, self._pts, self._meta, self._offsets, net.W, net.B,
-                        net.sizes,
-                        net.out_scale, net.out_shift, net.tanh_out, d.weights, d.centers, d.widths, self._p,
-                        self.dt, self.frame.rotation, self.frame.origin, out)
-        self.step_index += 1
-        self.time += self.dt
+        out = self._kernel_step(coupling is not None, False)
         return StepOutput(position=out[0].copy(), velocity=out[1].copy(), acceleration=out[2].copy(),
                           coupling=out[3].copy(), time=self.time, finished=self.finished)
+
+    def advance(self) -> NDArray[np.float64] | None:
+        """One step with the model's own term, for the control loop: the (4, 3) rows world position,
+        velocity, acceleration and C_t (local frame), in a buffer the next call overwrites; or None,
+        without stepping, if the model's raw output was not finite."""
+        use_in = self._net is None and not self._uncoupled
+        if use_in:
+            try:
+                self._ct_in[:] = self.coupling(check_finite=True)
+            except NonFiniteCoupling:
+                return None
+        return self._kernel_step(use_in, True)
+
+    def _kernel_step(self, use_ct_in: bool, hold_if_bad: bool) -> NDArray[np.float64] | None:
+        net, d, out = self._net or _NO_NET, self._dmp, self._out
+        bad = _fused.step_one(self._st, self._ct_in, use_ct_in, hold_if_bad, self._pts, self._meta, self._offsets,
+                              net.W, net.B, net.sizes, net.out_scale, net.out_shift, net.tanh_out, d.weights,
+                              d.centers, d.widths, self._p, self.dt, self.frame.rotation, self.frame.origin, out)
+        if bad and hold_if_bad:
+            return None
+        self.step_index += 1
+        self.time += self.dt
+        return out
 
 
 _NO_NET = _fused.PackedNet.none()

@@ -1,9 +1,9 @@
 """Whole-arm clearance fast path for the control tick (private).
 
 The DMP, features, network and post-processing have their single-state paths in the library
-(``DMPController.step`` / ``coupling``). What is here is specific to the tick: the capsule segments
-from one forward-kinematics pass, and the exact capsule-to-sphere distance used when every obstacle
-is a sphere (``robot.clearance.min_clearance`` samples the segments for any shape);
+(``DMPController.advance`` / ``coupling``). What is here is specific to the tick: the capsule segments
+from one forward-kinematics pass, the command clamp, and the exact capsule-to-sphere distance used
+when every obstacle is a sphere (``robot.clearance.min_clearance`` samples the segments for any shape);
 ``tests/control/test_fastpath.py`` checks it against that function, and ``LoopConfig(fast=False)``
 runs the loop on the sampled path.
 """
@@ -63,8 +63,27 @@ class CapsuleKinematics:
             nj, nf = self.model.njoints, len(frames)
             self._buf = (np.empty((nj, 3, 3)), np.empty((nj, 3)), np.empty((nf, 3, 3)), np.empty((nf, 3)))
 
+    def sphere_clearances(self, q: NDArray[np.float64], centres: NDArray[np.float64],
+                          radii: NDArray[np.float64]) -> tuple[list[float], float, float, int]:
+        """``(ee position (3,), ee clearance, whole-arm clearance, capsule index)`` at ``q`` against
+        spheres ``centres`` (K >= 1, 3), ``radii`` (K,), world frame, m: one pass where compiled."""
+        if self._tables is None or centres.shape[0] == 0:
+            ee, a, b = self.segments(q)
+            ee_clear = min((math.dist(ee, c) - r for c, r in zip(centres.tolist(), radii.tolist(), strict=True)),
+                           default=math.inf)
+            return (ee, ee_clear, *capsule_sphere_clearance(a, b, self.radii, centres, radii))
+        o_rot, o_pos, f_rot, f_pos = self._buf
+        out = np.empty(3)
+        k = _sphere_clearances(q, *self._tables.args(), o_rot, o_pos, f_rot, f_pos, self._ia, self._ib, self._off_a,
+                               self._off_b, self.radii, centres, radii, out)
+        return f_pos[0].tolist(), float(out[0]), float(out[1]), int(k)
+
     def ee_position(self, q: NDArray[np.float64]) -> list[float]:
         """(3,) ee position at ``q``, world frame, m."""
+        if self._tables is not None:
+            o_rot, o_pos, f_rot, f_pos = self._buf
+            forward_kinematics(q, *self._tables.args(), o_rot, o_pos, f_rot, f_pos)
+            return f_pos[0].tolist()
         pin = self._pin
         pin.forwardKinematics(self.model, self.data, q)
         return pin.updateFramePlacement(self.model, self.data, self.frames[0]).translation.tolist()
@@ -133,3 +152,34 @@ def _segments(q, parent, rot, pos, axis, kind, idx_q, frame_joint, frame_rot, fr
                 + f_rot[fa, r, 2] * off_a[k, 2]
             b[k, r] = f_pos[fb, r] + f_rot[fb, r, 0] * off_b[k, 0] + f_rot[fb, r, 1] * off_b[k, 1] \
                 + f_rot[fb, r, 2] * off_b[k, 2]
+
+
+@jit()
+def clamp_command(q_prev, qd_prev, q_cand, clamp_acceleration, adt2, vstep, lo, hi, dt, q_new, qd_new):
+    """The loop's last line: move from q_prev towards q_cand within the acceleration (if asked: the step
+    within ``qd_prev dt +- adt2``), velocity (``|dq| <= vstep``) and position limits; q_new, qd_new out."""
+    for k in range(q_prev.shape[0]):
+        dq = q_cand[k] - q_prev[k]
+        if clamp_acceleration:
+            base = qd_prev[k] * dt
+            dq = min(max(dq, base - adt2[k]), base + adt2[k])
+        dq = min(max(dq, -vstep[k]), vstep[k])
+        q_new[k] = min(max(q_prev[k] + dq, lo[k]), hi[k])
+        qd_new[k] = (q_new[k] - q_prev[k]) / dt
+
+
+@jit()
+def _sphere_clearances(q, parent, rot, pos, axis, kind, idx_q, frame_joint, frame_rot, frame_pos, o_rot, o_pos,
+                       f_rot, f_pos, ia, ib, off_a, off_b, cap_radii, centres, sphere_radii, out):
+    """Kinematics, capsule segments and both clearances in one call: out = [ee clearance, arm clearance];
+    returns the closest capsule's index."""
+    a, b = np.empty((ia.shape[0], 3)), np.empty((ia.shape[0], 3))
+    _segments(q, parent, rot, pos, axis, kind, idx_q, frame_joint, frame_rot, frame_pos, o_rot, o_pos, f_rot, f_pos,
+              ia, ib, off_a, off_b, a, b)
+    ee_best = np.inf
+    for j in range(centres.shape[0]):
+        d0, d1, d2 = f_pos[0, 0] - centres[j, 0], f_pos[0, 1] - centres[j, 1], f_pos[0, 2] - centres[j, 2]
+        ee_best = min(ee_best, math.sqrt(d0 * d0 + d1 * d1 + d2 * d2) - sphere_radii[j])
+    arm, k = _capsule_sphere(a, b, cap_radii, centres, sphere_radii)
+    out[0], out[1] = ee_best, arm
+    return k

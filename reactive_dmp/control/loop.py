@@ -53,7 +53,7 @@ from ..planning import DMPController, NonFiniteCoupling, warm_up_kernels
 from ..postprocess import PostProcessing
 from ..robot import DLSIK, IKConfig, RobotModel
 from ..robot.clearance import min_clearance
-from ._fast import CapsuleKinematics, capsule_sphere_clearance, sphere_params
+from ._fast import CapsuleKinematics, capsule_sphere_clearance, clamp_command, sphere_params
 from .tracker import ObstacleEstimate, ObstacleTracker
 
 __all__ = ["ControlLoop", "LoopConfig", "LoopSnapshot", "LoopStatus", "MovementStats", "TickStats"]
@@ -301,6 +301,10 @@ class ControlLoop:
         self._ik.step(home, robot.ee_position(home), self.dt)
         self._reset_ik.step(home, robot.ee_position(home), self.dt)
         capsule_sphere_clearance(*self._kin.segments(home)[1:], self._kin.radii, np.zeros((1, 3)), np.ones(1))
+        self._kin.sphere_clearances(home, np.zeros((1, 3)), np.ones(1))
+        self._kin.ee_position(home)
+        clamp_command(home, np.zeros_like(home), home, True, np.ones_like(home), np.ones_like(home), home - 1, home + 1,
+                      self.dt, np.empty_like(home), np.empty_like(home))
         self.controller = DMPController(primitive, model=self._model, post=self._post, dt=self.dt)
         self._scheduler = "not run in real time"
         self._fast = cfg.fast
@@ -770,15 +774,14 @@ class ControlLoop:
             u = self._u
             self._scale = u * u * (3.0 - 2.0 * u)
         scale = self._scale / (1.0 + self.config.phase_stop_gain * self._cmd_err)
-        ct = self._coupling()
-        if ct is None:
-            return "non-finite coupling output", None
-        self._ct = ct
         if scale > 0.0:
             self.controller.dt = self.dt * scale
-            out = self.controller.step(np.asarray(ct))
+            out = self.controller.advance()  # C_t from the current state, then the DMP step
             self.controller.dt = self.dt
-            ref, vel, dmp_time = out.position.tolist(), out.velocity.tolist(), self.controller.time
+            if out is None:
+                return "non-finite coupling output", None
+            self._ct = out[3].tolist()
+            ref, vel, dmp_time = out[0].tolist(), out[1].tolist(), self.controller.time
             if not all(map(math.isfinite, ref)):
                 return "non-finite DMP reference", None
             self._ref = ref
@@ -787,6 +790,10 @@ class ControlLoop:
                     math.sqrt(sum(v * v for v in self._ref_vel)) < self.config.settle_speed:
                 self._status = LoopStatus.FINISHED
         else:
+            ct = self._coupling()
+            if ct is None:
+                return "non-finite coupling output", None
+            self._ct = ct
             self._ref_vel = [0.0, 0.0, 0.0]
         q_new = self._ik.step(self._q_cmd, np.array(self._ref), self.dt)
         if not np.isfinite(q_new).all():
@@ -822,14 +829,11 @@ class ControlLoop:
 
     def _command(self, q_cand: NDArray[np.float64]) -> None:
         """The last line: clamp the command (acceleration, velocity, position) and move the joints."""
-        q_prev = self._q_cmd
-        dq = q_cand - q_prev
-        if self.config.clamp_acceleration:
-            base = self._qd_cmd * self.dt
-            dq = np.minimum(np.maximum(dq, base - self._adt2), base + self._adt2)
-        dq = np.minimum(np.maximum(dq, -self._vstep), self._vstep)
-        q_new = np.minimum(np.maximum(q_prev + dq, self._q_lo), self._q_hi)
-        self._qd_cmd = (q_new - q_prev) / self.dt
+        # new arrays every tick: published snapshots hold the old ones
+        q_new, qd_new = np.empty_like(q_cand), np.empty_like(q_cand)
+        clamp_command(self._q_cmd, self._qd_cmd, q_cand, self.config.clamp_acceleration, self._adt2, self._vstep,
+                      self._q_lo, self._q_hi, self.dt, q_new, qd_new)
+        self._qd_cmd = qd_new
         self._q_cmd = q_new
         if self._servo_alpha is None:
             self._q, self._qd = q_new, self._qd_cmd
@@ -844,8 +848,8 @@ class ControlLoop:
         obstacles = self._true_list
         arm_due = obstacles and (self._tick_count % self.config.arm_clearance_every == 0)
         fast_arm = arm_due and self._fast and self._spheres is not None
-        if fast_arm:
-            ee, a, b = self._kin.segments(q)
+        if fast_arm:  # ee position, ee and whole-arm clearance to the spheres, in one pass
+            ee, ee_clear, arm_clear, k = self._kin.sphere_clearances(q, *self._spheres)  # type: ignore[misc]
         else:
             ee = self._kin.ee_position(q)
         self._ee = ee
@@ -862,18 +866,17 @@ class ControlLoop:
         if not obstacles:
             self._ee_clear, self._arm_clear, self._arm_link = math.inf, math.inf, ""
             return
+        if fast_arm:
+            self._ee_clear, self._arm_clear, self._arm_link = ee_clear, arm_clear, self._kin.names[k]
+            return
         if spheres is not None:
             self._ee_clear = min(math.dist(ee, c) - r for c, r in self._sphere_list)
         else:
             p = np.array(ee)
             self._ee_clear = min(float(o.signed_distance(p)) for o in obstacles)
         if arm_due:
-            if fast_arm:
-                dist, k = capsule_sphere_clearance(a, b, self._kin.radii, *spheres)  # type: ignore[misc]
-                self._arm_clear, self._arm_link = dist, self._kin.names[k]
-            else:
-                self._arm_clear, self._arm_link = min_clearance(self._robot, q, obstacles,
-                                                                self.config.clearance_spacing_m)
+            self._arm_clear, self._arm_link = min_clearance(self._robot, q, obstacles,
+                                                            self.config.clearance_spacing_m)
 
     def _publish(self, now: float, missed: bool, duration: float, realtime: bool = False,
                  wake: float = 0.0) -> None:

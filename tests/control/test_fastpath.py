@@ -41,3 +41,28 @@ def test_compiled_capsule_segments_match_the_robot_model(wam, panda):
                 np.testing.assert_allclose(a, a_ref, atol=1e-12)
                 np.testing.assert_allclose(b, b_ref, atol=1e-12)
                 np.testing.assert_allclose(ee, robot.ee_position(q), atol=1e-12)
+
+
+def test_one_pass_sphere_clearances_match_the_separate_steps(wam, panda):
+    """``CapsuleKinematics.sphere_clearances`` (the tick's one compiled call) gives the ee position, the ee
+    clearance and the whole-arm clearance (and its capsule) that the separate functions give."""
+    from reactive_dmp.control._fast import CapsuleKinematics
+
+    rng = np.random.default_rng(5)
+    for robot in (wam, panda):
+        kin = CapsuleKinematics(robot)
+        fallback = CapsuleKinematics(robot)
+        fallback._tables = None
+        for _ in range(20):
+            q = robot.random_configuration(rng)
+            spheres = [Sphere(position=rng.uniform([-1, 1, 0.5], [0, 2.5, 1.5]), radius=rng.uniform(0.02, 0.1))
+                       for _ in range(int(rng.integers(1, 4)))]
+            centres, radii = sphere_params(spheres)
+            ee_ref = robot.ee_position(q)
+            a, b = robot.capsule_segments(q)
+            arm_ref, k_ref = capsule_sphere_clearance(a, b, kin.radii, centres, radii)
+            ee_clear_ref = min(float(s.signed_distance(ee_ref)) for s in spheres)
+            for k in (kin, fallback):
+                ee, ee_clear, arm, idx = k.sphere_clearances(q, centres, radii)
+                np.testing.assert_allclose(ee, ee_ref, atol=1e-12)
+                assert abs(ee_clear - ee_clear_ref) < 1e-9 and abs(arm - arm_ref) < 1e-12 and idx == k_ref
