@@ -9,6 +9,8 @@ WORKDIR /app
 RUN pip install "torch==2.13.0" --index-url https://download.pytorch.org/whl/cpu
 COPY . /app
 RUN pip install /app
+# compile the numba kernels into the image (else the first start compiles them, ~10 s)
+RUN reactive-dmp compile
 VOLUME /data
 EXPOSE 8000 8080
 HEALTHCHECK --interval=30s --timeout=5s --start-period=60s --retries=3 \

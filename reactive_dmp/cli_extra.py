@@ -17,6 +17,31 @@ def _demos_generate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _compile(args: argparse.Namespace) -> int:  # noqa: ARG001
+    import time
+
+    from .control import ControlLoop
+    from .planning import warm_up_kernels
+    from .robot import RobotModel
+
+    t0 = time.perf_counter()
+    warm_up_kernels()
+    for robot in (RobotModel.wam(), RobotModel.panda()):
+        prim = _toy_primitive(robot)
+        ControlLoop(robot, prim)  # builds and warms the IK, kinematics and clearance kernels
+    print(f"compiled kernels ready in numba's cache ({time.perf_counter() - t0:.1f} s)")
+    return 0
+
+
+def _toy_primitive(robot):  # noqa: ANN001, ANN202 - a primitive from the robot's reachable home pose
+    import numpy as np
+
+    from .dmp import DMPConfig, Primitive
+
+    start = robot.ee_position(robot.home)
+    return Primitive(np.zeros((3, DMPConfig().n_basis)), 0.5, start, start + np.array([0.05, 0.0, 0.0]))
+
+
 def _optional(module: str, sub: argparse._SubParsersAction) -> None:
     """Let a package add its own subcommand through ``register_cli(subparsers)``, if it has one."""
     try:
@@ -40,6 +65,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     gen.add_argument("--baseline", type=int, default=21, help="baseline (obstacle-free) demonstrations")
     gen.add_argument("--shapes", nargs="+", default=["sphere", "cube", "cylinder"])
     gen.set_defaults(func=_demos_generate)
+    comp = sub.add_parser("compile", help="compile the numba kernels into their cache now (else on first use)")
+    comp.set_defaults(func=_compile)
     _optional("reactive_dmp.experiments.cli", sub)
     _optional("reactive_dmp.control.cli", sub)
     _optional("reactive_dmp.cli_bench", sub)

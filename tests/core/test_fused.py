@@ -193,3 +193,10 @@ def test_controller_switches_coupling_and_post_processing_mid_movement(authors_p
     raw = ctl.coupling()
     ctl.set_coupling(authors_network, PostProcessing())
     assert raw[0] != 0 and ctl.coupling()[0] == 0
+
+
+def test_compile_command_fills_the_kernel_cache(capsys):
+    from reactive_dmp.cli import main
+
+    assert main(["compile"]) == 0
+    assert "compiled kernels ready" in capsys.readouterr().out
