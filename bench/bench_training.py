@@ -7,7 +7,11 @@ Prints hardware and versions, then median (and min) wall times:
    Kronecker-factored ``J^T J`` (default) and with the explicit Jacobian (the "before");
 2. the per-epoch cost pieces: ``J^T J`` kron vs explicit, Jacobian via ``torch.func.vmap(jacrev)``,
    one ``scipy.optimize.least_squares(method="lm")`` iteration (why LM is hand-written);
-3. one Rai-2014 fit (features + pruning + ARD per axis) on 7500 synthetic states.
+3. one Rai-2014 fit (features + pruning + ARD per axis) on 7500 synthetic states;
+4. end to end, as ``reactive-dmp experiment`` trains (``reactive_dmp.learning.train_from_demonstrations``
+   with the harness's options, synthetic demonstrations): one per-setting model (15 demos of one
+   sphere setting; median over settings) and one multi-setting model (all 40 sphere settings);
+   targets <= 2 s and <= 60 s (issue 3).
 
 Run: ``python bench/bench_training.py [--repeats 5]``, or through the suite (``python -m bench --only
 training``: :func:`run` returns the figures, :data:`TARGETS` the goals). Timings on a shared 2-core VM
@@ -37,6 +41,8 @@ UNROLL = DATA / "neural_nets" / "pmnn" / "unroll_test_dataset"
 
 TARGETS: dict[str, tuple[str, float]] = {
     "lm_train_7400rows_median_s": ("<=", 2.0),
+    "per_setting_model_median_s": ("<=", 2.0),
+    "multi_setting_model_s": ("<=", 60.0),
 }
 NOTES: list[str] = []
 
@@ -108,7 +114,35 @@ def run(quick: bool = False, repeats: int = 5) -> dict[str, float]:
     if not quick:
         _comparisons(layout, theta, xs, ys, jbuf, reps)
     _rai(figures, reps)
+    _end_to_end(figures, quick)
     return figures
+
+
+def _end_to_end(figures: dict[str, float], quick: bool) -> None:
+    from reactive_dmp.demos.synthetic import generate_baseline, generate_setting
+    from reactive_dmp.experiments.paper import ExperimentConfig
+    from reactive_dmp.learning import baseline_primitive, train_from_demonstrations
+
+    cfg = ExperimentConfig()
+    n_per, n_multi, n_demos = (2, 4, 5) if quick else (5, cfg.n_settings, cfg.n_demos)
+    print(f"\n4. end to end (train_from_demonstrations, the experiment harness's options): per-setting models on "
+          f"{n_per} sphere settings x {n_demos} demos; one multi-setting model on {n_multi} settings")
+    prim = baseline_primitive(generate_baseline(cfg.seed, cfg.n_baseline))
+    times = []
+    for k in range(n_per):
+        demos = generate_setting("sphere", k, cfg.seed, n_demos)
+        t0 = time.perf_counter()
+        train_from_demonstrations([], demos, primitive=prim, seed=cfg.seed, progress=False, **cfg.train_options)
+        times.append(time.perf_counter() - t0)
+    figures["per_setting_model_median_s"] = float(np.median(times))
+    figures["per_setting_model_max_s"] = float(np.max(times))
+    print(f"   per setting: median {np.median(times):.2f} s, max {np.max(times):.2f} s")
+    demos = [d for k in range(n_multi) for d in generate_setting("sphere", k, cfg.seed, n_demos)]
+    t0 = time.perf_counter()
+    train_from_demonstrations([], demos, primitive=prim, seed=cfg.seed, progress=False,
+                              **{**cfg.train_options, **cfg.multi_setting_options})
+    figures["multi_setting_model_s"] = time.perf_counter() - t0
+    print(f"   multi setting ({len(demos)} demos): {figures['multi_setting_model_s']:.1f} s")
 
 
 def _comparisons(layout: Layout, theta: np.ndarray, xs: np.ndarray, ys: np.ndarray, jbuf: np.ndarray,
