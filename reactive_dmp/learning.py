@@ -165,7 +165,7 @@ def training_data(primitive: Primitive, demos: Sequence[Demonstration], *, goal_
 def augment_states(primitive: Primitive, demos: Sequence[Demonstration], data: TrainingData, *, copies: int,
                    position_std: float, velocity_std: float, seed: int, stiffness: float = 1.0,
                    size_jitter: float = 0.0) -> tuple[NDArray, NDArray]:
-    """Input-noise augmentation: ``copies`` noisy copies of every training row, targets unchanged.
+    """Input-noise augmentation: ``copies`` noisy copies of every training row (targets: see ``stiffness``).
 
     Each copy perturbs the state (p, v) the features come from (local frame; Gaussian, ``position_std``
     m and ``velocity_std`` m/s per axis) and recomputes all 17 features from the perturbed state, so
