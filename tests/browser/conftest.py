@@ -25,15 +25,18 @@ CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic
 VIEWPORT = {"width": 1280, "height": 800}
 
 
-def wait_until(predicate: Callable[[], Any], timeout: float = 10.0, interval: float = 0.02) -> Any:
-    """Poll ``predicate`` until it returns something truthy (returned) or fail after ``timeout`` s."""
+def wait_until(predicate: Callable[[], Any], timeout: float = 10.0, interval: float = 0.02,
+               context: Callable[[], Any] | None = None) -> Any:
+    """Poll ``predicate`` until it returns something truthy (returned) or fail after ``timeout`` s
+    (with ``context()`` in the message, if given)."""
     deadline = time.monotonic() + timeout
     while True:
         value = predicate()
         if value:
             return value
         if time.monotonic() > deadline:
-            raise AssertionError(f"condition not met within {timeout} s")
+            extra = f": {context()}" if context is not None else ""
+            raise AssertionError(f"condition not met within {timeout} s{extra}")
         time.sleep(interval)
 
 

@@ -26,6 +26,12 @@ def _state(live: Any) -> dict[str, Any]:
         return r.json()
 
 
+def _loop_context(live: Any) -> dict[str, Any]:
+    st = _state(live)
+    return {k: st.get(k) for k in ("status", "reason", "tick", "time", "dmp_time", "time_scale", "ticks")} | {
+        "trail": len(st["trail"]), "health": live.services.simulation.health()}
+
+
 def _clear_obstacles(live: Any) -> None:
     with live.client() as c:
         for key in list(_state(live)["obstacles"]):
@@ -75,10 +81,12 @@ def test_run_button_moves_the_arm_and_grows_the_trail(live: Any, page: Any) -> N
     live.scene.gui_reset.value = True  # the GUI button, pressed server-side
     wait_until(lambda: _state(live)["status"] == "stopped")
     q0 = np.array(_state(live)["q"])
-    trail0 = len(_state(live)["trail"])
     page.get_by_role("button", name="Run", exact=True).click()  # the GUI button, clicked in the page
     wait_until(lambda: _state(live)["status"] in ("running", "finished"), timeout=10)
-    wait_until(lambda: len(_state(live)["trail"]) > trail0 + 20, timeout=10)
+    # the executed trail spreads along x (start -> goal). (Not its length: the trail records a point
+    # every tick, also while stopped, and the API returns at most 200 of them.)
+    wait_until(lambda: np.ptp(np.array(_state(live)["trail"])[:, 0]) > 0.05, timeout=10,
+               context=lambda: _loop_context(live))
     wait_until(lambda: np.max(np.abs(np.array(_state(live)["q"]) - q0)) > 0.05, timeout=10)
     # the scene's trail line grows along x (start -> goal)
     wait_until(lambda: np.ptp(live.scene.trail.points[:, 0, 0]) > 0.05, timeout=10)
