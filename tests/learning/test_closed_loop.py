@@ -44,3 +44,16 @@ def test_training_is_repeatable_with_a_seed(primitive):
     for wa, wb in zip(pa.weights, pb.weights, strict=True):
         np.testing.assert_array_equal(wa, wb)
     assert not all(np.array_equal(wa, wc) for wa, wc in zip(pa.weights, pc.weights, strict=True))
+
+
+def test_closed_loop_keeps_most_of_the_demonstrated_clearance(primitive):
+    """With C_t targets that match the unroll's goal filter the net passes the obstacle nearly as far
+    as the demonstrator did; the reference targets (the onset push booked to the goal) start the
+    detour late and pass much closer (when this test was written: 3.8 cm, reference targets 1.3 cm,
+    demonstrations 4.5 cm)."""
+    demos = generate_setting("sphere", 0, seed=0, n_demos=N_DEMOS)
+    demo_clear = min(d.min_clearance() for d in demos)
+    art = train_from_demonstrations([], demos, seed=0, primitive=primitive, **OPTS)
+    assert art.training["target_goal"] == "unroll"
+    check = closed_loop_check(primitive, demos, art.coupling_model())
+    assert check["clearance_min"] > 0.5 * demo_clear, (check, demo_clear)
