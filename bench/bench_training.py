@@ -122,27 +122,38 @@ def _end_to_end(figures: dict[str, float], quick: bool) -> None:
     from reactive_dmp.demos.synthetic import generate_baseline, generate_setting
     from reactive_dmp.experiments.paper import ExperimentConfig
     from reactive_dmp.learning import baseline_primitive, train_from_demonstrations
+    from reactive_dmp.training import TrainingCancelled
 
     cfg = ExperimentConfig()
-    n_per, n_multi, n_demos = (2, 4, 5) if quick else (5, cfg.n_settings, cfg.n_demos)
+    n_per, n_multi, n_demos = (2, 4, 5) if quick else (3, cfg.n_settings, cfg.n_demos)
     print(f"\n4. end to end (train_from_demonstrations, the experiment harness's options): per-setting models on "
-          f"{n_per} sphere settings x {n_demos} demos; one multi-setting model on {n_multi} settings")
+          f"{n_per} sphere settings x {n_demos} demos; one multi-setting model on {n_multi} settings; each "
+          f"stopped at {PER_SETTING_CAP_S:g} s / {MULTI_SETTING_CAP_S:g} s (then reported as that, a lower bound)")
     prim = baseline_primitive(generate_baseline(cfg.seed, cfg.n_baseline))
-    times = []
-    for k in range(n_per):
-        demos = generate_setting("sphere", k, cfg.seed, n_demos)
+
+    def timed(demos: list, cap: float, options: dict) -> float:
         t0 = time.perf_counter()
-        train_from_demonstrations([], demos, primitive=prim, seed=cfg.seed, progress=False, **cfg.train_options)
-        times.append(time.perf_counter() - t0)
+        try:
+            train_from_demonstrations([], demos, primitive=prim, seed=cfg.seed, progress=False,
+                                      cancel=lambda: time.perf_counter() - t0 > cap, **options)
+        except TrainingCancelled:
+            NOTES.append(f"a training of {len(demos)} demos was stopped at its {cap:g} s cap")
+            return cap
+        return time.perf_counter() - t0
+
+    times = [timed(generate_setting("sphere", k, cfg.seed, n_demos), PER_SETTING_CAP_S, cfg.train_options)
+             for k in range(n_per)]
     figures["per_setting_model_median_s"] = float(np.median(times))
     figures["per_setting_model_max_s"] = float(np.max(times))
     print(f"   per setting: median {np.median(times):.2f} s, max {np.max(times):.2f} s")
     demos = [d for k in range(n_multi) for d in generate_setting("sphere", k, cfg.seed, n_demos)]
-    t0 = time.perf_counter()
-    train_from_demonstrations([], demos, primitive=prim, seed=cfg.seed, progress=False,
-                              **{**cfg.train_options, **cfg.multi_setting_options})
-    figures["multi_setting_model_s"] = time.perf_counter() - t0
+    figures["multi_setting_model_s"] = timed(demos, MULTI_SETTING_CAP_S,
+                                             {**cfg.train_options, **cfg.multi_setting_options})
     print(f"   multi setting ({len(demos)} demos): {figures['multi_setting_model_s']:.1f} s")
+
+
+PER_SETTING_CAP_S = 60.0
+MULTI_SETTING_CAP_S = 180.0
 
 
 def _comparisons(layout: Layout, theta: np.ndarray, xs: np.ndarray, ys: np.ndarray, jbuf: np.ndarray,
