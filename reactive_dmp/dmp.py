@@ -273,13 +273,24 @@ def _simulate_phase_goal(cfg: DMPConfig, n: int, dt: float, tau_r: float, g0: ND
     return x, v, g
 
 
+GoalInit = Literal["reference", "unroll"]
+
+
 def _transform_terms(cfg: DMPConfig, traj_local: tuple[NDArray, NDArray, NDArray], duration: float,
-                     dt: float, goal: NDArray):
-    """Phase, goal trajectory and the spring-damper residual ``a/tau_r^2 - alpha_z(beta_z(g-y) - yd/tau_r)``."""
+                     dt: float, goal: NDArray, goal_init: GoalInit = "reference"):
+    """Phase, goal trajectory and the spring-damper residual ``a/tau_r^2 - alpha_z(beta_z(g-y) - yd/tau_r)``.
+
+    ``goal_init``: the goal filter's g0, "reference" (the target is continuous at t = 0, REFERENCE §1)
+    or "unroll" (g0 = y0, as an unroll starts it).
+    """
     y, yd, ydd = traj_local
     tau_r = float(tau_reciprocal(duration))
-    # g0 makes the target continuous at t = 0 (REFERENCE §1).
-    g0 = ((ydd[0] / tau_r**2) / cfg.alpha_z + yd[0] / tau_r) / cfg.beta_z + y[0]
+    if goal_init == "reference":
+        g0 = ((ydd[0] / tau_r**2) / cfg.alpha_z + yd[0] / tau_r) / cfg.beta_z + y[0]
+    elif goal_init == "unroll":
+        g0 = y[0]
+    else:
+        raise ValueError(f"goal_init must be 'reference' or 'unroll', got {goal_init!r}")
     x, v, g = _simulate_phase_goal(cfg, y.shape[0], dt, tau_r, g0, goal)
     residual = ydd / tau_r**2 - cfg.alpha_z * (cfg.beta_z * (g - y) - yd / tau_r)
     return x, v, residual
@@ -329,17 +340,19 @@ def fit_primitive(
 
 
 def coupling_term_targets(
-    primitive: Primitive, demo: Trajectory, *, frame: LocalFrame | None = None,
+    primitive: Primitive, demo: Trajectory, *, frame: LocalFrame | None = None, goal_init: GoalInit = "reference",
 ) -> tuple[NDArray[np.float64], tuple[NDArray, NDArray, NDArray]]:
     """The coupling term a demonstration implies relative to the baseline (REFERENCE §3, paper eq. 7).
 
     ``C_t = a/tau_r^2 - alpha_z*(beta_z*(g - y) - v/tau_r) - f_baseline(x, v)`` with G the baseline's
-    goal, g0 from the demonstration's own first state and the demonstration's own duration.
+    goal and the demonstration's own duration; the goal filter starts at g0 (``goal_init``).
 
     Args:
         primitive: the baseline primitive.
         demo: an avoidance demonstration (world frame).
         frame: local frame to use; default the primitive's own frame.
+        goal_init: "reference" (g0 from the demonstration's own first state, the reference's rule) or
+            "unroll" (g0 = y0, as the unroll starts it; see ``reactive_dmp.learning.coupling_targets``).
 
     Returns:
         C_t (N, 3), local frame, and the demonstration's (positions, velocities, accelerations) in that
@@ -350,7 +363,7 @@ def coupling_term_targets(
     local = (frame.points_to_local(demo.positions), frame.vectors_to_local(demo.velocities),
              frame.vectors_to_local(demo.accelerations))
     goal_local = frame.points_to_local(primitive.goal)
-    x, v, residual = _transform_terms(cfg, local, demo.duration, demo.dt, goal_local)
+    x, v, residual = _transform_terms(cfg, local, demo.duration, demo.dt, goal_local, goal_init)
     f = _phase_weights(cfg, x, v) @ primitive.weights.T
     return residual - f, local
 

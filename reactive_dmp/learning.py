@@ -18,16 +18,7 @@ from numpy.typing import NDArray
 
 from .artifacts import ModelArtifact
 from .demos.types import Demonstration
-from .dmp import (
-    DMPConfig,
-    Primitive,
-    Trajectory,
-    _phase_weights,
-    _simulate_phase_goal,
-    coupling_term_targets,
-    fit_primitive,
-    tau_reciprocal,
-)
+from .dmp import DMPConfig, Primitive, Trajectory, coupling_term_targets, fit_primitive
 from .features import obstacle_features
 from .frames import FrameRule
 
@@ -119,18 +110,7 @@ def coupling_targets(primitive: Primitive, traj: Trajectory, *, goal_init: str =
     """
     if goal_init not in TARGET_GOALS:
         raise ValueError(f"goal_init must be one of {TARGET_GOALS}, got {goal_init!r}")
-    frame = primitive.frame
-    if goal_init == "reference":
-        return coupling_term_targets(primitive, traj, frame=frame)
-    cfg = primitive.config
-    y = frame.points_to_local(traj.positions)
-    yd = frame.vectors_to_local(traj.velocities)
-    ydd = frame.vectors_to_local(traj.accelerations)
-    tau_r = float(tau_reciprocal(traj.duration))
-    x, v, g = _simulate_phase_goal(cfg, y.shape[0], traj.dt, tau_r, y[0], frame.points_to_local(primitive.goal))
-    residual = ydd / tau_r**2 - cfg.alpha_z * (cfg.beta_z * (g - y) - yd / tau_r)
-    f = _phase_weights(cfg, x, v) @ primitive.weights.T
-    return residual - f, (y, yd, ydd)
+    return coupling_term_targets(primitive, traj, frame=primitive.frame, goal_init=goal_init)  # type: ignore[arg-type]
 
 
 def training_data(primitive: Primitive, demos: Sequence[Demonstration], *, goal_init: str = "unroll"
