@@ -2,7 +2,7 @@
 
 1. Tick cost in simulated time (as fast as possible) with the sampled whole-arm clearance
    (``LoopConfig(fast=False)``) against the exact one-pass sphere clearance (``fast=True``), at
-   300 Hz: median and p99 tick time. Both use the library's single-state DMP/coupling path.
+   300 Hz: median and p99 tick time. Both use the library's compiled DMP/coupling step.
 2. Real time, 10 s at 300 Hz and at 1 kHz on the monotonic clock: deadline misses (target <= 0.1 %),
    median / p99 tick time (target <= 100 us median, IK included), worst wake-up latency, in two
    configurations of ``LoopConfig``:

@@ -1,6 +1,6 @@
 """Whole-arm clearance fast path for the control tick (private).
 
-The DMP, features, network and post-processing have their single-state paths in the library
+The DMP, features, network and post-processing have their one-step path in the library
 (``DMPController.advance`` / ``coupling``). What is here is specific to the tick: the capsule segments
 from one forward-kinematics pass, the command clamp, and the exact capsule-to-sphere distance used
 when every obstacle is a sphere (``robot.clearance.min_clearance`` samples the segments for any shape);

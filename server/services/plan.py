@@ -1,14 +1,14 @@
 """PlanService: coupled and uncoupled unrolls for start/goal/obstacle scenes, with their metrics.
 
 Every request takes one reference to its model (the active one, or a given id) at its start. The
-unrolls themselves are ``reactive_dmp.planning.rollout`` (a single scene: the library's single-state
-``DMPController`` path, same samples, faster), run in a worker process (``workers``; 0 = in this
-process) so they never hold this process's GIL against the 300 Hz loop; concurrent requests are merged into one
-batched rollout by a small micro-batcher (scenes that share model, post-processing and obstacle
-layout are stacked along the batch axis), which is what makes throughput scale: one rollout of 32
-scenes costs about twice one of a single scene. Uncoupled unrolls depend only on (primitive, start,
-goal, duration) and are kept in a small LRU cache, since an interactive scene replans with the same
-endpoints while an obstacle is dragged.
+unrolls themselves are ``reactive_dmp.planning.rollout`` (the compiled kernel for the learned network),
+run in a worker process (``workers``; 0 = in this process: the kernel releases the GIL, the numpy
+glue around it does not) so they never hold this process's GIL against the 300 Hz loop; requests that
+arrive while a batch runs are merged into the next batched rollout (scenes that share model,
+post-processing and obstacle layout are stacked along the batch axis; ``batch_window_s`` > 0 also
+waits that long before each batch), which is what makes throughput scale. Uncoupled unrolls depend
+only on (primitive, start, goal, duration) and are kept in a small LRU cache, since an interactive
+scene replans with the same endpoints while an obstacle is dragged.
 """
 
 from __future__ import annotations
