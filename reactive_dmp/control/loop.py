@@ -96,6 +96,9 @@ class LoopConfig:
         clearance_spacing_m: sample spacing for the whole-arm clearance of non-sphere obstacles, m.
         settle_speed: reference speed below which a movement past its duration counts as finished, m/s.
         spin_s: busy-wait before each release in real time (sleep until then), s.
+        prewarm: at the start of that spin, run the tick's compiled calls once and discard their results,
+            so that the tick itself finds code and data in the caches (a sleeping thread on a VM comes
+            back to cold ones); it only reads the loop's state.
         realtime_priority: run the real-time ticks under Linux ``SCHED_FIFO`` at this priority (1-99),
             as a robot's control thread runs, so that other work on the machine cannot delay a tick;
             ``None`` keeps the normal scheduler. Needs the privilege to (root or CAP_SYS_NICE); without
@@ -120,6 +123,7 @@ class LoopConfig:
     clearance_spacing_m: float = 0.01
     settle_speed: float = 1e-3
     spin_s: float = 2e-4
+    prewarm: bool = True
     realtime_priority: int | None = None
     fast: bool = True
     start_tolerance_m: float = 1e-3
@@ -710,6 +714,9 @@ class ControlLoop:
             remaining = release - clock()
             if remaining > spin:
                 time.sleep(remaining - spin)
+                if self.config.prewarm:
+                    with self._tick_lock:
+                        self._prewarm()
             while clock() < release:
                 pass
             wake = clock() - release
@@ -725,6 +732,17 @@ class ControlLoop:
                     release += n * period
         with self._tick_lock:
             self._time = release - origin
+
+    def _prewarm(self) -> None:
+        """Run the tick's compiled calls once on the current state and throw the results away: after a
+        sleep the caches are cold (on a VM each call then costs several times its warm time), and this
+        runs in the spin window before the release instead of in the tick. Pure calls only."""
+        q = self._q_cmd
+        self._kin.ee_position(q)
+        if self._spheres is not None and self._spheres[0].shape[0]:
+            self._kin.sphere_clearances(q, *self._spheres)
+        self.controller.coupling()
+        self._ik.step(q, self._ref, self.dt)
 
     def _tick(self, now: float, deadline: float | None, wake: float) -> None:
         t0 = time.perf_counter()
