@@ -594,15 +594,21 @@ class ControlLoop:
         if cmd.error is not None:
             raise cmd.error
 
-    def _drain(self) -> None:
-        cmds = self._commands
+    def _drain(self, notify: bool = True) -> list[_Command]:
+        """Apply the queued commands; with ``notify`` tell their callers at once, else return them for
+        the tick to tell once it has published their effect (so a caller's next snapshot shows it)."""
+        cmds, applied = self._commands, []
         while cmds:
             cmd = cmds.popleft()
             try:
                 self._apply(cmd)
             except Exception as exc:  # reported to the caller
                 cmd.error = exc
-            cmd.done.set()
+            if notify:
+                cmd.done.set()
+            else:
+                applied.append(cmd)
+        return applied
 
     def _apply(self, cmd: _Command) -> None:
         k, st = cmd.kind, self._status
@@ -746,8 +752,7 @@ class ControlLoop:
 
     def _tick(self, now: float, deadline: float | None, wake: float) -> None:
         t0 = time.perf_counter()
-        if self._commands:
-            self._drain()
+        applied = self._drain(notify=False) if self._commands else ()
         est = self.tracker.sample(now)
         if est.seq != self._est_seq:
             self._load_estimate(est)
@@ -773,6 +778,8 @@ class ControlLoop:
         self._measure(self._q)
         missed = deadline is not None and time.perf_counter() > deadline
         self._publish(now, missed, time.perf_counter() - t0, deadline is not None, wake)
+        for cmd in applied:
+            cmd.done.set()
 
     def _load_true(self) -> None:
         version, true = self.tracker.true_state()

@@ -372,7 +372,9 @@ def test_killed_worker_fails_the_job_and_if_better_keeps_a_better_model(srv: Run
 
     with srv.client(headers=srv.auth) as c:
         job = c.post(f"{API}/jobs", json={"shapes": ["sphere"], "max_epochs": 5000, "restarts": 5}).json()
-        deadline = time.monotonic() + 60
+        # generous: on a fresh, loaded CI machine the previous (cancelled) job's worker and the first
+        # compilations can hold this one in the queue for a while; what is tested is the kill below
+        deadline = time.monotonic() + 180
         pid = None
         while pid is None and time.monotonic() < deadline:
             info = c.get(f"{API}/jobs/{job['id']}").json()
