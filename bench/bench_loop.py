@@ -147,7 +147,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rates", type=float, nargs="+", default=[300.0, 1000.0])
     ap.add_argument("--robot", choices=("wam", "panda"), default="wam")
     ap.add_argument("--profile", action="store_true", help="print a cProfile of the simulated runs")
+    ap.add_argument("--no-prewarm", action="store_true",
+                    help="real-time runs without LoopConfig.prewarm (the comparison for its effect)")
     args = ap.parse_args(argv)
+    if args.no_prewarm:
+        for options in REALTIME_CONFIGS.values():
+            options["prewarm"] = False
     _header()
     print(f"\n1) tick cost, simulated time, {args.sim_seconds:g} s at 300 Hz, {args.robot}, unseen:25")
     for fast, label in ((False, "sampled arm clearance (fast=False)"), (True, "exact sphere clearance (fast=True)")):
