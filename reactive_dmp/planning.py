@@ -93,6 +93,9 @@ def coupled_term(model: CouplingModel, post: PostProcessing, p: NDArray, v: NDAr
     return total
 
 
+Backend = Literal["auto", "numpy", "compiled"]
+
+
 def rollout(
     primitive: Primitive,
     starts: ArrayLike | None = None,
@@ -163,8 +166,6 @@ def rollout(
         vel, acc = np.einsum("snk,sjk->snj", vel, rot), np.einsum("snk,sjk->snj", acc, rot)
     return Rollout(t=np.arange(n_max) * dt, positions=world, velocities=vel, accelerations=acc, coupling=cts,
                    n_steps=steps, rotations=rot, origins=org, positions_local=pos)
-
-Backend = Literal["auto", "numpy", "compiled"]
 
 
 def _use_compiled(model: CouplingModel, backend: Backend) -> bool:

@@ -53,7 +53,7 @@ from ..planning import DMPController, NonFiniteCoupling, warm_up_kernels
 from ..postprocess import PostProcessing
 from ..robot import DLSIK, IKConfig, RobotModel
 from ..robot.clearance import min_clearance
-from ._fast import CapsuleKinematics, capsule_sphere_clearance, clamp_command, sphere_params
+from ._fast import CapsuleKinematics, clamp_command, sphere_params
 from .tracker import ObstacleEstimate, ObstacleTracker
 
 __all__ = ["ControlLoop", "LoopConfig", "LoopSnapshot", "LoopStatus", "MovementStats", "TickStats"]
@@ -303,8 +303,6 @@ class ControlLoop:
         warm_up_kernels()
         home = robot.home.copy()
         self._ik.step(home, robot.ee_position(home), self.dt)
-        self._reset_ik.step(home, robot.ee_position(home), self.dt)
-        capsule_sphere_clearance(*self._kin.segments(home)[1:], self._kin.radii, np.zeros((1, 3)), np.ones(1))
         self._kin.sphere_clearances(home, np.zeros((1, 3)), np.ones(1))
         self._kin.ee_position(home)
         clamp_command(home, np.zeros_like(home), home, True, np.ones_like(home), np.ones_like(home), home - 1, home + 1,
@@ -744,9 +742,10 @@ class ControlLoop:
         sleep the caches are cold (on a VM each call then costs several times its warm time), and this
         runs in the spin window before the release instead of in the tick. Pure calls only."""
         q = self._q_cmd
-        self._kin.ee_position(q)
         if self._spheres is not None and self._spheres[0].shape[0]:
-            self._kin.sphere_clearances(q, *self._spheres)
+            self._kin.sphere_clearances(q, *self._spheres)  # what _measure calls with spheres
+        else:
+            self._kin.ee_position(q)
         self.controller.coupling()
         self._ik.step(q, self._ref, self.dt)
 

@@ -23,16 +23,21 @@ def test_capsule_sphere_clearance_matches_sampled_clearance(wam):
     assert sphere_params([]) is not None and sphere_params([object()]) is None
 
 
+def _compiled_and_fallback(robot):  # noqa: ANN001, ANN202
+    """A ``CapsuleKinematics`` on the compiled kinematics and one forced onto its pinocchio fallback."""
+    from reactive_dmp.control._fast import CapsuleKinematics
+
+    fallback = CapsuleKinematics(robot)
+    fallback._tables = None
+    return CapsuleKinematics(robot), fallback
+
+
 def test_compiled_capsule_segments_match_the_robot_model(wam, panda):
     """``CapsuleKinematics.segments`` (one compiled kinematics pass) against ``RobotModel.capsule_segments``
     and pinocchio's ee placement, and its pinocchio fallback against both."""
-    from reactive_dmp.control._fast import CapsuleKinematics
-
     rng = np.random.default_rng(4)
     for robot in (wam, panda):
-        kin = CapsuleKinematics(robot)
-        fallback = CapsuleKinematics(robot)
-        fallback._tables = None
+        kin, fallback = _compiled_and_fallback(robot)
         for _ in range(20):
             q = robot.random_configuration(rng)
             a_ref, b_ref = robot.capsule_segments(q)
@@ -46,13 +51,9 @@ def test_compiled_capsule_segments_match_the_robot_model(wam, panda):
 def test_one_pass_sphere_clearances_match_the_separate_steps(wam, panda):
     """``CapsuleKinematics.sphere_clearances`` (the tick's one compiled call) gives the ee position, the ee
     clearance and the whole-arm clearance (and its capsule) that the separate functions give."""
-    from reactive_dmp.control._fast import CapsuleKinematics
-
     rng = np.random.default_rng(5)
     for robot in (wam, panda):
-        kin = CapsuleKinematics(robot)
-        fallback = CapsuleKinematics(robot)
-        fallback._tables = None
+        kin, fallback = _compiled_and_fallback(robot)
         for _ in range(20):
             q = robot.random_configuration(rng)
             spheres = [Sphere(position=rng.uniform([-1, 1, 0.5], [0, 2.5, 1.5]), radius=rng.uniform(0.02, 0.1))
