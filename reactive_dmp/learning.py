@@ -21,6 +21,7 @@ from .demos.types import Demonstration
 from .dmp import DMPConfig, Primitive, Trajectory, coupling_term_targets, fit_primitive
 from .features import obstacle_features
 from .frames import FrameRule
+from .postprocess import PostProcessing
 
 ProgressCallback = Callable[[float, dict[str, Any]], None]
 
@@ -75,6 +76,26 @@ class TrainingData:
             raise ValueError("the demonstrations describe their obstacles with different numbers of points "
                              f"({sorted(sizes)}); per-row obstacle points (Rai-2014 features) need one number")
         return np.stack(self.clouds)[self.demo_index]
+
+
+#: Smallest fade factor a target is divided by (:func:`fade_compensated`): far past the obstacle the
+#: fade is ~0 and dividing by it would only amplify noise; the fade there wins anyway.
+MIN_FADE = 0.1
+
+
+def fade_compensated(targets: NDArray[np.float64], p_x: NDArray[np.float64], o_max: NDArray[np.float64],
+                     post: PostProcessing) -> NDArray[np.float64]:
+    """Targets for the raw network output such that, after the fade-past-obstacle step of ``post``
+    (REFERENCE §6, step 2), the unrolled coupling term equals the demonstrated C_t.
+
+    The paper fits the network to C_t and fades its output once the end effector is past the obstacle,
+    so the coupling that steers a demonstrated detour back down to the goal reaches the DMP only
+    partly (a factor 0.2 at 0.4 m past), and the unroll comes in late and high. Dividing the targets
+    by the fade factor at the state the features come from (clipped at :data:`MIN_FADE`) undoes that
+    where it matters and keeps the paper's safety step as it is.
+    """
+    factor = np.maximum(post.fade(p_x, o_max), MIN_FADE)
+    return targets / factor[:, None]
 
 
 def _single_obstacle_points(demo: Demonstration) -> NDArray[np.float64]:
@@ -188,6 +209,78 @@ def augment_states(primitive: Primitive, demos: Sequence[Demonstration], data: T
     return np.concatenate(xs), np.concatenate(ys)
 
 
+def _setting_groups(demos: Sequence[Demonstration]) -> list[list[int]]:
+    """Indices of the demonstrations that share one obstacle (same points), in first-seen order."""
+    groups: dict[bytes, list[int]] = {}
+    for k, d in enumerate(demos):
+        groups.setdefault(np.round(_single_obstacle_points(d), 6).tobytes(), []).append(k)
+    return list(groups.values())
+
+
+#: Closed-loop rows (:func:`closed_loop_rows`) come from this many unrolls per setting, at quantiles of
+#: its demonstrations' durations: the unrolls of neighbouring durations nearly coincide.
+CLOSED_LOOP_UNROLLS = 3
+
+
+def closed_loop_rows(primitive: Primitive, demos: Sequence[Demonstration], data: TrainingData, model: Any, *,
+                     stride: int = 1, post: PostProcessing | None = None, fade_aware: bool = False,
+                     unrolls: int = CLOSED_LOOP_UNROLLS) -> tuple[NDArray, NDArray]:
+    """Training rows from the model's own closed-loop unrolls, labelled by the demonstrations (DAgger).
+
+    A net trained only on demonstrated states meets other states when it drives the DMP: from the
+    very first step, since the unroll starts at rest at the baseline start while a trimmed
+    demonstration is already moving, and more and more as small errors compound (Ross, Gordon &
+    Bagnell, AISTATS 2011). Here each setting (the demonstrations that share an obstacle) is unrolled
+    as the experiments score it (baseline start and goal, its obstacle, ``model`` in the loop, ``post``)
+    for ``unrolls`` of its demonstrations' durations, and the state the unroll reaches at each step is
+    labelled with the mean of the setting's C_t targets at the same phase (normalised time). Driven by
+    exactly those labels the DMP would follow the mean demonstration, its error decaying with the DMP's
+    own spring-damper. ``fade_aware`` labels with :func:`fade_compensated` targets.
+
+    ``data`` must hold every sample of ``demos`` (no stride). Features use the unroll's state one step
+    earlier, as the unroll computes them. Returns the extra (features, targets), every ``stride``-th step.
+    """
+    from .planning import rollout
+
+    frame = primitive.frame
+    post = post or PostProcessing()
+    xs, ys = [], []
+    for group in _setting_groups(demos):
+        rows = [np.flatnonzero(data.demo_index == k) for k in group]
+        group = [k for k, r in zip(group, rows, strict=True) if r.size >= 2]
+        rows = [r for r in rows if r.size >= 2]
+        if not group:
+            continue
+        all_durations = np.array([float(demos[k].duration) for k in group])
+        durations = np.unique(np.quantile(all_durations, np.linspace(0.0, 1.0, max(1, int(unrolls)))))
+        ro = rollout(primitive, starts=np.broadcast_to(primitive.start, (durations.size, 3)),
+                     goals=np.broadcast_to(primitive.goal, (durations.size, 3)), durations=durations,
+                     obstacle_points=[_single_obstacle_points(demos[group[0]])], model=model, post=post)
+        cloud = data.clouds[group[0]]
+        for s, duration in enumerate(durations):
+            n = int(ro.n_steps[s])
+            if n < 2:
+                continue
+            # Row i of a demo holds its target at sample i + 1 (the one-step shift): phase (i + 1) / m.
+            phase = np.arange(1, n) / (n - 1)
+            label = np.zeros((n - 1, data.targets.shape[1]))
+            for r in rows:
+                phase_demo = np.arange(1, r.size + 1) / r.size
+                label += np.stack([np.interp(phase, phase_demo, data.targets[r, j])
+                                   for j in range(data.targets.shape[1])], axis=1)
+            label /= len(rows)
+            p = frame.points_to_local(ro.positions[s, :n])
+            v = frame.vectors_to_local(ro.velocities[s, :n])
+            if fade_aware:
+                label = fade_compensated(label, p[:-1, 0], float(cloud[:, 0].max()), post)
+            take = slice(0, n - 1, int(stride))
+            xs.append(obstacle_features(p[:-1][take], v[:-1][take], cloud, float(duration)))
+            ys.append(label[take])
+    if not xs:
+        return np.empty((0, data.features.shape[1])), np.empty((0, data.targets.shape[1]))
+    return np.concatenate(xs), np.concatenate(ys)
+
+
 def _data_summary(baseline: Sequence[Demonstration], demos: Sequence[Demonstration], data: TrainingData) -> dict:
     return {
         "n_baseline_demos": len(baseline), "n_demos": len(demos), "n_samples": data.n,
@@ -216,6 +309,9 @@ def train_from_demonstrations(
     augment_size: float = 0.0,
     row_stride: int = 1,
     target_goal: str = "unroll",
+    closed_loop_rounds: int = 0,
+    fade_aware: bool = False,
+    post: PostProcessing | None = None,
     **train_options: Any,
 ) -> ModelArtifact:
     """Train a coupling model from demonstrations and wrap it as an artifact.
@@ -247,6 +343,17 @@ def train_from_demonstrations(
             at 300 Hz are nearly identical; a stride keeps large multi-setting sets affordable).
         target_goal: the goal filter's start in the C_t targets, ``"unroll"`` (g0 = the demo's first
             position, as the unroll) or ``"reference"`` (continuity at t = 0); see :func:`coupling_targets`.
+        closed_loop_rounds: at most this many rounds of closed-loop data aggregation
+            (:func:`closed_loop_rows`, DAgger): the net is unrolled on the training settings, the states
+            it reaches are added with the demonstrations' mean labels (every ``row_stride``-th step),
+            and training continues from the current net on all rows. With ``select="closed_loop"`` a
+            round runs only while :func:`closed_loop_check` fails (each round's net is a candidate);
+            with ``"first"`` all rounds run. 0 = the paper's procedure.
+        fade_aware: fit the network to :func:`fade_compensated` targets, so that after the
+            post-processing's fade the unrolled coupling equals the demonstrated one (the reported
+            NMSE is then that of the faded output against C_t). False = the paper's targets.
+        post: the post-processing the model will be unrolled with (stored in the artifact; used by
+            ``fade_aware`` and the closed-loop steps); default the paper's.
         train_options: passed to the trainer (e.g. ``max_epochs``, ``restarts``).
     """
     if algorithm not in ("nn", "nn-adam", "rai2014"):
@@ -257,8 +364,12 @@ def train_from_demonstrations(
         raise ValueError(f"candidates must be >= 1, got {candidates}")
     if int(row_stride) < 1:
         raise ValueError(f"row_stride must be >= 1, got {row_stride}")
+    if int(closed_loop_rounds) < 0:
+        raise ValueError(f"closed_loop_rounds must be >= 0, got {closed_loop_rounds}")
     primitive = primitive or baseline_primitive(baseline_demos)
+    post = post or PostProcessing()
     data = training_data(primitive, demos, goal_init=target_goal)
+    full_data = data
     if row_stride > 1:
         keep = np.arange(0, data.n, int(row_stride))
         data = TrainingData(features=data.features[keep], targets=data.targets[keep], p=data.p[keep],
@@ -279,14 +390,26 @@ def train_from_demonstrations(
         if callable(progress):
             progress(1.0, {"stage": "done"})
     else:
-        from .training.nn import train_coupling_network
+        from .metrics import nmse as nmse_per_axis
+        from .training.nn import split_indices, train_coupling_network
 
-        X, Y = data.features, data.targets
+        o_max = np.array([c[:, 0].max() for c in data.clouds])[data.demo_index]
+        fade_rows = post.fade(data.p[:, 0], o_max) if fade_aware else np.ones(data.n)
+        X = data.features
+        Y = fade_compensated(data.targets, data.p[:, 0], o_max, post) if fade_aware else data.targets
+        test_fraction = float(train_options.pop("test_fraction", 0.2))
+        # One hold-out of the demonstrated rows for every training below; a noisy copy of a row goes
+        # with it (a copy of a test row in the fit set would leak it), closed-loop rows are fit rows.
+        held_out = split_indices(data.n, (1.0 - test_fraction, test_fraction), np.random.default_rng([seed, 0]))[1]
+        test_rows = held_out
         if augment:
             xa, ya = augment_states(primitive, demos, data, copies=augment, position_std=augment_std[0],
                                     velocity_std=augment_std[1], seed=seed, stiffness=augment_stiffness,
                                     size_jitter=augment_size)
+            if fade_aware:  # at the unperturbed state: the noise (~1 cm) barely moves the fade
+                ya = fade_compensated(ya, np.tile(data.p[:, 0], int(augment)), np.tile(o_max, int(augment)), post)
             X, Y = np.concatenate([X, xa]), np.concatenate([Y, ya])
+            test_rows = np.concatenate([held_out + c * data.n for c in range(int(augment) + 1)])
         n_cand = 1 if select == "first" else int(candidates)
         best: tuple[tuple, Any, dict[str, Any] | None, int] | None = None
         checks: list[dict[str, Any]] = []
@@ -296,37 +419,52 @@ def train_from_demonstrations(
             if callable(progress) and n_cand > 1:
                 def prog(frac: float, info: dict[str, Any], j: int = j) -> None:
                     progress(min(1.0, (j + frac) / n_cand), {**info, "candidate": j})
-            result = train_coupling_network(X, Y, seed=cand_seed,
-                                            algorithm="adam" if algorithm == "nn-adam" else "lm",
-                                            progress=prog, cancel=cancel, **train_options)
+            trainer = "adam" if algorithm == "nn-adam" else "lm"
+            result = train_coupling_network(X, Y, seed=cand_seed, algorithm=trainer, progress=prog, cancel=cancel,
+                                            test_index=test_rows, **train_options)
+            Xr, Yr = X, Y
+            check = None
+            for rnd in range(int(closed_loop_rounds) + 1):
+                if rnd > 0:
+                    xc, yc = closed_loop_rows(primitive, demos, full_data, result.coupling(), stride=row_stride,
+                                              post=post, fade_aware=fade_aware)
+                    Xr, Yr = np.concatenate([Xr, xc]), np.concatenate([Yr, yc])
+                    result = train_coupling_network(Xr, Yr, seed=cand_seed, algorithm=trainer, progress=prog,
+                                                    cancel=cancel, initial=result.params, test_index=test_rows,
+                                                    **{**train_options, "restarts": 1})
+                if select == "first":
+                    continue
+                check = closed_loop_check(primitive, demos, result.coupling(), clearance_margin=clearance_margin,
+                                          goal_tolerance=goal_tolerance, post=post)
+                checks.append({"seed": cand_seed, "round": rnd,
+                               **{k: v for k, v in check.items() if k != "per_setting"}})
+                key = (not check["passed"], check["n_failed"], -check["clearance_min"])
+                if best is None or key < best[0]:
+                    best = (key, result, check, cand_seed)
+                if check["passed"]:
+                    break
             if select == "first":
                 best = ((), result, None, cand_seed)
                 break
-            check = closed_loop_check(primitive, demos, result.coupling(), clearance_margin=clearance_margin,
-                                      goal_tolerance=goal_tolerance)
-            checks.append({"seed": cand_seed, **{k: v for k, v in check.items() if k != "per_setting"}})
-            key = (not check["passed"], check["n_failed"], -check["clearance_min"])
-            if best is None or key < best[0]:
-                best = (key, result, check, cand_seed)
-            if check["passed"]:
+            if check is not None and check["passed"]:
                 break
         assert best is not None
         _, result, check, kept_seed = best
         model = result.coupling()
         s = result.summary()
-        metrics = {"nmse_train": s["nmse_train"], "nmse_test": s["nmse_test"], "accepted": s["accepted"]}
-        if augment:
-            # The trainer's split mixes clean and noisy rows: report NMSE on the clean rows of each part.
-            from .metrics import nmse as nmse_per_axis
-
-            n0 = data.n
+        metrics: dict[str, Any] = {"nmse_train": s["nmse_train"], "nmse_test": s["nmse_test"], "accepted": s["accepted"]}
+        if augment or closed_loop_rounds or fade_aware:
+            # The trainer's split mixes demonstrated and extra rows, and with fade_aware its targets are
+            # not C_t: report the NMSE of the coupling the unroll gets (the faded output) against C_t on
+            # the demonstrated rows of each part.
             for part, idx in (("train", result.train_index), ("test", result.test_index)):
-                clean = idx[idx < n0]
-                metrics[f"nmse_{part}"] = nmse_per_axis(result.params.forward(data.features[clean]),
-                                                        data.targets[clean]).tolist()
-            metrics["nmse_augmented"] = {"train": s["nmse_train"], "test": s["nmse_test"]}
+                clean = idx[idx < data.n]
+                pred = result.params.forward(data.features[clean]) * fade_rows[clean, None]
+                metrics[f"nmse_{part}"] = nmse_per_axis(pred, data.targets[clean]).tolist()
+            metrics["nmse_trainer"] = {"train": s["nmse_train"], "test": s["nmse_test"]}
         training = {"algorithm": algorithm, "seed": seed, "data": summary, "result": s, "select": select,
-                    "target_goal": target_goal,
+                    "target_goal": target_goal, "fade_aware": bool(fade_aware),
+                    "closed_loop_rounds": int(closed_loop_rounds),
                     "augment": {"copies": int(augment), "std": list(map(float, augment_std)),
                                 "stiffness": float(augment_stiffness), "size_jitter": float(augment_size)}}
         if check is not None:
@@ -334,11 +472,12 @@ def train_from_demonstrations(
             training["closed_loop_candidates"] = checks
             training["kept_seed"] = kept_seed
     return ModelArtifact.from_model(name or f"{algorithm}-seed{seed}", model, primitive, training=training,
-                                    metrics=metrics)
+                                    metrics=metrics, post_processing=post)
 
 
 def closed_loop_check(primitive: Primitive, demos: Sequence[Demonstration], model: Any, *,
-                      clearance_margin: float = 0.005, goal_tolerance: float = 0.02) -> dict[str, Any]:
+                      clearance_margin: float = 0.005, goal_tolerance: float = 0.02,
+                      post: PostProcessing | None = None) -> dict[str, Any]:
     """Unroll ``model`` in closed loop on the settings of ``demos`` (training data only).
 
     Per setting (the distinct obstacles among the demos): one unroll from the baseline start to its
@@ -368,7 +507,7 @@ def closed_loop_check(primitive: Primitive, demos: Sequence[Demonstration], mode
             dur = np.array([float(d.duration) for d in group])
             ro = rollout(primitive, starts=np.broadcast_to(primitive.start, (dur.size, 3)),
                          goals=np.broadcast_to(primitive.goal, (dur.size, 3)), durations=dur,
-                         obstacle_points=[pts], model=model)
+                         obstacle_points=[pts], model=model, post=post)
             valid = np.arange(ro.positions.shape[1])[None, :] < ro.n_steps[:, None]
             clear = np.where(valid, ob.signed_distance(ro.positions), np.inf).min()
             c, r = virtual_sphere(pts)

@@ -40,6 +40,15 @@ class PostProcessing:
     def to_dict(self) -> dict:
         return asdict(self)
 
+    def fade(self, p_x: NDArray[np.float64], o_max: NDArray[np.float64] | float) -> NDArray[np.float64]:
+        """The factor step 2 multiplies the coupling term by at local x positions ``p_x`` (1 before the
+        obstacle's largest x ``o_max``; all ones when the step is off)."""
+        p_x = np.asarray(p_x, dtype=float)
+        if not self.fade_past_obstacle:
+            return np.ones_like(p_x)
+        past = np.maximum(p_x - o_max, 0.0)
+        return np.exp(-self.fade_gain * past * past)
+
     def apply(self, ct: NDArray[np.float64], p: NDArray[np.float64], obstacle_points: NDArray[np.float64],
               goal: NDArray[np.float64]) -> NDArray[np.float64]:
         """Post-process coupling terms in place and return them.
@@ -58,8 +67,7 @@ class PostProcessing:
         if self.zero_x:
             ct[:, 0] = 0.0
         if self.fade_past_obstacle:
-            past = np.maximum(p[:, 0] - o_max, 0.0)
-            ct *= np.exp(-self.fade_gain * past * past)[:, None]
+            ct *= self.fade(p[:, 0], o_max)[:, None]
         if self.drop_beyond_goal:
             gx = np.asarray(goal)[..., 0]
             ct[np.broadcast_to(gx < o_min, (ct.shape[0],))] = 0.0

@@ -15,8 +15,9 @@ demonstrations that look like them, without any DMP or coupling model:
   < under), and the cheapest is kept - so low or on-path spheres and cubes are passed over, the
   tall cylinder around its side, obstacles beside the path on the far side and obstacles above the
   path underneath. Each demo then draws its own margin (3-7 cm) and the detour size is solved
-  (bisection) so the *preprocessed* demo clears the surface by that margin; an obstacle the
-  baseline path already clears by the margin causes no detour;
+  (bisection) so the *preprocessed* demo clears the surface by that margin, and the obstacle's
+  virtual sphere (the paper's hit metric) by 1 cm; an obstacle the baseline path already clears so
+  causes no detour;
 * per-demo variation: duration +-10 %, endpoints (3 mm), margin, bow, still periods before and after
   the movement; isotropic marker noise (0.5 mm) at the capture rate (120 Hz); then the reference
   preprocessing (:mod:`reactive_dmp.demos.preprocess`: 1.5 cm trim, 300 Hz, Butterworth, gradients).
@@ -43,6 +44,7 @@ from scipy.interpolate import make_interp_spline
 from scipy.optimize import brentq
 
 from ..frames import LocalFrame, matrix_to_quat_wxyz
+from ..metrics import virtual_sphere
 from ..obstacles import Box, Cylinder, Obstacle, Sphere
 from ..paper_setup import AUTHORS_GOAL, AUTHORS_START, AUTHORS_TAU  # the paper's mean start, goal, duration
 from .preprocess import CONTROL_RATE_HZ, TRIM_THRESHOLD_M, preprocess_arrays
@@ -101,6 +103,12 @@ class DemonstratorConfig:
         rate_hz: output (control) rate, Hz.
         min_clearance: hard lower bound on the clearance of every avoidance demo, m.
         nominal_margin: margin used to choose a setting's detour direction, m.
+        virtual_sphere_margin: every avoidance demo also stays this far outside the obstacle's virtual
+            sphere (REFERENCE §8: centre = mean of its points, radius = their mean distance), m. The
+            paper counts a hit when a path enters that sphere and its human demonstrations score none
+            (Table I); passing a tall cylinder a few cm from its surface would enter it (r = 6.6 cm
+            around a 2.5 cm radius), so the demonstrator gives such obstacles the wider berth the
+            paper's demonstrators did.
     """
 
     start: tuple[float, float, float] = tuple(AUTHORS_START.tolist())  # type: ignore[assignment]
@@ -117,6 +125,7 @@ class DemonstratorConfig:
     rate_hz: float = CONTROL_RATE_HZ
     min_clearance: float = 0.01
     nominal_margin: float = 0.05
+    virtual_sphere_margin: float = 0.01
     trim_threshold: float = TRIM_THRESHOLD_M
     trim_window: int = 1
 
@@ -307,21 +316,35 @@ class _Reach:
         return np.linspace(0.0, self.T, 160)
 
 
-def _clearance(obstacle: Obstacle, p: NDArray[np.float64]) -> float:
-    return float(np.min(obstacle.signed_distance(p)))
+class _KeepOut:
+    """What a demo must clear: the obstacle's surface by the target, and its virtual sphere by
+    ``sphere_margin``, as one number: ``clearance(p) >= target`` holds exactly when both do."""
+
+    def __init__(self, obstacle: Obstacle, sphere_margin: float):
+        self.obstacle = obstacle
+        self.sphere_margin = float(sphere_margin)
+        self.center, self.radius = virtual_sphere(obstacle.points())
+
+    def clearance(self, p: NDArray[np.float64], target: float) -> float:
+        surface = float(np.min(self.obstacle.signed_distance(p)))
+        sphere = float(np.min(np.linalg.norm(p - self.center, axis=-1))) - self.radius
+        return min(surface, sphere - self.sphere_margin + target)
+
+    def surface(self, p: NDArray[np.float64]) -> float:
+        return float(np.min(self.obstacle.signed_distance(p)))
 
 
-def _solve_detour(reach: _Reach, obstacle: Obstacle, target: float, h_max: float = 0.5) -> float | None:
+def _solve_detour(reach: _Reach, keep_out: _KeepOut, target: float, h_max: float = 0.5) -> float | None:
     """Smallest h (m, to 0.5 mm) with clearance >= target on the noise-free reach; None if h_max fails."""
     grid = reach.check_grid()
-    if _clearance(obstacle, reach.positions(0.0, grid)) >= target:
+    if keep_out.clearance(reach.positions(0.0, grid), target) >= target:
         return 0.0
-    if _clearance(obstacle, reach.positions(h_max, grid)) < target:
+    if keep_out.clearance(reach.positions(h_max, grid), target) < target:
         return None
     lo, hi = 0.0, h_max
     while hi - lo > 5e-4:
         mid = 0.5 * (lo + hi)
-        if _clearance(obstacle, reach.positions(mid, grid)) >= target:
+        if keep_out.clearance(reach.positions(mid, grid), target) >= target:
             hi = mid
         else:
             lo = mid
@@ -342,7 +365,7 @@ def _local_direction(angle_deg: float) -> NDArray[np.float64]:
     return np.array([0.0, np.sin(a), np.cos(a)])
 
 
-def _choose_direction(obstacle: Obstacle, cfg: DemonstratorConfig, sigma0: float) -> tuple[float, dict[str, float]]:
+def _choose_direction(keep_out: _KeepOut, cfg: DemonstratorConfig, sigma0: float) -> tuple[float, dict[str, float]]:
     """The setting's detour direction (angle from local up towards local +y, deg) and each direction's cost."""
     frame = cfg.frame
     nominal = _DemoDraw(np.asarray(cfg.start), np.asarray(cfg.goal), cfg.duration, 0.0, 0.0, np.asarray(cfg.bow),
@@ -350,7 +373,7 @@ def _choose_direction(obstacle: Obstacle, cfg: DemonstratorConfig, sigma0: float
     costs: dict[str, float] = {}
     for ang in _DIRECTIONS_DEG:
         reach = _Reach(nominal, frame, sigma0, frame.vectors_to_world(_local_direction(float(ang))), cfg.trim_threshold)
-        h = _solve_detour(reach, obstacle, cfg.nominal_margin)
+        h = _solve_detour(reach, keep_out, cfg.nominal_margin)
         costs[str(int(ang))] = float("inf") if h is None else h * _direction_cost(float(ang))
     best = min(costs, key=lambda k: (costs[k], int(k)))
     return float(best), costs
@@ -411,7 +434,7 @@ def generate_baseline(seed: int = 0, n_demos: int = 21, *, config: DemonstratorC
         draw = _draw(_demo_rng(seed, 0, 0, k), cfg)
         reach = _Reach(draw, frame, None, np.zeros(3), cfg.trim_threshold)
         t, p, v, a = _final_demo(reach, 0.0, cfg)
-        meta = {"generator": "synthetic/1", "seed": int(seed), "demo": k + 1, "category": "baseline",
+        meta = {"generator": "synthetic/2", "seed": int(seed), "demo": k + 1, "category": "baseline",
                 "duration_drawn_s": draw.duration, "bow_local_yz_m": draw.bow.tolist()}
         demos.append(_demo_record(t, p, v, a, [], "baseline", f"baseline_{k + 1}", meta, cfg))
     return demos
@@ -430,7 +453,8 @@ def generate_setting(shape: str, index: int, seed: int = 0, n_demos: int = 15, *
     shape = _canonical(shape)
     name = str(setting_number(shape, index)) if setting is None else str(setting)
     obstacle, template, sigma0 = _setting_obstacle(shape, index, seed, cfg)
-    angle, costs = _choose_direction(obstacle, cfg, sigma0)
+    keep_out = _KeepOut(obstacle, cfg.virtual_sphere_margin)
+    angle, costs = _choose_direction(keep_out, cfg, sigma0)
     direction = cfg.frame.vectors_to_world(_local_direction(angle))
     demos = []
     for k in range(n_demos):
@@ -440,21 +464,21 @@ def generate_setting(shape: str, index: int, seed: int = 0, n_demos: int = 15, *
         clearance = -np.inf
         h: float | None = 0.0
         for _ in range(12):
-            h = _solve_detour(reach, obstacle, target)
+            h = _solve_detour(reach, keep_out, target)
             if h is None:
                 break
             t, p, v, a = _final_demo(reach, h, cfg)
-            clearance = _clearance(obstacle, p)
+            clearance = keep_out.clearance(p, draw.margin)
             if clearance >= draw.margin - 0.002 and clearance > cfg.min_clearance:
                 break
             target += (draw.margin - clearance) + 0.001
         if h is None or clearance <= cfg.min_clearance:
             raise RuntimeError(f"setting {name} ({shape}, template {index}) demo {k + 1}: no detour clears the "
                                f"obstacle by {draw.margin:.3f} m (best {clearance:.3f} m)")
-        meta = {"generator": "synthetic/1", "seed": int(seed), "demo": k + 1, "shape": shape,
+        meta = {"generator": "synthetic/2", "seed": int(seed), "demo": k + 1, "shape": shape,
                 "template_index": int(index), "category": template.category,
                 "detour_direction_deg": angle, "detour_m": float(h), "margin_m": float(draw.margin),
-                "clearance_m": float(clearance), "duration_drawn_s": draw.duration}
+                "clearance_m": keep_out.surface(p), "duration_drawn_s": draw.duration}
         demos.append(_demo_record(t, p, v, a, [obstacle], name, f"{name}_{k + 1}", meta, cfg))
     return demos
 
@@ -469,7 +493,7 @@ def generate_dataset(seed: int = 0, shapes: tuple[str, ...] = SHAPES, n_settings
         for i in range(n_settings):
             demos += generate_setting(shape, i, seed, n_demos, setting=str(setting_number(shape, i, n_settings)),
                                       config=cfg)
-    meta = {"generator": "reactive_dmp.demos.synthetic/1", "seed": int(seed), "shapes": [_canonical(s) for s in shapes],
+    meta = {"generator": "reactive_dmp.demos.synthetic/2", "seed": int(seed), "shapes": [_canonical(s) for s in shapes],
             "n_settings": int(n_settings), "n_demos": int(n_demos), "n_baseline": int(n_baseline),
             "start": list(cfg.start), "goal": list(cfg.goal), "duration_s": cfg.duration,
             "rate_hz": cfg.rate_hz, "capture_hz": cfg.capture_hz}

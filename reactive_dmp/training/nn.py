@@ -170,6 +170,8 @@ def train_coupling_network(
     num_threads: int | None = 1,
     lm_config: LMConfig | None = None,
     adam_config: AdamConfig | None = None,
+    initial: MinMaxMLP | None = None,
+    test_index: ArrayLike | None = None,
 ) -> TrainingResult:
     """Train the coupling network on features ``X`` and targets ``Y`` (module docstring: procedure).
 
@@ -195,6 +197,12 @@ def train_coupling_network(
             machine one thread was as fast as two when idle and ~7x faster under load (4.5 s vs
             32 s for one 7400-row LM training), and keeps results independent of the core count.
         lm_config, adam_config: optimiser settings beyond the defaults.
+        initial: a network to continue from (warm start): its scalings are kept (inputs outside its
+            range simply map beyond [-1, 1]; targets beyond its output range are clipped to it, as a
+            bounded output cannot reach them) and the first restart starts from its weights; later
+            restarts draw fresh weights. Its layer sizes must match ``hidden`` and the data.
+        test_index: the rows to hold out as the test set, instead of the seeded ``test_fraction``
+            split (so a caller that trains in rounds on growing data keeps one test set).
 
     Raises:
         ValueError: bad shapes, non-finite values, fewer than 10 samples, bad options.
@@ -220,20 +228,35 @@ def train_coupling_network(
     restarts, max_epochs = int(restarts), int(max_epochs)
     layout = Layout((X.shape[1], *[int(h) for h in hidden], n_out), output_activation)
 
-    fit_idx, test_idx = split_indices(X.shape[0], (1.0 - test_fraction, test_fraction),
-                                      np.random.default_rng([seed, 0]))
+    if test_index is None:
+        fit_idx, test_idx = split_indices(X.shape[0], (1.0 - test_fraction, test_fraction),
+                                          np.random.default_rng([seed, 0]))
+    else:
+        test_idx = np.unique(np.asarray(test_index, dtype=np.int64))
+        if test_idx.size == 0 or test_idx[0] < 0 or test_idx[-1] >= X.shape[0]:
+            raise ValueError(f"test_index must name 1 or more rows in [0, {X.shape[0]}), got {test_idx.size} rows "
+                             f"in [{test_idx.min(initial=0)}, {test_idx.max(initial=0)}]")
+        fit_idx = np.setdiff1d(np.arange(X.shape[0]), test_idx)
     x_fit, y_fit = X[fit_idx], Y[fit_idx]
     x_test, y_test = X[test_idx], Y[test_idx]
     if x_fit.shape[0] < 3:
         raise ValueError(f"only {x_fit.shape[0]} samples left for training after the hold-out")
-    scaler = MinMaxMLP.from_minmax(
-        [np.zeros((h2, h1)) for h1, h2 in zip(layout.layer_sizes[:-1], layout.layer_sizes[1:], strict=True)],
-        [np.zeros(h) for h in layout.layer_sizes[1:]],
-        x_fit.min(axis=0), x_fit.max(axis=0), y_fit.min(axis=0), y_fit.max(axis=0),
-        output_activation=output_activation,
-    )
+    if initial is not None:
+        if tuple(initial.layer_sizes) != layout.layer_sizes or initial.output_activation != output_activation:
+            raise ValueError(f"initial network {tuple(initial.layer_sizes)} ({initial.output_activation}) does not "
+                             f"match the requested {layout.layer_sizes} ({output_activation})")
+        scaler = initial
+    else:
+        scaler = MinMaxMLP.from_minmax(
+            [np.zeros((h2, h1)) for h1, h2 in zip(layout.layer_sizes[:-1], layout.layer_sizes[1:], strict=True)],
+            [np.zeros(h) for h in layout.layer_sizes[1:]],
+            x_fit.min(axis=0), x_fit.max(axis=0), y_fit.min(axis=0), y_fit.max(axis=0),
+            output_activation=output_activation,
+        )
     xs_fit = (x_fit - scaler.x_offset) * scaler.x_gain + scaler.x_ymin
     ys_fit = (y_fit - scaler.y_offset) * scaler.y_gain + scaler.y_ymin
+    if initial is not None and output_activation == "tanh":
+        ys_fit = np.clip(ys_fit, -1.0, 1.0)
 
     bar = None
     callback: ProgressCallback | None = None
@@ -258,6 +281,8 @@ def train_coupling_network(
                 rng = np.random.default_rng([seed, 1, r])
                 tr, va, te = split_indices(xs_fit.shape[0], (0.70, 0.15, 0.15), rng)
                 theta0 = init_theta(layout, rng, init)
+                if r == 0 and initial is not None:
+                    theta0 = layout.pack(initial.weights, initial.biases)
 
                 def on_epoch(epoch: int, info: dict[str, Any], r: int = r) -> None:
                     if cancel is not None and cancel():
