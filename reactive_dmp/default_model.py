@@ -18,8 +18,8 @@ from .demos.synthetic import generate_baseline, generate_setting
 from .learning import baseline_primitive, evaluate_unseen, train_from_demonstrations
 
 DEFAULT_RECIPE: dict[str, Any] = {
-    "seed": 0, "shapes": ("sphere", "cube", "cylinder"), "n_settings": 40, "n_demos": 4, "row_stride": 3,
-    "augment": 1, "candidates": 2, "max_epochs": 300, "restarts": 1,
+    "seed": 0, "shapes": ("sphere", "cube", "cylinder"), "n_settings": 40, "n_demos": 15, "row_stride": "auto",
+    "augment": 0, "candidates": 1, "closed_loop_rounds": 3, "max_epochs": 300, "restarts": 1,
 }
 
 
@@ -34,6 +34,7 @@ def build_default_model(out: str | Path, *, progress: bool = True, **overrides: 
     art = train_from_demonstrations(base, demos, seed=recipe["seed"], primitive=primitive, progress=progress,
                                     name="default-synthetic-nn", row_stride=recipe["row_stride"],
                                     augment=recipe["augment"], candidates=recipe["candidates"],
+                                    closed_loop_rounds=recipe["closed_loop_rounds"],
                                     max_epochs=recipe["max_epochs"], restarts=recipe["restarts"])
     art.metrics["unseen"] = evaluate_unseen(art)
     art.training["recipe"] = {k: list(v) if isinstance(v, tuple) else v for k, v in recipe.items()}

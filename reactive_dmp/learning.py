@@ -252,7 +252,8 @@ def closed_loop_rows(primitive: Primitive, demos: Sequence[Demonstration], data:
         if not group:
             continue
         all_durations = np.array([float(demos[k].duration) for k in group])
-        durations = np.unique(np.quantile(all_durations, np.linspace(0.0, 1.0, max(1, int(unrolls)))))
+        levels = np.linspace(0.0, 1.0, int(unrolls)) if int(unrolls) > 1 else np.array([0.5])
+        durations = np.unique(np.quantile(all_durations, levels))
         ro = rollout(primitive, starts=np.broadcast_to(primitive.start, (durations.size, 3)),
                      goals=np.broadcast_to(primitive.goal, (durations.size, 3)), durations=durations,
                      obstacle_points=[_single_obstacle_points(demos[group[0]])], model=model, post=post)
@@ -281,6 +282,14 @@ def closed_loop_rows(primitive: Primitive, demos: Sequence[Demonstration], data:
     return np.concatenate(xs), np.concatenate(ys)
 
 
+def auto_row_stride(n_samples: int) -> int:
+    """The row stride ``train_from_demonstrations`` uses by default: every 3rd sample (100 Hz at the
+    control rate: one setting's 15 demonstrations give ~2,400 rows, enough for the 603 weights without
+    over-fitting), coarser as the data grow so at most ~25,000 rows reach the trainer (a multi-setting
+    set of 40 settings: every 12th)."""
+    return max(3, -(-int(n_samples) // 25_000))
+
+
 def _data_summary(baseline: Sequence[Demonstration], demos: Sequence[Demonstration], data: TrainingData) -> dict:
     return {
         "n_baseline_demos": len(baseline), "n_demos": len(demos), "n_samples": data.n,
@@ -300,17 +309,17 @@ def train_from_demonstrations(
     cancel: Callable[[], bool] | None = None,
     primitive: Primitive | None = None,
     select: str = "closed_loop",
-    candidates: int = 3,
+    candidates: int = 2,
     clearance_margin: float = 0.005,
     goal_tolerance: float = 0.02,
-    augment: int = 2,
+    augment: int = 0,
     augment_std: tuple[float, float] = (0.01, 0.05),
     augment_stiffness: float = 1.0,
     augment_size: float = 0.0,
-    row_stride: int = 1,
+    row_stride: int | str = "auto",
     target_goal: str = "unroll",
-    closed_loop_rounds: int = 0,
-    fade_aware: bool = False,
+    closed_loop_rounds: int = 3,
+    fade_aware: bool = True,
     post: PostProcessing | None = None,
     **train_options: Any,
 ) -> ModelArtifact:
@@ -340,7 +349,8 @@ def train_from_demonstrations(
         augment_size: relative half-range of the obstacle-size jitter of the noisy rows
             (:func:`augment_states` ``size_jitter``); 0 = none.
         row_stride: train on every ``row_stride``-th sample of each demonstration (neighbouring samples
-            at 300 Hz are nearly identical; a stride keeps large multi-setting sets affordable).
+            at 300 Hz are nearly identical; a stride keeps large multi-setting sets affordable), or
+            ``"auto"`` (:func:`auto_row_stride`).
         target_goal: the goal filter's start in the C_t targets, ``"unroll"`` (g0 = the demo's first
             position, as the unroll) or ``"reference"`` (continuity at t = 0); see :func:`coupling_targets`.
         closed_loop_rounds: at most this many rounds of closed-loop data aggregation
@@ -362,20 +372,21 @@ def train_from_demonstrations(
         raise ValueError(f"select must be 'first' or 'closed_loop', got {select!r}")
     if int(candidates) < 1:
         raise ValueError(f"candidates must be >= 1, got {candidates}")
-    if int(row_stride) < 1:
-        raise ValueError(f"row_stride must be >= 1, got {row_stride}")
+    if row_stride != "auto" and (isinstance(row_stride, str) or int(row_stride) < 1):
+        raise ValueError(f"row_stride must be 'auto' or an integer >= 1, got {row_stride!r}")
     if int(closed_loop_rounds) < 0:
         raise ValueError(f"closed_loop_rounds must be >= 0, got {closed_loop_rounds}")
     primitive = primitive or baseline_primitive(baseline_demos)
     post = post or PostProcessing()
     data = training_data(primitive, demos, goal_init=target_goal)
     full_data = data
+    row_stride = auto_row_stride(data.n) if row_stride == "auto" else int(row_stride)
     if row_stride > 1:
         keep = np.arange(0, data.n, int(row_stride))
         data = TrainingData(features=data.features[keep], targets=data.targets[keep], p=data.p[keep],
                             v=data.v[keep], clouds=data.clouds, duration=data.duration[keep],
                             demo_index=data.demo_index[keep])
-    summary = _data_summary(baseline_demos, demos, data)
+    summary = {**_data_summary(baseline_demos, demos, data), "row_stride": row_stride}
     if algorithm == "rai2014":
         from .training.rai2014 import fit_rai2014
 

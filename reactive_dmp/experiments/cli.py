@@ -14,7 +14,7 @@ def _run(args: argparse.Namespace) -> int:
                            n_demos=args.demos, n_baseline=args.baseline, rai2014=not args.no_rai2014)
     if args.max_epochs:
         cfg.train_options["max_epochs"] = args.max_epochs
-    for key in ("augment", "candidates", "row_stride"):
+    for key in ("augment", "candidates", "row_stride", "closed_loop_rounds"):
         if getattr(args, key) is not None:
             cfg.train_options[key] = getattr(args, key)
     real = Path(args.real_data) if args.real_data else None
@@ -36,8 +36,10 @@ def register_cli(sub: argparse._SubParsersAction) -> None:
     exp.add_argument("--shapes", nargs="+", default=["sphere", "cube", "cylinder"])
     exp.add_argument("--max-epochs", type=int, default=0, help="cap LM epochs (0 = the paper's 1000)")
     exp.add_argument("--no-rai2014", action="store_true", help="skip the Rai-2014 baseline")
-    exp.add_argument("--augment", type=int, help="input-noise copies of the training rows (learning default 2)")
-    exp.add_argument("--candidates", type=int, help="closed-loop model selection: trainings at most (default 3)")
-    exp.add_argument("--row-stride", type=int, help="train on every k-th sample (default 1)")
+    exp.add_argument("--augment", type=int, help="input-noise copies of the training rows (learning default 0)")
+    exp.add_argument("--candidates", type=int, help="closed-loop model selection: seeds at most (default 2)")
+    exp.add_argument("--row-stride", type=int, help="train on every k-th sample (default: auto, 3 per setting)")
+    exp.add_argument("--closed-loop-rounds", type=int,
+                     help="closed-loop (DAgger) rounds at most, 0 = the paper's training (default 3)")
     exp.add_argument("--real-data", help="authors' data folder (gsutanto_dmp_learn_obs_avoid) for the 823 samples")
     exp.set_defaults(func=_run)

@@ -57,9 +57,9 @@ class ExperimentConfig:
     n_baseline: int = 21
     train_options: dict[str, Any] = field(default_factory=dict)
     # Multi-setting sets are 40x larger and the paper reports NMSE 0.15-0.2 there, so its per-setting
-    # acceptance rule (NMSE < 0.1, up to 5 restarts) would only burn restarts: one training, and every
-    # third sample (neighbouring samples at 300 Hz are nearly identical).
-    multi_setting_options: dict[str, Any] = field(default_factory=lambda: {"restarts": 1, "row_stride": 3})
+    # acceptance rule (NMSE < 0.1, up to 5 restarts) would only burn restarts: one training (the
+    # learning defaults thin the rows to ~25,000, see reactive_dmp.learning.auto_row_stride).
+    multi_setting_options: dict[str, Any] = field(default_factory=lambda: {"restarts": 1})
     rai2014: bool = True
     all_shapes_model: bool = True
 

@@ -170,12 +170,14 @@ def jacobian_into(layout: Layout, theta: NDArray[np.float64], x: NDArray[np.floa
     return y
 
 
-def gauss_newton(layout: Layout, theta: NDArray[np.float64], x: NDArray[np.float64], y: NDArray[np.float64]
-                 ) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
+def gauss_newton(layout: Layout, theta: NDArray[np.float64], x: NDArray[np.float64], y: NDArray[np.float64],
+                 *, single: bool = False) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
     """``J^T J`` (P, P), ``J^T r`` (P,) and the sum of squared residuals ``r = y_hat - y`` on (x, y).
 
     Computed block by block from Kronecker factors (module docstring), never forming J. (Batched
-    ``matmul`` and ``take`` are used over einsum / fancy indexing: 3-10x faster here.)
+    ``matmul`` and ``take`` are used over einsum / fancy indexing: 3-10x faster here.) ``single``:
+    the ``J^T J`` products run in float32 (relative error ~1e-7 in ``J^T J``, which LM only uses to
+    propose steps: each step is still accepted on the float64 loss); ``J^T r`` stays float64.
     """
     yhat, acts, gs = _sensitivities(layout, theta, x)
     r = yhat - y
@@ -185,26 +187,30 @@ def gauss_newton(layout: Layout, theta: NDArray[np.float64], x: NDArray[np.float
     jtr = np.empty(p)
     offs = layout.offsets
     nl = layout.n_layers
+    dtype = np.float32 if single else np.float64
     gts = [np.ascontiguousarray(g.transpose(0, 2, 1)) for g in gs]  # (N, out_l, m)
+    gts_k = [g.astype(dtype, copy=False) for g in gts]
+    gs_k = [g.astype(dtype, copy=False) for g in gs]
+    acts_k = [a.astype(dtype, copy=False) for a in acts]
     for li in range(nl):
         s0, e0 = offs[li]
-        gl, al = gs[li], acts[li]
+        gl, al = gs_k[li], acts_k[li]
         ol, cl = gl.shape[2], al.shape[1]
         # J^T r block: sum_n kron(sum_j r_nj g_l[n, j], a_l[n]).
-        jtr[s0:e0] = (np.matmul(gts[li], r[:, :, None])[:, :, 0].T @ al).ravel()
+        jtr[s0:e0] = (np.matmul(gts[li], r[:, :, None])[:, :, 0].T @ acts[li]).ravel()
         # Diagonal block from the upper triangles of S_n and T_n.
         iu, ju, pos = layout.tri_index(ol)
         ic, jc, posc = layout.tri_index(cl)
-        s_tri = np.matmul(gts[li], gl).reshape(n, ol * ol).take(iu * ol + ju, axis=1)
+        s_tri = np.matmul(gts_k[li], gl).reshape(n, ol * ol).take(iu * ol + ju, axis=1)
         t_tri = al.take(ic, axis=1) * al.take(jc, axis=1)
         r_tri = s_tri.T @ t_tri
         blk = r_tri[pos[:, :, None, None], posc[None, None, :, :]]  # (ol, ol, cl, cl)
         jtj[s0:e0, s0:e0] = blk.transpose(0, 2, 1, 3).reshape(ol * cl, ol * cl)
         for mi in range(li + 1, nl):
             s1, e1 = offs[mi]
-            gm, am = gs[mi], acts[mi]
+            gm, am = gs_k[mi], acts_k[mi]
             om, cm = gm.shape[2], am.shape[1]
-            s_full = np.matmul(gts[li], gm).reshape(n, ol * om)
+            s_full = np.matmul(gts_k[li], gm).reshape(n, ol * om)
             t_full = (al[:, :, None] * am[:, None, :]).reshape(n, cl * cm)
             rr = (s_full.T @ t_full).reshape(ol, om, cl, cm).transpose(0, 2, 1, 3).reshape(ol * cl, om * cm)
             jtj[s0:e0, s1:e1] = rr

@@ -52,6 +52,9 @@ class LMConfig:
     goal: float = 0.0
     #: ``"kron"`` (Kronecker-factored J^T J, default) or ``"explicit"`` (build J, then J^T J).
     jacobian: str = "kron"
+    #: Form the Kronecker-factored J^T J in float32 (~1.7x faster; steps are still accepted on the
+    #: float64 loss, so it only changes which steps are proposed, by ~1e-6 relative).
+    float32_jtj: bool = True
 
 
 @dataclass
@@ -77,7 +80,7 @@ def _mse(layout: Layout, theta: NDArray, x: NDArray, y: NDArray) -> float:
 
 
 def _normal_equations(layout: Layout, theta: NDArray, x: NDArray, y: NDArray,
-                      jacobian: str) -> tuple[NDArray, NDArray, float]:
+                      jacobian: str, single: bool = False) -> tuple[NDArray, NDArray, float]:
     """``J^T J`` (P, P), ``J^T r`` (P,) and the MSE on (x, y), accumulated over sample chunks."""
     p = layout.n_params
     n = x.shape[0]
@@ -90,7 +93,7 @@ def _normal_equations(layout: Layout, theta: NDArray, x: NDArray, y: NDArray,
     for s in range(0, n, size):
         e = min(n, s + size)
         if buf is None:
-            a, b, c = gauss_newton(layout, theta, x[s:e], y[s:e])
+            a, b, c = gauss_newton(layout, theta, x[s:e], y[s:e], single=single)
         else:
             jb = buf[: e - s]
             r = (jacobian_into(layout, theta, x[s:e], jb) - y[s:e]).reshape(-1)
@@ -135,7 +138,7 @@ def train_lm(
     mu = cfg.mu
     eye = np.eye(p)
 
-    jtj, jtr, perf = _normal_equations(layout, theta, x_train, y_train, cfg.jacobian)
+    jtj, jtr, perf = _normal_equations(layout, theta, x_train, y_train, cfg.jacobian, cfg.float32_jtj)
     vperf = _mse(layout, theta, x_val, y_val)
     best_theta, best_vperf, val_fail = theta.copy(), vperf, 0
     hist.train_mse.append(perf)
@@ -176,7 +179,7 @@ def train_lm(
                 break
             mu *= cfg.mu_inc
         if accepted:
-            jtj, jtr, perf = _normal_equations(layout, theta, x_train, y_train, cfg.jacobian)
+            jtj, jtr, perf = _normal_equations(layout, theta, x_train, y_train, cfg.jacobian, cfg.float32_jtj)
             vperf = _mse(layout, theta, x_val, y_val)
         if vperf < best_vperf:
             best_theta, best_vperf, val_fail, hist.best_epoch = theta.copy(), vperf, 0, epoch

@@ -67,14 +67,22 @@ def test_gauss_newton_matches_explicit_jacobian() -> None:
     np.testing.assert_allclose(jtr, j2.T @ r, atol=1e-10 * np.abs(jtr).max())
     assert np.isclose(sse, r @ r)
     assert np.array_equal(jtj, jtj.T)
+    # float32 products (LMConfig.float32_jtj): J^T J to ~1e-6 relative, J^T r and the SSE exact
+    j32, r32, s32 = gauss_newton(layout, theta, x, y, single=True)
+    np.testing.assert_allclose(j32, jtj, atol=1e-5 * np.abs(jtj).max())
+    np.testing.assert_array_equal(r32, jtr)
+    assert s32 == sse
 
 
 def test_lm_kron_and_explicit_agree_and_descend() -> None:
     layout, theta, x, y = _setup(n=400, seed=1)
     y = np.tanh(x[:, :3] * 1.5 - x[:, 3:6] * x[:, 6:9])  # learnable target
     args = (layout, theta, x[:280], y[:280], x[280:340], y[280:340], x[340:], y[340:])
-    ta, ha = train_lm(*args, config=LMConfig(max_epochs=5, max_fail=100))
+    ta, ha = train_lm(*args, config=LMConfig(max_epochs=5, max_fail=100, float32_jtj=False))
     tb, hb = train_lm(*args, config=LMConfig(max_epochs=5, max_fail=100, jacobian="explicit"))
     np.testing.assert_allclose(ha.train_mse, hb.train_mse, rtol=1e-6)
     np.testing.assert_allclose(ta, tb, atol=1e-6)
     assert ha.train_mse[-1] < 0.5 * ha.train_mse[0] and ha.epochs == 5 and ha.stop_reason == "max_epochs"
+    # The default float32 J^T J proposes nearly the same steps.
+    tc, hc = train_lm(*args, config=LMConfig(max_epochs=5, max_fail=100))
+    np.testing.assert_allclose(hc.train_mse, ha.train_mse, rtol=1e-3)

@@ -1,0 +1,143 @@
+"""Closed-loop data aggregation (DAgger rounds), fade-aware targets and the trainer's warm start.
+
+The paper's procedure fits the net to demonstrated states only; in closed loop the DMP starts at rest
+where the trimmed demonstrations are already moving, and the net meets states it never saw. These
+tests check the pieces that fix that, on small data so they run in seconds.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from reactive_dmp.demos.synthetic import generate_baseline, generate_setting
+from reactive_dmp.learning import (
+    auto_row_stride,
+    baseline_primitive,
+    closed_loop_check,
+    closed_loop_rows,
+    fade_compensated,
+    train_from_demonstrations,
+    training_data,
+)
+from reactive_dmp.planning import rollout
+from reactive_dmp.postprocess import PostProcessing
+from reactive_dmp.training import train_coupling_network
+
+
+@pytest.fixture(scope="module")
+def primitive():
+    return baseline_primitive(generate_baseline(seed=0, n_demos=5))
+
+
+@pytest.fixture(scope="module")
+def cube_above():
+    demos = generate_setting("cube", 2, seed=0, n_demos=6)  # template 2: above the path, the cube intersects it
+    assert demos[0].meta["category"] == "above"
+    return demos
+
+
+def test_closed_loop_rows_follow_the_unroll_and_carry_the_mean_demo_labels(primitive, cube_above):
+    data = training_data(primitive, cube_above)
+    x, y = closed_loop_rows(primitive, cube_above, data, None, stride=1, unrolls=1)
+    # One unroll (the median duration) without coupling: its states, and the mean C_t at each phase.
+    dur = float(np.median([d.duration for d in cube_above]))
+    ro = rollout(primitive, durations=[dur], obstacle_points=[cube_above[0].obstacles[0].points()])
+    n = int(ro.n_steps[0])
+    assert x.shape == (n - 1, 17) and y.shape == (n - 1, 3)
+    # Features 1-3 are o_c - p for the unroll's states (shifted one step), not the demonstrations'.
+    o_c = primitive.frame.points_to_local(cube_above[0].obstacles[0].points()).mean(axis=0)
+    np.testing.assert_allclose(x[:, :3], o_c - ro.positions_local[0, : n - 1], atol=1e-9)
+    # The label at the last phase is the mean of the demonstrations' last targets.
+    last = [data.targets[np.flatnonzero(data.demo_index == k)[-1]] for k in range(len(cube_above))]
+    np.testing.assert_allclose(y[-1], np.mean(last, axis=0), atol=1e-9)
+    # Mid-movement the mean label pushes over the cube (local +z), as every demonstration does.
+    assert y[(n - 1) // 4, 2] > 0.0
+
+
+def test_closed_loop_rows_with_a_stride_and_several_unrolls(primitive, cube_above):
+    data = training_data(primitive, cube_above)
+    x1, _ = closed_loop_rows(primitive, cube_above, data, None, stride=1, unrolls=3)
+    x4, y4 = closed_loop_rows(primitive, cube_above, data, None, stride=4, unrolls=3)
+    assert x4.shape[0] == y4.shape[0]
+    assert x1.shape[0] / 4 - 3 <= x4.shape[0] <= x1.shape[0] / 4 + 3
+
+
+def test_fade_compensated_targets_survive_the_fade():
+    post = PostProcessing()
+    rng = np.random.default_rng(0)
+    targets = rng.standard_normal((50, 3))
+    p_x = np.linspace(-0.2, 0.4, 50)
+    o_max = 0.1
+    raw = fade_compensated(targets, p_x, o_max, post)
+    faded = raw * post.fade(p_x, o_max)[:, None]
+    kept = post.fade(p_x, o_max) >= 0.1  # where the fade is not below the floor, the unroll gets C_t back
+    np.testing.assert_allclose(faded[kept], targets[kept], rtol=1e-12)
+    np.testing.assert_array_equal(raw[p_x <= o_max], targets[p_x <= o_max])  # before the obstacle: unchanged
+    assert np.all(np.abs(raw) >= np.abs(targets) - 1e-15)
+    assert np.all(np.abs(raw) <= 10.0 * np.abs(targets) + 1e-12)  # capped at 1 / MIN_FADE
+    off = PostProcessing(fade_past_obstacle=False)
+    np.testing.assert_array_equal(fade_compensated(targets, p_x, o_max, off), targets)
+
+
+def test_post_processing_fade_matches_apply():
+    post = PostProcessing(zero_x=False, drop_beyond_goal=False)
+    rng = np.random.default_rng(1)
+    ct = rng.standard_normal((20, 3))
+    p = np.column_stack([np.linspace(0.0, 0.6, 20), np.zeros(20), np.zeros(20)])
+    pts = np.array([[0.2, 0.0, 0.0], [0.25, 0.01, 0.0]])
+    out = post.apply(ct.copy(), p, pts, np.array([0.7, 0.0, 0.0]))
+    np.testing.assert_allclose(out, ct * post.fade(p[:, 0], 0.25)[:, None], rtol=1e-12)
+
+
+def test_dagger_rounds_fix_the_paper_nets_closed_loop_failure(primitive, cube_above):
+    """The paper's procedure alone (no rounds) leaves this net failing the closed-loop check; rounds of
+    closed-loop data make it clear the cube and reach the goal, with the NMSE still small."""
+    kw = {"max_epochs": 200, "restarts": 1, "num_threads": 1, "candidates": 1}
+    paper = train_from_demonstrations([], cube_above, seed=0, primitive=primitive, closed_loop_rounds=0,
+                                      fade_aware=False, **kw)
+    ours = train_from_demonstrations([], cube_above, seed=0, primitive=primitive, closed_loop_rounds=3, **kw)
+    before = closed_loop_check(primitive, cube_above, paper.coupling_model())
+    after = closed_loop_check(primitive, cube_above, ours.coupling_model())
+    assert not before["passed"], before
+    assert after["passed"], after
+    assert after["clearance_min"] > 0.01 and after["goal_max"] <= 0.02
+    rounds = [c["round"] for c in ours.training["closed_loop_candidates"]]
+    assert rounds == list(range(len(rounds))) and rounds[-1] >= 1  # it took at least one round
+    assert max(ours.metrics["nmse_test"][1:]) < 0.2, ours.metrics
+    # The reported NMSE is that of the faded output against C_t on demonstrated rows only.
+    assert "nmse_trainer" in ours.metrics and ours.training["fade_aware"] is True
+
+
+def test_rounds_keep_one_held_out_test_set(primitive, cube_above):
+    art = train_from_demonstrations([], cube_above, seed=0, primitive=primitive, closed_loop_rounds=2,
+                                    select="first", max_epochs=20, restarts=1, num_threads=1)
+    data = training_data(primitive, cube_above)
+    n_rows = art.training["data"]["n_samples"]
+    assert art.training["data"]["row_stride"] == auto_row_stride(data.n) == 3
+    assert art.training["result"]["n_test"] == round(0.2 * n_rows)  # demonstrated rows only
+
+
+def test_auto_row_stride():
+    assert auto_row_stride(7_000) == 3
+    assert auto_row_stride(288_000) == 12
+    assert auto_row_stride(1) == 3
+
+
+def test_trainer_warm_start_and_fixed_test_rows():
+    rng = np.random.default_rng(0)
+    x = rng.uniform(-1, 1, (400, 17))
+    y = np.tanh(x[:, :3] * 0.5 + 0.2 * x[:, 3:6])
+    first = train_coupling_network(x, y, seed=0, restarts=1, max_epochs=30)
+    test = np.arange(0, 400, 5)
+    warm = train_coupling_network(x, y, seed=0, restarts=1, max_epochs=1, initial=first.params, test_index=test)
+    np.testing.assert_array_equal(warm.test_index, test)
+    assert warm.train_index.size == 320 and np.intersect1d(warm.train_index, test).size == 0
+    # Warm start keeps the scalings and starts from the given weights: one epoch is no worse than them.
+    start_mse = np.mean((first.params.forward(x) - y) ** 2)
+    assert np.mean((warm.params.forward(x) - y) ** 2) <= start_mse * 1.05
+    np.testing.assert_array_equal(warm.params.x_gain, first.params.x_gain)
+    with pytest.raises(ValueError, match="does not match"):
+        train_coupling_network(x, y, hidden=(8,), initial=first.params)
+    with pytest.raises(ValueError, match="test_index"):
+        train_coupling_network(x, y, test_index=[400])
