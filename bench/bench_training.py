@@ -4,14 +4,16 @@ Prints hardware and versions, then median (and min) wall times:
 
 1. one LM training (one restart, full ``trainlm`` schedule) on ~7400 rows: the authors' 823 real
    samples repeated 9x with 1% noise (a per-setting dataset is ~15 demos x ~500 samples), with the
-   Kronecker-factored ``J^T J`` (default) and with the explicit Jacobian (the "before");
+   Kronecker-factored ``J^T J`` (default: float32 products), the same in float64 and the explicit Jacobian
+   (the two "before" paths);
 2. the per-epoch cost pieces: ``J^T J`` kron vs explicit, Jacobian via ``torch.func.vmap(jacrev)``,
    one ``scipy.optimize.least_squares(method="lm")`` iteration (why LM is hand-written);
 3. one Rai-2014 fit (features + pruning + ARD per axis) on 7500 synthetic states;
 4. end to end, as ``reactive-dmp experiment`` trains (``reactive_dmp.learning.train_from_demonstrations``
    with the harness's options, synthetic demonstrations): one per-setting model (15 demos of one
    sphere setting; median over settings) and one multi-setting model (all 40 sphere settings);
-   targets <= 2 s and <= 60 s (issue 3).
+   targets <= 2 s and <= 60 s (issue 3). The per-setting figure is the median over one setting of each
+   of the 7 categories.
 
 Run: ``python bench/bench_training.py [--repeats 5]``, or through the suite (``python -m bench --only
 training``: :func:`run` returns the figures, :data:`TARGETS` the goals). Timings on a shared 2-core VM
@@ -77,9 +79,11 @@ def run(quick: bool = False, repeats: int = 5) -> dict[str, float]:
 
     X, Y = _dataset()
     print(f"\n1. LM training, {X.shape[0]} rows (80% fit set, trainlm 70/15/15 of it), 1 restart, seed 0")
-    for jac in ("kron", "explicit"):
-        med, mn, r = _times(lambda jac=jac: train_coupling_network(X, Y, seed=0, restarts=1,
-                                                                   lm_config=LMConfig(jacobian=jac)), reps)
+    # kron = the default (float32 J^T J products); kron-f64 and explicit are the earlier paths ("before").
+    variants = {"kron": LMConfig(), "kron-f64": LMConfig(float32_jtj=False), "explicit": LMConfig(jacobian="explicit")}
+    for jac, lm_cfg in variants.items():
+        med, mn, r = _times(lambda lm_cfg=lm_cfg: train_coupling_network(X, Y, seed=0, restarts=1, lm_config=lm_cfg),
+                            reps)
         print(f"   jacobian={jac:8s}: median {med:.2f} s, min {mn:.2f} s; {r.epochs} epochs ({r.stop_reason}), "
               f"{med / max(r.epochs, 1) * 1e3:.0f} ms/epoch; NMSE train {np.round(r.nmse_train, 3)} "
               f"test {np.round(r.nmse_test, 3)}")
@@ -96,9 +100,12 @@ def run(quick: bool = False, repeats: int = 5) -> dict[str, float]:
     xs, ys = rng.uniform(-1, 1, (n, 17)), rng.uniform(-1, 1, (n, 3))
     jbuf = np.empty((n, 3, layout.n_params))
     print(f"\n2. per-epoch pieces, {n} training rows, {layout.n_params} parameters")
-    med, mn, _ = _times(lambda: gauss_newton(layout, theta, xs, ys), 3 * reps)
-    print(f"   J^T J kron (no Jacobian):          median {med * 1e3:.1f} ms, min {mn * 1e3:.1f} ms")
+    med, mn, _ = _times(lambda: gauss_newton(layout, theta, xs, ys, single=True), 3 * reps)
+    print(f"   J^T J kron, float32 products:      median {med * 1e3:.1f} ms, min {mn * 1e3:.1f} ms")
     figures["jtj_kron_ms"] = med * 1e3
+    med, mn, _ = _times(lambda: gauss_newton(layout, theta, xs, ys), 3 * reps)
+    print(f"   J^T J kron, float64:               median {med * 1e3:.1f} ms, min {mn * 1e3:.1f} ms")
+    figures["jtj_kron_f64_ms"] = med * 1e3
 
     def explicit():
         jacobian_into(layout, theta, xs, jbuf)
@@ -125,7 +132,8 @@ def _end_to_end(figures: dict[str, float], quick: bool) -> None:
     from reactive_dmp.training import TrainingCancelled
 
     cfg = ExperimentConfig()
-    n_per, n_multi, n_demos = (2, 4, 5) if quick else (3, cfg.n_settings, cfg.n_demos)
+    # 7 = one setting of each category (on path, beside, above, below, near start, near goal, far).
+    n_per, n_multi, n_demos = (2, 4, 5) if quick else (7, cfg.n_settings, cfg.n_demos)
     print(f"\n4. end to end (train_from_demonstrations, the experiment harness's options): per-setting models on "
           f"{n_per} sphere settings x {n_demos} demos; one multi-setting model on {n_multi} settings; each "
           f"stopped at {PER_SETTING_CAP_S:g} s / {MULTI_SETTING_CAP_S:g} s (then reported as that, a lower bound)")

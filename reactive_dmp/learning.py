@@ -5,6 +5,20 @@ avoidance demonstrations -> C_t targets in the baseline's local frame with each 
 -> features with the one-step shift (the features of sample i use the demo's state at sample i-1,
 as the unroll computes C_t from the previous step's state) -> a coupling model (the neural network,
 or the Rai-2014 baseline) -> a :class:`ModelArtifact`.
+
+Where the network training goes beyond the paper (each switchable in :func:`train_from_demonstrations`;
+``closed_loop_rounds=0, fade_aware=False, select="first", row_stride=1`` is the paper's procedure):
+
+* **Closed-loop data aggregation** (:func:`closed_loop_rows`, DAgger): the paper's net, fitted to
+  demonstrated states only, fails in closed loop on most synthetic settings (it starts at rest where
+  the demos are already moving, and errors compound); rounds of unroll -> label the reached states
+  with the demonstrations' C_t at the same phase -> continue training fix that.
+* **Fade-aware targets** (:func:`fade_compensated`): the safety post-processing fades the coupling
+  past the obstacle; fitting the raw output to C_t divided by that fade gives the unroll the
+  demonstrated coupling back, so it returns to the goal on time.
+* **Closed-loop selection** (:func:`closed_loop_check`): rounds stop once the net's unrolls on the
+  training settings clear the obstacles and reach the goal; otherwise the best round of up to
+  ``candidates`` seeds is kept.
 """
 
 from __future__ import annotations
