@@ -238,7 +238,7 @@ CLOSED_LOOP_UNROLLS = 3
 
 def closed_loop_rows(primitive: Primitive, demos: Sequence[Demonstration], data: TrainingData, model: Any, *,
                      stride: int = 1, post: PostProcessing | None = None, fade_aware: bool = False,
-                     unrolls: int = CLOSED_LOOP_UNROLLS) -> tuple[NDArray, NDArray]:
+                     unrolls: int = CLOSED_LOOP_UNROLLS, jitter: float = 0.0) -> tuple[NDArray, NDArray]:
     """Training rows from the model's own closed-loop unrolls, labelled by the demonstrations (DAgger).
 
     A net trained only on demonstrated states meets other states when it drives the DMP: from the
@@ -251,7 +251,9 @@ def closed_loop_rows(primitive: Primitive, demos: Sequence[Demonstration], data:
     exactly those labels the DMP would follow the mean demonstration, its error decaying with the DMP's
     own spring-damper. ``fade_aware`` labels with :func:`fade_compensated` targets.
 
-    ``data`` must hold every sample of ``demos`` (no stride). Features use the unroll's state one step
+    ``jitter`` > 0 (m) adds, per setting, unrolls at the median duration with the obstacle moved by that
+    much along local +-y and +-z, labelled as the unmoved setting (the net learns to keep a setting's
+    avoidance when the obstacle is a little off). ``data`` must hold every sample of ``demos`` (no stride). Features use the unroll's state one step
     earlier, as the unroll computes them. Returns the extra (features, targets), every ``stride``-th step.
     """
     from .planning import rollout
@@ -267,12 +269,18 @@ def closed_loop_rows(primitive: Primitive, demos: Sequence[Demonstration], data:
             continue
         all_durations = np.array([float(demos[k].duration) for k in group])
         levels = np.linspace(0.0, 1.0, int(unrolls)) if int(unrolls) > 1 else np.array([0.5])
-        durations = np.unique(np.quantile(all_durations, levels))
-        ro = rollout(primitive, starts=np.broadcast_to(primitive.start, (durations.size, 3)),
-                     goals=np.broadcast_to(primitive.goal, (durations.size, 3)), durations=durations,
-                     obstacle_points=[_single_obstacle_points(demos[group[0]])], model=model, post=post)
-        cloud = data.clouds[group[0]]
-        for s, duration in enumerate(durations):
+        scenes = [(float(d), np.zeros(3)) for d in np.unique(np.quantile(all_durations, levels))]
+        if jitter > 0:
+            median = float(np.median(all_durations))
+            scenes += [(median, np.array([0.0, sy, sz]) * jitter) for sy, sz in ((1, 0), (-1, 0), (0, 1), (0, -1))]
+        pts_world = _single_obstacle_points(demos[group[0]])
+        clouds_world = np.stack([pts_world + frame.vectors_to_world(shift) for _, shift in scenes])
+        ro = rollout(primitive, starts=np.broadcast_to(primitive.start, (len(scenes), 3)),
+                     goals=np.broadcast_to(primitive.goal, (len(scenes), 3)),
+                     durations=np.array([d for d, _ in scenes]), obstacle_points=[clouds_world], model=model,
+                     post=post)
+        for s, (duration, shift) in enumerate(scenes):
+            cloud = data.clouds[group[0]] + shift
             n = int(ro.n_steps[s])
             if n < 2:
                 continue
@@ -335,6 +343,7 @@ def train_from_demonstrations(
     closed_loop_rounds: int = 3,
     fade_aware: bool = True,
     post: PostProcessing | None = None,
+    closed_loop_jitter: float = 0.0,
     **train_options: Any,
 ) -> ModelArtifact:
     """Train a coupling model from demonstrations and wrap it as an artifact.
@@ -367,6 +376,10 @@ def train_from_demonstrations(
             ``"auto"`` (:func:`auto_row_stride`).
         target_goal: the goal filter's start in the C_t targets, ``"unroll"`` (g0 = the demo's first
             position, as the unroll) or ``"reference"`` (continuity at t = 0); see :func:`coupling_targets`.
+        closed_loop_jitter: also unroll each setting with its obstacle moved this far (m) along local
+            +-y and +-z, labelled like the unmoved one (:func:`closed_loop_rows` ``jitter``); 0 = off.
+            Measured on the 63 unseen spheres (seeds 0 and 1, 1.5 cm): fewer hits for the sphere and
+            cube models, more for the cylinder's, so it is off by default.
         closed_loop_rounds: at most this many rounds of closed-loop data aggregation
             (:func:`closed_loop_rows`, DAgger): the net is unrolled on the training settings, the states
             it reaches are added with the demonstrations' mean labels (every ``row_stride``-th step),
@@ -452,7 +465,7 @@ def train_from_demonstrations(
             for rnd in range(int(closed_loop_rounds) + 1):
                 if rnd > 0:
                     xc, yc = closed_loop_rows(primitive, demos, full_data, result.coupling(), stride=row_stride,
-                                              post=post, fade_aware=fade_aware)
+                                              post=post, fade_aware=fade_aware, jitter=closed_loop_jitter)
                     Xr, Yr = np.concatenate([Xr, xc]), np.concatenate([Yr, yc])
                     result = train_coupling_network(Xr, Yr, seed=cand_seed, algorithm=trainer, progress=prog,
                                                     cancel=cancel, initial=result.params, test_index=test_rows,

@@ -174,8 +174,8 @@ def setting_templates(shape: str, length: float | None = None) -> list[SettingTe
     hw, hz = _half_extents(shape)
     on_path = [SettingTemplate("on_path", f * L, y, z) for f, y, z in zip(
         (0.30, 0.38, 0.46, 0.54, 0.62, 0.70, 0.42, 0.58),
-        (0.0, 0.01, -0.01, 0.005, -0.005, 0.0, 0.015, -0.015),
-        (0.0, -0.01, 0.01, 0.0, 0.015, -0.015, 0.0, 0.005), strict=True)]
+        (0.0, 0.015, -0.015, 0.01, -0.01, 0.0, 0.025, -0.025),
+        (0.0, -0.02, 0.02, 0.0, 0.025, -0.025, 0.0, 0.01), strict=True)]
     beside = [SettingTemplate("beside", f * L, s * (hw + g), 0.0) for f, s, g in zip(
         (0.35, 0.45, 0.55, 0.65, 0.40, 0.50, 0.60, 0.50),
         (1, -1, 1, -1, -1, 1, -1, 1),

@@ -141,3 +141,17 @@ def test_trainer_warm_start_and_fixed_test_rows():
         train_coupling_network(x, y, hidden=(8,), initial=first.params)
     with pytest.raises(ValueError, match="test_index"):
         train_coupling_network(x, y, test_index=[400])
+
+
+def test_closed_loop_rows_jitter_adds_unrolls_with_the_obstacle_moved(primitive, cube_above):
+    data = training_data(primitive, cube_above)
+    x0, y0 = closed_loop_rows(primitive, cube_above, data, None, unrolls=1)
+    xj, yj = closed_loop_rows(primitive, cube_above, data, None, unrolls=1, jitter=0.02)
+    n = x0.shape[0]
+    assert xj.shape[0] == 5 * n  # the median-duration unroll, then 4 with the obstacle moved
+    np.testing.assert_allclose(xj[:n], x0)
+    # Without coupling the unroll is the same; the centroid features see the obstacle moved by 2 cm.
+    np.testing.assert_allclose(xj[n:2 * n, 1] - x0[:, 1], 0.02, atol=1e-9)  # +y
+    np.testing.assert_allclose(xj[3 * n:4 * n, 2] - x0[:, 2], 0.02, atol=1e-9)  # +z
+    for k in range(5):  # the labels are the unmoved setting's
+        np.testing.assert_allclose(yj[k * n:(k + 1) * n], y0)
