@@ -239,6 +239,27 @@ def print_table(results: dict[str, Any]) -> None:
             print("  ".join("-" * w for w in widths))
 
 
+def merge_results(json_path: Path, results: dict[str, Any]) -> dict[str, Any]:
+    """The benches of an earlier ``results.json`` that this run did not repeat, then this run's, in
+    registry order; each kept entry carries the ``run`` (commit, date, command) it came from."""
+    if not json_path.exists():
+        return results
+    old = json.loads(json_path.read_text())
+    prev_env = old.get("environment", {})
+    merged: dict[str, Any] = {}
+    for name in [*REGISTRY, *old.get("benchmarks", {})]:
+        if name in merged:
+            continue
+        if name in results:
+            merged[name] = results[name]
+        elif name in old.get("benchmarks", {}):
+            entry = dict(old["benchmarks"][name])
+            entry.setdefault("run", {"commit": prev_env.get("git_commit"), "date_utc": prev_env.get("date_utc"),
+                                     "command": old.get("command")})
+            merged[name] = entry
+    return merged
+
+
 def write_markdown(path: Path, env: dict[str, Any], results: dict[str, Any], command: str) -> None:
     v = env["versions"]
     lines = [
@@ -258,6 +279,7 @@ def write_markdown(path: Path, env: dict[str, Any], results: dict[str, Any], com
         f"- BLAS threads limited to {env['blas_threads']}; mode: "
         + ("quick (smoke, few repeats)" if env["quick"] else "full"),
         "",
+        *_earlier_runs(env, results),
         "Every figure is a median over repeated runs, with its spread (p5/p95, p25/p75 or p99, as named) as",
         "separate figures; ratios are computed from figures measured in the same run. Figure names carry",
         "their units.",
@@ -275,6 +297,16 @@ def write_markdown(path: Path, env: dict[str, Any], results: dict[str, Any], com
     path.write_text("\n".join(lines) + "\n")
 
 
+def _earlier_runs(env: dict[str, Any], results: dict[str, Any]) -> list[str]:
+    """Header lines naming the benches that come from an earlier run (``--merge``)."""
+    older = [(n, e["run"]) for n, e in results.items() if e.get("run", {}).get("commit") not in (None, env["git_commit"])
+             or e.get("run", {}).get("date_utc") not in (None, env["date_utc"])]
+    if not older:
+        return []
+    return ["- from earlier runs (kept by `--merge`; the lines above describe this run only): "
+            + "; ".join(f"{n} (commit {str(r.get('commit'))[:12]}, {r.get('date_utc')})" for n, r in older), ""]
+
+
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="python -m bench", description="Run the benchmark suite.")
     parser.add_argument("--quick", action="store_true", help="fast smoke run (few repeats; seconds per bench)")
@@ -284,6 +316,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                         help="write results.json and BENCHMARKS.md into DIR "
                              "(default: bench/results.json and ./BENCHMARKS.md)")
     parser.add_argument("--strict", action="store_true", help="exit 1 if a target is missed or a bench errors")
+    parser.add_argument("--merge", action="store_true",
+                        help="keep the other benches of the existing results.json (each marked with the run it "
+                             "came from) and replace only those run now")
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["--"]:  # ``reactive-dmp bench -- --quick`` passes the separator through
         argv = argv[1:]
@@ -333,6 +368,10 @@ def main(argv: list[str] | None = None) -> int:
     json_path.parent.mkdir(parents=True, exist_ok=True)
     md_path.parent.mkdir(parents=True, exist_ok=True)
     command = "python -m bench" + "".join(f" {a}" for a in (argv if argv is not None else sys.argv[1:]))
+    for entry in results.values():
+        entry["run"] = {"commit": env["git_commit"], "date_utc": env["date_utc"], "command": command}
+    if args.merge:
+        results = merge_results(json_path, results)
     json_path.write_text(json.dumps({"environment": env, "command": command, "benchmarks": results},
                                     indent=2, allow_nan=True) + "\n")
     write_markdown(md_path, env, results, command)

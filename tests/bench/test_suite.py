@@ -107,3 +107,25 @@ def test_registry_lists_the_suite() -> None:
 def test_leading_separator_is_accepted() -> None:
     args = suite.parse_args(["--", "--quick", "--only", "core,peers"])
     assert args.quick and args.names == ["core", "peers"]
+
+
+def test_merge_keeps_the_other_benches_and_says_which_run_they_come_from(tmp_path: Path) -> None:
+    old = {"environment": {"git_commit": "0123456789abcdef", "date_utc": "2026-01-01 00:00:00 UTC"},
+           "command": "python -m bench",
+           "benchmarks": {"loop": {"status": "ok", "seconds": 1.0, "figures": {"tick_median_us": 42.0},
+                                   "targets": {}},
+                          "core": {"status": "ok", "seconds": 1.0, "figures": {"coupled_step_median_us": -1.0},
+                                   "targets": {}}}}
+    (tmp_path / "results.json").write_text(json.dumps(old))
+    assert bench_main(["--quick", "--only", "core", "--out", str(tmp_path), "--merge"]) == 0
+    data, md = _read(tmp_path)
+    assert set(data["benchmarks"]) == {"core", "loop"}
+    assert data["benchmarks"]["loop"]["figures"] == {"tick_median_us": 42.0}  # kept as it was
+    assert data["benchmarks"]["loop"]["run"]["commit"] == "0123456789abcdef"
+    assert data["benchmarks"]["core"]["figures"]["coupled_step_median_us"] > 0  # replaced by this run
+    assert data["benchmarks"]["core"]["run"]["commit"] == data["environment"]["git_commit"]
+    assert "| loop | tick_median_us | 42.0 |" in md
+    assert "from earlier runs" in md and "loop (commit 0123456789ab, 2026-01-01" in md
+    # Without --merge the file holds this run only.
+    assert bench_main(["--quick", "--only", "core", "--out", str(tmp_path)]) == 0
+    assert list(_read(tmp_path)[0]["benchmarks"]) == ["core"]
