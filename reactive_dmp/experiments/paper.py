@@ -113,6 +113,14 @@ def _table_row(scores: Sequence[dict[str, NDArray]]) -> dict[str, float | int]:
             "clearance_min_m": float(clearance.min()), "true_shape_hits": int(np.sum(clearance <= 0.0))}
 
 
+def _training_summary(art: Any) -> dict[str, Any]:
+    """How a network was trained: row stride, kept seed and each closed-loop round's check."""
+    t = art.training
+    return {"row_stride": t.get("data", {}).get("row_stride"), "kept_seed": t.get("kept_seed"),
+            "rounds": [{k: c.get(k) for k in ("seed", "round", "n_failed", "clearance_min", "d_n_min", "goal_max")}
+                       for c in t.get("closed_loop_candidates", [])]}
+
+
 def _dominant_axis(targets: NDArray[np.float64], demos: Sequence[Demonstration]) -> int | None:
     """The local axis (1 = y, 2 = z) the demonstrations avoid along, or None when they make no detour."""
     detours = [float(d.meta.get("detour_m", d.meta.get("detour", 0.0)) or 0.0) for d in demos]
@@ -148,7 +156,7 @@ def per_setting(dataset: Dataset, primitive: Primitive, cfg: ExperimentConfig, p
         row: dict[str, Any] = {"setting": setting, "shape": demos[0].shape,
                                "category": demos[0].meta.get("category"), "n_samples": data.n,
                                "nn": {"nmse_train": art.metrics["nmse_train"], "nmse_test": art.metrics["nmse_test"],
-                                      "train_s": t_nn}}
+                                      "train_s": t_nn, "training": _training_summary(art)}}
         s_init = score_unrolls(primitive, None, obstacle, durations)
         s_nn = score_unrolls(primitive, art.coupling_model(), obstacle, durations)
         s_demo = score_demos(primitive, demos)
@@ -205,6 +213,7 @@ def multi_setting(dataset: Dataset, primitive: Primitive, cfg: ExperimentConfig,
             "Unrolled": {**_table_row(nn_scores), "nmse_train": art.metrics["nmse_train"],
                          "nmse_test": art.metrics["nmse_test"]},
             "train_s": elapsed, "n_settings": len(settings), "n_demos": len(demos),
+            "training": _training_summary(art),
         }
         out["models"][shape] = art
         if progress:

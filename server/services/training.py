@@ -157,10 +157,13 @@ class TrainingService:
         return self.storage.list_jobs(status=status, offset=offset, limit=limit), self.storage.count_jobs(status=status)
 
     def cancel(self, job_id: int) -> JobRecord:
-        job = self.get(job_id)
-        if job.status in FINAL_STATUSES:
-            raise Conflict(f"job {job_id} is already {job.status}")
+        # Under the lock the dispatcher takes to move a job from queued to running, so a job is either
+        # cancelled while still queued or its worker is told to stop - never cancelled here and then
+        # started anyway (which left a worker training a "cancelled" job and the queue stalled).
         with self._lock:
+            job = self.get(job_id)
+            if job.status in FINAL_STATUSES:
+                raise Conflict(f"job {job_id} is already {job.status}")
             run = self._running
             if run is not None and run.job_id == job_id:
                 run.cancel.set()
@@ -231,10 +234,13 @@ class TrainingService:
         proc = self._ctx.Process(target=run_job, name=f"rdmp-train-{job.id}", daemon=True,
                                  args=(str(self.storage.path), job.id, job.params, q, cancel, primitive_json,
                                        os.getpid()))
-        self.storage.update_job(job.id, status="running", started_at=time.time(), progress=0.0,
-                                info={"stage": "starting worker"})
         run = _Running(job.id, proc, q, cancel)
         with self._lock:
+            current = self.storage.get_job(job.id)
+            if current is None or current.status != "queued":  # cancelled since the dispatcher listed it
+                return
+            self.storage.update_job(job.id, status="running", started_at=time.time(), progress=0.0,
+                                    info={"stage": "starting worker"})
             self._running = run
         proc.start()
         run.thread = threading.Thread(target=self._monitor, args=(run,), name=f"rdmp-train-monitor-{job.id}",
@@ -295,6 +301,9 @@ class TrainingService:
             room = MAX_LOSS_CURVE - len(run.loss)
             if room > 0:
                 run.loss.extend(points[:room])
+            # Each progress message replaces the job's info: keep the worker's pid in it, so a client
+            # can see which process runs the job for as long as it runs, not only until the first epoch.
+            info = {**info, "pid": run.process.pid}
             self.storage.update_job(run.job_id, progress=float(fraction), info=info, loss_curve=run.loss)
             self._notify(run.job_id)
             return False

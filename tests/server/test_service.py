@@ -375,12 +375,13 @@ def test_killed_worker_fails_the_job_and_if_better_keeps_a_better_model(srv: Run
         # generous: on a fresh, loaded CI machine the previous (cancelled) job's worker and the first
         # compilations can hold this one in the queue for a while; what is tested is the kill below
         deadline = time.monotonic() + 180
-        pid = None
-        while pid is None and time.monotonic() < deadline:
-            info = c.get(f"{API}/jobs/{job['id']}").json()
-            pid = info["info"].get("pid") if info["status"] == "running" else None
+        info = c.get(f"{API}/jobs/{job['id']}").json()
+        while not (info["status"] == "running" and info["progress"] > 0) and time.monotonic() < deadline:
             time.sleep(0.05)
-        assert pid is not None, info
+            info = c.get(f"{API}/jobs/{job['id']}").json()
+        # The worker's pid stays in the job's info while it trains (progress updates replace the info).
+        pid = info["info"].get("pid")
+        assert info["status"] == "running" and info["progress"] > 0 and pid is not None, info
         os.kill(pid, signal.SIGKILL)
         final = wait_job(c, job["id"], timeout=30)[-1]
         assert final["status"] == "failed" and "exited with code" in final["error"], final
@@ -458,3 +459,44 @@ def test_degenerate_obstacles(srv: RunningServer) -> None:
         assert r.status_code == 200, r.text
         m = r.json()["scenes"][0]["coupled"]["metrics"]
         assert m["obstacles"][0]["min_normalized_distance"] is None and m["min_clearance"] > 0
+
+
+def test_a_job_cancelled_while_the_dispatcher_starts_it_is_not_started(tmp_path: Path,
+                                                                      authors_artifact_path: Path) -> None:
+    """The dispatcher lists a queued job, then a cancel lands before it launches the worker: the job
+    stays cancelled, no worker trains it, and the next job is not held in the queue behind it."""
+    from reactive_dmp.demos.synthetic import generate_setting
+    from server.services import UploadedFile, build_services
+    from server.services.training import JobParams
+    from server.settings import Settings
+
+    services = build_services(Settings(data_dir=tmp_path, default_model_path=authors_artifact_path, token=TOKEN,
+                                       sim_enabled=False))
+    services.start()
+    try:
+        demos = generate_setting("sphere", 0, seed=0, n_demos=2)
+        services.demonstrations.upload([UploadedFile(f"d{k}.npz", npz_bytes(d)) for k, d in enumerate(demos)])
+        training = services.training
+        original = training._primitive_for
+        cancelled: list[int] = []
+
+        def cancel_first_then_continue(job):  # noqa: ANN001, ANN202 - runs inside _launch, before the claim
+            if not cancelled:
+                cancelled.append(job.id)
+                training.cancel(job.id)
+            return original(job)
+
+        training._primitive_for = cancel_first_then_continue
+        first = training.submit(JobParams(shapes=["sphere"], max_epochs=5000, restarts=5))
+        deadline = time.monotonic() + 30
+        while not cancelled and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert cancelled == [first.id]
+        time.sleep(1.0)  # a dispatcher pass or two
+        assert training.get(first.id).status == "cancelled"
+        assert training.running_job() is None
+        second = training.submit(JobParams(shapes=["sphere"], max_epochs=3, restarts=1, candidates=1))
+        final = training.wait(second.id, timeout=120)
+        assert final.status == "succeeded", final
+    finally:
+        services.close()
