@@ -59,7 +59,9 @@ def scene_model_path(tmp_path_factory: pytest.TempPathFactory, authors_primitive
     return path
 
 
-@pytest.fixture(scope="session")
+# Module scope, not session: an open page keeps chromium's software WebGL rendering at ~80% of a
+# core, which slowed every test after the browser module (and loaded the real-time loop tests).
+@pytest.fixture(scope="module")
 def live(tmp_path_factory: pytest.TempPathFactory, scene_model_path: Path) -> Iterator[RunningServer]:
     """The service with the scene enabled; ``live.scene`` is the running ``ReactiveScene``."""
     srv = start_server(tmp_path_factory.mktemp("scene-data"), scene_model_path, scene_enabled=True,
@@ -74,7 +76,7 @@ def live(tmp_path_factory: pytest.TempPathFactory, scene_model_path: Path) -> It
     srv.stop()
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def browser() -> Iterator[Any]:
     if not CHROMIUM.is_file():
         pytest.skip("Debian's chromium is not installed (apt-get install -y chromium)")
@@ -86,7 +88,7 @@ def browser() -> Iterator[Any]:
         b.close()
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def page(browser: Any, live: RunningServer) -> Iterator[Any]:
     """One page on the scene, connected and rendered (the canvas is there)."""
     pg = browser.new_page(viewport=VIEWPORT)
