@@ -98,9 +98,11 @@ def _train(db_path: str, job_id: int, params: dict[str, Any], queue: Any, cancel
             pending.clear()
 
     options: dict[str, Any] = {}
-    for key in ("max_epochs", "restarts", "candidates", "augment"):
+    for key in ("max_epochs", "restarts", "candidates", "augment", "closed_loop_rounds"):
         if params.get(key) is not None:
             options[key] = int(params[key])
+    if params.get("fade_aware") is not None:
+        options["fade_aware"] = bool(params["fade_aware"])
     if params.get("select") is not None:
         options["select"] = str(params["select"])
     if params.get("algorithm", "nn") != "rai2014":

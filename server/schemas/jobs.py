@@ -27,6 +27,13 @@ class JobCreate(BaseModel):
         default=None, description="network selection of train_from_demonstrations (default: the library's)")
     candidates: int | None = Field(default=None, ge=1, le=20, description="closed-loop selection: max trainings")
     augment: int | None = Field(default=None, ge=0, le=20, description="input-noise copies of the training rows")
+    closed_loop_rounds: int | None = Field(
+        default=None, ge=0, le=10,
+        description="closed-loop data aggregation (DAgger) rounds at most; 0 = the paper's training "
+                    "(default: the library's, 3)")
+    fade_aware: bool | None = Field(
+        default=None, description="fit the network so that its output after the post-processing's fade equals "
+                                  "the demonstrated coupling (default: the library's, on); false = the paper's targets")
     primitive: Literal["auto", "fit", "active"] = Field(
         default="auto", description="fit the baseline from stored baseline demos, take the active model's, "
                                     "or auto (fit when baseline demos exist)")

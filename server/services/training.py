@@ -52,6 +52,8 @@ class JobParams:
     select: str | None = None
     candidates: int | None = None
     augment: int | None = None
+    closed_loop_rounds: int | None = None
+    fade_aware: bool | None = None
 
     def check(self) -> None:
         if self.algorithm not in ALGORITHMS:
@@ -64,6 +66,8 @@ class JobParams:
             value = getattr(self, key)
             if value is not None and int(value) < 1:
                 raise ValueError(f"{key} must be >= 1, got {value}")
+        if self.closed_loop_rounds is not None and int(self.closed_loop_rounds) < 0:
+            raise ValueError(f"closed_loop_rounds must be >= 0, got {self.closed_loop_rounds}")
 
     def to_dict(self) -> dict[str, Any]:
         return dict(self.__dict__)

@@ -495,8 +495,16 @@ def test_a_job_cancelled_while_the_dispatcher_starts_it_is_not_started(tmp_path:
         time.sleep(1.0)  # a dispatcher pass or two
         assert training.get(first.id).status == "cancelled"
         assert training.running_job() is None
-        second = training.submit(JobParams(shapes=["sphere"], max_epochs=3, restarts=1, candidates=1))
+        # The next job runs (not held behind the cancelled one), here with the paper's training:
+        # no closed-loop rounds, targets without the fade compensation.
+        second = training.submit(JobParams(shapes=["sphere"], max_epochs=3, restarts=1, candidates=1,
+                                           closed_loop_rounds=0, fade_aware=False))
         final = training.wait(second.id, timeout=120)
         assert final.status == "succeeded", final
+        trained = services.models.artifact(final.model_id).training
+        assert trained["closed_loop_rounds"] == 0 and trained["fade_aware"] is False
+        assert [c["round"] for c in trained["closed_loop_candidates"]] == [0]
+        with pytest.raises(ValueError, match="closed_loop_rounds"):
+            training.submit(JobParams(shapes=["sphere"], closed_loop_rounds=-1))
     finally:
         services.close()
