@@ -299,8 +299,9 @@ def write_markdown(path: Path, env: dict[str, Any], results: dict[str, Any], com
 
 def _earlier_runs(env: dict[str, Any], results: dict[str, Any]) -> list[str]:
     """Header lines naming the benches that come from an earlier run (``--merge``)."""
-    older = [(n, e["run"]) for n, e in results.items() if e.get("run", {}).get("commit") not in (None, env["git_commit"])
-             or e.get("run", {}).get("date_utc") not in (None, env["date_utc"])]
+    # Every entry carries the run it came from (this run's are stamped before merging): the date tells.
+    older = [(n, e["run"]) for n, e in results.items()
+             if e.get("run", {}).get("date_utc") not in (None, env["date_utc"])]
     if not older:
         return []
     return ["- from earlier runs (kept by `--merge`; the lines above describe this run only): "

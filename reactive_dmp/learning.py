@@ -223,12 +223,19 @@ def augment_states(primitive: Primitive, demos: Sequence[Demonstration], data: T
     return np.concatenate(xs), np.concatenate(ys)
 
 
-def _setting_groups(demos: Sequence[Demonstration]) -> list[list[int]]:
-    """Indices of the demonstrations that share one obstacle (same points), in first-seen order."""
-    groups: dict[bytes, list[int]] = {}
+def _setting_groups(demos: Sequence[Demonstration]) -> dict[str, list[int]]:
+    """The settings of ``demos``: name -> indices of its demonstrations, in first-seen order. One
+    obstacle per setting: demos that share a setting name but not an obstacle (same points) are split
+    into ``"name#0"``, ``"name#1"``, ..."""
+    by_name: dict[str, dict[bytes, list[int]]] = {}
     for k, d in enumerate(demos):
-        groups.setdefault(np.round(_single_obstacle_points(d), 6).tobytes(), []).append(k)
-    return list(groups.values())
+        obstacle = np.round(_single_obstacle_points(d), 6).tobytes()
+        by_name.setdefault(str(d.setting), {}).setdefault(obstacle, []).append(k)
+    groups: dict[str, list[int]] = {}
+    for name, by_obstacle in by_name.items():
+        for n, members in enumerate(by_obstacle.values()):
+            groups[name if len(by_obstacle) == 1 else f"{name}#{n}"] = members
+    return groups
 
 
 #: Closed-loop rows (:func:`closed_loop_rows`) come from this many unrolls per setting, at quantiles of
@@ -253,7 +260,9 @@ def closed_loop_rows(primitive: Primitive, demos: Sequence[Demonstration], data:
 
     ``jitter`` > 0 (m) adds, per setting, unrolls at the median duration with the obstacle moved by that
     much along local +-y and +-z, labelled as the unmoved setting (the net learns to keep a setting's
-    avoidance when the obstacle is a little off). ``data`` must hold every sample of ``demos`` (no stride). Features use the unroll's state one step
+    avoidance when the obstacle is a little off).
+
+    ``data`` must hold every sample of ``demos`` (no stride). Features use the unroll's state one step
     earlier, as the unroll computes them. Returns the extra (features, targets), every ``stride``-th step.
     """
     from .planning import rollout
@@ -261,7 +270,7 @@ def closed_loop_rows(primitive: Primitive, demos: Sequence[Demonstration], data:
     frame = primitive.frame
     post = post or PostProcessing()
     xs, ys = [], []
-    for group in _setting_groups(demos):
+    for group in _setting_groups(demos).values():
         rows = [np.flatnonzero(data.demo_index == k) for k in group]
         group = [k for k, r in zip(group, rows, strict=True) if r.size >= 2]
         rows = [r for r in rows if r.size >= 2]
@@ -490,7 +499,8 @@ def train_from_demonstrations(
         _, result, check, kept_seed = best
         model = result.coupling()
         s = result.summary()
-        metrics: dict[str, Any] = {"nmse_train": s["nmse_train"], "nmse_test": s["nmse_test"], "accepted": s["accepted"]}
+        metrics: dict[str, Any] = {"nmse_train": s["nmse_train"], "nmse_test": s["nmse_test"],
+                                   "accepted": s["accepted"]}
         if augment or closed_loop_rounds or fade_aware:
             # The trainer's split mixes demonstrated and extra rows, and with fade_aware its targets are
             # not C_t: report the NMSE of the coupling the unroll gets (the faded output) against C_t on
@@ -530,30 +540,21 @@ def closed_loop_check(primitive: Primitive, demos: Sequence[Demonstration], mode
     from .metrics import normalized_distance, virtual_sphere
     from .planning import rollout
 
-    groups: dict[str, list[Demonstration]] = {}
-    for d in demos:
-        groups.setdefault(str(d.setting), []).append(d)
     per: dict[str, dict[str, float]] = {}
-    for setting, ds in groups.items():
-        # One obstacle per setting: demos that share a setting name but not an obstacle get split.
-        by_obst: dict[bytes, list[Demonstration]] = {}
-        for d in ds:
-            by_obst.setdefault(np.round(d.obstacles[0].points(), 6).tobytes(), []).append(d)
-        for n, group in enumerate(by_obst.values()):
-            ob = group[0].obstacles[0]
-            pts = ob.points()
-            dur = np.array([float(d.duration) for d in group])
-            ro = rollout(primitive, starts=np.broadcast_to(primitive.start, (dur.size, 3)),
-                         goals=np.broadcast_to(primitive.goal, (dur.size, 3)), durations=dur,
-                         obstacle_points=[pts], model=model, post=post)
-            valid = np.arange(ro.positions.shape[1])[None, :] < ro.n_steps[:, None]
-            clear = np.where(valid, ob.signed_distance(ro.positions), np.inf).min()
-            c, r = virtual_sphere(pts)
-            dn = np.where(valid, normalized_distance(ro.positions, c, r), np.inf).min()
-            goal = float(np.linalg.norm(ro.final_positions() - primitive.goal, axis=1).max())
-            key = setting if len(by_obst) == 1 else f"{setting}#{n}"
-            per[key] = {"clearance": float(clear), "d_n": float(dn), "goal": goal,
-                        "failed": bool(clear <= clearance_margin or dn <= 0.0 or goal > goal_tolerance)}
+    for key, group in _setting_groups(demos).items():
+        ob = demos[group[0]].obstacles[0]
+        pts = ob.points()
+        dur = np.array([float(demos[k].duration) for k in group])
+        ro = rollout(primitive, starts=np.broadcast_to(primitive.start, (dur.size, 3)),
+                     goals=np.broadcast_to(primitive.goal, (dur.size, 3)), durations=dur,
+                     obstacle_points=[pts], model=model, post=post)
+        valid = np.arange(ro.positions.shape[1])[None, :] < ro.n_steps[:, None]
+        clear = np.where(valid, ob.signed_distance(ro.positions), np.inf).min()
+        c, r = virtual_sphere(pts)
+        dn = np.where(valid, normalized_distance(ro.positions, c, r), np.inf).min()
+        goal = float(np.linalg.norm(ro.final_positions() - primitive.goal, axis=1).max())
+        per[key] = {"clearance": float(clear), "d_n": float(dn), "goal": goal,
+                    "failed": bool(clear <= clearance_margin or dn <= 0.0 or goal > goal_tolerance)}
     n_failed = sum(v["failed"] for v in per.values())
     return {"passed": n_failed == 0, "n_failed": int(n_failed),
             "clearance_min": float(min(v["clearance"] for v in per.values())),

@@ -326,9 +326,8 @@ class _KeepOut:
         self.center, self.radius = virtual_sphere(obstacle.points())
 
     def clearance(self, p: NDArray[np.float64], target: float) -> float:
-        surface = float(np.min(self.obstacle.signed_distance(p)))
         sphere = float(np.min(np.linalg.norm(p - self.center, axis=-1))) - self.radius
-        return min(surface, sphere - self.sphere_margin + target)
+        return min(self.surface(p), sphere - self.sphere_margin + target)
 
     def surface(self, p: NDArray[np.float64]) -> float:
         return float(np.min(self.obstacle.signed_distance(p)))
