@@ -106,7 +106,9 @@ def _train(db_path: str, job_id: int, params: dict[str, Any], queue: Any, cancel
     if params.get("select") is not None:
         options["select"] = str(params["select"])
     if params.get("algorithm", "nn") != "rai2014":
+        # one core for training: the service's 300 Hz control loop keeps the other
         options["num_threads"] = 1
+        options["workers"] = 1
     artifact = train_from_demonstrations(
         baseline, demos, algorithm=params.get("algorithm", "nn"), seed=int(params.get("seed", 0)),
         name=params.get("name") or f"job{job_id}-{params.get('algorithm', 'nn')}-seed{params.get('seed', 0)}",

@@ -155,3 +155,42 @@ def test_closed_loop_rows_jitter_adds_unrolls_with_the_obstacle_moved(primitive,
     np.testing.assert_allclose(xj[3 * n:4 * n, 2] - x0[:, 2], 0.02, atol=1e-9)  # +z
     for k in range(5):  # the labels are the unmoved setting's
         np.testing.assert_allclose(yj[k * n:(k + 1) * n], y0)
+
+
+def _same_net(a, b) -> bool:
+    pa, pb = a.coupling_model().params, b.coupling_model().params
+    return all(np.array_equal(x, y) for x, y in zip(pa.weights + pa.biases, pb.weights + pb.biases, strict=True))
+
+
+@pytest.mark.parametrize("rounds", [0, 3])
+def test_candidates_trained_at_once_keep_the_serial_choice(primitive, cube_above, rounds):
+    """With two workers the second candidate trains beside the first; the kept net, the candidates'
+    record and the metrics are those of the serial order, bit for bit. Without rounds the first
+    candidate fails the check (the paper's net) so the second counts; with rounds the first passes
+    and the second, started speculatively, is dropped."""
+    kw = {"max_epochs": 200, "restarts": 1, "candidates": 2, "closed_loop_rounds": rounds,
+          "fade_aware": rounds > 0}
+    seen: list[float] = []
+    serial = train_from_demonstrations([], cube_above, seed=0, primitive=primitive, workers=1, **kw)
+    both = train_from_demonstrations([], cube_above, seed=0, primitive=primitive, workers=2,
+                                     progress=lambda f, info: seen.append(f), **kw)
+    assert _same_net(serial, both)
+    assert serial.training["closed_loop_candidates"] == both.training["closed_loop_candidates"]
+    assert serial.metrics == both.metrics and serial.training["kept_seed"] == both.training["kept_seed"]
+    seeds = {c["seed"] for c in both.training["closed_loop_candidates"]}
+    assert seeds == ({0, 1000} if rounds == 0 else {0}), both.training["closed_loop_candidates"]
+    assert seen and all(0.0 <= f <= 1.0 for f in seen) and seen == sorted(seen)
+
+
+def test_a_user_cancel_stops_every_candidate(primitive, cube_above):
+    from reactive_dmp.training import TrainingCancelled
+
+    calls = [0]
+
+    def cancel() -> bool:
+        calls[0] += 1
+        return calls[0] > 5
+
+    with pytest.raises(TrainingCancelled):
+        train_from_demonstrations([], cube_above, seed=0, primitive=primitive, workers=2, candidates=2,
+                                  max_epochs=200, restarts=1, cancel=cancel)
