@@ -11,9 +11,11 @@ Prints hardware and versions, then median (and min) wall times:
 3. one Rai-2014 fit (features + pruning + ARD per axis) on 7500 synthetic states;
 4. end to end, as ``reactive-dmp experiment`` trains (``reactive_dmp.learning.train_from_demonstrations``
    with the harness's options, synthetic demonstrations): one per-setting model (15 demos of one
-   sphere setting; median over settings) and one multi-setting model (all 40 sphere settings);
-   targets <= 2 s and <= 60 s (issue 3). The per-setting figure is the median over one setting of each
-   of the 7 categories.
+   sphere setting; median over settings) and one multi-setting model per shape (all 40 settings);
+   targets <= 2 s and <= 60 s (issue 3, the slowest shape). The per-setting figure is the median over
+   one setting of each of the 7 categories. Each is timed twice, side by side: the LM normal
+   equations on one thread (``LMConfig(threads=1)``, ``*_1thread_s``, as before) and on one thread
+   per CPU (the default; a per-setting set of ~2,500 rows is one chunk, so one thread either way).
 
 Run: ``python bench/bench_training.py [--repeats 5]``, or through the suite (``python -m bench --only
 training``: :func:`run` returns the figures, :data:`TARGETS` the goals). Timings on a shared 2-core VM
@@ -44,7 +46,7 @@ UNROLL = DATA / "neural_nets" / "pmnn" / "unroll_test_dataset"
 TARGETS: dict[str, tuple[str, float]] = {
     "lm_train_7400rows_median_s": ("<=", 2.0),
     "per_setting_model_median_s": ("<=", 2.0),
-    "multi_setting_model_s": ("<=", 60.0),
+    "multi_setting_model_s": ("<=", 60.0),  # the slowest shape's
 }
 NOTES: list[str] = []
 
@@ -79,8 +81,11 @@ def run(quick: bool = False, repeats: int = 5) -> dict[str, float]:
 
     X, Y = _dataset()
     print(f"\n1. LM training, {X.shape[0]} rows (80% fit set, trainlm 70/15/15 of it), 1 restart, seed 0")
-    # kron = the default (float32 J^T J products); kron-f64 and explicit are the earlier paths ("before").
-    variants = {"kron": LMConfig(), "kron-f64": LMConfig(float32_jtj=False), "explicit": LMConfig(jacobian="explicit")}
+    # kron = the default (float32 J^T J products, one thread per CPU over the sample chunks); kron-1t,
+    # kron-f64 and explicit are the earlier paths ("before", one thread).
+    variants = {"kron": LMConfig(), "kron-1t": LMConfig(threads=1),
+                "kron-f64": LMConfig(float32_jtj=False, threads=1),
+                "explicit": LMConfig(jacobian="explicit", threads=1)}
     for jac, lm_cfg in variants.items():
         med, mn, r = _times(lambda lm_cfg=lm_cfg: train_coupling_network(X, Y, seed=0, restarts=1, lm_config=lm_cfg),
                             reps)
@@ -149,16 +154,26 @@ def _end_to_end(figures: dict[str, float], quick: bool) -> None:
             return cap
         return time.perf_counter() - t0
 
-    times = [timed(generate_setting("sphere", k, cfg.seed, n_demos), PER_SETTING_CAP_S, cfg.train_options)
-             for k in range(n_per)]
-    figures["per_setting_model_median_s"] = float(np.median(times))
-    figures["per_setting_model_max_s"] = float(np.max(times))
-    print(f"   per setting: median {np.median(times):.2f} s, max {np.max(times):.2f} s")
-    demos = [d for k in range(n_multi) for d in generate_setting("sphere", k, cfg.seed, n_demos)]
-    figures["multi_setting_model_s"] = timed(demos, MULTI_SETTING_CAP_S,
-                                             {**cfg.train_options, **cfg.multi_setting_options})
-    print(f"   multi setting ({len(demos)} demos): {figures['multi_setting_model_s']:.1f} s")
-
+    # Side by side: the LM normal equations on one thread (as before) and on one per CPU (the default).
+    for label, lm_cfg in (("1thread", LMConfig(threads=1)), ("", LMConfig())):
+        times = [timed(generate_setting("sphere", k, cfg.seed, n_demos), PER_SETTING_CAP_S,
+                       {**cfg.train_options, "lm_config": lm_cfg}) for k in range(n_per)]
+        key = "per_setting_model_median_s" if not label else f"per_setting_model_median_{label}_s"
+        figures[key] = float(np.median(times))
+        figures[key.replace("median", "max")] = float(np.max(times))
+        print(f"   per setting{' (' + label + ')' if label else ''}: median {np.median(times):.2f} s, "
+              f"max {np.max(times):.2f} s")
+    for shape in ("sphere",) if quick else ("sphere", "cube", "cylinder"):
+        demos = [d for k in range(n_multi) for d in generate_setting(shape, k, cfg.seed, n_demos)]
+        for label, lm_cfg in (("1thread", LMConfig(threads=1)), ("", LMConfig())):
+            t = timed(demos, MULTI_SETTING_CAP_S, {**cfg.train_options, **cfg.multi_setting_options,
+                                                   "lm_config": lm_cfg})
+            key = f"multi_setting_{shape}_{label}_s" if label else f"multi_setting_{shape}_s"
+            figures[key] = t
+            print(f"   multi setting, {shape} ({len(demos)} demos){' (' + label + ')' if label else ''}: {t:.1f} s")
+    figures["multi_setting_model_s"] = max(v for k, v in figures.items()
+                                           if k.startswith("multi_setting_") and k.endswith("_s") and "1thread" not in k
+                                           and k != "multi_setting_model_s")
 
 PER_SETTING_CAP_S = 60.0
 MULTI_SETTING_CAP_S = 180.0

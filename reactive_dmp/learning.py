@@ -23,10 +23,7 @@ Where the network training goes beyond the paper (each switchable in :func:`trai
 
 from __future__ import annotations
 
-import os
-import threading
 from collections.abc import Callable, Sequence
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -316,14 +313,6 @@ def closed_loop_rows(primitive: Primitive, demos: Sequence[Demonstration], data:
     return np.concatenate(xs), np.concatenate(ys)
 
 
-def available_cpus() -> int:
-    """The CPUs this process may run on (its affinity mask where the OS has one)."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover - macOS, Windows
-        return os.cpu_count() or 1
-
-
 #: ``row_stride="auto"`` thins the demonstrated rows to at most about this many (:func:`auto_row_stride`).
 MAX_AUTO_ROWS = 25_000
 
@@ -368,7 +357,6 @@ def train_from_demonstrations(
     fade_aware: bool = True,
     post: PostProcessing | None = None,
     closed_loop_jitter: float = 0.0,
-    workers: int | None = None,
     **train_options: Any,
 ) -> ModelArtifact:
     """Train a coupling model from demonstrations and wrap it as an artifact.
@@ -416,13 +404,7 @@ def train_from_demonstrations(
             NMSE is then that of the faded output against C_t). False = the paper's targets.
         post: the post-processing the model will be unrolled with (stored in the artifact; used by
             ``fade_aware`` and the closed-loop steps); default the paper's.
-        workers: how many candidates train at once (threads; the trainer's numpy work and the compiled
-            unrolls release the GIL). Default: one per CPU, at most ``candidates``. With several, the
-            later candidates start before the earlier ones are checked and are stopped as soon as an
-            earlier one passes; the network kept is the one the serial order (``workers=1``) keeps,
-            bit for bit.
-        train_options: passed to the trainer (e.g. ``max_epochs``, ``restarts``; ``num_threads`` is
-            applied once around all candidates).
+        train_options: passed to the trainer (e.g. ``max_epochs``, ``restarts``).
     """
     if algorithm not in ("nn", "nn-adam", "rai2014"):
         raise ValueError(f"algorithm must be 'nn', 'nn-adam' or 'rai2014', got {algorithm!r}")
@@ -460,7 +442,7 @@ def train_from_demonstrations(
             progress(1.0, {"stage": "done"})
     else:
         from .metrics import nmse as nmse_per_axis
-        from .training.nn import TrainingCancelled, _threads, split_indices, train_coupling_network
+        from .training.nn import split_indices, train_coupling_network
 
         o_max = np.array([c[:, 0].max() for c in data.clouds])[data.demo_index]
         fade_rows = post.fade(data.p[:, 0], o_max) if fade_aware else np.ones(data.n)
@@ -480,100 +462,42 @@ def train_from_demonstrations(
             X, Y = np.concatenate([X, xa]), np.concatenate([Y, ya])
             test_rows = np.concatenate([held_out + c * data.n for c in range(int(augment) + 1)])
         n_cand = 1 if select == "first" else int(candidates)
-        n_threads = train_options.pop("num_threads", 1)
-        n_workers = max(1, min(n_cand, available_cpus() if workers is None else int(workers)))
-        trainer = "adam" if algorithm == "nn-adam" else "lm"
-        stop = [threading.Event() for _ in range(n_cand)]
-        lock = threading.Lock()
-        fractions = [0.0] * n_cand
-        reported = [0.0]
-
-        def candidate_progress(j: int) -> ProgressCallback | bool:
-            if not callable(progress):
-                # one terminal bar: candidate 0's (several bars at once would garble each other)
-                return bool(progress) and (j == 0 or n_workers == 1)
-            if n_cand == 1:
-                return progress
-
-            def prog(frac: float, info: dict[str, Any]) -> None:
-                with lock:
-                    fractions[j] = frac
-                    # serial: candidate j runs after 0..j-1; parallel: the mean over those running
-                    total = (j + frac) / n_cand if n_workers == 1 else sum(fractions) / n_cand
-                    reported[0] = max(reported[0], min(1.0, total))
-                    progress(reported[0], {**info, "candidate": j})
-            return prog
-
-        def run_candidate(j: int) -> list[tuple[Any, dict[str, Any] | None, int]] | None:
-            """Candidate j's rounds as (result, check, round), ending at the first that passes; None if
-            it was stopped because an earlier candidate passed (its result is then not used)."""
-            if stop[j].is_set():
-                return None
-            cand_seed = int(seed) + 1000 * j
-
-            def cand_cancel() -> bool:
-                return stop[j].is_set() or (cancel is not None and bool(cancel()))
-            prog = candidate_progress(j)
-            try:
-                result = train_coupling_network(X, Y, seed=cand_seed, algorithm=trainer, progress=prog,
-                                                cancel=cand_cancel, test_index=test_rows, num_threads=None,
-                                                **train_options)
-                rounds: list[tuple[Any, dict[str, Any] | None, int]] = []
-                Xr, Yr = X, Y
-                for rnd in range(int(closed_loop_rounds) + 1):
-                    if rnd > 0:
-                        xc, yc = closed_loop_rows(primitive, demos, full_data, result.coupling(), stride=row_stride,
-                                                  post=post, fade_aware=fade_aware, jitter=closed_loop_jitter)
-                        Xr, Yr = np.concatenate([Xr, xc]), np.concatenate([Yr, yc])
-                        result = train_coupling_network(Xr, Yr, seed=cand_seed, algorithm=trainer, progress=prog,
-                                                        cancel=cand_cancel, initial=result.params,
-                                                        test_index=test_rows, num_threads=None,
-                                                        **{**train_options, "restarts": 1})
-                    if select == "first":
-                        continue
-                    check = closed_loop_check(primitive, demos, result.coupling(), clearance_margin=clearance_margin,
-                                              goal_tolerance=goal_tolerance, post=post)
-                    rounds.append((result, check, rnd))
-                    if check["passed"]:
-                        for later in stop[j + 1:]:  # the serial order would never train them
-                            later.set()
-                        break
-                return rounds if select != "first" else [(result, None, int(closed_loop_rounds))]
-            except TrainingCancelled:
-                if stop[j].is_set() and not (cancel is not None and cancel()):
-                    return None
-                raise
-
-        with _threads(n_threads):
-            if n_workers == 1:
-                outcomes = [run_candidate(j) for j in range(n_cand)]
-            else:
-                with ThreadPoolExecutor(max_workers=n_workers, thread_name_prefix="candidate") as pool:
-                    futures = [pool.submit(run_candidate, j) for j in range(n_cand)]
-                    try:
-                        outcomes = [f.result() for f in futures]
-                    except BaseException:
-                        for ev in stop:
-                            ev.set()
-                        raise
-        # The choice of the serial procedure, whatever ran at once: candidates in order up to the first
-        # that passes, the best (seed, round) among them.
         best: tuple[tuple, Any, dict[str, Any] | None, int] | None = None
         checks: list[dict[str, Any]] = []
-        for j, rounds in enumerate(outcomes):
-            if rounds is None:
-                break
+        for j in range(n_cand):
             cand_seed = int(seed) + 1000 * j
-            for result, check, rnd in rounds:
-                if check is None:
-                    best = ((), result, None, cand_seed)
+            prog = progress if progress is not None else False
+            if callable(progress) and n_cand > 1:
+                def prog(frac: float, info: dict[str, Any], j: int = j) -> None:
+                    progress(min(1.0, (j + frac) / n_cand), {**info, "candidate": j})
+            trainer = "adam" if algorithm == "nn-adam" else "lm"
+            result = train_coupling_network(X, Y, seed=cand_seed, algorithm=trainer, progress=prog, cancel=cancel,
+                                            test_index=test_rows, **train_options)
+            Xr, Yr = X, Y
+            check = None
+            for rnd in range(int(closed_loop_rounds) + 1):
+                if rnd > 0:
+                    xc, yc = closed_loop_rows(primitive, demos, full_data, result.coupling(), stride=row_stride,
+                                              post=post, fade_aware=fade_aware, jitter=closed_loop_jitter)
+                    Xr, Yr = np.concatenate([Xr, xc]), np.concatenate([Yr, yc])
+                    result = train_coupling_network(Xr, Yr, seed=cand_seed, algorithm=trainer, progress=prog,
+                                                    cancel=cancel, initial=result.params, test_index=test_rows,
+                                                    **{**train_options, "restarts": 1})
+                if select == "first":
                     continue
+                check = closed_loop_check(primitive, demos, result.coupling(), clearance_margin=clearance_margin,
+                                          goal_tolerance=goal_tolerance, post=post)
                 checks.append({"seed": cand_seed, "round": rnd,
                                **{k: v for k, v in check.items() if k != "per_setting"}})
                 key = (not check["passed"], check["n_failed"], -check["clearance_min"])
                 if best is None or key < best[0]:
                     best = (key, result, check, cand_seed)
-            if rounds and rounds[-1][1] is not None and rounds[-1][1]["passed"]:
+                if check["passed"]:
+                    break
+            if select == "first":
+                best = ((), result, None, cand_seed)
+                break
+            if check is not None and check["passed"]:
                 break
         assert best is not None
         _, result, check, kept_seed = best

@@ -67,6 +67,7 @@ def _train(db_path: str, job_id: int, params: dict[str, Any], queue: Any, cancel
            primitive_json: dict[str, Any] | None) -> None:
     from reactive_dmp.dmp import Primitive
     from reactive_dmp.learning import evaluate_unseen, train_from_demonstrations
+    from reactive_dmp.training.lm import LMConfig
 
     from .services.demonstrations import load_stored_demos
     from .storage import Storage
@@ -108,7 +109,7 @@ def _train(db_path: str, job_id: int, params: dict[str, Any], queue: Any, cancel
     if params.get("algorithm", "nn") != "rai2014":
         # one core for training: the service's 300 Hz control loop keeps the other
         options["num_threads"] = 1
-        options["workers"] = 1
+        options["lm_config"] = LMConfig(threads=1)
     artifact = train_from_demonstrations(
         baseline, demos, algorithm=params.get("algorithm", "nn"), seed=int(params.get("seed", 0)),
         name=params.get("name") or f"job{job_id}-{params.get('algorithm', 'nn')}-seed{params.get('seed', 0)}",

@@ -24,7 +24,10 @@ keeps the other path). The loop itself is ~40 lines.
 
 from __future__ import annotations
 
+import contextlib
+import os
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -32,6 +35,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ._mlp import Layout, forward, gauss_newton, jacobian_into
+
+
+def available_cpus() -> int:
+    """The CPUs this process may run on (its affinity mask where the OS has one)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - macOS, Windows
+        return os.cpu_count() or 1
+
 
 #: Largest sample chunk for the normal equations (bounds memory: the explicit Jacobian of a chunk
 #: is chunk * n_outputs * P floats, ~60 MB for 603 parameters).
@@ -55,6 +67,10 @@ class LMConfig:
     #: Form the Kronecker-factored J^T J in float32 (~1.7x faster; steps are still accepted on the
     #: float64 loss, so it only changes which steps are proposed, by ~1e-6 relative).
     float32_jtj: bool = True
+    #: Threads that build the normal equations, one sample chunk each (numpy releases the GIL in its
+    #: products; each thread's BLAS stays single-threaded); 0 = one per CPU. The chunks and the order
+    #: of their sum do not depend on it, so neither do the results, bit for bit.
+    threads: int = 0
 
 
 @dataclass
@@ -80,25 +96,30 @@ def _mse(layout: Layout, theta: NDArray, x: NDArray, y: NDArray) -> float:
 
 
 def _normal_equations(layout: Layout, theta: NDArray, x: NDArray, y: NDArray,
-                      jacobian: str, single: bool = False) -> tuple[NDArray, NDArray, float]:
-    """``J^T J`` (P, P), ``J^T r`` (P,) and the MSE on (x, y), accumulated over sample chunks."""
+                      jacobian: str, single: bool = False, pool: ThreadPoolExecutor | None = None
+                      ) -> tuple[NDArray, NDArray, float]:
+    """``J^T J`` (P, P), ``J^T r`` (P,) and the MSE on (x, y), accumulated over sample chunks (by
+    ``pool``'s threads when given; the sum runs in chunk order either way)."""
     p = layout.n_params
     n = x.shape[0]
     n_chunks = -(-n // JACOBIAN_CHUNK)
     size = -(-n // n_chunks)  # equal chunks: 4148 rows -> 2 x 2074, not 4096 + 52
+    bounds = [(s, min(n, s + size)) for s in range(0, n, size)]
+
+    def chunk(se: tuple[int, int]) -> tuple[NDArray, NDArray, float]:
+        s, e = se
+        if jacobian != "explicit":
+            return gauss_newton(layout, theta, x[s:e], y[s:e], single=single)
+        jb = np.empty((e - s, y.shape[1], p))
+        r = (jacobian_into(layout, theta, x[s:e], jb) - y[s:e]).reshape(-1)
+        j2 = jb.reshape(-1, p)
+        return j2.T @ j2, j2.T @ r, float(r @ r)  # numpy sends A.T @ A to BLAS syrk
+
+    parts = pool.map(chunk, bounds) if pool is not None and len(bounds) > 1 else map(chunk, bounds)
     jtj = np.zeros((p, p))
     jtr = np.zeros(p)
     sse = 0.0
-    buf = np.empty((size, y.shape[1], p)) if jacobian == "explicit" else None
-    for s in range(0, n, size):
-        e = min(n, s + size)
-        if buf is None:
-            a, b, c = gauss_newton(layout, theta, x[s:e], y[s:e], single=single)
-        else:
-            jb = buf[: e - s]
-            r = (jacobian_into(layout, theta, x[s:e], jb) - y[s:e]).reshape(-1)
-            j2 = jb.reshape(-1, p)
-            a, b, c = j2.T @ j2, j2.T @ r, float(r @ r)  # numpy sends A.T @ A to BLAS syrk
+    for a, b, c in parts:
         jtj += a
         jtr += b
         sse += c
@@ -137,59 +158,62 @@ def train_lm(
     hist = FitHistory()
     mu = cfg.mu
     eye = np.eye(p)
-
-    jtj, jtr, perf = _normal_equations(layout, theta, x_train, y_train, cfg.jacobian, cfg.float32_jtj)
-    vperf = _mse(layout, theta, x_val, y_val)
-    best_theta, best_vperf, val_fail = theta.copy(), vperf, 0
-    hist.train_mse.append(perf)
-    hist.val_mse.append(vperf)
-    hist.test_mse.append(_mse(layout, theta, x_test, y_test) if has_test else float("nan"))
-    n_res = x_train.shape[0] * y_train.shape[1]
-    epoch = 0
-    while True:
-        grad_norm = float(np.linalg.norm(jtr)) * 2.0 / n_res  # |d MSE / d theta|
-        if perf <= cfg.goal:
-            hist.stop_reason = "goal"
-        elif grad_norm < cfg.min_grad:
-            hist.stop_reason = "min_grad"
-        elif mu > cfg.mu_max:
-            hist.stop_reason = "mu_max"
-        elif val_fail >= cfg.max_fail:
-            hist.stop_reason = "max_fail"
-        elif epoch >= cfg.max_epochs:
-            hist.stop_reason = "max_epochs"
-        if hist.stop_reason:
-            break
-        epoch += 1
-        accepted = False
-        while mu <= cfg.mu_max:
-            # numpy's LAPACK, not scipy's: mixing the two OpenBLAS thread pools in one loop made
-            # each 603x603 factorisation ~5x slower on 2 cores (busy-waiting threads contend).
-            try:
-                step = np.linalg.solve(jtj + mu * eye, jtr)
-            except np.linalg.LinAlgError:
-                mu *= cfg.mu_inc
-                continue
-            theta2 = theta - step
-            perf2 = _mse(layout, theta2, x_train, y_train)
-            if perf2 < perf:
-                theta = theta2
-                mu = max(mu * cfg.mu_dec, 1e-20)
-                accepted = True
-                break
-            mu *= cfg.mu_inc
-        if accepted:
-            jtj, jtr, perf = _normal_equations(layout, theta, x_train, y_train, cfg.jacobian, cfg.float32_jtj)
-            vperf = _mse(layout, theta, x_val, y_val)
-        if vperf < best_vperf:
-            best_theta, best_vperf, val_fail, hist.best_epoch = theta.copy(), vperf, 0, epoch
-        elif vperf > best_vperf:
-            val_fail += 1
+    n_threads = min(cfg.threads or available_cpus(), -(-x_train.shape[0] // JACOBIAN_CHUNK))
+    pooled = ThreadPoolExecutor(n_threads, thread_name_prefix="lm") if n_threads > 1 else contextlib.nullcontext()
+    with pooled as pool:
+        jtj, jtr, perf = _normal_equations(layout, theta, x_train, y_train, cfg.jacobian, cfg.float32_jtj, pool)
+        vperf = _mse(layout, theta, x_val, y_val)
+        best_theta, best_vperf, val_fail = theta.copy(), vperf, 0
         hist.train_mse.append(perf)
         hist.val_mse.append(vperf)
         hist.test_mse.append(_mse(layout, theta, x_test, y_test) if has_test else float("nan"))
-        if on_epoch is not None:
-            on_epoch(epoch, {"train_mse": perf, "val_mse": vperf, "mu": mu, "val_fail": val_fail,
-                             "grad_norm": grad_norm})
-    hist.epochs = epoch
+        n_res = x_train.shape[0] * y_train.shape[1]
+        epoch = 0
+        while True:
+            grad_norm = float(np.linalg.norm(jtr)) * 2.0 / n_res  # |d MSE / d theta|
+            if perf <= cfg.goal:
+                hist.stop_reason = "goal"
+            elif grad_norm < cfg.min_grad:
+                hist.stop_reason = "min_grad"
+            elif mu > cfg.mu_max:
+                hist.stop_reason = "mu_max"
+            elif val_fail >= cfg.max_fail:
+                hist.stop_reason = "max_fail"
+            elif epoch >= cfg.max_epochs:
+                hist.stop_reason = "max_epochs"
+            if hist.stop_reason:
+                break
+            epoch += 1
+            accepted = False
+            while mu <= cfg.mu_max:
+                # numpy's LAPACK, not scipy's: mixing the two OpenBLAS thread pools in one loop made
+                # each 603x603 factorisation ~5x slower on 2 cores (busy-waiting threads contend).
+                try:
+                    step = np.linalg.solve(jtj + mu * eye, jtr)
+                except np.linalg.LinAlgError:
+                    mu *= cfg.mu_inc
+                    continue
+                theta2 = theta - step
+                perf2 = _mse(layout, theta2, x_train, y_train)
+                if perf2 < perf:
+                    theta = theta2
+                    mu = max(mu * cfg.mu_dec, 1e-20)
+                    accepted = True
+                    break
+                mu *= cfg.mu_inc
+            if accepted:
+                jtj, jtr, perf = _normal_equations(layout, theta, x_train, y_train, cfg.jacobian, cfg.float32_jtj,
+                                                   pool)
+                vperf = _mse(layout, theta, x_val, y_val)
+            if vperf < best_vperf:
+                best_theta, best_vperf, val_fail, hist.best_epoch = theta.copy(), vperf, 0, epoch
+            elif vperf > best_vperf:
+                val_fail += 1
+            hist.train_mse.append(perf)
+            hist.val_mse.append(vperf)
+            hist.test_mse.append(_mse(layout, theta, x_test, y_test) if has_test else float("nan"))
+            if on_epoch is not None:
+                on_epoch(epoch, {"train_mse": perf, "val_mse": vperf, "mu": mu, "val_fail": val_fail,
+                                 "grad_norm": grad_norm})
+        hist.epochs = epoch
     return best_theta, hist

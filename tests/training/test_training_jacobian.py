@@ -86,3 +86,27 @@ def test_lm_kron_and_explicit_agree_and_descend() -> None:
     # The default float32 J^T J proposes nearly the same steps.
     tc, hc = train_lm(*args, config=LMConfig(max_epochs=5, max_fail=100))
     np.testing.assert_allclose(hc.train_mse, ha.train_mse, rtol=1e-3)
+
+
+def test_lm_threads_give_the_same_training_bit_for_bit() -> None:
+    """The normal equations of a large fit set are built by several threads, one sample chunk each;
+    the chunks and the order of their sum are fixed, so the training is the one-thread training."""
+    from reactive_dmp.training.lm import JACOBIAN_CHUNK, _normal_equations
+
+    n_fit = 2 * JACOBIAN_CHUNK + 100  # three chunks
+    layout, theta, x, y = _setup(n=n_fit + 400, seed=2)
+    y = np.tanh(x[:, :3] * 1.5 - x[:, 3:6] * x[:, 6:9])
+    args = (layout, theta, x[:n_fit], y[:n_fit], x[n_fit:n_fit + 200], y[n_fit:n_fit + 200])
+    ta, ha = train_lm(*args, config=LMConfig(max_epochs=4, max_fail=100, threads=1))
+    tb, hb = train_lm(*args, config=LMConfig(max_epochs=4, max_fail=100, threads=3))
+    np.testing.assert_array_equal(ta, tb)
+    assert ha.train_mse == hb.train_mse and ha.val_mse == hb.val_mse and hb.epochs == 4
+    # and the chunked sum is the whole-set J^T J (to float32 rounding)
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(3) as pool:
+        jtj, jtr, mse = _normal_equations(layout, theta, x[:n_fit], y[:n_fit], "kron", False, pool)
+    whole, whole_r, sse = gauss_newton(layout, theta, x[:n_fit], y[:n_fit])
+    np.testing.assert_allclose(jtj, whole, rtol=1e-9, atol=1e-9 * np.abs(whole).max())
+    np.testing.assert_allclose(jtr, whole_r, rtol=1e-9, atol=1e-12)
+    assert abs(mse - sse / (n_fit * 3)) < 1e-12
