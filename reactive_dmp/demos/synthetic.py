@@ -109,6 +109,9 @@ class DemonstratorConfig:
             (Table I); passing a tall cylinder a few cm from its surface would enter it (r = 6.6 cm
             around a 2.5 cm radius), so the demonstrator gives such obstacles the wider berth the
             paper's demonstrators did.
+        sideways_cost, under_cost: the human preference among detour directions: a detour's size is
+            weighted by 1 + ``sideways_cost`` |sin a| + ``under_cost`` max(0, -cos a), a the angle from
+            local up (over) towards local +y, and a setting takes the cheapest direction.
     """
 
     start: tuple[float, float, float] = tuple(AUTHORS_START.tolist())  # type: ignore[assignment]
@@ -126,6 +129,8 @@ class DemonstratorConfig:
     min_clearance: float = 0.01
     nominal_margin: float = 0.05
     virtual_sphere_margin: float = 0.01
+    sideways_cost: float = 0.15
+    under_cost: float = 0.6
     trim_threshold: float = TRIM_THRESHOLD_M
     trim_window: int = 1
 
@@ -353,10 +358,10 @@ def _solve_detour(reach: _Reach, keep_out: _KeepOut, target: float, h_max: float
 _DIRECTIONS_DEG = np.arange(0, 360, 45)  # angle from local +z (over) towards local +y
 
 
-def _direction_cost(angle_deg: float) -> float:
-    """Human preference weight of a detour direction: over 1.0, sideways 1.15, under 1.75."""
+def _direction_cost(angle_deg: float, cfg: DemonstratorConfig) -> float:
+    """Human preference weight of a detour direction (default: over 1.0, sideways 1.15, under 1.75)."""
     a = np.deg2rad(angle_deg)
-    return 1.0 + 0.15 * abs(np.sin(a)) + 0.6 * max(0.0, -np.cos(a))
+    return 1.0 + cfg.sideways_cost * abs(np.sin(a)) + cfg.under_cost * max(0.0, -np.cos(a))
 
 
 def _local_direction(angle_deg: float) -> NDArray[np.float64]:
@@ -373,7 +378,7 @@ def _choose_direction(keep_out: _KeepOut, cfg: DemonstratorConfig, sigma0: float
     for ang in _DIRECTIONS_DEG:
         reach = _Reach(nominal, frame, sigma0, frame.vectors_to_world(_local_direction(float(ang))), cfg.trim_threshold)
         h = _solve_detour(reach, keep_out, cfg.nominal_margin)
-        costs[str(int(ang))] = float("inf") if h is None else h * _direction_cost(float(ang))
+        costs[str(int(ang))] = float("inf") if h is None else h * _direction_cost(float(ang), cfg)
     best = min(costs, key=lambda k: (costs[k], int(k)))
     return float(best), costs
 

@@ -125,3 +125,20 @@ def test_demos_generate_main_writes_both_layouts(tmp_path, capsys) -> None:
     for a, b in zip(ds, text, strict=True):
         assert np.allclose(a.positions, b.positions, rtol=1e-8, atol=1e-9)
         assert a.shape == b.shape
+
+
+def test_direction_preference_is_configurable() -> None:
+    from reactive_dmp.demos.synthetic import DemonstratorConfig
+
+    # cube setting index 9 sits 5.5 cm above the path: passed underneath by default (under costs 1.75x,
+    # sideways 1.15x), around its side when ducking under costs 3x, over the top when sideways costs 1.5x too
+    default = generate_setting("cube", 9, seed=0, n_demos=1)
+    sideways = generate_setting("cube", 9, seed=0, n_demos=1, config=DemonstratorConfig(under_cost=2.0))
+    averse = generate_setting("cube", 9, seed=0, n_demos=1,
+                              config=DemonstratorConfig(under_cost=2.0, sideways_cost=0.5))
+    assert default[0].meta["detour_direction_deg"] == 180.0
+    assert sideways[0].meta["detour_direction_deg"] in (90.0, 270.0)
+    assert averse[0].meta["detour_direction_deg"] == 0.0
+    c = averse[0].obstacles[0].center
+    i = np.argmin(np.abs(averse[0].positions[:, 0] - c[0]))
+    assert averse[0].positions[i, 2] > c[2] + 0.05  # above the cube's top face
