@@ -16,7 +16,7 @@ demonstrations that look like them, without any DMP or coupling model:
   tall cylinder around its side, obstacles beside the path on the far side and obstacles above the
   path underneath. Each demo then draws its own margin (3-7 cm) and the detour size is solved
   (bisection) so the *preprocessed* demo clears the surface by that margin, and the obstacle's
-  virtual sphere (the paper's hit metric) by 1 cm; an obstacle the baseline path already clears so
+  virtual sphere (the paper's hit metric) by 3 cm; an obstacle the baseline path already clears so
   causes no detour;
 * per-demo variation: duration +-10 %, endpoints (3 mm), margin, bow, still periods before and after
   the movement; isotropic marker noise (0.5 mm) at the capture rate (120 Hz); then the reference
@@ -108,7 +108,12 @@ class DemonstratorConfig:
             paper counts a hit when a path enters that sphere and its human demonstrations score none
             (Table I); passing a tall cylinder a few cm from its surface would enter it (r = 6.6 cm
             around a 2.5 cm radius), so the demonstrator gives such obstacles the wider berth the
-            paper's demonstrators did.
+            paper's demonstrators did. 3 cm (synthetic/3; 1 cm in synthetic/2) keeps the smallest
+            normalised distance of the demos of a cube or cylinder setting at ~0.45 (it was ~0.15 for
+            cylinders; the paper's demonstrations: 1.41 over its 120 settings, Table I). The nets
+            trained on them leave more room: on the 63 unseen spheres 16 hits against 31 over the
+            cube and cylinder multi-setting models of seeds 0 and 1, and 3 against 9 on their own
+            training settings.
         sideways_cost, under_cost: the human preference among detour directions: a detour's size is
             weighted by 1 + ``sideways_cost`` |sin a| + ``under_cost`` max(0, -cos a), a the angle from
             local up (over) towards local +y, and a setting takes the cheapest direction.
@@ -128,7 +133,7 @@ class DemonstratorConfig:
     rate_hz: float = CONTROL_RATE_HZ
     min_clearance: float = 0.01
     nominal_margin: float = 0.05
-    virtual_sphere_margin: float = 0.01
+    virtual_sphere_margin: float = 0.03
     sideways_cost: float = 0.15
     under_cost: float = 0.6
     trim_threshold: float = TRIM_THRESHOLD_M
@@ -438,7 +443,7 @@ def generate_baseline(seed: int = 0, n_demos: int = 21, *, config: DemonstratorC
         draw = _draw(_demo_rng(seed, 0, 0, k), cfg)
         reach = _Reach(draw, frame, None, np.zeros(3), cfg.trim_threshold)
         t, p, v, a = _final_demo(reach, 0.0, cfg)
-        meta = {"generator": "synthetic/2", "seed": int(seed), "demo": k + 1, "category": "baseline",
+        meta = {"generator": "synthetic/3", "seed": int(seed), "demo": k + 1, "category": "baseline",
                 "duration_drawn_s": draw.duration, "bow_local_yz_m": draw.bow.tolist()}
         demos.append(_demo_record(t, p, v, a, [], "baseline", f"baseline_{k + 1}", meta, cfg))
     return demos
@@ -479,7 +484,7 @@ def generate_setting(shape: str, index: int, seed: int = 0, n_demos: int = 15, *
         if h is None or clearance <= cfg.min_clearance:
             raise RuntimeError(f"setting {name} ({shape}, template {index}) demo {k + 1}: no detour clears the "
                                f"obstacle by {draw.margin:.3f} m (best {clearance:.3f} m)")
-        meta = {"generator": "synthetic/2", "seed": int(seed), "demo": k + 1, "shape": shape,
+        meta = {"generator": "synthetic/3", "seed": int(seed), "demo": k + 1, "shape": shape,
                 "template_index": int(index), "category": template.category,
                 "detour_direction_deg": angle, "detour_m": float(h), "margin_m": float(draw.margin),
                 "clearance_m": keep_out.surface(p), "duration_drawn_s": draw.duration}
@@ -497,7 +502,7 @@ def generate_dataset(seed: int = 0, shapes: tuple[str, ...] = SHAPES, n_settings
         for i in range(n_settings):
             demos += generate_setting(shape, i, seed, n_demos, setting=str(setting_number(shape, i, n_settings)),
                                       config=cfg)
-    meta = {"generator": "reactive_dmp.demos.synthetic/2", "seed": int(seed), "shapes": [_canonical(s) for s in shapes],
+    meta = {"generator": "reactive_dmp.demos.synthetic/3", "seed": int(seed), "shapes": [_canonical(s) for s in shapes],
             "n_settings": int(n_settings), "n_demos": int(n_demos), "n_baseline": int(n_baseline),
             "start": list(cfg.start), "goal": list(cfg.goal), "duration_s": cfg.duration,
             "rate_hz": cfg.rate_hz, "capture_hz": cfg.capture_hz}

@@ -49,9 +49,9 @@ def test_avoidance_demos_validate_and_clear_their_obstacle(shape: str) -> None:
             assert d.min_clearance() > 0.01
             # the drawn margin (3-7 cm) is met up to 2 mm
             assert d.min_clearance() >= d.meta["margin_m"] - 0.0021
-            # and none enters the virtual sphere the paper scores hits against (by 1 cm, up to 2 mm)
+            # and none comes near the virtual sphere the paper scores hits against (3 cm, up to 2 mm)
             c, r = virtual_sphere(d.obstacles[0].points())
-            assert normalized_distance(d.positions, c, r).min() >= (0.01 - 0.0021) / r
+            assert normalized_distance(d.positions, c, r).min() >= (0.03 - 0.0021) / r
             assert np.allclose(np.diff(d.t), 1 / 300)
         # one obstacle and one detour direction per setting
         assert len({d.obstacles[0].to_dict().__repr__() for d in demos}) == 1
