@@ -489,7 +489,10 @@ def train_from_demonstrations(
                                           goal_tolerance=goal_tolerance, post=post)
                 checks.append({"seed": cand_seed, "round": rnd,
                                **{k: v for k, v in check.items() if k != "per_setting"}})
-                key = (not check["passed"], check["n_failed"], -check["clearance_min"])
+                # among nets that fail, the one nearest to passing: fewest failed settings, then the
+                # smallest summed shortfall (a net that misses the goal by 1 cm more does not win by
+                # clearing the obstacle by a few mm more), then the largest clearance
+                key = (not check["passed"], check["n_failed"], round(check["shortfall"], 4), -check["clearance_min"])
                 if best is None or key < best[0]:
                     best = (key, result, check, cand_seed)
                 if check["passed"]:
@@ -538,7 +541,9 @@ def closed_loop_check(primitive: Primitive, demos: Sequence[Demonstration], mode
     ``clearance_margin`` or when the paper's normalised virtual-sphere distance d_n is <= 0, or when
     an unroll ends farther than ``goal_tolerance`` (m) from the goal.
 
-    Returns ``passed``, ``n_failed``, ``clearance_min`` (m), ``d_n_min``, ``goal_max`` (m) and
+    Returns ``passed``, ``n_failed``, ``shortfall`` (m, summed over the settings: how far each is
+    from passing, as surface clearance below the margin + virtual-sphere depth (-d_n r) + distance
+    to the goal beyond the tolerance), ``clearance_min`` (m), ``d_n_min``, ``goal_max`` (m) and
     ``per_setting`` (setting -> the same numbers).
     """
     from .metrics import normalized_distance, virtual_sphere
@@ -557,10 +562,13 @@ def closed_loop_check(primitive: Primitive, demos: Sequence[Demonstration], mode
         c, r = virtual_sphere(pts)
         dn = np.where(valid, normalized_distance(ro.positions, c, r), np.inf).min()
         goal = float(np.linalg.norm(ro.final_positions() - primitive.goal, axis=1).max())
-        per[key] = {"clearance": float(clear), "d_n": float(dn), "goal": goal,
+        # how far (m) the setting is from passing: surface clearance, virtual-sphere depth, goal
+        shortfall = max(0.0, clearance_margin - clear) + max(0.0, -dn) * r + max(0.0, goal - goal_tolerance)
+        per[key] = {"clearance": float(clear), "d_n": float(dn), "goal": goal, "shortfall": float(shortfall),
                     "failed": bool(clear <= clearance_margin or dn <= 0.0 or goal > goal_tolerance)}
     n_failed = sum(v["failed"] for v in per.values())
     return {"passed": n_failed == 0, "n_failed": int(n_failed),
+            "shortfall": float(sum(v["shortfall"] for v in per.values())),
             "clearance_min": float(min(v["clearance"] for v in per.values())),
             "d_n_min": float(min(v["d_n"] for v in per.values())),
             "goal_max": float(max(v["goal"] for v in per.values())), "per_setting": per}

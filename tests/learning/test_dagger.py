@@ -101,6 +101,11 @@ def test_dagger_rounds_fix_the_paper_nets_closed_loop_failure(primitive, cube_ab
     after = closed_loop_check(primitive, cube_above, ours.coupling_model())
     assert not before["passed"], before
     assert after["passed"], after
+    # shortfall: how far from passing, 0 for a pass, summed over settings otherwise
+    assert after["shortfall"] == 0.0 and before["shortfall"] > 0.0
+    worst = before["per_setting"][next(iter(before["per_setting"]))]
+    assert before["shortfall"] == pytest.approx(sum(v["shortfall"] for v in before["per_setting"].values()))
+    assert worst["shortfall"] >= max(0.0, worst["goal"] - 0.02) + max(0.0, 0.005 - worst["clearance"]) - 1e-12
     assert after["clearance_min"] > 0.01 and after["goal_max"] <= 0.02
     rounds = [c["round"] for c in ours.training["closed_loop_candidates"]]
     assert rounds == list(range(len(rounds))) and rounds[-1] >= 1  # it took at least one round
