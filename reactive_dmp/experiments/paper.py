@@ -60,6 +60,11 @@ class ExperimentConfig:
     # acceptance rule (NMSE < 0.1, up to 5 restarts) would only burn restarts: one training (the
     # learning defaults thin the rows to ~25,000, see reactive_dmp.learning.auto_row_stride).
     multi_setting_options: dict[str, Any] = field(default_factory=lambda: {"restarts": 1})
+    # A per-setting set trains in ~2 s, and a third candidate seed runs only where the first two fail
+    # the closed-loop check (1 of 120 settings in the synthetic/3 report run): a cheap last try there. The
+    # multi-setting models keep the learning default (2): theirs would cost ~25 s each. Options in
+    # ``train_options`` (the CLI's) take precedence.
+    per_setting_options: dict[str, Any] = field(default_factory=lambda: {"candidates": 3})
     rai2014: bool = True
     all_shapes_model: bool = True
 
@@ -148,7 +153,7 @@ def per_setting(dataset: Dataset, primitive: Primitive, cfg: ExperimentConfig, p
     for i, (setting, demos) in enumerate(groups.items()):
         t0 = time.perf_counter()
         art = train_from_demonstrations([], demos, seed=cfg.seed, primitive=primitive, progress=False,
-                                        **cfg.train_options)
+                                        **{**cfg.per_setting_options, **cfg.train_options})
         t_nn = time.perf_counter() - t0
         data = training_data(primitive, demos, goal_init=cfg.train_options.get("target_goal", "unroll"))
         obstacle = demos[0].obstacles[0]
