@@ -140,7 +140,7 @@ def _end_to_end(figures: dict[str, float], quick: bool) -> None:
     # 7 = one setting of each category (on path, beside, above, below, near start, near goal, far).
     n_per, n_multi, n_demos = (2, 4, 5) if quick else (7, cfg.n_settings, cfg.n_demos)
     print(f"\n4. end to end (train_from_demonstrations, the experiment harness's options): per-setting models on "
-          f"{n_per} sphere settings x {n_demos} demos; one multi-setting model on {n_multi} settings; each "
+          f"{n_per} sphere settings x {n_demos} demos; one multi-setting model per shape on {n_multi} settings; each "
           f"stopped at {PER_SETTING_CAP_S:g} s / {MULTI_SETTING_CAP_S:g} s (then reported as that, a lower bound)")
     prim = baseline_primitive(generate_baseline(cfg.seed, cfg.n_baseline))
 
@@ -163,6 +163,7 @@ def _end_to_end(figures: dict[str, float], quick: bool) -> None:
         figures[key.replace("median", "max")] = float(np.max(times))
         print(f"   per setting{' (' + label + ')' if label else ''}: median {np.median(times):.2f} s, "
               f"max {np.max(times):.2f} s")
+    slowest = 0.0  # the target's figure: the slowest shape's model, on the default path
     for shape in ("sphere",) if quick else ("sphere", "cube", "cylinder"):
         demos = [d for k in range(n_multi) for d in generate_setting(shape, k, cfg.seed, n_demos)]
         for label, lm_cfg in (("1thread", LMConfig(threads=1)), ("", LMConfig())):
@@ -170,10 +171,9 @@ def _end_to_end(figures: dict[str, float], quick: bool) -> None:
                                                    "lm_config": lm_cfg})
             key = f"multi_setting_{shape}_{label}_s" if label else f"multi_setting_{shape}_s"
             figures[key] = t
+            slowest = slowest if label else max(slowest, t)
             print(f"   multi setting, {shape} ({len(demos)} demos){' (' + label + ')' if label else ''}: {t:.1f} s")
-    figures["multi_setting_model_s"] = max(v for k, v in figures.items()
-                                           if k.startswith("multi_setting_") and k.endswith("_s") and "1thread" not in k
-                                           and k != "multi_setting_model_s")
+    figures["multi_setting_model_s"] = slowest
 
 PER_SETTING_CAP_S = 60.0
 MULTI_SETTING_CAP_S = 180.0

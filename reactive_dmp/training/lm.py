@@ -37,7 +37,7 @@ from numpy.typing import NDArray
 from ._mlp import Layout, forward, gauss_newton, jacobian_into
 
 
-def available_cpus() -> int:
+def _available_cpus() -> int:
     """The CPUs this process may run on (its affinity mask where the OS has one)."""
     try:
         return len(os.sched_getaffinity(0))
@@ -68,8 +68,9 @@ class LMConfig:
     #: float64 loss, so it only changes which steps are proposed, by ~1e-6 relative).
     float32_jtj: bool = True
     #: Threads that build the normal equations, one sample chunk each (numpy releases the GIL in its
-    #: products; each thread's BLAS stays single-threaded); 0 = one per CPU. The chunks and the order
-    #: of their sum do not depend on it, so neither do the results, bit for bit.
+    #: products); 0 = one per CPU. Meant with single-threaded BLAS, as ``train_coupling_network``'s
+    #: default ``num_threads=1`` sets it. The chunks and the order of their sum do not depend on it,
+    #: so neither do the results, bit for bit.
     threads: int = 0
 
 
@@ -158,7 +159,7 @@ def train_lm(
     hist = FitHistory()
     mu = cfg.mu
     eye = np.eye(p)
-    n_threads = min(cfg.threads or available_cpus(), -(-x_train.shape[0] // JACOBIAN_CHUNK))
+    n_threads = min(cfg.threads or _available_cpus(), -(-x_train.shape[0] // JACOBIAN_CHUNK))
     pooled = ThreadPoolExecutor(n_threads, thread_name_prefix="lm") if n_threads > 1 else contextlib.nullcontext()
     with pooled as pool:
         jtj, jtr, perf = _normal_equations(layout, theta, x_train, y_train, cfg.jacobian, cfg.float32_jtj, pool)
