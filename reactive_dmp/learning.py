@@ -18,7 +18,7 @@ Where the network training goes beyond the paper (each switchable in :func:`trai
   demonstrated coupling back, so it returns to the goal on time.
 * **Closed-loop selection** (:func:`closed_loop_check`): rounds stop once the net's unrolls on the
   training settings clear the obstacles and reach the goal; otherwise the best round of up to
-  ``candidates`` seeds is kept.
+  ``candidates`` seeds is kept, a later seed stopping once it falls behind an earlier one (racing).
 """
 
 from __future__ import annotations
@@ -313,6 +313,13 @@ def closed_loop_rows(primitive: Primitive, demos: Sequence[Demonstration], data:
     return np.concatenate(xs), np.concatenate(ys)
 
 
+#: Racing (``train_from_demonstrations(race=True)``) compares candidates from this closed-loop round on.
+#: Not round 0, the open-loop net: the later winner is often behind there (the synthetic/3
+#: cylinder multi-setting model kept seed 1000, which failed 34 settings after round 0 against seed 0's
+#: 29, but 17 against 19 after round 1, and 6 after round 2).
+RACE_FROM_ROUND = 1
+
+
 #: ``row_stride="auto"`` thins the demonstrated rows to at most about this many (:func:`auto_row_stride`).
 MAX_AUTO_ROWS = 25_000
 
@@ -357,6 +364,7 @@ def train_from_demonstrations(
     fade_aware: bool = True,
     post: PostProcessing | None = None,
     closed_loop_jitter: float = 0.0,
+    race: bool = True,
     **train_options: Any,
 ) -> ModelArtifact:
     """Train a coupling model from demonstrations and wrap it as an artifact.
@@ -377,7 +385,9 @@ def train_from_demonstrations(
             trainer is run again with the next candidate seed (``seed + 1000 * j``), up to
             ``candidates`` trainings, and the best by :func:`closed_loop_check` is kept. It uses the
             training demonstrations only; when the first net passes, the result equals ``"first"``.
-            Ignored for ``"rai2014"``.
+            Ignored for ``"rai2014"``. With ``race`` (default) a later candidate stops as soon as it is
+            further from passing than an earlier one was after the same closed-loop round (from round
+            :data:`RACE_FROM_ROUND` on): the rounds it has left would go to catching up.
         augment: number of input-noise copies of the training rows (:func:`augment_states`); 0 = none.
         augment_std: (position m, velocity m/s) standard deviations of that noise.
         augment_stiffness: how much faster than the DMP's own spring-damper the noisy rows' targets
@@ -393,6 +403,8 @@ def train_from_demonstrations(
             +-y and +-z, labelled like the unmoved one (:func:`closed_loop_rows` ``jitter``); 0 = off.
             Measured on the 63 unseen spheres (seeds 0 and 1, 1.5 cm): fewer hits for the sphere and
             cube models, more for the cylinder's, so it is off by default.
+        race: stop a candidate seed once it falls behind an earlier one after the same closed-loop round
+            (see ``select``); False trains each candidate through all its rounds until one passes.
         closed_loop_rounds: at most this many rounds of closed-loop data aggregation
             (:func:`closed_loop_rows`, DAgger): the net is unrolled on the training settings, the states
             it reaches are added with the demonstrations' mean labels (every ``row_stride``-th step),
@@ -462,45 +474,64 @@ def train_from_demonstrations(
             X, Y = np.concatenate([X, xa]), np.concatenate([Y, ya])
             test_rows = np.concatenate([held_out + c * data.n for c in range(int(augment) + 1)])
         n_cand = 1 if select == "first" else int(candidates)
+        n_rounds = int(closed_loop_rounds)
+        trainer = "adam" if algorithm == "nn-adam" else "lm"
         best: tuple[tuple, Any, dict[str, Any] | None, int] | None = None
         checks: list[dict[str, Any]] = []
-        for j in range(n_cand):
-            cand_seed = int(seed) + 1000 * j
-            prog = progress if progress is not None else False
-            if callable(progress) and n_cand > 1:
-                def prog(frac: float, info: dict[str, Any], j: int = j) -> None:
-                    progress(min(1.0, (j + frac) / n_cand), {**info, "candidate": j})
-            trainer = "adam" if algorithm == "nn-adam" else "lm"
-            result = train_coupling_network(X, Y, seed=cand_seed, algorithm=trainer, progress=prog, cancel=cancel,
-                                            test_index=test_rows, **train_options)
-            Xr, Yr = X, Y
-            check = None
-            for rnd in range(int(closed_loop_rounds) + 1):
-                if rnd > 0:
-                    xc, yc = closed_loop_rows(primitive, demos, full_data, result.coupling(), stride=row_stride,
-                                              post=post, fade_aware=fade_aware, jitter=closed_loop_jitter)
-                    Xr, Yr = np.concatenate([Xr, xc]), np.concatenate([Yr, yc])
-                    result = train_coupling_network(Xr, Yr, seed=cand_seed, algorithm=trainer, progress=prog,
-                                                    cancel=cancel, initial=result.params, test_index=test_rows,
-                                                    **{**train_options, "restarts": 1})
-                if select == "first":
-                    continue
-                check = closed_loop_check(primitive, demos, result.coupling(), clearance_margin=clearance_margin,
-                                          goal_tolerance=goal_tolerance, post=post)
-                checks.append({"seed": cand_seed, "round": rnd,
-                               **{k: v for k, v in check.items() if k != "per_setting"}})
-                # among nets that fail, the one nearest to passing: fewest failed settings, then the
-                # smallest summed shortfall (a net that misses the goal by 1 cm more does not win by
-                # clearing the obstacle by a few mm more), then the largest clearance
-                key = (not check["passed"], check["n_failed"], round(check["shortfall"], 4), -check["clearance_min"])
-                if best is None or key < best[0]:
-                    best = (key, result, check, cand_seed)
-                if check["passed"]:
-                    break
+
+        def advance(cand: dict[str, Any]) -> bool:
+            """Train ``cand`` one more round (round 0: from scratch; later rounds: add its closed-loop rows
+            and continue from its net), check it (``select="closed_loop"``); True if it passes."""
+            nonlocal best
+            rnd = cand["round"] + 1
+            prog: ProgressCallback | bool = progress if progress is not None else False
+            if callable(progress):
+                def prog(frac: float, info: dict[str, Any]) -> None:  # one bar over all candidates and rounds
+                    done = cand["index"] + (rnd + frac) / (n_rounds + 1)
+                    progress(min(1.0, done / n_cand), {**info, "candidate": cand["index"], "round": rnd})
+            if rnd == 0:
+                result = train_coupling_network(X, Y, seed=cand["seed"], algorithm=trainer, progress=prog,
+                                                cancel=cancel, test_index=test_rows, **train_options)
+            else:
+                xc, yc = closed_loop_rows(primitive, demos, full_data, cand["result"].coupling(), stride=row_stride,
+                                          post=post, fade_aware=fade_aware, jitter=closed_loop_jitter)
+                cand["X"], cand["Y"] = np.concatenate([cand["X"], xc]), np.concatenate([cand["Y"], yc])
+                result = train_coupling_network(cand["X"], cand["Y"], seed=cand["seed"], algorithm=trainer,
+                                                progress=prog, cancel=cancel, initial=cand["result"].params,
+                                                test_index=test_rows, **{**train_options, "restarts": 1})
+            cand["result"], cand["round"] = result, rnd
             if select == "first":
-                best = ((), result, None, cand_seed)
-                break
-            if check is not None and check["passed"]:
+                best = ((), result, None, cand["seed"])
+                return False
+            check = closed_loop_check(primitive, demos, result.coupling(), clearance_margin=clearance_margin,
+                                      goal_tolerance=goal_tolerance, post=post)
+            cand["check"] = {"seed": cand["seed"], "round": rnd,
+                             **{k: v for k, v in check.items() if k != "per_setting"}}
+            checks.append(cand["check"])
+            # among nets that fail, the one nearest to passing: fewest failed settings, then the
+            # smallest summed shortfall (a net that misses the goal by 1 cm more does not win by
+            # clearing the obstacle by a few mm more), then the largest clearance
+            cand["key"] = (not check["passed"], check["n_failed"], round(check["shortfall"], 4),
+                           -check["clearance_min"])
+            if best is None or cand["key"] < best[0]:
+                best = (cand["key"], result, check, cand["seed"])
+            return bool(check["passed"])
+
+        best_at_round: dict[int, tuple] = {}  # the best key of any candidate so far after each round
+        passed = False
+        for j in range(n_cand):
+            cand = {"index": j, "seed": int(seed) + 1000 * j, "round": -1, "X": X, "Y": Y, "key": ()}
+            while cand["round"] < n_rounds and not passed:
+                passed = advance(cand)
+                rnd, key = cand["round"], cand["key"]
+                if passed or select == "first":
+                    continue
+                behind = race and rnd >= RACE_FROM_ROUND and rnd in best_at_round and key > best_at_round[rnd]
+                best_at_round[rnd] = min(key, best_at_round.get(rnd, key))
+                if behind:  # racing: the rounds it has left would be spent catching up
+                    cand["check"]["raced_out"] = True
+                    break
+            if passed:
                 break
         assert best is not None
         _, result, check, kept_seed = best

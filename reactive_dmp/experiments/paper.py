@@ -122,7 +122,8 @@ def _training_summary(art: Any) -> dict[str, Any]:
     """How a network was trained: row stride, kept seed and each closed-loop round's check."""
     t = art.training
     return {"row_stride": t.get("data", {}).get("row_stride"), "kept_seed": t.get("kept_seed"),
-            "rounds": [{k: c.get(k) for k in ("seed", "round", "n_failed", "clearance_min", "d_n_min", "goal_max")}
+            "rounds": [{k: c[k] for k in ("seed", "round", "n_failed", "clearance_min", "d_n_min", "goal_max",
+                                          "raced_out") if k in c}
                        for c in t.get("closed_loop_candidates", [])]}
 
 

@@ -160,3 +160,46 @@ def test_closed_loop_rows_jitter_adds_unrolls_with_the_obstacle_moved(primitive,
     np.testing.assert_allclose(xj[3 * n:4 * n, 2] - x0[:, 2], 0.02, atol=1e-9)  # +z
     for k in range(5):  # the labels are the unmoved setting's
         np.testing.assert_allclose(yj[k * n:(k + 1) * n], y0)
+
+
+def _scripted_checks(monkeypatch, n_failed_per_call):
+    """Replace the closed-loop check with one that reports the given failure counts, call by call (the
+    training and the closed-loop rows stay real): the selection logic is what is under test."""
+    import reactive_dmp.learning as learning
+
+    calls = iter(n_failed_per_call)
+
+    def check(*args, **kwargs):
+        n = next(calls)
+        return {"passed": n == 0, "n_failed": n, "shortfall": 0.01 * n, "clearance_min": 0.01, "d_n_min": 0.2,
+                "goal_max": 0.01 + 0.01 * n, "per_setting": {}}
+
+    monkeypatch.setattr(learning, "closed_loop_check", check)
+
+
+def test_racing_drops_a_candidate_that_falls_behind_after_the_same_round(primitive, cube_above, monkeypatch):
+    kw = {"max_epochs": 5, "restarts": 1, "num_threads": 1, "candidates": 3, "closed_loop_rounds": 2}
+    # failed settings per check. Seed 0: 5, 3, 2 (fails all its rounds). Seed 1000: behind after round
+    # 0 (allowed: the open-loop net), behind again after round 1: dropped. Seed 2000: behind after round
+    # 0, ahead after round 1, then the best net of all.
+    _scripted_checks(monkeypatch, [5, 3, 2, 6, 4, 7, 2, 1])
+    fractions = []
+    art = train_from_demonstrations([], cube_above, seed=0, primitive=primitive,
+                                    progress=lambda f, info: fractions.append(f), **kw)
+    runs = [(c["seed"], c["round"]) for c in art.training["closed_loop_candidates"]]
+    assert runs == [(0, 0), (0, 1), (0, 2), (1000, 0), (1000, 1), (2000, 0), (2000, 1), (2000, 2)]
+    assert [c.get("raced_out", False) for c in art.training["closed_loop_candidates"]] == [
+        False, False, False, False, True, False, False, False]
+    assert art.training["kept_seed"] == 2000 and art.metrics["closed_loop"]["n_failed"] == 1
+    assert fractions == sorted(fractions) and fractions[-1] == 1.0  # one bar over every candidate's rounds
+
+    _scripted_checks(monkeypatch, [5, 0])  # a pass ends the search
+    early = train_from_demonstrations([], cube_above, seed=0, primitive=primitive, **kw)
+    assert [(c["seed"], c["round"]) for c in early.training["closed_loop_candidates"]] == [(0, 0), (0, 1)]
+    assert early.metrics["closed_loop"]["passed"] and early.training["kept_seed"] == 0
+
+    _scripted_checks(monkeypatch, [5, 3, 2, 6, 4, 3, 7, 2, 1])
+    every = train_from_demonstrations([], cube_above, seed=0, primitive=primitive, race=False, **kw)
+    assert len(every.training["closed_loop_candidates"]) == 9  # without racing each seed runs all its rounds
+    assert not any("raced_out" in c for c in every.training["closed_loop_candidates"])
+    assert every.training["kept_seed"] == 2000
