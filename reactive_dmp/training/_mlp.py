@@ -119,14 +119,14 @@ def forward(layout: Layout, theta: NDArray[np.float64], x: NDArray[np.float64]) 
     return a
 
 
-def _sensitivities(layout: Layout, theta: NDArray[np.float64], x: NDArray[np.float64]
-                   ) -> tuple[NDArray, list[NDArray], list[NDArray]]:
+def _sensitivities(layout: Layout, theta: NDArray[np.float64], x: NDArray[np.float64],
+                   x_aug: NDArray[np.float64] | None = None) -> tuple[NDArray, list[NDArray], list[NDArray]]:
     """Forward + backward: outputs (N, m), augmented layer inputs ``a_l`` (N, in_l + 1) and
-    sensitivities ``g_l`` (N, m, out_l) = d y / d z_l, per layer."""
+    sensitivities ``g_l`` (N, m, out_l) = d y / d z_l, per layer. ``x_aug``: ``[x, 1]`` if already built."""
     ws, bs = layout.unpack(theta)
     n = x.shape[0]
     ones = np.ones((n, 1))
-    acts = [np.hstack([x, ones])]
+    acts = [np.hstack([x, ones]) if x_aug is None else x_aug]
     masks = []
     a = x
     for w, b in zip(ws[:-1], bs[:-1], strict=True):
@@ -171,15 +171,25 @@ def jacobian_into(layout: Layout, theta: NDArray[np.float64], x: NDArray[np.floa
 
 
 def gauss_newton(layout: Layout, theta: NDArray[np.float64], x: NDArray[np.float64], y: NDArray[np.float64],
-                 *, single: bool = False) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
+                 *, single: bool = False, cache: dict | None = None
+                 ) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
     """``J^T J`` (P, P), ``J^T r`` (P,) and the sum of squared residuals ``r = y_hat - y`` on (x, y).
 
     Computed block by block from Kronecker factors (module docstring), never forming J. (Batched
     ``matmul`` and ``take`` are used over einsum / fancy indexing: 3-10x faster here.) ``single``:
     the ``J^T J`` products run in float32 (relative error ~1e-7 in ``J^T J``, which LM only uses to
     propose steps: each step is still accepted on the float64 loss); ``J^T r`` stays float64.
+
+    ``cache``: a dict kept by the caller for one fixed ``x`` (and ``single``) across calls (LM epochs):
+    the first layer's input terms, which do not depend on ``theta``, are built once and reused (the
+    same numbers, bit for bit).
     """
-    yhat, acts, gs = _sensitivities(layout, theta, x)
+    if cache is not None and "x_aug" not in cache:
+        x_aug = np.hstack([x, np.ones((x.shape[0], 1))])
+        x_aug_k = x_aug.astype(np.float32 if single else np.float64, copy=False)
+        ic, jc, _ = layout.tri_index(x_aug.shape[1])
+        cache.update(x_aug=x_aug, x_aug_k=x_aug_k, t_tri0=x_aug_k.take(ic, axis=1) * x_aug_k.take(jc, axis=1))
+    yhat, acts, gs = _sensitivities(layout, theta, x, None if cache is None else cache["x_aug"])
     r = yhat - y
     n = x.shape[0]
     p = layout.n_params
@@ -191,7 +201,8 @@ def gauss_newton(layout: Layout, theta: NDArray[np.float64], x: NDArray[np.float
     gts = [np.ascontiguousarray(g.transpose(0, 2, 1)) for g in gs]  # (N, out_l, m)
     gts_k = [g.astype(dtype, copy=False) for g in gts]
     gs_k = [g.astype(dtype, copy=False) for g in gs]
-    acts_k = [a.astype(dtype, copy=False) for a in acts]
+    acts_k = [a.astype(dtype, copy=False) for a in acts[1:]]
+    acts_k.insert(0, acts[0].astype(dtype, copy=False) if cache is None else cache["x_aug_k"])
     for li in range(nl):
         s0, e0 = offs[li]
         gl, al = gs_k[li], acts_k[li]
@@ -202,7 +213,7 @@ def gauss_newton(layout: Layout, theta: NDArray[np.float64], x: NDArray[np.float
         iu, ju, pos = layout.tri_index(ol)
         ic, jc, posc = layout.tri_index(cl)
         s_tri = np.matmul(gts_k[li], gl).reshape(n, ol * ol).take(iu * ol + ju, axis=1)
-        t_tri = al.take(ic, axis=1) * al.take(jc, axis=1)
+        t_tri = cache["t_tri0"] if cache is not None and li == 0 else al.take(ic, axis=1) * al.take(jc, axis=1)
         r_tri = s_tri.T @ t_tri
         blk = r_tri[pos[:, :, None, None], posc[None, None, :, :]]  # (ol, ol, cl, cl)
         jtj[s0:e0, s0:e0] = blk.transpose(0, 2, 1, 3).reshape(ol * cl, ol * cl)

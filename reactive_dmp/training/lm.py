@@ -97,10 +97,11 @@ def _mse(layout: Layout, theta: NDArray, x: NDArray, y: NDArray) -> float:
 
 
 def _normal_equations(layout: Layout, theta: NDArray, x: NDArray, y: NDArray,
-                      jacobian: str, single: bool = False, pool: ThreadPoolExecutor | None = None
-                      ) -> tuple[NDArray, NDArray, float]:
+                      jacobian: str, single: bool = False, pool: ThreadPoolExecutor | None = None,
+                      caches: dict[tuple[int, int], dict] | None = None) -> tuple[NDArray, NDArray, float]:
     """``J^T J`` (P, P), ``J^T r`` (P,) and the MSE on (x, y), accumulated over sample chunks (by
-    ``pool``'s threads when given; the sum runs in chunk order either way)."""
+    ``pool``'s threads when given; the sum runs in chunk order either way). ``caches``: kept across
+    calls on the same (x, y), one :func:`._mlp.gauss_newton` cache per chunk."""
     p = layout.n_params
     n = x.shape[0]
     n_chunks = -(-n // JACOBIAN_CHUNK)
@@ -110,7 +111,8 @@ def _normal_equations(layout: Layout, theta: NDArray, x: NDArray, y: NDArray,
     def chunk(se: tuple[int, int]) -> tuple[NDArray, NDArray, float]:
         s, e = se
         if jacobian != "explicit":
-            return gauss_newton(layout, theta, x[s:e], y[s:e], single=single)
+            cache = None if caches is None else caches.setdefault(se, {})
+            return gauss_newton(layout, theta, x[s:e], y[s:e], single=single, cache=cache)
         jb = np.empty((e - s, y.shape[1], p))
         r = (jacobian_into(layout, theta, x[s:e], jb) - y[s:e]).reshape(-1)
         j2 = jb.reshape(-1, p)
@@ -161,8 +163,10 @@ def train_lm(
     eye = np.eye(p)
     n_threads = min(cfg.threads or _available_cpus(), -(-x_train.shape[0] // JACOBIAN_CHUNK))
     pooled = ThreadPoolExecutor(n_threads, thread_name_prefix="lm") if n_threads > 1 else contextlib.nullcontext()
+    caches: dict[tuple[int, int], dict] = {}  # the fit set is fixed: its chunks' first-layer terms once
     with pooled as pool:
-        jtj, jtr, perf = _normal_equations(layout, theta, x_train, y_train, cfg.jacobian, cfg.float32_jtj, pool)
+        jtj, jtr, perf = _normal_equations(layout, theta, x_train, y_train, cfg.jacobian, cfg.float32_jtj, pool,
+                                           caches)
         vperf = _mse(layout, theta, x_val, y_val)
         best_theta, best_vperf, val_fail = theta.copy(), vperf, 0
         hist.train_mse.append(perf)
@@ -204,7 +208,7 @@ def train_lm(
                 mu *= cfg.mu_inc
             if accepted:
                 jtj, jtr, perf = _normal_equations(layout, theta, x_train, y_train, cfg.jacobian, cfg.float32_jtj,
-                                                   pool)
+                                                   pool, caches)
                 vperf = _mse(layout, theta, x_val, y_val)
             if vperf < best_vperf:
                 best_theta, best_vperf, val_fail, hist.best_epoch = theta.copy(), vperf, 0, epoch

@@ -74,6 +74,22 @@ def test_gauss_newton_matches_explicit_jacobian() -> None:
     assert s32 == sse
 
 
+def test_gauss_newton_cache_gives_the_same_numbers_for_new_parameters() -> None:
+    """The LM keeps the first layer's input terms of its fixed fit set across epochs: with the cache
+    filled at one theta, the system at another theta is bit for bit the uncached one."""
+    layout, theta, x, y = _setup(n=300, seed=3)
+    theta2 = theta + 0.1 * np.random.default_rng(4).standard_normal(theta.shape)
+    for single in (False, True):
+        cache: dict = {}
+        gauss_newton(layout, theta, x, y, single=single, cache=cache)
+        assert cache  # filled on the first call
+        cached = gauss_newton(layout, theta2, x, y, single=single, cache=cache)
+        plain = gauss_newton(layout, theta2, x, y, single=single)
+        for a, b in zip(cached[:2], plain[:2], strict=True):
+            np.testing.assert_array_equal(a, b)
+        assert cached[2] == plain[2]
+
+
 def test_lm_kron_and_explicit_agree_and_descend() -> None:
     layout, theta, x, y = _setup(n=400, seed=1)
     y = np.tanh(x[:, :3] * 1.5 - x[:, 3:6] * x[:, 6:9])  # learnable target
