@@ -18,7 +18,8 @@ Where the network training goes beyond the paper (each switchable in :func:`trai
   demonstrated coupling back, so it returns to the goal on time.
 * **Closed-loop selection** (:func:`closed_loop_check`): rounds stop once the net's unrolls on the
   training settings clear the obstacles and reach the goal; otherwise the best round of up to
-  ``candidates`` seeds is kept, a later seed stopping once it falls behind an earlier one (racing).
+  ``candidates`` seeds is kept; the seeds are raced: after round 1 only the one nearest to passing
+  goes on.
 """
 
 from __future__ import annotations
@@ -313,11 +314,17 @@ def closed_loop_rows(primitive: Primitive, demos: Sequence[Demonstration], data:
     return np.concatenate(xs), np.concatenate(ys)
 
 
-#: Racing (``train_from_demonstrations(race=True)``) compares candidates from this closed-loop round on.
-#: Not round 0, the open-loop net: the later winner is often behind there (the synthetic/3
+#: Racing (``train_from_demonstrations(race=True)``): the candidate seeds are compared after this closed-loop
+#: round. Not round 0, the open-loop net: the later winner is often behind there (the synthetic/3
 #: cylinder multi-setting model kept seed 1000, which failed 34 settings after round 0 against seed 0's
 #: 29, but 17 against 19 after round 1, and 6 after round 2).
 RACE_FROM_ROUND = 1
+
+#: Racing: a seed that fails at most this fraction of its settings after round ``RACE_FROM_ROUND`` goes
+#: on without waiting for the other seeds' turn (it is near passing: the synthetic/3 sphere
+#: multi-setting model failed 2 of 40 after round 1 and passed after round 2; racing it against seed
+#: 1000 first would have cost two more trainings, 48 s).
+NEAR_PASSING = 0.25
 
 
 #: ``row_stride="auto"`` thins the demonstrated rows to at most about this many (:func:`auto_row_stride`).
@@ -385,9 +392,12 @@ def train_from_demonstrations(
             trainer is run again with the next candidate seed (``seed + 1000 * j``), up to
             ``candidates`` trainings, and the best by :func:`closed_loop_check` is kept. It uses the
             training demonstrations only; when the first net passes, the result equals ``"first"``.
-            Ignored for ``"rai2014"``. With ``race`` (default) a later candidate stops as soon as it is
-            further from passing than an earlier one was after the same closed-loop round (from round
-            :data:`RACE_FROM_ROUND` on): the rounds it has left would go to catching up.
+            Ignored for ``"rai2014"``. With ``race`` (default) the seeds are raced (successive halving):
+            each in turn runs its rounds up to :data:`RACE_FROM_ROUND`; one that then fails at most
+            :data:`NEAR_PASSING` of the settings goes on at once, otherwise the next seed gets its turn,
+            and only the one nearest to passing runs the remaining rounds. That costs at most
+            ``candidates * (RACE_FROM_ROUND + 1) + closed_loop_rounds - RACE_FROM_ROUND`` trainings
+            instead of ``candidates * (closed_loop_rounds + 1)``.
         augment: number of input-noise copies of the training rows (:func:`augment_states`); 0 = none.
         augment_std: (position m, velocity m/s) standard deviations of that noise.
         augment_stiffness: how much faster than the DMP's own spring-damper the noisy rows' targets
@@ -403,8 +413,8 @@ def train_from_demonstrations(
             +-y and +-z, labelled like the unmoved one (:func:`closed_loop_rows` ``jitter``); 0 = off.
             Measured on the 63 unseen spheres (seeds 0 and 1, 1.5 cm): fewer hits for the sphere and
             cube models, more for the cylinder's, so it is off by default.
-        race: stop a candidate seed once it falls behind an earlier one after the same closed-loop round
-            (see ``select``); False trains each candidate through all its rounds until one passes.
+        race: race the candidate seeds (see ``select``); False trains each seed through all its rounds,
+            one after the other, until one passes.
         closed_loop_rounds: at most this many rounds of closed-loop data aggregation
             (:func:`closed_loop_rows`, DAgger): the net is unrolled on the training settings, the states
             it reaches are added with the demonstrations' mean labels (every ``row_stride``-th step),
@@ -475,9 +485,15 @@ def train_from_demonstrations(
             test_rows = np.concatenate([held_out + c * data.n for c in range(int(augment) + 1)])
         n_cand = 1 if select == "first" else int(candidates)
         n_rounds = int(closed_loop_rounds)
+        # Racing: each seed in turn runs rounds 0..screen; one that then nearly passes goes on at once,
+        # otherwise the next seed gets its turn, and only the one nearest to passing runs the rest.
+        screen = min(RACE_FROM_ROUND, n_rounds) if race and n_cand > 1 else n_rounds
+        max_trainings = n_cand * (screen + 1) + n_rounds - screen
+        near_passing = NEAR_PASSING * len(_setting_groups(demos))
         trainer = "adam" if algorithm == "nn-adam" else "lm"
         best: tuple[tuple, Any, dict[str, Any] | None, int] | None = None
         checks: list[dict[str, Any]] = []
+        trainings = [0]
 
         def advance(cand: dict[str, Any]) -> bool:
             """Train ``cand`` one more round (round 0: from scratch; later rounds: add its closed-loop rows
@@ -486,9 +502,10 @@ def train_from_demonstrations(
             rnd = cand["round"] + 1
             prog: ProgressCallback | bool = progress if progress is not None else False
             if callable(progress):
-                def prog(frac: float, info: dict[str, Any]) -> None:  # one bar over all candidates and rounds
-                    done = cand["index"] + (rnd + frac) / (n_rounds + 1)
-                    progress(min(1.0, done / n_cand), {**info, "candidate": cand["index"], "round": rnd})
+                k = trainings[0]
+
+                def prog(frac: float, info: dict[str, Any]) -> None:  # one bar over every training it may run
+                    progress(min(1.0, (k + frac) / max_trainings), {**info, "candidate": cand["index"], "round": rnd})
             if rnd == 0:
                 result = train_coupling_network(X, Y, seed=cand["seed"], algorithm=trainer, progress=prog,
                                                 cancel=cancel, test_index=test_rows, **train_options)
@@ -499,6 +516,7 @@ def train_from_demonstrations(
                 result = train_coupling_network(cand["X"], cand["Y"], seed=cand["seed"], algorithm=trainer,
                                                 progress=prog, cancel=cancel, initial=cand["result"].params,
                                                 test_index=test_rows, **{**train_options, "restarts": 1})
+            trainings[0] += 1
             cand["result"], cand["round"] = result, rnd
             if select == "first":
                 best = ((), result, None, cand["seed"])
@@ -517,22 +535,26 @@ def train_from_demonstrations(
                 best = (cand["key"], result, check, cand["seed"])
             return bool(check["passed"])
 
-        best_at_round: dict[int, tuple] = {}  # the best key of any candidate so far after each round
+        pool: list[dict[str, Any]] = []
+        leader: dict[str, Any] | None = None
         passed = False
         for j in range(n_cand):
             cand = {"index": j, "seed": int(seed) + 1000 * j, "round": -1, "X": X, "Y": Y, "key": ()}
-            while cand["round"] < n_rounds and not passed:
+            pool.append(cand)
+            while cand["round"] < screen and not passed:
                 passed = advance(cand)
-                rnd, key = cand["round"], cand["key"]
-                if passed or select == "first":
-                    continue
-                behind = race and rnd >= RACE_FROM_ROUND and rnd in best_at_round and key > best_at_round[rnd]
-                best_at_round[rnd] = min(key, best_at_round.get(rnd, key))
-                if behind:  # racing: the rounds it has left would be spent catching up
-                    cand["check"]["raced_out"] = True
-                    break
             if passed:
                 break
+            if screen < n_rounds and cand["check"]["n_failed"] <= near_passing:
+                leader = cand
+                break
+        if not passed and screen < n_rounds:
+            leader = leader or min(pool, key=lambda c: c["key"])
+            for cand in pool:
+                if cand is not leader:
+                    cand["check"]["raced_out"] = True
+            while leader["round"] < n_rounds and not passed:
+                passed = advance(leader)
         assert best is not None
         _, result, check, kept_seed = best
         model = result.coupling()

@@ -62,9 +62,11 @@ class ExperimentConfig:
     multi_setting_options: dict[str, Any] = field(default_factory=lambda: {"restarts": 1})
     # A per-setting set trains in ~2 s, and a third candidate seed runs only where the first two fail
     # the closed-loop check (1 of 120 settings in the synthetic/3 report run): a cheap last try there. The
-    # multi-setting models keep the learning default (2): theirs would cost ~25 s each. Options in
-    # ``train_options`` (the CLI's) take precedence.
-    per_setting_options: dict[str, Any] = field(default_factory=lambda: {"candidates": 3})
+    # multi-setting models keep the learning default (2): theirs would cost ~25 s each. No racing per
+    # setting: with one setting a seed either passes or not, and 19 of the 20 first seeds that failed
+    # after round 1 in that run passed after round 2 or 3; racing would train the other seeds first.
+    # Options in ``train_options`` (the CLI's) take precedence.
+    per_setting_options: dict[str, Any] = field(default_factory=lambda: {"candidates": 3, "race": False})
     rai2014: bool = True
     all_shapes_model: bool = True
 

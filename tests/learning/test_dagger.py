@@ -177,29 +177,41 @@ def _scripted_checks(monkeypatch, n_failed_per_call):
     monkeypatch.setattr(learning, "closed_loop_check", check)
 
 
-def test_racing_drops_a_candidate_that_falls_behind_after_the_same_round(primitive, cube_above, monkeypatch):
+@pytest.fixture(scope="module")
+def four_cube_settings():
+    return [d for k in range(4) for d in generate_setting("cube", k, seed=0, n_demos=3)]
+
+
+def test_candidates_are_raced_after_round_one(primitive, four_cube_settings, monkeypatch):
+    demos = four_cube_settings
     kw = {"max_epochs": 5, "restarts": 1, "num_threads": 1, "candidates": 3, "closed_loop_rounds": 2}
-    # failed settings per check. Seed 0: 5, 3, 2 (fails all its rounds). Seed 1000: behind after round
-    # 0 (allowed: the open-loop net), behind again after round 1: dropped. Seed 2000: behind after round
-    # 0, ahead after round 1, then the best net of all.
-    _scripted_checks(monkeypatch, [5, 3, 2, 6, 4, 7, 2, 1])
+
+    def runs(art):
+        return [(c["seed"], c["round"]) for c in art.training["closed_loop_candidates"]]
+
+    # failed settings (of 4) per check: after round 1 seed 0 fails 3, seed 1000 fails 4, seed 2000 fails
+    # 2 (it leads, though it was last after round 0); only seed 2000 runs round 2
+    _scripted_checks(monkeypatch, [4, 3, 4, 4, 4, 2, 1])
     fractions = []
-    art = train_from_demonstrations([], cube_above, seed=0, primitive=primitive,
+    art = train_from_demonstrations([], demos, seed=0, primitive=primitive,
                                     progress=lambda f, info: fractions.append(f), **kw)
-    runs = [(c["seed"], c["round"]) for c in art.training["closed_loop_candidates"]]
-    assert runs == [(0, 0), (0, 1), (0, 2), (1000, 0), (1000, 1), (2000, 0), (2000, 1), (2000, 2)]
+    assert runs(art) == [(0, 0), (0, 1), (1000, 0), (1000, 1), (2000, 0), (2000, 1), (2000, 2)]
     assert [c.get("raced_out", False) for c in art.training["closed_loop_candidates"]] == [
-        False, False, False, False, True, False, False, False]
+        False, True, False, True, False, False, False]
     assert art.training["kept_seed"] == 2000 and art.metrics["closed_loop"]["n_failed"] == 1
-    assert fractions == sorted(fractions) and fractions[-1] == 1.0  # one bar over every candidate's rounds
+    assert fractions == sorted(fractions) and fractions[-1] == 1.0  # one bar over all 7 trainings
 
-    _scripted_checks(monkeypatch, [5, 0])  # a pass ends the search
-    early = train_from_demonstrations([], cube_above, seed=0, primitive=primitive, **kw)
-    assert [(c["seed"], c["round"]) for c in early.training["closed_loop_candidates"]] == [(0, 0), (0, 1)]
-    assert early.metrics["closed_loop"]["passed"] and early.training["kept_seed"] == 0
+    # a seed near passing after round 1 (1 of 4 failed: NEAR_PASSING) goes on without waiting
+    _scripted_checks(monkeypatch, [4, 1, 0])
+    near = train_from_demonstrations([], demos, seed=0, primitive=primitive, **kw)
+    assert runs(near) == [(0, 0), (0, 1), (0, 2)] and near.metrics["closed_loop"]["passed"]
 
-    _scripted_checks(monkeypatch, [5, 3, 2, 6, 4, 3, 7, 2, 1])
-    every = train_from_demonstrations([], cube_above, seed=0, primitive=primitive, race=False, **kw)
-    assert len(every.training["closed_loop_candidates"]) == 9  # without racing each seed runs all its rounds
+    _scripted_checks(monkeypatch, [4, 0])  # a pass ends the search
+    early = train_from_demonstrations([], demos, seed=0, primitive=primitive, **kw)
+    assert runs(early) == [(0, 0), (0, 1)] and early.training["kept_seed"] == 0
+
+    _scripted_checks(monkeypatch, [4, 3, 2, 4, 4, 3, 4, 2, 1])
+    every = train_from_demonstrations([], demos, seed=0, primitive=primitive, race=False, **kw)
+    assert len(runs(every)) == 9  # without racing each seed runs all its rounds, one after the other
     assert not any("raced_out" in c for c in every.training["closed_loop_candidates"])
     assert every.training["kept_seed"] == 2000
