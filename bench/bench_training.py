@@ -13,9 +13,9 @@ Prints hardware and versions, then median (and min) wall times:
    with the harness's options, synthetic demonstrations): one per-setting model (15 demos of one
    sphere setting; median over settings) and one multi-setting model per shape (all 40 settings);
    targets <= 2 s and <= 60 s (issue 3, the slowest shape). The per-setting figure is the median over
-   one setting of each of the 7 categories. Each is timed twice, side by side: the LM normal
-   equations on one thread (``LMConfig(threads=1)``, ``*_1thread_s``, as before) and on one thread
-   per CPU (the default; a per-setting set of ~2,500 rows is one chunk, so one thread either way).
+   one setting of each of the 7 categories. Each multi-setting model is timed twice, side by side: its
+   candidate seeds trained one after the other (``race=False``, ``*_sequential_s``, as before) and
+   raced (the default).
 
 Run: ``python bench/bench_training.py [--repeats 5]``, or through the suite (``python -m bench --only
 training``: :func:`run` returns the figures, :data:`TARGETS` the goals). Timings on a shared 2-core VM
@@ -105,9 +105,12 @@ def run(quick: bool = False, repeats: int = 5) -> dict[str, float]:
     xs, ys = rng.uniform(-1, 1, (n, 17)), rng.uniform(-1, 1, (n, 3))
     jbuf = np.empty((n, 3, layout.n_params))
     print(f"\n2. per-epoch pieces, {n} training rows, {layout.n_params} parameters")
-    med, mn, _ = _times(lambda: gauss_newton(layout, theta, xs, ys, single=True), 3 * reps)
-    print(f"   J^T J kron, float32 products:      median {med * 1e3:.1f} ms, min {mn * 1e3:.1f} ms")
-    figures["jtj_kron_ms"] = med * 1e3
+    cache: dict = {}
+    for label, kw in (("", {}), ("_cached", {"cache": cache})):  # the LM keeps a cache across its epochs
+        med, mn, _ = _times(lambda kw=kw: gauss_newton(layout, theta, xs, ys, single=True, **kw), 3 * reps)
+        print(f"   J^T J kron, float32 products{', epoch cache' if label else ''}:{' ' * (6 if not label else 0)}"
+              f"median {med * 1e3:.1f} ms, min {mn * 1e3:.1f} ms")
+        figures[f"jtj_kron{label}_ms"] = med * 1e3
     med, mn, _ = _times(lambda: gauss_newton(layout, theta, xs, ys), 3 * reps)
     print(f"   J^T J kron, float64:               median {med * 1e3:.1f} ms, min {mn * 1e3:.1f} ms")
     figures["jtj_kron_f64_ms"] = med * 1e3
@@ -154,21 +157,17 @@ def _end_to_end(figures: dict[str, float], quick: bool) -> None:
             return cap
         return time.perf_counter() - t0
 
-    # Side by side: the LM normal equations on one thread (as before) and on one per CPU (the default).
-    for label, lm_cfg in (("1thread", LMConfig(threads=1)), ("", LMConfig())):
-        times = [timed(generate_setting("sphere", k, cfg.seed, n_demos), PER_SETTING_CAP_S,
-                       {**cfg.train_options, "lm_config": lm_cfg}) for k in range(n_per)]
-        key = "per_setting_model_median_s" if not label else f"per_setting_model_median_{label}_s"
-        figures[key] = float(np.median(times))
-        figures[key.replace("median", "max")] = float(np.max(times))
-        print(f"   per setting{' (' + label + ')' if label else ''}: median {np.median(times):.2f} s, "
-              f"max {np.max(times):.2f} s")
+    times = [timed(generate_setting("sphere", k, cfg.seed, n_demos), PER_SETTING_CAP_S,
+                   {**cfg.per_setting_options, **cfg.train_options}) for k in range(n_per)]
+    figures["per_setting_model_median_s"] = float(np.median(times))
+    figures["per_setting_model_max_s"] = float(np.max(times))
+    print(f"   per setting: median {np.median(times):.2f} s, max {np.max(times):.2f} s")
     slowest = 0.0  # the target's figure: the slowest shape's model, on the default path
     for shape in ("sphere",) if quick else ("sphere", "cube", "cylinder"):
         demos = [d for k in range(n_multi) for d in generate_setting(shape, k, cfg.seed, n_demos)]
-        for label, lm_cfg in (("1thread", LMConfig(threads=1)), ("", LMConfig())):
-            t = timed(demos, MULTI_SETTING_CAP_S, {**cfg.train_options, **cfg.multi_setting_options,
-                                                   "lm_config": lm_cfg})
+        # side by side: the candidate seeds one after the other (as before) and raced (the default)
+        for label, race in (("sequential", False), ("", True)):
+            t = timed(demos, MULTI_SETTING_CAP_S, {**cfg.train_options, **cfg.multi_setting_options, "race": race})
             key = f"multi_setting_{shape}_{label}_s" if label else f"multi_setting_{shape}_s"
             figures[key] = t
             slowest = slowest if label else max(slowest, t)
