@@ -108,8 +108,8 @@ def run(quick: bool = False, repeats: int = 5) -> dict[str, float]:
     cache: dict = {}
     for label, kw in (("", {}), ("_cached", {"cache": cache})):  # the LM keeps a cache across its epochs
         med, mn, _ = _times(lambda kw=kw: gauss_newton(layout, theta, xs, ys, single=True, **kw), 3 * reps)
-        print(f"   J^T J kron, float32 products{', epoch cache' if label else ''}:{' ' * (6 if not label else 0)}"
-              f"median {med * 1e3:.1f} ms, min {mn * 1e3:.1f} ms")
+        name = "J^T J kron, float32 products" + (", epoch cache" if label else "") + ":"
+        print(f"   {name:35s} median {med * 1e3:.1f} ms, min {mn * 1e3:.1f} ms")
         figures[f"jtj_kron{label}_ms"] = med * 1e3
     med, mn, _ = _times(lambda: gauss_newton(layout, theta, xs, ys), 3 * reps)
     print(f"   J^T J kron, float64:               median {med * 1e3:.1f} ms, min {mn * 1e3:.1f} ms")

@@ -2,7 +2,7 @@
 
 One epoch: build the Gauss-Newton system ``J^T J`` and ``J^T r`` on the training split (the analytic
 Jacobian of :mod:`._mlp`, accumulated in chunks so memory stays bounded for any N), then try
-``dtheta = -(J^T J + mu I)^-1 J^T r`` with growing ``mu`` (x ``mu_inc``) until the training MSE falls;
+``dtheta = -(J^T J + mu I)^-1 J^T r`` (Cholesky) with growing ``mu`` (x ``mu_inc``) until the training MSE falls;
 on success ``mu`` shrinks (x ``mu_dec``). After each epoch the validation MSE is checked; ``max_fail``
 consecutive epochs without a new best stop training and the best-validation parameters are returned.
 Training also stops at ``max_epochs``, when the gradient norm falls below ``min_grad`` or when ``mu``
@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.linalg import solve_triangular
 
 from ._mlp import Layout, forward, gauss_newton, jacobian_into
 
@@ -191,13 +192,19 @@ def train_lm(
             epoch += 1
             accepted = False
             while mu <= cfg.mu_max:
-                # numpy's LAPACK, not scipy's: mixing the two OpenBLAS thread pools in one loop made
-                # each 603x603 factorisation ~5x slower on 2 cores (busy-waiting threads contend).
+                # J^T J + mu I is symmetric positive definite: Cholesky, half the flops of the LU in
+                # np.linalg.solve (4.1 against 7.8 ms for 603 parameters, one thread; the solve was ~40%
+                # of a per-setting training). The factorisation is numpy's LAPACK, not scipy's: mixing
+                # the two OpenBLAS thread pools in one loop made each factorisation ~5x slower on 2
+                # cores (busy-waiting threads contend); only the O(P^2) triangular solves are scipy's.
+                # Where rounding leaves it not positive definite (mu ~ 0), mu grows as for a failed step.
                 try:
-                    step = np.linalg.solve(jtj + mu * eye, jtr)
+                    chol = np.linalg.cholesky(jtj + mu * eye)
                 except np.linalg.LinAlgError:
                     mu *= cfg.mu_inc
                     continue
+                step = solve_triangular(chol, jtr, lower=True, check_finite=False)
+                step = solve_triangular(chol.T, step, lower=False, check_finite=False)
                 theta2 = theta - step
                 perf2 = _mse(layout, theta2, x_train, y_train)
                 if perf2 < perf:
