@@ -90,28 +90,44 @@ def test_post_processing_fade_matches_apply():
     np.testing.assert_allclose(out, ct * post.fade(p[:, 0], 0.25)[:, None], rtol=1e-12)
 
 
-def test_dagger_rounds_fix_the_paper_nets_closed_loop_failure(primitive, cube_above):
-    """The paper's procedure alone (no rounds) leaves this net failing the closed-loop check; rounds of
-    closed-loop data make it clear the cube and reach the goal, with the NMSE still small."""
+@pytest.fixture(scope="module")
+def cube_below():
+    demos = generate_setting("cube", 3, seed=0, n_demos=6)  # template 3: below the path, touching it
+    assert demos[0].meta["category"] == "below"
+    return demos
+
+
+def test_dagger_rounds_fix_the_paper_nets_closed_loop_failure(primitive, cube_below):
+    """The paper's procedure alone (no rounds) leaves the net failing the closed-loop check for most
+    seeds; rounds of closed-loop data make it clear the cube and reach the goal for every seed, with
+    the NMSE still small."""
     kw = {"max_epochs": 200, "restarts": 1, "num_threads": 1, "candidates": 1}
-    paper = train_from_demonstrations([], cube_above, seed=0, primitive=primitive, closed_loop_rounds=0,
-                                      fade_aware=False, **kw)
-    ours = train_from_demonstrations([], cube_above, seed=0, primitive=primitive, closed_loop_rounds=3, **kw)
-    before = closed_loop_check(primitive, cube_above, paper.coupling_model())
-    after = closed_loop_check(primitive, cube_above, ours.coupling_model())
-    assert not before["passed"], before
-    assert after["passed"], after
-    # shortfall: how far from passing, 0 for a pass, summed over settings otherwise
-    assert after["shortfall"] == 0.0 and before["shortfall"] > 0.0
+    befores, afters, arts = [], [], []
+    for seed in (0, 1, 2):
+        paper = train_from_demonstrations([], cube_below, seed=seed, primitive=primitive, closed_loop_rounds=0,
+                                          fade_aware=False, **kw)
+        ours = train_from_demonstrations([], cube_below, seed=seed, primitive=primitive, closed_loop_rounds=3, **kw)
+        befores.append(closed_loop_check(primitive, cube_below, paper.coupling_model()))
+        afters.append(closed_loop_check(primitive, cube_below, ours.coupling_model()))
+        arts.append(ours)
+    assert sum(not b["passed"] for b in befores) >= 2, befores
+    for after in afters:
+        assert after["passed"], after
+        # shortfall: how far from passing, 0 for a pass, summed over settings otherwise
+        assert after["shortfall"] == 0.0
+        assert after["clearance_min"] > 0.01 and after["goal_max"] <= 0.02
+    before = next(b for b in befores if not b["passed"])
+    assert before["shortfall"] > 0.0
     worst = before["per_setting"][next(iter(before["per_setting"]))]
     assert before["shortfall"] == pytest.approx(sum(v["shortfall"] for v in before["per_setting"].values()))
     assert worst["shortfall"] >= max(0.0, worst["goal"] - 0.02) + max(0.0, 0.005 - worst["clearance"]) - 1e-12
-    assert after["clearance_min"] > 0.01 and after["goal_max"] <= 0.02
-    rounds = [c["round"] for c in ours.training["closed_loop_candidates"]]
-    assert rounds == list(range(len(rounds))) and rounds[-1] >= 1  # it took at least one round
-    assert max(ours.metrics["nmse_test"][1:]) < 0.2, ours.metrics
-    # The reported NMSE is that of the faded output against C_t on demonstrated rows only.
-    assert "nmse_trainer" in ours.metrics and ours.training["fade_aware"] is True
+    rounds = [[c["round"] for c in art.training["closed_loop_candidates"]] for art in arts]
+    assert all(r == list(range(len(r))) for r in rounds)
+    assert any(r[-1] >= 1 for r in rounds), rounds  # some seed needed a round to pass
+    for art in arts:
+        assert max(art.metrics["nmse_test"][1:]) < 0.2, art.metrics
+        # The reported NMSE is that of the faded output against C_t on demonstrated rows only.
+        assert "nmse_trainer" in art.metrics and art.training["fade_aware"] is True
 
 
 def test_rounds_keep_one_held_out_test_set(primitive, cube_above):
