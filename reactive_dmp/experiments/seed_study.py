@@ -1,0 +1,105 @@
+"""Seed study: the multi-setting and unseen-settings results of one dataset over several training seeds.
+
+The network training is chaotic. Two trainings that differ only in floating-point rounding (the same
+Levenberg-Marquardt system solved by Cholesky instead of LU) end in different nets, and the nets'
+hits on the 63 unseen spheres differ as much as those of two seeds do. One seed's Table III is then
+one draw. This study trains each shape's multi-setting model (:func:`.paper.multi_setting`, the
+experiment's options) once per training seed on the same demonstrations, scores it as Tables II and
+III do, and prints one row per shape and seed plus the median and range over the seeds.
+
+Run: ``python -m reactive_dmp.experiments.seed_study --seeds 0,1,2,3 [--data-seed 0] [--settings 40]
+[--demos 15] [--shapes sphere cube cylinder] [--json FILE]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+
+from ..demos.synthetic import generate_dataset
+from ..learning import baseline_primitive
+from .paper import ExperimentConfig, Progress, multi_setting, unseen_settings
+
+#: Per shape and seed: what the study reports (Table II's training-setting row, Table III's row).
+COLUMNS = ("multi_hits", "multi_goal_max_m", "unseen_hits", "unseen_d_n_min", "unseen_goal_max_m", "train_s")
+
+
+def seed_study(seeds: list[int], cfg: ExperimentConfig | None = None, progress: Progress | None = print
+               ) -> dict[str, Any]:
+    """Train and score every shape's multi-setting model for each training seed on one dataset
+    (generated with ``cfg.seed``). Returns ``{"rows": [...], "summary": {shape: {column: {median, min,
+    max}}}}``; a row holds the shape, the seed and :data:`COLUMNS`."""
+    if not seeds:
+        raise ValueError("need at least one training seed")
+    cfg = cfg or ExperimentConfig()
+    dataset = generate_dataset(seed=cfg.seed, shapes=cfg.shapes, n_settings=cfg.n_settings, n_demos=cfg.n_demos,
+                               n_baseline=cfg.n_baseline)
+    primitive = baseline_primitive(dataset.baseline())
+    rows: list[dict[str, Any]] = []
+    for seed in seeds:
+        ms = multi_setting(dataset, primitive, replace(cfg, seed=int(seed)))
+        unseen = unseen_settings(primitive, {shape: art.coupling_model() for shape, art in ms["models"].items()})
+        for shape, table in ms["shapes"].items():
+            ours, u = table["Unrolled"], unseen[shape]
+            rows.append({"shape": shape, "seed": int(seed), "multi_hits": ours["hits"],
+                         "multi_goal_max_m": ours["goal_distance_max"], "unseen_hits": u["hits"],
+                         "unseen_d_n_min": u["obstacle_distance_min"], "unseen_goal_max_m": u["goal_distance_max"],
+                         "train_s": table["train_s"]})
+            if progress:
+                progress(f"seed {seed} {shape}: training-setting hits {ours['hits']}, unseen hits {u['hits']}, "
+                         f"{table['train_s']:.1f} s")
+    summary = {}
+    for shape in dict.fromkeys(r["shape"] for r in rows):
+        mine = [r for r in rows if r["shape"] == shape]
+        summary[shape] = {c: {"median": float(np.median([r[c] for r in mine])), "min": float(min(r[c] for r in mine)),
+                              "max": float(max(r[c] for r in mine))} for c in COLUMNS}
+    return {"data_seed": cfg.seed, "seeds": [int(s) for s in seeds], "rows": rows, "summary": summary}
+
+
+def study_markdown(study: dict[str, Any]) -> str:
+    """The rows and the per-shape median [min, max] as a Markdown table."""
+    head = ("| shape | seed | hits, own training settings | goal max (m) | unseen hits | unseen d_n min "
+            "| unseen goal max (m) | training (s) |")
+    lines = [head, "|" + "---|" * 8]
+    for r in study["rows"]:
+        lines.append(f"| {r['shape']} | {r['seed']} | {r['multi_hits']} | {r['multi_goal_max_m']:.3f} | "
+                     f"{r['unseen_hits']} | {r['unseen_d_n_min']:.3f} | {r['unseen_goal_max_m']:.3f} | "
+                     f"{r['train_s']:.1f} |")
+    for shape, s in study["summary"].items():
+        cells = [f"{s[c]['median']:.3g} [{s[c]['min']:.3g}, {s[c]['max']:.3g}]" for c in COLUMNS]
+        lines.append(f"| {shape} | median [min, max] | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--seeds", default="0,1,2,3", help="comma-separated training seeds")
+    ap.add_argument("--data-seed", type=int, default=0, help="the synthetic dataset's seed")
+    ap.add_argument("--settings", type=int, default=40)
+    ap.add_argument("--demos", type=int, default=15)
+    ap.add_argument("--shapes", nargs="+", default=["sphere", "cube", "cylinder"])
+    ap.add_argument("--json", help="also write the study to this file")
+    args = ap.parse_args(argv)
+    try:
+        seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
+    except ValueError:
+        ap.error(f"--seeds must be comma-separated integers, got {args.seeds!r}")
+    cfg = ExperimentConfig(seed=args.data_seed, shapes=tuple(args.shapes), n_settings=args.settings,
+                           n_demos=args.demos)
+    t0 = time.perf_counter()
+    study = seed_study(seeds, cfg)
+    print(study_markdown(study))
+    print(f"\n{len(seeds)} seeds in {time.perf_counter() - t0:.0f} s")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(study, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,47 @@
+"""The seed study: one dataset, several training seeds, Table II and III numbers per seed."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from reactive_dmp.demos.synthetic import generate_dataset
+from reactive_dmp.experiments.paper import ExperimentConfig
+from reactive_dmp.experiments.seed_study import COLUMNS, main, seed_study, study_markdown
+from reactive_dmp.experiments.unseen import run_unseen
+from reactive_dmp.learning import baseline_primitive, train_from_demonstrations
+
+
+def _small() -> ExperimentConfig:
+    cfg = ExperimentConfig(shapes=("sphere",), n_settings=2, n_demos=3, n_baseline=5)
+    cfg.train_options.update(max_epochs=5, closed_loop_rounds=1, candidates=1)
+    return cfg
+
+
+def test_each_row_is_the_model_that_seed_trains(capsys):
+    cfg = _small()
+    study = seed_study([0, 7], cfg, progress=None)
+    assert [(r["shape"], r["seed"]) for r in study["rows"]] == [("sphere", 0), ("sphere", 7)]
+    # seed 7's row: the same training done directly, scored on the 63 unseen spheres
+    ds = generate_dataset(seed=cfg.seed, shapes=cfg.shapes, n_settings=2, n_demos=3, n_baseline=5)
+    prim = baseline_primitive(ds.baseline())
+    art = train_from_demonstrations([], ds.with_obstacles(), seed=7, primitive=prim, progress=False,
+                                    **{**cfg.train_options, **cfg.multi_setting_options})
+    direct = run_unseen(prim, art.coupling_model()).summary()
+    row = study["rows"][1]
+    assert row["unseen_hits"] == direct["hits"]
+    assert row["unseen_d_n_min"] == direct["obstacle_distance_min"]
+    s = study["summary"]["sphere"]
+    for c in COLUMNS:
+        values = [r[c] for r in study["rows"]]
+        assert s[c]["min"] == min(values) and s[c]["max"] == max(values)
+        assert s[c]["median"] == np.median(values)
+    md = study_markdown(study)
+    assert md.count("\n| sphere |") == 3  # two seeds and the summary line
+
+
+def test_cli_rejects_bad_seeds(capsys):
+    import pytest
+
+    with pytest.raises(SystemExit):
+        main(["--seeds", "0,x"])
+    assert "--seeds must be comma-separated integers" in capsys.readouterr().err
