@@ -60,12 +60,12 @@ class ExperimentConfig:
     # acceptance rule (NMSE < 0.1, up to 5 restarts) would only burn restarts: one training (the
     # learning defaults thin the rows to ~25,000, see reactive_dmp.learning.auto_row_stride).
     multi_setting_options: dict[str, Any] = field(default_factory=lambda: {"restarts": 1})
-    # A per-setting set trains in ~2 s, and a third candidate seed runs only where the first two fail
-    # the closed-loop check (1 of 120 settings in the synthetic/3 report run): a cheap last try there. The
-    # multi-setting models keep the learning default (2): theirs would cost ~25 s each. No racing per
-    # setting: with one setting a seed either passes or not, and 19 of the 20 first seeds that failed
-    # after round 1 in that run passed after round 2 or 3; racing would train the other seeds first.
-    # Options in ``train_options`` (the CLI's) take precedence.
+    # A per-setting set trains in ~1.5 s, and a third candidate seed runs only where the first two fail
+    # the closed-loop check (1 of 120 settings in the report run at cc3cc18, none at cf68d47): a cheap
+    # last try there. The multi-setting models keep the learning default (2): theirs would cost ~20 s
+    # each. No racing per setting: with one setting a seed either passes or not, and most first seeds
+    # that fail after round 1 pass after round 2 or 3 (19 of 20 at cc3cc18, 23 of 26 at cf68d47);
+    # racing would train the other seeds first. Options in ``train_options`` (the CLI's) take precedence.
     per_setting_options: dict[str, Any] = field(default_factory=lambda: {"candidates": 3, "race": False})
     rai2014: bool = True
     all_shapes_model: bool = True
