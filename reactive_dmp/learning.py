@@ -25,7 +25,7 @@ Where the network training goes beyond the paper (each switchable in :func:`trai
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -55,6 +55,20 @@ def baseline_primitive(baseline_demos: Sequence[Demonstration], *, config: DMPCo
         if d.obstacles:
             raise ValueError(f"baseline demonstration {d.name or d.setting!r} has obstacles")
     return fit_primitive([as_trajectory(d) for d in baseline_demos], config=config, frame_rule=frame_rule)
+
+
+@dataclass
+class _Candidate:
+    """One candidate seed of the closed-loop selection: its rows so far, its latest net and check."""
+
+    index: int
+    seed: int
+    X: NDArray[np.float64]
+    Y: NDArray[np.float64]
+    round: int = -1
+    result: Any = None
+    check: dict[str, Any] = field(default_factory=dict)
+    key: tuple = ()
 
 
 @dataclass
@@ -315,15 +329,15 @@ def closed_loop_rows(primitive: Primitive, demos: Sequence[Demonstration], data:
 
 
 #: Racing (``train_from_demonstrations(race=True)``): the candidate seeds are compared after this closed-loop
-#: round. Not round 0, the open-loop net: the later winner is often behind there (the synthetic/3
-#: cylinder multi-setting model kept seed 1000, which failed 34 settings after round 0 against seed 0's
-#: 29, but 17 against 19 after round 1, and 6 after round 2).
+#: round. Not round 0, the open-loop net: the later winner is often behind there (the cylinder
+#: multi-setting model of the report at cc3cc18 kept seed 1000, which failed 34 settings after round 0
+#: against seed 0's 29, but 17 against 19 after round 1, and 6 after round 2).
 RACE_FROM_ROUND = 1
 
 #: Racing: a seed that fails at most this fraction of its settings after round ``RACE_FROM_ROUND`` goes
-#: on without waiting for the other seeds' turn (it is near passing: the synthetic/3 sphere
-#: multi-setting model failed 2 of 40 after round 1 and passed after round 2; racing it against seed
-#: 1000 first would have cost two more trainings, 48 s).
+#: on without waiting for the other seeds' turn (it is near passing: the sphere multi-setting model
+#: of the report at cc3cc18 failed 2 of 40 after round 1 and passed after round 2; racing it against
+#: seed 1000 first would have cost two more trainings, 48 s).
 NEAR_PASSING = 0.25
 
 
@@ -495,65 +509,65 @@ def train_from_demonstrations(
         checks: list[dict[str, Any]] = []
         trainings = [0]
 
-        def advance(cand: dict[str, Any]) -> bool:
+        def advance(cand: _Candidate) -> bool:
             """Train ``cand`` one more round (round 0: from scratch; later rounds: add its closed-loop rows
             and continue from its net), check it (``select="closed_loop"``); True if it passes."""
             nonlocal best
-            rnd = cand["round"] + 1
+            rnd = cand.round + 1
             prog: ProgressCallback | bool = progress if progress is not None else False
             if callable(progress):
                 k = trainings[0]
 
                 def prog(frac: float, info: dict[str, Any]) -> None:  # one bar over every training it may run
-                    progress(min(1.0, (k + frac) / max_trainings), {**info, "candidate": cand["index"], "round": rnd})
+                    progress(min(1.0, (k + frac) / max_trainings), {**info, "candidate": cand.index, "round": rnd})
             if rnd == 0:
-                result = train_coupling_network(X, Y, seed=cand["seed"], algorithm=trainer, progress=prog,
+                result = train_coupling_network(X, Y, seed=cand.seed, algorithm=trainer, progress=prog,
                                                 cancel=cancel, test_index=test_rows, **train_options)
             else:
-                xc, yc = closed_loop_rows(primitive, demos, full_data, cand["result"].coupling(), stride=row_stride,
+                xc, yc = closed_loop_rows(primitive, demos, full_data, cand.result.coupling(), stride=row_stride,
                                           post=post, fade_aware=fade_aware, jitter=closed_loop_jitter)
-                cand["X"], cand["Y"] = np.concatenate([cand["X"], xc]), np.concatenate([cand["Y"], yc])
-                result = train_coupling_network(cand["X"], cand["Y"], seed=cand["seed"], algorithm=trainer,
-                                                progress=prog, cancel=cancel, initial=cand["result"].params,
+                cand.X, cand.Y = np.concatenate([cand.X, xc]), np.concatenate([cand.Y, yc])
+                result = train_coupling_network(cand.X, cand.Y, seed=cand.seed, algorithm=trainer,
+                                                progress=prog, cancel=cancel, initial=cand.result.params,
                                                 test_index=test_rows, **{**train_options, "restarts": 1})
             trainings[0] += 1
-            cand["result"], cand["round"] = result, rnd
+            cand.result, cand.round = result, rnd
             if select == "first":
-                best = ((), result, None, cand["seed"])
+                best = ((), result, None, cand.seed)
                 return False
             check = closed_loop_check(primitive, demos, result.coupling(), clearance_margin=clearance_margin,
                                       goal_tolerance=goal_tolerance, post=post)
-            cand["check"] = {"seed": cand["seed"], "round": rnd,
+            cand.check = {"seed": cand.seed, "round": rnd,
                              **{k: v for k, v in check.items() if k != "per_setting"}}
-            checks.append(cand["check"])
+            checks.append(cand.check)
             # among nets that fail, the one nearest to passing: fewest failed settings, then the
             # smallest summed shortfall (a net that misses the goal by 1 cm more does not win by
             # clearing the obstacle by a few mm more), then the largest clearance
-            cand["key"] = (not check["passed"], check["n_failed"], round(check["shortfall"], 4),
+            cand.key = (not check["passed"], check["n_failed"], round(check["shortfall"], 4),
                            -check["clearance_min"])
-            if best is None or cand["key"] < best[0]:
-                best = (cand["key"], result, check, cand["seed"])
+            if best is None or cand.key < best[0]:
+                best = (cand.key, result, check, cand.seed)
             return bool(check["passed"])
 
-        pool: list[dict[str, Any]] = []
-        leader: dict[str, Any] | None = None
+        pool: list[_Candidate] = []
+        leader: _Candidate | None = None
         passed = False
         for j in range(n_cand):
-            cand = {"index": j, "seed": int(seed) + 1000 * j, "round": -1, "X": X, "Y": Y, "key": ()}
+            cand = _Candidate(index=j, seed=int(seed) + 1000 * j, X=X, Y=Y)
             pool.append(cand)
-            while cand["round"] < screen and not passed:
+            while cand.round < screen and not passed:
                 passed = advance(cand)
             if passed:
                 break
-            if screen < n_rounds and cand["check"]["n_failed"] <= near_passing:
+            if screen < n_rounds and cand.check["n_failed"] <= near_passing:
                 leader = cand
                 break
         if not passed and screen < n_rounds:
-            leader = leader or min(pool, key=lambda c: c["key"])
+            leader = leader or min(pool, key=lambda c: c.key)
             for cand in pool:
                 if cand is not leader:
-                    cand["check"]["raced_out"] = True
-            while leader["round"] < n_rounds and not passed:
+                    cand.check["raced_out"] = True
+            while leader.round < n_rounds and not passed:
                 passed = advance(leader)
         assert best is not None
         _, result, check, kept_seed = best
