@@ -507,16 +507,16 @@ def train_from_demonstrations(
         trainer = "adam" if algorithm == "nn-adam" else "lm"
         best: tuple[tuple, Any, dict[str, Any] | None, int] | None = None
         checks: list[dict[str, Any]] = []
-        trainings = [0]
+        n_trained = 0
 
         def advance(cand: _Candidate) -> bool:
             """Train ``cand`` one more round (round 0: from scratch; later rounds: add its closed-loop rows
             and continue from its net), check it (``select="closed_loop"``); True if it passes."""
-            nonlocal best
+            nonlocal best, n_trained
             rnd = cand.round + 1
             prog: ProgressCallback | bool = progress if progress is not None else False
             if callable(progress):
-                k = trainings[0]
+                k = n_trained
 
                 def prog(frac: float, info: dict[str, Any]) -> None:  # one bar over every training it may run
                     progress(min(1.0, (k + frac) / max_trainings), {**info, "candidate": cand.index, "round": rnd})
@@ -530,21 +530,19 @@ def train_from_demonstrations(
                 result = train_coupling_network(cand.X, cand.Y, seed=cand.seed, algorithm=trainer,
                                                 progress=prog, cancel=cancel, initial=cand.result.params,
                                                 test_index=test_rows, **{**train_options, "restarts": 1})
-            trainings[0] += 1
+            n_trained += 1
             cand.result, cand.round = result, rnd
             if select == "first":
                 best = ((), result, None, cand.seed)
                 return False
             check = closed_loop_check(primitive, demos, result.coupling(), clearance_margin=clearance_margin,
                                       goal_tolerance=goal_tolerance, post=post)
-            cand.check = {"seed": cand.seed, "round": rnd,
-                             **{k: v for k, v in check.items() if k != "per_setting"}}
+            cand.check = {"seed": cand.seed, "round": rnd, **{k: v for k, v in check.items() if k != "per_setting"}}
             checks.append(cand.check)
             # among nets that fail, the one nearest to passing: fewest failed settings, then the
             # smallest summed shortfall (a net that misses the goal by 1 cm more does not win by
             # clearing the obstacle by a few mm more), then the largest clearance
-            cand.key = (not check["passed"], check["n_failed"], round(check["shortfall"], 4),
-                           -check["clearance_min"])
+            cand.key = (not check["passed"], check["n_failed"], round(check["shortfall"], 4), -check["clearance_min"])
             if best is None or cand.key < best[0]:
                 best = (cand.key, result, check, cand.seed)
             return bool(check["passed"])

@@ -170,6 +170,12 @@ def jacobian_into(layout: Layout, theta: NDArray[np.float64], x: NDArray[np.floa
     return y
 
 
+def _tri_products(layout: Layout, a: NDArray) -> NDArray:
+    """(N, c(c+1)/2): the upper triangle of ``a[n] a[n]^T`` per row, for ``a`` (N, c)."""
+    ic, jc, _ = layout.tri_index(a.shape[1])
+    return a.take(ic, axis=1) * a.take(jc, axis=1)
+
+
 def gauss_newton(layout: Layout, theta: NDArray[np.float64], x: NDArray[np.float64], y: NDArray[np.float64],
                  *, single: bool = False, cache: dict | None = None
                  ) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
@@ -184,12 +190,13 @@ def gauss_newton(layout: Layout, theta: NDArray[np.float64], x: NDArray[np.float
     the first layer's input terms, which do not depend on ``theta``, are built once and reused (the
     same numbers, bit for bit).
     """
-    if cache is not None and "x_aug" not in cache:
+    dtype = np.float32 if single else np.float64
+    first = cache if cache is not None else {}
+    if "x_aug" not in first:  # the first layer's input terms: they depend on x only
         x_aug = np.hstack([x, np.ones((x.shape[0], 1))])
-        x_aug_k = x_aug.astype(np.float32 if single else np.float64, copy=False)
-        ic, jc, _ = layout.tri_index(x_aug.shape[1])
-        cache.update(x_aug=x_aug, x_aug_k=x_aug_k, t_tri0=x_aug_k.take(ic, axis=1) * x_aug_k.take(jc, axis=1))
-    yhat, acts, gs = _sensitivities(layout, theta, x, None if cache is None else cache["x_aug"])
+        x_aug_k = x_aug.astype(dtype, copy=False)
+        first.update(x_aug=x_aug, x_aug_k=x_aug_k, t_tri=_tri_products(layout, x_aug_k))
+    yhat, acts, gs = _sensitivities(layout, theta, x, first["x_aug"])
     r = yhat - y
     n = x.shape[0]
     p = layout.n_params
@@ -197,12 +204,10 @@ def gauss_newton(layout: Layout, theta: NDArray[np.float64], x: NDArray[np.float
     jtr = np.empty(p)
     offs = layout.offsets
     nl = layout.n_layers
-    dtype = np.float32 if single else np.float64
     gts = [np.ascontiguousarray(g.transpose(0, 2, 1)) for g in gs]  # (N, out_l, m)
     gts_k = [g.astype(dtype, copy=False) for g in gts]
     gs_k = [g.astype(dtype, copy=False) for g in gs]
-    acts_k = [a.astype(dtype, copy=False) for a in acts[1:]]
-    acts_k.insert(0, acts[0].astype(dtype, copy=False) if cache is None else cache["x_aug_k"])
+    acts_k = [first["x_aug_k"], *(a.astype(dtype, copy=False) for a in acts[1:])]
     for li in range(nl):
         s0, e0 = offs[li]
         gl, al = gs_k[li], acts_k[li]
@@ -211,9 +216,9 @@ def gauss_newton(layout: Layout, theta: NDArray[np.float64], x: NDArray[np.float
         jtr[s0:e0] = (np.matmul(gts[li], r[:, :, None])[:, :, 0].T @ acts[li]).ravel()
         # Diagonal block from the upper triangles of S_n and T_n.
         iu, ju, pos = layout.tri_index(ol)
-        ic, jc, posc = layout.tri_index(cl)
+        posc = layout.tri_index(cl)[2]
         s_tri = np.matmul(gts_k[li], gl).reshape(n, ol * ol).take(iu * ol + ju, axis=1)
-        t_tri = cache["t_tri0"] if cache is not None and li == 0 else al.take(ic, axis=1) * al.take(jc, axis=1)
+        t_tri = first["t_tri"] if li == 0 else _tri_products(layout, al)
         r_tri = s_tri.T @ t_tri
         blk = r_tri[pos[:, :, None, None], posc[None, None, :, :]]  # (ol, ol, cl, cl)
         jtj[s0:e0, s0:e0] = blk.transpose(0, 2, 1, 3).reshape(ol * cl, ol * cl)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from reactive_dmp.demos.synthetic import generate_dataset
 from reactive_dmp.experiments.paper import ExperimentConfig
@@ -17,7 +18,7 @@ def _small() -> ExperimentConfig:
     return cfg
 
 
-def test_each_row_is_the_model_that_seed_trains(capsys):
+def test_each_row_is_the_model_that_seed_trains():
     cfg = _small()
     study = seed_study([0, 7], cfg, progress=None)
     assert [(r["shape"], r["seed"]) for r in study["rows"]] == [("sphere", 0), ("sphere", 7)]
@@ -40,8 +41,6 @@ def test_each_row_is_the_model_that_seed_trains(capsys):
 
 
 def test_cli_rejects_bad_seeds(capsys):
-    import pytest
-
     with pytest.raises(SystemExit):
         main(["--seeds", "0,x"])
     assert "--seeds must be comma-separated integers" in capsys.readouterr().err
