@@ -20,6 +20,8 @@ is the start.
 from __future__ import annotations
 
 import functools
+import threading
+from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -370,10 +372,34 @@ def coupling_term_targets(
 
 def forcing_sequence(cfg: DMPConfig, weights: NDArray, duration: float, dt: float, n: int) -> NDArray[np.float64]:
     """Forcing term f (n, 3) at each of the first n steps of an unroll of ``duration``, before
-    amplitude scaling; the phase evolves exactly as in :func:`dmp_step`."""
+    amplitude scaling; the phase evolves exactly as in :func:`dmp_step`. Read-only: the result is
+    cached (:data:`FORCING_CACHE_SIZE`)."""
+    w = np.asarray(weights, dtype=float)
+    key = (cfg, w.shape, w.tobytes(), float(duration), float(dt), int(n))
+    with _forcing_lock:
+        hit = _forcing_cache.get(key)
+        if hit is not None:
+            _forcing_cache.move_to_end(key)
+            return hit
     tau_r = float(tau_reciprocal(duration))
     x, v, _ = _simulate_phase_goal(cfg, n, dt, tau_r, np.zeros(3), np.zeros(3))
-    return _phase_weights(cfg, x, v) @ weights.T
+    f = _phase_weights(cfg, x, v) @ w.T
+    f.flags.writeable = False
+    with _forcing_lock:  # the service unrolls from several threads
+        _forcing_cache[key] = f
+        if len(_forcing_cache) > FORCING_CACHE_SIZE:
+            _forcing_cache.popitem(last=False)
+    return f
+
+
+#: Forcing sequences kept by :func:`forcing_sequence` (least recently used out). Its phase is a
+#: Python-level recurrence (~1 ms for a 1.5 s unroll), and the closed-loop training steps unroll
+#: the same primitive for the same durations hundreds of times (5 of the ~60 s of a multi-setting
+#: training before the cache). Keyed by the exact arguments, so a hit returns what the call would
+#: compute, bit for bit. ~12 KB an entry.
+FORCING_CACHE_SIZE = 512
+_forcing_cache: OrderedDict[tuple, NDArray[np.float64]] = OrderedDict()
+_forcing_lock = threading.Lock()
 
 
 # --- stepping and unrolling ---------------------------------------------------------------------------

@@ -243,8 +243,14 @@ def _setting_groups(demos: Sequence[Demonstration]) -> dict[str, list[int]]:
     obstacle per setting: demos that share a setting name but not an obstacle (same points) are split
     into ``"name#0"``, ``"name#1"``, ..."""
     by_name: dict[str, dict[bytes, list[int]]] = {}
+    rounded: dict[str, bytes] = {}  # obstacle description -> its rounded points: the demos of a setting share one
     for k, d in enumerate(demos):
-        obstacle = np.round(_single_obstacle_points(d), 6).tobytes()
+        description = repr(d.obstacles[0].to_dict()) if len(d.obstacles) == 1 else ""
+        obstacle = rounded.get(description) if description else None
+        if obstacle is None:
+            obstacle = np.round(_single_obstacle_points(d), 6).tobytes()
+            if description:
+                rounded[description] = obstacle
         by_name.setdefault(str(d.setting), {}).setdefault(obstacle, []).append(k)
     groups: dict[str, list[int]] = {}
     for name, by_obstacle in by_name.items():

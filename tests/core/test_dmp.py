@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from reactive_dmp.dmp import DMPConfig, Primitive, coupling_term_targets, fit_primitive, n_steps
+import reactive_dmp.dmp as dmp_module
+from reactive_dmp.dmp import DMPConfig, Primitive, coupling_term_targets, fit_primitive, forcing_sequence, n_steps
 from reactive_dmp.planning import DMPController, rollout
 from tests.conftest import min_jerk_demo
 
@@ -128,3 +129,25 @@ def test_primitive_json_round_trip(authors_primitive):
     np.testing.assert_array_equal(rollout(again).positions, rollout(authors_primitive).positions)
     with pytest.raises(ValueError, match="primitive"):
         Primitive.from_json_dict({"format": "something else"})
+
+
+def test_forcing_sequences_are_cached_by_their_exact_arguments(monkeypatch):
+    cfg = DMPConfig()
+    weights = np.random.default_rng(0).normal(size=(3, cfg.n_basis)) * 50
+    monkeypatch.setattr(dmp_module, "_forcing_cache", type(dmp_module._forcing_cache)())
+    monkeypatch.setattr(dmp_module, "FORCING_CACHE_SIZE", 2)
+    calls = []
+    simulate = dmp_module._simulate_phase_goal
+    monkeypatch.setattr(dmp_module, "_simulate_phase_goal", lambda *a: calls.append(a[1:4]) or simulate(*a))
+    f = forcing_sequence(cfg, weights, 1.5, cfg.dt, 451)
+    again = forcing_sequence(cfg, weights, 1.5, cfg.dt, 451)
+    assert again is f and len(calls) == 1 and not f.flags.writeable
+    # any other argument is another sequence, computed afresh
+    other_weights = forcing_sequence(cfg, weights * 2, 1.5, cfg.dt, 451)
+    np.testing.assert_allclose(other_weights, 2 * f)
+    slower = forcing_sequence(cfg, weights, 3.0, cfg.dt, 451)
+    assert len(calls) == 3 and not np.allclose(slower, f)
+    # the least recently used entry goes when the cache is full: (weights, 1.5 s) is computed again
+    assert np.array_equal(forcing_sequence(cfg, weights, 1.5, cfg.dt, 451), f) and len(calls) == 4
+    x, v, _ = simulate(cfg, 451, cfg.dt, float(dmp_module.tau_reciprocal(1.5)), np.zeros(3), np.zeros(3))
+    np.testing.assert_array_equal(f, dmp_module._phase_weights(cfg, x, v) @ weights.T)
