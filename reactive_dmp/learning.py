@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from .artifacts import ModelArtifact
 from .demos.types import Demonstration
@@ -192,6 +192,20 @@ def training_data(primitive: Primitive, demos: Sequence[Demonstration], *, goal_
     )
 
 
+def pull_back(cfg: DMPConfig, dp: NDArray[np.float64], dv: NDArray[np.float64], tau_r: ArrayLike, stiffness: float
+              ) -> NDArray[np.float64]:
+    """The change of C_t (rows, 3) that makes an error ``dp`` (m), ``dv`` (m/s) (local frame, the state
+    minus the demonstrated one) decay ``stiffness`` times faster across the path (local y, z; C_t,x is
+    zeroed at unroll) than the DMP's own spring-damper would pull it back, critically damped like it:
+    ``-alpha_z*beta_z*(k^2 - 1)*dp - alpha_z*(k - 1)*dv/tau_r``; zero for k = 1."""
+    out = np.zeros(np.shape(dp))
+    k = float(stiffness)
+    if k != 1.0:
+        tau = np.broadcast_to(np.asarray(tau_r, dtype=float).reshape(-1, 1), (out.shape[0], 1))
+        out[:, 1:] = -(cfg.alpha_z * cfg.beta_z * (k * k - 1.0) * dp[:, 1:] + cfg.alpha_z * (k - 1.0) * dv[:, 1:] / tau)
+    return out
+
+
 def augment_states(primitive: Primitive, demos: Sequence[Demonstration], data: TrainingData, *, copies: int,
                    position_std: float, velocity_std: float, seed: int, stiffness: float = 1.0,
                    size_jitter: float = 0.0) -> tuple[NDArray, NDArray]:
@@ -230,11 +244,7 @@ def augment_states(primitive: Primitive, demos: Sequence[Demonstration], data: T
             elif rows.size:
                 x[rows] = obstacle_features(p[rows], v[rows], cloud, data.duration[rows])
         xs.append(x)
-        y = data.targets.copy()
-        if gain != 1.0:
-            y[:, 1:] -= (cfg.alpha_z * cfg.beta_z * (gain * gain - 1.0) * dp[:, 1:]
-                         + cfg.alpha_z * (gain - 1.0) * dv[:, 1:] / tau_r[:, None])
-        ys.append(y)
+        ys.append(data.targets + pull_back(cfg, dp, dv, tau_r, gain))
     return np.concatenate(xs), np.concatenate(ys)
 
 
@@ -259,6 +269,11 @@ def _setting_groups(demos: Sequence[Demonstration]) -> dict[str, list[int]]:
     return groups
 
 
+def _at_phase(phase: NDArray[np.float64], phase_demo: NDArray[np.float64], values: NDArray[np.float64]) -> NDArray:
+    """``values`` (m, D), sampled at ``phase_demo``, linearly interpolated at ``phase``."""
+    return np.stack([np.interp(phase, phase_demo, values[:, j]) for j in range(values.shape[1])], axis=1)
+
+
 #: Closed-loop rows (:func:`closed_loop_rows`) come from this many unrolls per setting, at quantiles of
 #: its demonstrations' durations: the unrolls of neighbouring durations nearly coincide.
 CLOSED_LOOP_UNROLLS = 3
@@ -266,7 +281,8 @@ CLOSED_LOOP_UNROLLS = 3
 
 def closed_loop_rows(primitive: Primitive, demos: Sequence[Demonstration], data: TrainingData, model: Any, *,
                      stride: int = 1, post: PostProcessing | None = None, fade_aware: bool = False,
-                     unrolls: int = CLOSED_LOOP_UNROLLS, jitter: float = 0.0) -> tuple[NDArray, NDArray]:
+                     unrolls: int = CLOSED_LOOP_UNROLLS, jitter: float = 0.0, stiffness: float = 1.0
+                     ) -> tuple[NDArray, NDArray]:
     """Training rows from the model's own closed-loop unrolls, labelled by the demonstrations (DAgger).
 
     A net trained only on demonstrated states meets other states when it drives the DMP: from the
@@ -282,6 +298,10 @@ def closed_loop_rows(primitive: Primitive, demos: Sequence[Demonstration], data:
     ``jitter`` > 0 (m) adds, per setting, unrolls at the median duration with the obstacle moved by that
     much along local +-y and +-z, labelled as the unmoved setting (the net learns to keep a setting's
     avoidance when the obstacle is a little off).
+
+    ``stiffness`` k > 1 adds :func:`pull_back` towards the setting's mean demonstrated state at the same
+    phase (its velocity rescaled to the unroll's duration), so that the labels steer an unroll that
+    has drifted from the demonstrations back to them k times faster than the DMP's own spring-damper.
 
     ``data`` must hold every sample of ``demos`` (no stride). Features use the unroll's state one step
     earlier, as the unroll computes them. Returns the extra (features, targets), every ``stride``-th step.
@@ -317,13 +337,21 @@ def closed_loop_rows(primitive: Primitive, demos: Sequence[Demonstration], data:
             # Row i of a demo holds its target at sample i + 1 (the one-step shift): phase (i + 1) / m.
             phase = np.arange(1, n) / (n - 1)
             label = np.zeros((n - 1, data.targets.shape[1]))
-            for r in rows:
+            p_demo, v_demo = np.zeros((n - 1, 3)), np.zeros((n - 1, 3))
+            for k, r in zip(group, rows, strict=True):
                 phase_demo = np.arange(1, r.size + 1) / r.size
-                label += np.stack([np.interp(phase, phase_demo, data.targets[r, j])
-                                   for j in range(data.targets.shape[1])], axis=1)
+                label += _at_phase(phase, phase_demo, data.targets[r])
+                if stiffness != 1.0:
+                    p_demo += _at_phase(phase, phase_demo, data.p[r])
+                    v_demo += _at_phase(phase, phase_demo, data.v[r]) * (float(demos[k].duration) / duration)
             label /= len(rows)
             p = frame.points_to_local(ro.positions[s, :n])
             v = frame.vectors_to_local(ro.velocities[s, :n])
+            if stiffness != 1.0:
+                # towards the demonstrations moved with the obstacle (jitter scenes are labelled as the
+                # unmoved setting: the same avoidance, relative to the obstacle)
+                label += pull_back(primitive.config, p[:-1] - (p_demo / len(rows) + shift),
+                                   v[:-1] - v_demo / len(rows), 0.5 / duration, stiffness)
             if fade_aware:
                 label = fade_compensated(label, p[:-1, 0], float(cloud[:, 0].max()), post)
             take = slice(0, n - 1, int(stride))
@@ -391,6 +419,7 @@ def train_from_demonstrations(
     fade_aware: bool = True,
     post: PostProcessing | None = None,
     closed_loop_jitter: float = 0.0,
+    closed_loop_stiffness: float = 1.0,
     race: bool = True,
     **train_options: Any,
 ) -> ModelArtifact:
@@ -433,6 +462,14 @@ def train_from_demonstrations(
             +-y and +-z, labelled like the unmoved one (:func:`closed_loop_rows` ``jitter``); 0 = off.
             Measured on the 63 unseen spheres (seeds 0 and 1, 1.5 cm): fewer hits for the sphere and
             cube models, more for the cylinder's, so it is off by default.
+        closed_loop_stiffness: k > 1 adds to the closed-loop rows' labels the coupling that pulls the
+            unroll back to the setting's mean demonstrated state k times faster than the DMP's own
+            spring-damper (:func:`closed_loop_rows` ``stiffness``); 1 = off. Measured with the seed study
+            (``python -m reactive_dmp.experiments.seed_study --seeds 0,1,2,3 --set closed_loop_stiffness=2``,
+            multi-setting models, 40 settings x 15 demos, training seeds 0-3): hits on the 63 unseen
+            spheres sphere 0,0,1,3 / cube 10,6,4,4 / cylinder 10,1,0,6 against 7,1,6,0 / 9,3,5,9 /
+            9,5,2,5 with k = 1, but the worst unroll on the training settings ends farther from the goal
+            (median over the 12 models 3.4 cm against 2.2 cm), so it is off by default.
         race: race the candidate seeds (see ``select``); False trains each seed through all its rounds,
             one after the other, until one passes.
         closed_loop_rounds: at most this many rounds of closed-loop data aggregation
@@ -531,7 +568,8 @@ def train_from_demonstrations(
                                                 cancel=cancel, test_index=test_rows, **train_options)
             else:
                 xc, yc = closed_loop_rows(primitive, demos, full_data, cand.result.coupling(), stride=row_stride,
-                                          post=post, fade_aware=fade_aware, jitter=closed_loop_jitter)
+                                          post=post, fade_aware=fade_aware, jitter=closed_loop_jitter,
+                                          stiffness=closed_loop_stiffness)
                 cand.X, cand.Y = np.concatenate([cand.X, xc]), np.concatenate([cand.Y, yc])
                 result = train_coupling_network(cand.X, cand.Y, seed=cand.seed, algorithm=trainer,
                                                 progress=prog, cancel=cancel, initial=cand.result.params,

@@ -8,7 +8,9 @@ experiment's options) once per training seed on the same demonstrations, scores 
 III do, and prints one row per shape and seed plus the median and range over the seeds.
 
 Run: ``python -m reactive_dmp.experiments.seed_study --seeds 0,1,2,3 [--data-seed 0] [--settings 40]
-[--demos 15] [--shapes sphere cube cylinder] [--json FILE]``
+[--demos 15] [--shapes sphere cube cylinder] [--set OPTION=VALUE ...] [--json FILE]``; ``--set`` passes a
+training option of :func:`reactive_dmp.learning.train_from_demonstrations` to the multi-setting models
+(the value is read as JSON where it parses, else as a string), to compare a variant over the same seeds.
 """
 
 from __future__ import annotations
@@ -23,7 +25,8 @@ import numpy as np
 
 from ..demos.synthetic import generate_dataset
 from ..learning import baseline_primitive
-from .paper import ExperimentConfig, Progress, multi_setting, unseen_settings
+from .paper import ExperimentConfig, Progress, multi_setting
+from .unseen import run_unseen
 
 #: Per shape and seed: what the study reports (Table II's training-setting row, Table III's row).
 COLUMNS = ("multi_hits", "multi_goal_max_m", "unseen_hits", "unseen_d_n_min", "unseen_goal_max_m", "train_s")
@@ -43,28 +46,37 @@ def seed_study(seeds: list[int], cfg: ExperimentConfig | None = None, progress: 
     rows: list[dict[str, Any]] = []
     for seed in seeds:
         ms = multi_setting(dataset, primitive, replace(cfg, seed=int(seed)))
-        unseen = unseen_settings(primitive, {shape: art.coupling_model() for shape, art in ms["models"].items()})
+        unseen = {}
+        for shape, art in ms["models"].items():
+            result = run_unseen(primitive, art.coupling_model())
+            # which of the 63 (counting from 1, as the reference) were hit: where a variant fails
+            unseen[shape] = {"summary": result.summary(), "hit_settings": (np.flatnonzero(result.hits) + 1).tolist()}
         for shape, table in ms["shapes"].items():
             ours, u = table["Unrolled"], unseen[shape]
             rows.append({"shape": shape, "seed": int(seed), "multi_hits": ours["hits"],
-                         "multi_goal_max_m": ours["goal_distance_max"], "unseen_hits": u["hits"],
-                         "unseen_d_n_min": u["obstacle_distance_min"], "unseen_goal_max_m": u["goal_distance_max"],
-                         "train_s": table["train_s"]})
+                         "multi_goal_max_m": ours["goal_distance_max"], "unseen_hits": u["summary"]["hits"],
+                         "unseen_d_n_min": u["summary"]["obstacle_distance_min"],
+                         "unseen_goal_max_m": u["summary"]["goal_distance_max"], "train_s": table["train_s"],
+                         "unseen_hit_settings": u["hit_settings"]})
             if progress:
-                progress(f"seed {seed} {shape}: training-setting hits {ours['hits']}, unseen hits {u['hits']}, "
-                         f"{table['train_s']:.1f} s")
+                progress(f"seed {seed} {shape}: training-setting hits {ours['hits']}, "
+                         f"unseen hits {u['summary']['hits']}, {table['train_s']:.1f} s")
     summary = {}
     for shape in dict.fromkeys(r["shape"] for r in rows):
         mine = [r for r in rows if r["shape"] == shape]
         summary[shape] = {c: {"median": float(np.median([r[c] for r in mine])), "min": float(min(r[c] for r in mine)),
                               "max": float(max(r[c] for r in mine))} for c in COLUMNS}
-    return {"data_seed": cfg.seed, "seeds": [int(s) for s in seeds], "rows": rows, "summary": summary}
+    return {"data_seed": cfg.seed, "seeds": [int(s) for s in seeds], "multi_setting_options": cfg.multi_setting_options,
+            "rows": rows, "summary": summary}
 
 
 def study_markdown(study: dict[str, Any]) -> str:
-    """The rows and the per-shape median [min, max] as a Markdown table."""
+    """The rows and the per-shape median [min, max] as a Markdown table, after the training options."""
+    options = study.get("multi_setting_options")
     head = ("| shape | seed | hits, own training settings | goal max (m) | unseen hits | unseen d_n min "
             "| unseen goal max (m) | training (s) |")
+    if options:
+        head = f"Multi-setting training options: `{json.dumps(options, sort_keys=True)}`\n\n" + head
     lines = [head, "|" + "---|" * 8]
     for r in study["rows"]:
         lines.append(f"| {r['shape']} | {r['seed']} | {r['multi_hits']} | {r['multi_goal_max_m']:.3f} | "
@@ -83,18 +95,30 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--settings", type=int, default=40)
     ap.add_argument("--demos", type=int, default=15)
     ap.add_argument("--shapes", nargs="+", default=["sphere", "cube", "cylinder"])
+    ap.add_argument("--set", action="append", default=[], metavar="OPTION=VALUE",
+                    help="a training option for the multi-setting models, e.g. closed_loop_stiffness=2 (repeatable)")
     ap.add_argument("--json", help="also write the study to this file")
     args = ap.parse_args(argv)
     try:
         seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
     except ValueError:
         ap.error(f"--seeds must be comma-separated integers, got {args.seeds!r}")
+    options = {}
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            ap.error(f"--set takes OPTION=VALUE, got {item!r}")
+        try:
+            options[key.strip()] = json.loads(value)
+        except json.JSONDecodeError:
+            options[key.strip()] = value
+    base = ExperimentConfig()
     cfg = ExperimentConfig(seed=args.data_seed, shapes=tuple(args.shapes), n_settings=args.settings,
-                           n_demos=args.demos)
+                           n_demos=args.demos, multi_setting_options={**base.multi_setting_options, **options})
     t0 = time.perf_counter()
     study = seed_study(seeds, cfg)
     print(study_markdown(study))
-    print(f"\n{len(seeds)} seeds in {time.perf_counter() - t0:.0f} s")
+    print(f"\n{len(seeds)} seeds in {time.perf_counter() - t0:.0f} s" + (f", options {options}" if options else ""))
     if args.json:
         with open(args.json, "w") as f:
             json.dump(study, f, indent=1)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -31,6 +33,8 @@ def test_each_row_is_the_model_that_seed_trains():
     row = study["rows"][1]
     assert row["unseen_hits"] == direct["hits"]
     assert row["unseen_d_n_min"] == direct["obstacle_distance_min"]
+    hits = run_unseen(prim, art.coupling_model()).hits
+    assert row["unseen_hit_settings"] == (np.flatnonzero(hits) + 1).tolist()
     s = study["summary"]["sphere"]
     for c in COLUMNS:
         values = [r[c] for r in study["rows"]]
@@ -44,3 +48,18 @@ def test_cli_rejects_bad_seeds(capsys):
     with pytest.raises(SystemExit):
         main(["--seeds", "0,x"])
     assert "--seeds must be comma-separated integers" in capsys.readouterr().err
+
+
+def test_cli_passes_set_options_to_the_multi_setting_training(tmp_path, capsys):
+    out = tmp_path / "study.json"
+    assert main(["--seeds", "3", "--settings", "1", "--demos", "3", "--shapes", "sphere", "--set", "max_epochs=4",
+                 "--set", "closed_loop_rounds=1", "--set", "candidates=1", "--set", "closed_loop_stiffness=2",
+                 "--json", str(out)]) == 0
+    study = json.loads(out.read_text())
+    assert study["multi_setting_options"] == {"restarts": 1, "max_epochs": 4, "closed_loop_rounds": 1,
+                                              "candidates": 1, "closed_loop_stiffness": 2}
+    assert [r["seed"] for r in study["rows"]] == [3]
+    assert "closed_loop_stiffness" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        main(["--seeds", "0", "--set", "closed_loop_stiffness"])
+    assert "--set takes OPTION=VALUE" in capsys.readouterr().err

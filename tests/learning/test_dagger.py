@@ -17,6 +17,7 @@ from reactive_dmp.learning import (
     closed_loop_check,
     closed_loop_rows,
     fade_compensated,
+    pull_back,
     train_from_demonstrations,
     training_data,
 )
@@ -53,6 +54,32 @@ def test_closed_loop_rows_follow_the_unroll_and_carry_the_mean_demo_labels(primi
     np.testing.assert_allclose(y[-1], np.mean(last, axis=0), atol=1e-9)
     # Mid-movement the mean label pushes over the cube (local +z), as every demonstration does.
     assert y[(n - 1) // 4, 2] > 0.0
+
+
+def test_closed_loop_stiffness_pulls_the_labels_towards_the_mean_demonstrated_state(primitive, cube_above):
+    data = training_data(primitive, cube_above)
+    x1, y1 = closed_loop_rows(primitive, cube_above, data, None, stride=1, unrolls=1)
+    x2, y2 = closed_loop_rows(primitive, cube_above, data, None, stride=1, unrolls=1, stiffness=2.0)
+    np.testing.assert_array_equal(x2, x1)  # the same states; only the labels change
+    np.testing.assert_array_equal(y2[:, 0], y1[:, 0])  # not along the path (C_t,x is zeroed at unroll)
+    # the uncoupled unroll runs through the cube that every demonstration passes over: where it is
+    # far below them the added label pushes it up, and by pull_back of its error to their mean state
+    n = y1.shape[0] + 1
+    phase = np.arange(1, n) / (n - 1)
+    dur = float(np.median([d.duration for d in cube_above]))
+    mean_p, mean_v = np.zeros((n - 1, 3)), np.zeros((n - 1, 3))
+    for k, d in enumerate(cube_above):
+        r = np.flatnonzero(data.demo_index == k)
+        at = np.arange(1, r.size + 1) / r.size
+        share = 1.0 / len(cube_above)
+        mean_p += np.stack([np.interp(phase, at, data.p[r, j]) for j in range(3)], axis=1) * share
+        mean_v += np.stack([np.interp(phase, at, data.v[r, j]) for j in range(3)], axis=1) * d.duration / dur * share
+    # the unroll's states, from its features: o_c - p (1-3) and (T / 0.5) v (13-15)
+    o_c = primitive.frame.points_to_local(cube_above[0].obstacles[0].points()).mean(axis=0)
+    p, v = o_c - x1[:, :3], x1[:, 12:15] / (dur / 0.5)
+    np.testing.assert_allclose(y2 - y1, pull_back(primitive.config, p - mean_p, v - mean_v, 0.5 / dur, 2.0), atol=1e-9)
+    below = (mean_p[:, 2] - p[:, 2]) > 0.05
+    assert below.sum() > 20 and np.all((y2 - y1)[below, 2] > 0)
 
 
 def test_closed_loop_rows_with_a_stride_and_several_unrolls(primitive, cube_above):
