@@ -279,6 +279,7 @@ class ControlLoop:
         self._reset_robot = robot.copy()  # used by ``reset`` callers only (under _reset_lock)
         self._ik = DLSIK(self._robot, cfg.ik)
         self._reset_ik = DLSIK(self._reset_robot, cfg.ik)
+        self._reach = robot.reach()  # refuses unreachable starts before any IK
         self._pin_model, self._pin_data = self._robot.model, self._robot.data
         self._kin = CapsuleKinematics(self._robot)
         self._cmd_data = self._robot.model.createData()
@@ -648,6 +649,12 @@ class ControlLoop:
         cache = self._q_cache
         if cache is not None and cache[0] == key:
             return cache[1]
+        centre, radius = self._reach
+        with np.errstate(over="ignore"):  # absurd coordinates: an infinite distance, refused below
+            distance = float(np.linalg.norm(start - centre))
+        if not distance <= radius + self.config.start_tolerance_m:  # no IK for a point no arm pose reaches
+            raise ValueError(f"start {start.tolist()} is not reachable by {self.robot.name}: {distance:.3g} m from its "
+                             f"first joint, which reaches at most {radius:.3f} m")
         with self._reset_lock:
             res = self._reset_ik.solve(start, self._reset_robot.home, 3000, tol=1e-5)
         if not res.position_error <= self.config.start_tolerance_m:

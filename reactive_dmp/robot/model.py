@@ -238,6 +238,27 @@ class RobotModel:
         return model
 
     # ------------------------------------------------------------------ limits
+    def reach(self) -> tuple[NDArray[np.float64], float]:
+        """(centre, radius): every end-effector position lies within ``radius`` m of ``centre`` (world
+        frame, the first joint's origin), whatever the joint angles: the sum of the link offsets along
+        the chain. ``inf`` for a chain with joints other than revolute ones."""
+        m = self.model
+        joint = m.frames[self.ee_frame_id].parentJoint
+        radius = float(np.linalg.norm(m.frames[self.ee_frame_id].placement.translation))
+        chain = []
+        while joint > 0:
+            chain.append(joint)
+            joint = m.parents[joint]
+        if not chain:
+            return np.array(self.base_transform[:3, 3], dtype=float), radius
+        if any(not m.joints[j].shortname().startswith("JointModelR") for j in chain):
+            return np.array(self.base_transform[:3, 3], dtype=float), float("inf")
+        first = chain[-1]
+        radius += sum(float(np.linalg.norm(m.jointPlacements[j].translation)) for j in chain[:-1])
+        data = m.createData()
+        pin.forwardKinematics(m, data, pin.neutral(m))
+        return np.array(data.oMi[first].translation, dtype=float), radius
+
     def within_limits(self, q: ArrayLike, tol: float = 1e-9) -> bool:
         """Whether (nq,) ``q`` lies within the position limits (rad), with tolerance ``tol``."""
         q = np.asarray(q, dtype=float)

@@ -286,6 +286,12 @@ def test_unreachable_start_is_refused(wam, authors_primitive):
     with pytest.raises(ValueError, match="not reachable"):
         loop.reset(start=[5.0, 5.0, 5.0])
     assert math.isfinite(loop.snapshot().ee_position.sum())
+    # a point beyond the arm's reach is refused before any IK (no overflow for absurd coordinates)
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(ValueError, match="reaches at most 0.9"):
+            loop.reset(start=[1e300, 0.0, 0.0])
 
 
 def test_switching_coupling_off_while_running_reaches_the_controller(wam, authors_primitive, authors_network):

@@ -117,3 +117,19 @@ def test_panda_loads_with_seven_dof() -> None:
     )
     # the base frame is where the placement says
     np.testing.assert_allclose(robot.frame_pose(robot.home, "panda_link0"), robot.base_transform, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["wam", "panda"])
+def test_reach_bounds_every_end_effector_position(name: str) -> None:
+    base = yaw_transform(0.7, 0.4, -1.0, 0.2)
+    robot = getattr(RobotModel, name)(base_transform=base)
+    centre, radius = robot.reach()
+    rng = np.random.default_rng(1)
+    distances = [np.linalg.norm(robot.ee_pose(rng.uniform(robot.q_lower, robot.q_upper))[:3, 3] - centre)
+                 for _ in range(2000)]
+    assert max(distances) <= radius
+    assert max(distances) > 0.8 * radius  # a bound, but not a loose one
+    # the centre moves with the base
+    centre_at_origin, radius_at_origin = getattr(RobotModel, name)(base_transform=np.eye(4)).reach()
+    np.testing.assert_allclose(centre, base[:3, :3] @ centre_at_origin + base[:3, 3], atol=1e-12)
+    assert radius == pytest.approx(radius_at_origin)

@@ -314,6 +314,11 @@ def test_sim_rest_and_websocket(srv: RunningServer) -> None:
         assert r.status_code == 200 and r.json()["obstacle"]["position"] == [-0.4, 2.1, 1.25]
         assert c.put(f"{API}/sim/obstacles/nope", json={"position": [0, 0, 0]}).status_code == 404
         assert c.post(f"{API}/sim/obstacles", json={"kind": "blob"}).status_code == 422
+        start_before = c.get(f"{API}/sim/state").json()
+        r = c.put(f"{API}/sim/start", json={"position": [1e12, 2.0, 1.0]})  # far out of any arm's reach
+        assert r.status_code == 422 and "not reachable" in r.json()["detail"]
+        assert "reaches at most" in r.json()["detail"]
+        assert c.get(f"{API}/sim/state").json()["status"] == start_before["status"]
         assert c.post(f"{API}/sim/reset").status_code == 200
         r = c.post(f"{API}/sim/start")
         assert r.status_code == 200, r.text
