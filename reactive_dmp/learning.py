@@ -470,7 +470,8 @@ def train_from_demonstrations(
             spheres sphere 0,0,1,3 / cube 10,6,4,4 / cylinder 10,1,0,6 against 7,1,6,0 / 9,3,5,9 /
             9,5,2,5 with k = 1 (45 against 61 in all), but more hits on the models' own training
             settings (19 against 12) and their worst unroll ends farther from the goal (median over the
-            12 models 3.2 cm against 2.1 cm), so it is off by default.
+            12 models 3.2 cm against 2.1 cm); k = 1.5 gave 78 unseen hits, so the gain at k = 2 may be
+            seed noise. Off by default.
         race: race the candidate seeds (see ``select``); False trains each seed through all its rounds,
             one after the other, until one passes.
         closed_loop_rounds: at most this many rounds of closed-loop data aggregation
