@@ -33,7 +33,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from .artifacts import ModelArtifact
 from .demos.types import Demonstration
-from .dmp import DMPConfig, Primitive, Trajectory, coupling_term_targets, fit_primitive
+from .dmp import DMPConfig, Primitive, Trajectory, coupling_term_targets, fit_primitive, tau_reciprocal
 from .features import obstacle_features
 from .frames import FrameRule
 from .postprocess import PostProcessing
@@ -201,7 +201,7 @@ def pull_back(cfg: DMPConfig, dp: NDArray[np.float64], dv: NDArray[np.float64], 
     out = np.zeros(np.shape(dp))
     k = float(stiffness)
     if k != 1.0:
-        tau = np.broadcast_to(np.asarray(tau_r, dtype=float).reshape(-1, 1), (out.shape[0], 1))
+        tau = np.asarray(tau_r, dtype=float).reshape(-1, 1)  # one per row, or one for all
         out[:, 1:] = -(cfg.alpha_z * cfg.beta_z * (k * k - 1.0) * dp[:, 1:] + cfg.alpha_z * (k - 1.0) * dv[:, 1:] / tau)
     return out
 
@@ -227,7 +227,7 @@ def augment_states(primitive: Primitive, demos: Sequence[Demonstration], data: T
     rng = np.random.default_rng([int(seed), 17])
     cfg = primitive.config
     gain = float(stiffness)
-    tau_r = 0.5 / data.duration
+    tau_r = tau_reciprocal(data.duration)
     xs, ys = [], []
     for _ in range(int(copies)):
         dp = rng.standard_normal(data.p.shape) * position_std
@@ -253,15 +253,12 @@ def _setting_groups(demos: Sequence[Demonstration]) -> dict[str, list[int]]:
     obstacle per setting: demos that share a setting name but not an obstacle (same points) are split
     into ``"name#0"``, ``"name#1"``, ..."""
     by_name: dict[str, dict[bytes, list[int]]] = {}
-    rounded: dict[str, bytes] = {}  # obstacle description -> its rounded points: the demos of a setting share one
+    rounded: dict[str | None, bytes] = {}  # obstacle description -> its rounded points: a setting's demos share one
     for k, d in enumerate(demos):
-        description = repr(d.obstacles[0].to_dict()) if len(d.obstacles) == 1 else ""
-        obstacle = rounded.get(description) if description else None
-        if obstacle is None:
-            obstacle = np.round(_single_obstacle_points(d), 6).tobytes()
-            if description:
-                rounded[description] = obstacle
-        by_name.setdefault(str(d.setting), {}).setdefault(obstacle, []).append(k)
+        description = repr(d.obstacles[0].to_dict()) if len(d.obstacles) == 1 else None
+        if description not in rounded:  # _single_obstacle_points raises unless there is one obstacle
+            rounded[description] = np.round(_single_obstacle_points(d), 6).tobytes()
+        by_name.setdefault(str(d.setting), {}).setdefault(rounded[description], []).append(k)
     groups: dict[str, list[int]] = {}
     for name, by_obstacle in by_name.items():
         for n, members in enumerate(by_obstacle.values()):
@@ -351,7 +348,7 @@ def closed_loop_rows(primitive: Primitive, demos: Sequence[Demonstration], data:
                 # towards the demonstrations moved with the obstacle (jitter scenes are labelled as the
                 # unmoved setting: the same avoidance, relative to the obstacle)
                 label += pull_back(primitive.config, p[:-1] - (p_demo / len(rows) + shift),
-                                   v[:-1] - v_demo / len(rows), 0.5 / duration, stiffness)
+                                   v[:-1] - v_demo / len(rows), tau_reciprocal(duration), stiffness)
             if fade_aware:
                 label = fade_compensated(label, p[:-1, 0], float(cloud[:, 0].max()), post)
             take = slice(0, n - 1, int(stride))

@@ -112,9 +112,9 @@ def main(argv: list[str] | None = None) -> int:
             options[key.strip()] = json.loads(value)
         except json.JSONDecodeError:
             options[key.strip()] = value
-    base = ExperimentConfig()
+    defaults = ExperimentConfig().multi_setting_options
     cfg = ExperimentConfig(seed=args.data_seed, shapes=tuple(args.shapes), n_settings=args.settings,
-                           n_demos=args.demos, multi_setting_options={**base.multi_setting_options, **options})
+                           n_demos=args.demos, multi_setting_options={**defaults, **options})
     t0 = time.perf_counter()
     study = seed_study(seeds, cfg)
     print(study_markdown(study))

@@ -253,11 +253,10 @@ class RobotModel:
             return np.array(self.base_transform[:3, 3], dtype=float), radius
         if any(not m.joints[j].shortname().startswith("JointModelR") for j in chain):
             return np.array(self.base_transform[:3, 3], dtype=float), float("inf")
-        first = chain[-1]
         radius += sum(float(np.linalg.norm(m.jointPlacements[j].translation)) for j in chain[:-1])
-        data = m.createData()
-        pin.forwardKinematics(m, data, pin.neutral(m))
-        return np.array(data.oMi[first].translation, dtype=float), radius
+        # the first joint hangs from the world (the base placement is in its placement) and a revolute
+        # joint only rotates: its origin is fixed
+        return np.array(m.jointPlacements[chain[-1]].translation, dtype=float), radius
 
     def within_limits(self, q: ArrayLike, tol: float = 1e-9) -> bool:
         """Whether (nq,) ``q`` lies within the position limits (rad), with tolerance ``tol``."""
