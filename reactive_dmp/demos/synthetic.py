@@ -11,13 +11,15 @@ demonstrations that look like them, without any DMP or coupling model:
 * an avoidance reach passes a via-point displaced from the baseline path in one direction of the
   plane across the path. The direction is chosen once per setting from the geometry: for each of
   8 directions (over, over-left, left, ..., under) the detour that clears the obstacle's true
-  surface (``signed_distance``) by 5 cm is computed, weighted by a human preference (over < sideways
-  < under), and the cheapest is kept - so low or on-path spheres and cubes are passed over, the
-  tall cylinder around its side, obstacles beside the path on the far side and obstacles above the
-  path underneath. Each demo then draws its own margin (3-7 cm) and the detour size is solved
-  (bisection) so the *preprocessed* demo clears the surface by that margin, and the obstacle's
-  virtual sphere (the paper's hit metric) by 3 cm; an obstacle the baseline path already clears so
-  causes no detour;
+  surface (``signed_distance``) by 5 cm and keeps the berth from the virtual sphere below is computed,
+  weighted by a human preference (over < sideways < under), and the cheapest is kept - so obstacles
+  on the path are mostly passed over (the tall cylinder too: the berth from its virtual sphere makes
+  going over about as short as going around), obstacles beside the path on the far side and
+  obstacles above the path underneath or beside them. Each demo then draws its own margin (3-7 cm)
+  and the detour size is solved (bisection) so the *preprocessed* demo clears the surface by that
+  margin, and the obstacle's virtual sphere (the paper's hit metric) by 1.4 of its radius, as the
+  paper's demonstrations do (less for an obstacle near the start or the goal); an obstacle the
+  baseline path already clears so causes no detour;
 * per-demo variation: duration +-10 %, endpoints (3 mm), margin, bow, still periods before and after
   the movement; isotropic marker noise (0.5 mm) at the capture rate (120 Hz); then the reference
   preprocessing (:mod:`reactive_dmp.demos.preprocess`: 1.5 cm trim, 300 Hz, Butterworth, gradients).
@@ -103,17 +105,13 @@ class DemonstratorConfig:
         rate_hz: output (control) rate, Hz.
         min_clearance: hard lower bound on the clearance of every avoidance demo, m.
         nominal_margin: margin used to choose a setting's detour direction, m.
-        virtual_sphere_margin: every avoidance demo also stays this far outside the obstacle's virtual
-            sphere (REFERENCE §8: centre = mean of its points, radius = their mean distance), m. The
-            paper counts a hit when a path enters that sphere and its human demonstrations score none
-            (Table I); passing a tall cylinder a few cm from its surface would enter it (r = 6.6 cm
-            around a 2.5 cm radius), so the demonstrator gives such obstacles the wider berth the
-            paper's demonstrators did. 3 cm (synthetic/3; 1 cm in synthetic/2) keeps the smallest
-            normalised distance of the demos of a cube or cylinder setting at ~0.45 (it was ~0.15 for
-            cylinders; the paper's demonstrations: 1.41 over its 120 settings, Table I). The nets
-            trained on them leave more room: on the 63 unseen spheres 16 hits against 31 over the
-            cube and cylinder multi-setting models of seeds 0 and 1, and 3 against 9 on their own
-            training settings.
+        virtual_sphere_clearance: every avoidance demo also stays at least this normalised distance
+            d_n = (|p - c| - r) / r outside the obstacle's virtual sphere (REFERENCE §8: centre c =
+            mean of its points, radius r = their mean distance), the paper's hit metric. 1.4 matches the
+            paper's human demonstrations, whose smallest d_n over its 120 settings is 1.409 (Table I);
+            where the start or the goal leaves less room (an obstacle near an end), 0.7 of that room.
+        virtual_sphere_margin: the least margin (m) outside the virtual sphere in every case, also
+            where ``virtual_sphere_clearance`` and the room at the ends allow less.
         sideways_cost, under_cost: the human preference among detour directions: a detour's size is
             weighted by 1 + ``sideways_cost`` |sin a| + ``under_cost`` max(0, -cos a), a the angle from
             local up (over) towards local +y, and a setting takes the cheapest direction.
@@ -133,6 +131,7 @@ class DemonstratorConfig:
     rate_hz: float = CONTROL_RATE_HZ
     min_clearance: float = 0.01
     nominal_margin: float = 0.05
+    virtual_sphere_clearance: float = 1.4
     virtual_sphere_margin: float = 0.03
     sideways_cost: float = 0.15
     under_cost: float = 0.6
@@ -335,6 +334,17 @@ class _KeepOut:
         self.sphere_margin = float(sphere_margin)
         self.center, self.radius = virtual_sphere(obstacle.points())
 
+    @classmethod
+    def for_setting(cls, obstacle: Obstacle, cfg: DemonstratorConfig) -> _KeepOut:
+        """The keep-out of ``cfg`` (its ``virtual_sphere_clearance``, ``virtual_sphere_margin``)."""
+        keep_out = cls(obstacle, cfg.virtual_sphere_margin)
+        # room the mean start and goal leave outside the virtual sphere: a demo must start and end there
+        room = min(float(np.linalg.norm(np.asarray(end) - keep_out.center)) - keep_out.radius
+                   for end in (cfg.start, cfg.goal))
+        wanted = min(cfg.virtual_sphere_clearance * keep_out.radius, 0.7 * room)
+        keep_out.sphere_margin = max(keep_out.sphere_margin, wanted)
+        return keep_out
+
     def clearance(self, p: NDArray[np.float64], target: float) -> float:
         sphere = float(np.min(np.linalg.norm(p - self.center, axis=-1))) - self.radius
         return min(self.surface(p), sphere - self.sphere_margin + target)
@@ -364,7 +374,7 @@ _DIRECTIONS_DEG = np.arange(0, 360, 45)  # angle from local +z (over) towards lo
 
 
 def _direction_cost(angle_deg: float, cfg: DemonstratorConfig) -> float:
-    """Human preference weight of a detour direction (default: over 1.0, sideways 1.15, under 1.75)."""
+    """Human preference weight of a detour direction (default: over 1.0, sideways 1.15, under 1.6)."""
     a = np.deg2rad(angle_deg)
     return 1.0 + cfg.sideways_cost * abs(np.sin(a)) + cfg.under_cost * max(0.0, -np.cos(a))
 
@@ -443,7 +453,7 @@ def generate_baseline(seed: int = 0, n_demos: int = 21, *, config: DemonstratorC
         draw = _draw(_demo_rng(seed, 0, 0, k), cfg)
         reach = _Reach(draw, frame, None, np.zeros(3), cfg.trim_threshold)
         t, p, v, a = _final_demo(reach, 0.0, cfg)
-        meta = {"generator": "synthetic/3", "seed": int(seed), "demo": k + 1, "category": "baseline",
+        meta = {"generator": "synthetic/4", "seed": int(seed), "demo": k + 1, "category": "baseline",
                 "duration_drawn_s": draw.duration, "bow_local_yz_m": draw.bow.tolist()}
         demos.append(_demo_record(t, p, v, a, [], "baseline", f"baseline_{k + 1}", meta, cfg))
     return demos
@@ -462,7 +472,7 @@ def generate_setting(shape: str, index: int, seed: int = 0, n_demos: int = 15, *
     shape = _canonical(shape)
     name = str(setting_number(shape, index)) if setting is None else str(setting)
     obstacle, template, sigma0 = _setting_obstacle(shape, index, seed, cfg)
-    keep_out = _KeepOut(obstacle, cfg.virtual_sphere_margin)
+    keep_out = _KeepOut.for_setting(obstacle, cfg)
     angle, costs = _choose_direction(keep_out, cfg, sigma0)
     direction = cfg.frame.vectors_to_world(_local_direction(angle))
     demos = []
@@ -484,7 +494,7 @@ def generate_setting(shape: str, index: int, seed: int = 0, n_demos: int = 15, *
         if h is None or clearance <= cfg.min_clearance:
             raise RuntimeError(f"setting {name} ({shape}, template {index}) demo {k + 1}: no detour clears the "
                                f"obstacle by {draw.margin:.3f} m (best {clearance:.3f} m)")
-        meta = {"generator": "synthetic/3", "seed": int(seed), "demo": k + 1, "shape": shape,
+        meta = {"generator": "synthetic/4", "seed": int(seed), "demo": k + 1, "shape": shape,
                 "template_index": int(index), "category": template.category,
                 "detour_direction_deg": angle, "detour_m": float(h), "margin_m": float(draw.margin),
                 "clearance_m": keep_out.surface(p), "duration_drawn_s": draw.duration}
@@ -502,7 +512,7 @@ def generate_dataset(seed: int = 0, shapes: tuple[str, ...] = SHAPES, n_settings
         for i in range(n_settings):
             demos += generate_setting(shape, i, seed, n_demos, setting=str(setting_number(shape, i, n_settings)),
                                       config=cfg)
-    meta = {"generator": "reactive_dmp.demos.synthetic/3", "seed": int(seed), "shapes": [_canonical(s) for s in shapes],
+    meta = {"generator": "reactive_dmp.demos.synthetic/4", "seed": int(seed), "shapes": [_canonical(s) for s in shapes],
             "n_settings": int(n_settings), "n_demos": int(n_demos), "n_baseline": int(n_baseline),
             "start": list(cfg.start), "goal": list(cfg.goal), "duration_s": cfg.duration,
             "rate_hz": cfg.rate_hz, "capture_hz": cfg.capture_hz}

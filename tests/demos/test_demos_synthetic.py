@@ -40,6 +40,9 @@ def test_generator_is_bitwise_deterministic_for_a_seed_and_differs_for_another()
 
 @pytest.mark.parametrize("shape", SHAPES)
 def test_avoidance_demos_validate_and_clear_their_obstacle(shape: str) -> None:
+    from reactive_dmp.demos.synthetic import DemonstratorConfig
+
+    cfg = DemonstratorConfig()
     for index in range(7):  # one setting of each category (templates are interleaved)
         demos = generate_setting(shape, index, seed=0, n_demos=3)
         assert {d.setting for d in demos} == {str(setting_number(shape, index))}
@@ -49,9 +52,12 @@ def test_avoidance_demos_validate_and_clear_their_obstacle(shape: str) -> None:
             assert d.min_clearance() > 0.01
             # the drawn margin (3-7 cm) is met up to 2 mm
             assert d.min_clearance() >= d.meta["margin_m"] - 0.0021
-            # and none comes near the virtual sphere the paper scores hits against (3 cm, up to 2 mm)
+            # and each keeps the paper's demonstrations' berth from the virtual sphere it scores hits
+            # against (d_n >= 1.4), or 0.7 of the room its mean start or goal leaves, at least 3 cm
             c, r = virtual_sphere(d.obstacles[0].points())
-            assert normalized_distance(d.positions, c, r).min() >= (0.03 - 0.0021) / r
+            room = min(np.linalg.norm(np.asarray(end) - c) - r for end in (cfg.start, cfg.goal))
+            margin = max(0.03, min(1.4 * r, 0.7 * room))
+            assert normalized_distance(d.positions, c, r).min() >= (margin - 0.0021) / r
             assert np.allclose(np.diff(d.t), 1 / 300)
         # one obstacle and one detour direction per setting
         assert len({d.obstacles[0].to_dict().__repr__() for d in demos}) == 1
@@ -59,19 +65,26 @@ def test_avoidance_demos_validate_and_clear_their_obstacle(shape: str) -> None:
 
 
 def test_detour_side_follows_the_geometry() -> None:
-    # a sphere on the path is passed over, the tall cylinder on the path around its side
+    from reactive_dmp.demos.synthetic import DemonstratorConfig
+
+    frame = DemonstratorConfig().frame
+    # a sphere on the path is passed over it
     sphere = generate_setting("sphere", 0, seed=0, n_demos=2)
-    cylinder = generate_setting("cylinder", 0, seed=0, n_demos=2)
     assert sphere[0].meta["detour_direction_deg"] == 0.0
-    assert cylinder[0].meta["detour_direction_deg"] in (90.0, 270.0)
     for d in sphere:
         c = d.obstacles[0].center
         i = np.argmin(np.abs(d.positions[:, 0] - c[0]))
         assert d.positions[i, 2] > c[2] + 0.06 + 0.02
-    for d in cylinder:
-        c = d.obstacles[0].center
-        i = np.argmin(np.abs(d.positions[:, 0] - c[0]))
-        assert abs(d.positions[i, 1] - c[1]) > 0.025 + 0.02
+    # an obstacle above the path is passed under or beside it, never over
+    for shape, index in (("sphere", 2), ("cube", 9), ("cylinder", 2)):
+        angle = generate_setting(shape, index, seed=0, n_demos=1)[0].meta["detour_direction_deg"]
+        assert np.cos(np.deg2rad(angle)) < 0.5, (shape, index, angle)
+    # an obstacle beside the path is passed on its far side
+    for shape, index in (("sphere", 1), ("sphere", 8), ("cube", 1), ("cube", 8), ("cylinder", 15)):
+        d = generate_setting(shape, index, seed=0, n_demos=1)[0]
+        side = frame.points_to_local(d.obstacles[0].center)[1]
+        assert abs(side) > 0.03
+        assert np.sin(np.deg2rad(d.meta["detour_direction_deg"])) * side < 0, (shape, index)
 
 
 def test_baseline_demos_go_from_near_the_start_to_near_the_goal() -> None:
@@ -130,14 +143,15 @@ def test_demos_generate_main_writes_both_layouts(tmp_path, capsys) -> None:
 def test_direction_preference_is_configurable() -> None:
     from reactive_dmp.demos.synthetic import DemonstratorConfig
 
-    # cube setting index 9 sits 5.5 cm above the path: passed underneath by default (under costs 1.75x,
-    # sideways 1.15x), around its side when ducking under costs 3x, over the top when sideways costs 1.5x too
+    # cube setting index 9 sits 5.7 cm above the path: passed beside it by default (sideways costs 1.15x,
+    # under 1.6x, and the berth from its virtual sphere makes every detour about as long), underneath
+    # when ducking under costs no more than going over, over the top when sideways costs 1.5x and under 3x
     default = generate_setting("cube", 9, seed=0, n_demos=1)
-    sideways = generate_setting("cube", 9, seed=0, n_demos=1, config=DemonstratorConfig(under_cost=2.0))
+    ducking = generate_setting("cube", 9, seed=0, n_demos=1, config=DemonstratorConfig(under_cost=0.0))
     averse = generate_setting("cube", 9, seed=0, n_demos=1,
                               config=DemonstratorConfig(under_cost=2.0, sideways_cost=0.5))
-    assert default[0].meta["detour_direction_deg"] == 180.0
-    assert sideways[0].meta["detour_direction_deg"] in (90.0, 270.0)
+    assert default[0].meta["detour_direction_deg"] in (90.0, 270.0)
+    assert ducking[0].meta["detour_direction_deg"] == 180.0
     assert averse[0].meta["detour_direction_deg"] == 0.0
     c = averse[0].obstacles[0].center
     i = np.argmin(np.abs(averse[0].positions[:, 0] - c[0]))
