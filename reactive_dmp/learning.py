@@ -463,7 +463,7 @@ def train_from_demonstrations(
             unroll back to the setting's mean demonstrated state k times faster than the DMP's own
             spring-damper (:func:`closed_loop_rows` ``stiffness``); 1 = off. Measured with the seed study
             (``python -m reactive_dmp.experiments.seed_study --seeds 0,1,2,3 --set closed_loop_stiffness=2``,
-            multi-setting models, 40 settings x 15 demos, training seeds 0-3): hits on the 63 unseen
+            multi-setting models, 40 settings x 15 ``synthetic/3`` demos, training seeds 0-3): hits on the 63 unseen
             spheres sphere 0,0,1,3 / cube 10,6,4,4 / cylinder 10,1,0,6 against 7,1,6,0 / 9,3,5,9 /
             9,5,2,5 with k = 1 (45 against 61 in all), but more hits on the models' own training
             settings (19 against 12) and their worst unroll ends farther from the goal (median over the
