@@ -68,7 +68,7 @@ def test_detour_side_follows_the_geometry() -> None:
     from reactive_dmp.demos.synthetic import DemonstratorConfig
 
     frame = DemonstratorConfig().frame
-    # a sphere on the path is passed over it
+    # a sphere on the path is passed over
     sphere = generate_setting("sphere", 0, seed=0, n_demos=2)
     assert sphere[0].meta["detour_direction_deg"] == 0.0
     for d in sphere:
@@ -156,3 +156,19 @@ def test_direction_preference_is_configurable() -> None:
     c = averse[0].obstacles[0].center
     i = np.argmin(np.abs(averse[0].positions[:, 0] - c[0]))
     assert averse[0].positions[i, 2] > c[2] + 0.05  # above the cube's top face
+
+
+def test_virtual_sphere_berth_is_configurable() -> None:
+    from reactive_dmp.demos.synthetic import DemonstratorConfig
+
+    # the on-path sphere: the paper's berth (d_n >= 1.4) against a narrower one (d_n >= 0.5), where the
+    # drawn surface margin (3-7 cm, d_n ~0.5-1.2 for this sphere) decides instead
+    wide = generate_setting("sphere", 0, seed=0, n_demos=2)
+    narrow = generate_setting("sphere", 0, seed=0, n_demos=2, config=DemonstratorConfig(virtual_sphere_clearance=0.5))
+    for w, n in zip(wide, narrow, strict=True):
+        c, r = virtual_sphere(w.obstacles[0].points())
+        d_wide = normalized_distance(w.positions, c, r).min()
+        d_narrow = normalized_distance(n.positions, c, r).min()
+        assert d_wide >= 1.4 - 0.0021 / r
+        assert 0.5 - 0.0021 / r <= d_narrow < 1.3
+        assert n.meta["detour_m"] < w.meta["detour_m"] - 0.03
