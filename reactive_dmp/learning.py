@@ -468,7 +468,9 @@ def train_from_demonstrations(
             9,5,2,5 with k = 1 (45 against 61 in all), but more hits on the models' own training
             settings (19 against 12) and their worst unroll ends farther from the goal (median over the
             12 models 3.2 cm against 2.1 cm); k = 1.5 gave 78 unseen hits, so the gain at k = 2 may be
-            seed noise. Off by default.
+            seed noise. On the ``synthetic/4`` demos (the same study): 11 unseen hits against 10, and the
+            worst goal distance on the training settings 3.8 / 4.4 / 5.7 cm against 2.1 / 2.7 / 3.5 cm
+            (medians per shape). Off by default.
         race: race the candidate seeds (see ``select``); False trains each seed through all its rounds,
             one after the other, until one passes.
         closed_loop_rounds: at most this many rounds of closed-loop data aggregation
