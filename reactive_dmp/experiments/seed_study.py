@@ -46,21 +46,19 @@ def seed_study(seeds: list[int], cfg: ExperimentConfig | None = None, progress: 
     rows: list[dict[str, Any]] = []
     for seed in seeds:
         ms = multi_setting(dataset, primitive, replace(cfg, seed=int(seed)))
-        unseen = {}
-        for shape, art in ms["models"].items():
-            result = run_unseen(primitive, art.coupling_model())
-            # which of the 63 (counting from 1, as the reference) were hit: where a variant fails
-            unseen[shape] = {"summary": result.summary(), "hit_settings": (np.flatnonzero(result.hits) + 1).tolist()}
         for shape, table in ms["shapes"].items():
-            ours, u = table["Unrolled"], unseen[shape]
+            ours = table["Unrolled"]
+            result = run_unseen(primitive, ms["models"][shape].coupling_model())
+            u = result.summary()
             rows.append({"shape": shape, "seed": int(seed), "multi_hits": ours["hits"],
-                         "multi_goal_max_m": ours["goal_distance_max"], "unseen_hits": u["summary"]["hits"],
-                         "unseen_d_n_min": u["summary"]["obstacle_distance_min"],
-                         "unseen_goal_max_m": u["summary"]["goal_distance_max"], "train_s": table["train_s"],
-                         "unseen_hit_settings": u["hit_settings"]})
+                         "multi_goal_max_m": ours["goal_distance_max"], "unseen_hits": u["hits"],
+                         "unseen_d_n_min": u["obstacle_distance_min"], "unseen_goal_max_m": u["goal_distance_max"],
+                         "train_s": table["train_s"],
+                         # which of the 63 (counting from 1, as the reference) were hit: where a variant fails
+                         "unseen_hit_settings": (np.flatnonzero(result.hits) + 1).tolist()})
             if progress:
-                progress(f"seed {seed} {shape}: training-setting hits {ours['hits']}, "
-                         f"unseen hits {u['summary']['hits']}, {table['train_s']:.1f} s")
+                progress(f"seed {seed} {shape}: training-setting hits {ours['hits']}, unseen hits {u['hits']}, "
+                         f"{table['train_s']:.1f} s")
     summary = {}
     for shape in dict.fromkeys(r["shape"] for r in rows):
         mine = [r for r in rows if r["shape"] == shape]
