@@ -31,6 +31,11 @@ FEATURE_NAMES: tuple[str, ...] = (
     "dist_oc", "cos_near1_v",
 )
 
+#: Per feature, its sign under the mirror y -> -y of the local frame (state and obstacle mirrored across
+#: the plane of the start-goal line and local up): the y components flip, distances and the cosine do not.
+#: The nearest points stay the nearest, so a mirrored state's features are these signs times its own.
+MIRROR_Y_SIGNS: NDArray[np.float64] = np.array([-1.0 if name.endswith("_y") else 1.0 for name in FEATURE_NAMES])
+
 
 def _check(p: ArrayLike, v: ArrayLike, obstacle_points: ArrayLike) -> tuple[NDArray, NDArray, NDArray]:
     p = np.asarray(p, dtype=float)

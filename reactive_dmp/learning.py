@@ -34,7 +34,7 @@ from numpy.typing import ArrayLike, NDArray
 from .artifacts import ModelArtifact
 from .demos.types import Demonstration
 from .dmp import DMPConfig, Primitive, Trajectory, coupling_term_targets, fit_primitive, tau_reciprocal
-from .features import obstacle_features
+from .features import MIRROR_Y_SIGNS, obstacle_features
 from .frames import FrameRule
 from .postprocess import PostProcessing
 
@@ -376,6 +376,14 @@ NEAR_PASSING = 0.25
 MAX_AUTO_ROWS = 25_000
 
 
+def mirrored_rows(features: NDArray[np.float64], targets: NDArray[np.float64]
+                  ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The rows of the demonstrations mirrored across the local x-z plane (y -> -y): a detour to the
+    left of an obstacle on the right, seen in a mirror, is one to the right of an obstacle on the left.
+    Features by :data:`~reactive_dmp.features.MIRROR_Y_SIGNS`, targets with C_t,y negated."""
+    return features * MIRROR_Y_SIGNS, targets * np.array([1.0, -1.0, 1.0])
+
+
 def auto_row_stride(n_samples: int) -> int:
     """The row stride ``train_from_demonstrations`` uses by default: every 3rd sample (100 Hz at the
     control rate: one setting's 15 demonstrations give ~2,400 rows, enough for the 603 weights without
@@ -418,6 +426,7 @@ def train_from_demonstrations(
     closed_loop_jitter: float = 0.0,
     closed_loop_stiffness: float = 1.0,
     race: bool = True,
+    mirror: bool = False,
     **train_options: Any,
 ) -> ModelArtifact:
     """Train a coupling model from demonstrations and wrap it as an artifact.
@@ -471,6 +480,13 @@ def train_from_demonstrations(
             seed noise. On the ``synthetic/4`` demos (the same study): 11 unseen hits against 10, and the
             worst goal distance on the training settings 3.8 / 4.4 / 5.7 cm against 2.1 / 2.7 / 3.5 cm
             (medians per shape). Off by default.
+        mirror: also train on every row mirrored across the local x-z plane (:func:`mirrored_rows`),
+            closed-loop rows included, so the net treats left and right alike; the automatic row
+            stride is doubled to keep the row count. Measured with the seed study (``--set
+            mirror=true``, ``synthetic/4`` demos, training seeds 0-3): unseen hits sphere 0,0,7,2 /
+            cube 1,5,3,2 / cylinder 2,1,7,0 (30) against 10 without, and 3 hits on the models' own
+            training settings against 0: a net that must answer a centred obstacle symmetrically
+            cannot pick a side and blends over and under. Off by default.
         race: race the candidate seeds (see ``select``); False trains each seed through all its rounds,
             one after the other, until one passes.
         closed_loop_rounds: at most this many rounds of closed-loop data aggregation
@@ -500,7 +516,7 @@ def train_from_demonstrations(
     post = post or PostProcessing()
     data = training_data(primitive, demos, goal_init=target_goal)
     full_data = data
-    row_stride = auto_row_stride(data.n) if row_stride == "auto" else int(row_stride)
+    row_stride = auto_row_stride(data.n * (2 if mirror else 1)) if row_stride == "auto" else int(row_stride)
     if row_stride > 1:
         keep = np.arange(0, data.n, int(row_stride))
         data = TrainingData(features=data.features[keep], targets=data.targets[keep], p=data.p[keep],
@@ -541,6 +557,10 @@ def train_from_demonstrations(
                 ya = fade_compensated(ya, np.tile(data.p[:, 0], int(augment)), np.tile(o_max, int(augment)), post)
             X, Y = np.concatenate([X, xa]), np.concatenate([Y, ya])
             test_rows = np.concatenate([held_out + c * data.n for c in range(int(augment) + 1)])
+        if mirror:  # a mirrored test row stays a test row
+            xm, ym = mirrored_rows(X, Y)
+            test_rows = np.concatenate([test_rows, test_rows + len(X)])
+            X, Y = np.concatenate([X, xm]), np.concatenate([Y, ym])
         n_cand = 1 if select == "first" else int(candidates)
         n_rounds = int(closed_loop_rounds)
         # Racing: each seed in turn runs rounds 0..screen; one that then nearly passes goes on at once,
@@ -571,6 +591,9 @@ def train_from_demonstrations(
                 xc, yc = closed_loop_rows(primitive, demos, full_data, cand.result.coupling(), stride=row_stride,
                                           post=post, fade_aware=fade_aware, jitter=closed_loop_jitter,
                                           stiffness=closed_loop_stiffness)
+                if mirror:
+                    xm, ym = mirrored_rows(xc, yc)
+                    xc, yc = np.concatenate([xc, xm]), np.concatenate([yc, ym])
                 cand.X, cand.Y = np.concatenate([cand.X, xc]), np.concatenate([cand.Y, yc])
                 result = train_coupling_network(cand.X, cand.Y, seed=cand.seed, algorithm=trainer,
                                                 progress=prog, cancel=cancel, initial=cand.result.params,
@@ -629,7 +652,7 @@ def train_from_demonstrations(
             metrics["nmse_trainer"] = {"train": s["nmse_train"], "test": s["nmse_test"]}
         training = {"algorithm": algorithm, "seed": seed, "data": summary, "result": s, "select": select,
                     "target_goal": target_goal, "fade_aware": bool(fade_aware),
-                    "closed_loop_rounds": int(closed_loop_rounds),
+                    "closed_loop_rounds": int(closed_loop_rounds), "mirror": bool(mirror),
                     "augment": {"copies": int(augment), "std": list(map(float, augment_std)),
                                 "stiffness": float(augment_stiffness), "size_jitter": float(augment_size)}}
         if check is not None:
