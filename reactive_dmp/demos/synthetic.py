@@ -138,6 +138,42 @@ class DemonstratorConfig:
     trim_threshold: float = TRIM_THRESHOLD_M
     trim_window: int = 1
 
+    def __post_init__(self) -> None:
+        """Refuse a configuration the demonstrator cannot honour, naming the field, instead of
+        silently making demos that break it (a NaN clearance, say, would fall back to the floor)."""
+        def bad(field_name: str, why: str) -> ValueError:
+            return ValueError(f"DemonstratorConfig.{field_name} = {getattr(self, field_name)!r}: {why}")
+
+        for name in ("start", "goal"):
+            v = np.asarray(getattr(self, name), dtype=float)
+            if v.shape != (3,) or not np.all(np.isfinite(v)):
+                raise bad(name, "must be 3 finite coordinates (m)")
+        if not self.length >= 0.05:
+            raise bad("goal", f"is {self.length:.4f} m from the start; a reach needs at least 0.05 m")
+        for name in ("margin_range", "still_range", "bow"):
+            v = np.asarray(getattr(self, name), dtype=float)
+            if v.shape != (2,) or not np.all(np.isfinite(v)):
+                raise bad(name, "must be 2 finite numbers")
+        for name in ("margin_range", "still_range"):
+            lo, hi = getattr(self, name)
+            if not 0 <= lo <= hi:
+                raise bad(name, "must be (low, high) with 0 <= low <= high")
+        positive = ("duration", "capture_hz", "rate_hz", "nominal_margin", "trim_threshold")
+        non_negative = ("endpoint_std", "bow_std", "noise_std", "min_clearance", "virtual_sphere_clearance",
+                        "virtual_sphere_margin", "sideways_cost", "under_cost")
+        for name in positive:
+            if not float(getattr(self, name)) > 0:  # also refuses NaN
+                raise bad(name, "must be a positive number")
+        for name in non_negative:
+            if not float(getattr(self, name)) >= 0:
+                raise bad(name, "must be a number >= 0")
+        if not 0 <= self.duration_jitter < 1:
+            raise bad("duration_jitter", "must be in [0, 1)")
+        if self.min_clearance > self.margin_range[0]:
+            raise bad("min_clearance", f"exceeds the smallest drawn margin {self.margin_range[0]} m")
+        if int(self.trim_window) != self.trim_window or self.trim_window < 1:
+            raise bad("trim_window", "must be an integer >= 1")
+
     @property
     def frame(self) -> LocalFrame:
         """The start-goal local frame (reference rule): x along the movement, z about world up."""

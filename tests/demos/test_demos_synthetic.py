@@ -172,3 +172,23 @@ def test_virtual_sphere_berth_is_configurable() -> None:
         assert d_wide >= 1.4 - 0.0021 / r
         assert 0.5 - 0.0021 / r <= d_narrow < 1.3
         assert n.meta["detour_m"] < w.meta["detour_m"] - 0.03
+
+
+@pytest.mark.parametrize(("field", "value", "message"), [
+    ("virtual_sphere_clearance", float("nan"), "virtual_sphere_clearance"),
+    ("virtual_sphere_clearance", -0.5, ">= 0"),
+    ("margin_range", (0.07, 0.03), "low <= high"),
+    ("duration", 0.0, "positive"),
+    ("goal", (float("inf"), 0.0, 0.0), "finite"),
+    ("goal", tuple(AUTHORS_START.tolist()), "at least 0.05 m"),
+    ("min_clearance", 0.05, "smallest drawn margin"),
+    ("trim_window", 0, "integer >= 1"),
+    ("duration_jitter", 1.5, "[0, 1)"),
+])
+def test_demonstrator_config_refuses_what_it_cannot_honour(field: str, value, message: str) -> None:
+    from reactive_dmp.demos.synthetic import DemonstratorConfig
+
+    with pytest.raises(ValueError, match=r"DemonstratorConfig\." + field) as err:
+        DemonstratorConfig(**{field: value})
+    assert message in str(err.value)
+    DemonstratorConfig()  # the defaults are valid
