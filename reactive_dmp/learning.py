@@ -485,8 +485,9 @@ def train_from_demonstrations(
             stride is doubled to keep the row count. Measured with the seed study (``--set
             mirror=true``, ``synthetic/4`` demos, training seeds 0-3): unseen hits sphere 0,0,7,2 /
             cube 1,5,3,2 / cylinder 2,1,7,0 (30) against 10 without, and 3 hits on the models' own
-            training settings against 0: a net that must answer a centred obstacle symmetrically
-            cannot pick a side and blends over and under. Off by default.
+            training settings against 0 (our guess why: a symmetric net cannot pick a side for an
+            obstacle centred on the path and blends over and under; most of its hits are spheres
+            2.5 cm above the path). ``reports/synthetic-40x15-seed0/seed_study_mirror.md``. Off by default.
         race: race the candidate seeds (see ``select``); False trains each seed through all its rounds,
             one after the other, until one passes.
         closed_loop_rounds: at most this many rounds of closed-loop data aggregation
