@@ -60,6 +60,7 @@ __all__ = [
     "CUBE_EDGE",
     "CYLINDER_HEIGHT",
     "CYLINDER_RADIUS",
+    "DETOUR_PROFILES",
     "SHAPES",
     "SPHERE_RADIUS",
     "DemonstratorConfig",
@@ -86,6 +87,7 @@ CYLINDER_HEIGHT = 0.19
 SHAPES = ("sphere", "cube", "cylinder")
 _SHAPE_CODE = {"sphere": 1, "cube": 2, "cylinder": 3}
 _N_TEMPLATES = 40
+DETOUR_PROFILES = ("via", "submovement")
 _FILTER_END_PULL_M = 0.0065  # m; measured: filtfilt of the trimmed reach moves its ends this far inwards
 
 
@@ -115,6 +117,16 @@ class DemonstratorConfig:
         sideways_cost, under_cost: the human preference among detour directions: a detour's size is
             weighted by 1 + ``sideways_cost`` |sin a| + ``under_cost`` max(0, -cos a), a the angle from
             local up (over) towards local +y, and a setting takes the cheapest direction.
+        detour_profile: the shape of a detour in time. ``"via"`` (default): the min-jerk reach through
+            the displaced via-point, so the detour starts at motion onset and the reach arrives at
+            the goal obliquely; the 1.5 cm trim then ends the demo 1.5-3 cm from the goal, on the
+            detour's side. ``"submovement"``: the baseline reach plus one out-and-back min-jerk
+            excursion that is zero outside the part the trim keeps (:meth:`_Reach.detour_share`), so
+            every demo begins and ends within about 1 cm of its drawn start and goal. Measured with
+            the seed study (``--demonstrator detour_profile=submovement``, training seeds 0-3): the
+            sphere model ends every training-setting unroll within 1.3-1.8 cm of the goal (``"via"``:
+            2.0-2.4 cm), but 24 unseen hits over the 12 models against 10, most of them the cylinder
+            model's (10,1,1,0). So ``"via"`` stays the default.
     """
 
     start: tuple[float, float, float] = tuple(AUTHORS_START.tolist())  # type: ignore[assignment]
@@ -137,6 +149,7 @@ class DemonstratorConfig:
     under_cost: float = 0.6
     trim_threshold: float = TRIM_THRESHOLD_M
     trim_window: int = 1
+    detour_profile: str = "via"
 
     def __post_init__(self) -> None:
         """Refuse a configuration the demonstrator cannot honour, naming the field, instead of
@@ -173,6 +186,8 @@ class DemonstratorConfig:
             raise bad("min_clearance", f"exceeds the smallest drawn margin {self.margin_range[0]} m")
         if int(self.trim_window) != self.trim_window or self.trim_window < 1:
             raise bad("trim_window", "must be an integer >= 1")
+        if self.detour_profile not in DETOUR_PROFILES:
+            raise bad("detour_profile", f"must be one of {DETOUR_PROFILES}")
 
     @property
     def frame(self) -> LocalFrame:
@@ -330,8 +345,9 @@ class _Reach:
     """The noise-free reach of one demo: raw start/goal extended by the trim distance, timing, via."""
 
     def __init__(self, draw: _DemoDraw, frame: LocalFrame, sigma0: float | None, direction: NDArray[np.float64],
-                 trim: float = TRIM_THRESHOLD_M):
+                 trim: float = TRIM_THRESHOLD_M, profile: str = "via"):
         self.trim = trim
+        self.profile = profile
         u = draw.goal - draw.start
         length = float(np.linalg.norm(u))
         u /= length
@@ -351,11 +367,27 @@ class _Reach:
         bow_world = frame.vectors_to_world(np.array([0.0, draw.bow[0], draw.bow[1]]))
         self.base_via = self.p0 + sigma * (self.p1 - self.p0) + 4 * sigma * (1 - sigma) * bow_world
         self.t_via = _min_jerk_phase(sigma) * self.T
+        self.t_kept = (tau0 * self.T, (1.0 - tau0) * self.T)  # the part of the reach the trim keeps
+
+    def detour_share(self, t: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The ``"submovement"`` detour's share (0..1) of its size h at times ``t`` (s): a min-jerk
+        excursion out to the via time and one back, superposed on the reach (submovements, Flash &
+        Henis 1991), zero outside :attr:`t_kept` so the demo leaves and reaches its ends along the
+        baseline's direction."""
+        a, b = self.t_kept
+        peak = float(np.clip(self.t_via, a + 0.2 * (b - a), b - 0.2 * (b - a)))
+        tt = np.asarray(t, dtype=float)
+        s = np.where(tt <= peak, np.clip((tt - a) / (peak - a), 0.0, 1.0), np.clip((b - tt) / (b - peak), 0.0, 1.0))
+        return s**3 * (10.0 - 15.0 * s + 6.0 * s**2)
 
     def positions(self, h: float, t: NDArray[np.float64]) -> NDArray[np.float64]:
         """(M, 3) positions at movement times ``t`` (s, 0 at motion onset) for detour size h (m)."""
+        times = np.array([0.0, self.t_via, self.T])
+        if self.profile == "submovement":
+            base = min_jerk_through(np.stack([self.p0, self.base_via, self.p1]), times, t)
+            return base + h * self.detour_share(t)[:, None] * self.direction
         via = self.base_via + h * self.direction
-        return min_jerk_through(np.stack([self.p0, via, self.p1]), np.array([0.0, self.t_via, self.T]), t)
+        return min_jerk_through(np.stack([self.p0, via, self.p1]), times, t)
 
     def check_grid(self) -> NDArray[np.float64]:
         return np.linspace(0.0, self.T, 160)
@@ -427,7 +459,8 @@ def _choose_direction(keep_out: _KeepOut, cfg: DemonstratorConfig, sigma0: float
                         cfg.nominal_margin, 0.0, 0)
     costs: dict[str, float] = {}
     for ang in _DIRECTIONS_DEG:
-        reach = _Reach(nominal, frame, sigma0, frame.vectors_to_world(_local_direction(float(ang))), cfg.trim_threshold)
+        reach = _Reach(nominal, frame, sigma0, frame.vectors_to_world(_local_direction(float(ang))), cfg.trim_threshold,
+                       cfg.detour_profile)
         h = _solve_detour(reach, keep_out, cfg.nominal_margin)
         costs[str(int(ang))] = float("inf") if h is None else h * _direction_cost(float(ang), cfg)
     best = min(costs, key=lambda k: (costs[k], int(k)))
@@ -501,8 +534,8 @@ def generate_setting(shape: str, index: int, seed: int = 0, n_demos: int = 15, *
 
     Every demo clears the obstacle's true surface by its drawn margin (3-7 cm; at least
     ``config.min_clearance``) and passes validation. ``setting`` defaults to :func:`setting_number`.
-    Per-demo meta: category, detour direction (deg from local up towards local +y), detour size
-    (m, 0 = no detour), margin and achieved clearance (m).
+    Per-demo meta: category, detour direction (deg from local up towards local +y), detour profile
+    (``config.detour_profile``), detour size (m, 0 = no detour), margin and achieved clearance (m).
     """
     cfg = config or DemonstratorConfig()
     shape = _canonical(shape)
@@ -514,7 +547,7 @@ def generate_setting(shape: str, index: int, seed: int = 0, n_demos: int = 15, *
     demos = []
     for k in range(n_demos):
         draw = _draw(_demo_rng(seed, _SHAPE_CODE[shape], index, k), cfg)
-        reach = _Reach(draw, cfg.frame, sigma0, direction, cfg.trim_threshold)
+        reach = _Reach(draw, cfg.frame, sigma0, direction, cfg.trim_threshold, cfg.detour_profile)
         target = draw.margin
         clearance = -np.inf
         h: float | None = 0.0
@@ -532,7 +565,8 @@ def generate_setting(shape: str, index: int, seed: int = 0, n_demos: int = 15, *
                                f"obstacle by {draw.margin:.3f} m (best {clearance:.3f} m)")
         meta = {"generator": "synthetic/4", "seed": int(seed), "demo": k + 1, "shape": shape,
                 "template_index": int(index), "category": template.category,
-                "detour_direction_deg": angle, "detour_m": float(h), "margin_m": float(draw.margin),
+                "detour_direction_deg": angle, "detour_profile": cfg.detour_profile, "detour_m": float(h),
+                "margin_m": float(draw.margin),
                 "clearance_m": keep_out.surface(p), "duration_drawn_s": draw.duration}
         demos.append(_demo_record(t, p, v, a, [obstacle], name, f"{name}_{k + 1}", meta, cfg))
     return demos

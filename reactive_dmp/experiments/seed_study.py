@@ -8,9 +8,11 @@ experiment's options) once per training seed on the same demonstrations, scores 
 III do, and prints one row per shape and seed plus the median and range over the seeds.
 
 Run: ``python -m reactive_dmp.experiments.seed_study --seeds 0,1,2,3 [--data-seed 0] [--settings 40]
-[--demos 15] [--shapes sphere cube cylinder] [--set OPTION=VALUE ...] [--json FILE]``; ``--set`` passes a
-training option of :func:`reactive_dmp.learning.train_from_demonstrations` to the multi-setting models
-(the value is read as JSON where it parses, else as a string), to compare a variant over the same seeds.
+[--demos 15] [--shapes sphere cube cylinder] [--set OPTION=VALUE ...] [--demonstrator OPTION=VALUE ...]
+[--json FILE]``; ``--set`` passes a training option of :func:`reactive_dmp.learning.train_from_demonstrations`
+to the multi-setting models and ``--demonstrator`` an option of
+:class:`reactive_dmp.demos.synthetic.DemonstratorConfig` to the dataset (values are read as JSON where
+they parse, else as strings), to compare a variant over the same seeds.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from ..demos.synthetic import generate_dataset
+from ..demos.synthetic import DemonstratorConfig, generate_dataset
 from ..learning import baseline_primitive
 from .paper import ExperimentConfig, Progress, multi_setting
 from .unseen import run_unseen
@@ -32,16 +34,18 @@ from .unseen import run_unseen
 COLUMNS = ("multi_hits", "multi_goal_max_m", "unseen_hits", "unseen_d_n_min", "unseen_goal_max_m", "train_s")
 
 
-def seed_study(seeds: list[int], cfg: ExperimentConfig | None = None, progress: Progress | None = print
-               ) -> dict[str, Any]:
+def seed_study(seeds: list[int], cfg: ExperimentConfig | None = None, progress: Progress | None = print, *,
+               demonstrator: dict[str, Any] | None = None) -> dict[str, Any]:
     """Train and score every shape's multi-setting model for each training seed on one dataset
-    (generated with ``cfg.seed``). Returns ``{"rows": [...], "summary": {shape: {column: {median, min,
-    max}}}}``; a row holds the shape, the seed and :data:`COLUMNS`."""
+    (generated with ``cfg.seed`` and the :class:`DemonstratorConfig` options ``demonstrator``).
+    Returns ``{"rows": [...], "summary": {shape: {column: {median, min, max}}}, ...}``; a row holds the
+    shape, the seed and :data:`COLUMNS`."""
     if not seeds:
         raise ValueError("need at least one training seed")
     cfg = cfg or ExperimentConfig()
+    demonstrator = dict(demonstrator or {})
     dataset = generate_dataset(seed=cfg.seed, shapes=cfg.shapes, n_settings=cfg.n_settings, n_demos=cfg.n_demos,
-                               n_baseline=cfg.n_baseline)
+                               n_baseline=cfg.n_baseline, config=DemonstratorConfig(**demonstrator))
     primitive = baseline_primitive(dataset.baseline())
     rows: list[dict[str, Any]] = []
     for seed in seeds:
@@ -65,16 +69,19 @@ def seed_study(seeds: list[int], cfg: ExperimentConfig | None = None, progress: 
         summary[shape] = {c: {"median": float(np.median([r[c] for r in mine])), "min": float(min(r[c] for r in mine)),
                               "max": float(max(r[c] for r in mine))} for c in COLUMNS}
     return {"data_seed": cfg.seed, "seeds": [int(s) for s in seeds], "multi_setting_options": cfg.multi_setting_options,
-            "rows": rows, "summary": summary}
+            "demonstrator_options": demonstrator, "rows": rows, "summary": summary}
 
 
 def study_markdown(study: dict[str, Any]) -> str:
     """The rows and the per-shape median [min, max] as a Markdown table, after the training options."""
     options = study.get("multi_setting_options")
+    demonstrator = study.get("demonstrator_options")
     head = ("| shape | seed | hits, own training settings | goal max (m) | unseen hits | unseen d_n min "
             "| unseen goal max (m) | training (s) |")
     if options:
         head = f"Multi-setting training options: `{json.dumps(options, sort_keys=True)}`\n\n" + head
+    if demonstrator:
+        head = f"Demonstrator options: `{json.dumps(demonstrator, sort_keys=True)}`\n\n" + head
     lines = [head, "|" + "---|" * 8]
     for r in study["rows"]:
         lines.append(f"| {r['shape']} | {r['seed']} | {r['multi_hits']} | {r['multi_goal_max_m']:.3f} | "
@@ -95,26 +102,38 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--shapes", nargs="+", default=["sphere", "cube", "cylinder"])
     ap.add_argument("--set", action="append", default=[], metavar="OPTION=VALUE",
                     help="a training option for the multi-setting models, e.g. closed_loop_stiffness=2 (repeatable)")
+    ap.add_argument("--demonstrator", action="append", default=[], metavar="OPTION=VALUE",
+                    help="a DemonstratorConfig option for the dataset, e.g. detour_profile=submovement (repeatable)")
     ap.add_argument("--json", help="also write the study to this file")
     args = ap.parse_args(argv)
     try:
         seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
     except ValueError:
         ap.error(f"--seeds must be comma-separated integers, got {args.seeds!r}")
-    options = {}
-    for item in args.set:
-        key, sep, value = item.partition("=")
-        if not sep or not key.strip():
-            ap.error(f"--set takes OPTION=VALUE, got {item!r}")
-        try:
-            options[key.strip()] = json.loads(value)
-        except json.JSONDecodeError:
-            options[key.strip()] = value
+
+    def parse(items: list[str], flag: str) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for item in items:
+            key, sep, value = item.partition("=")
+            if not sep or not key.strip():
+                ap.error(f"{flag} takes OPTION=VALUE, got {item!r}")
+            try:
+                out[key.strip()] = json.loads(value)
+            except json.JSONDecodeError:
+                out[key.strip()] = value
+        return out
+
+    options = parse(args.set, "--set")
+    demonstrator = parse(args.demonstrator, "--demonstrator")
+    try:
+        DemonstratorConfig(**demonstrator)
+    except (TypeError, ValueError) as e:
+        ap.error(f"--demonstrator: {e}")
     defaults = ExperimentConfig().multi_setting_options
     cfg = ExperimentConfig(seed=args.data_seed, shapes=tuple(args.shapes), n_settings=args.settings,
                            n_demos=args.demos, multi_setting_options={**defaults, **options})
     t0 = time.perf_counter()
-    study = seed_study(seeds, cfg)
+    study = seed_study(seeds, cfg, demonstrator=demonstrator)
     print(study_markdown(study))
     print(f"\n{len(seeds)} seeds in {time.perf_counter() - t0:.0f} s" + (f", options {options}" if options else ""))
     if args.json:

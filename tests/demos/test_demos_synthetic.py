@@ -184,6 +184,7 @@ def test_virtual_sphere_berth_is_configurable() -> None:
     ("min_clearance", 0.05, "smallest drawn margin"),
     ("trim_window", 0, "integer >= 1"),
     ("duration_jitter", 1.5, "[0, 1)"),
+    ("detour_profile", "zigzag", "must be one of"),
 ])
 def test_demonstrator_config_refuses_what_it_cannot_honour(field: str, value, message: str) -> None:
     from reactive_dmp.demos.synthetic import DemonstratorConfig
@@ -192,3 +193,25 @@ def test_demonstrator_config_refuses_what_it_cannot_honour(field: str, value, me
         DemonstratorConfig(**{field: value})
     assert message in str(err.value)
     DemonstratorConfig()  # the defaults are valid
+
+
+def test_submovement_detours_begin_and_end_on_the_drawn_start_and_goal() -> None:
+    from reactive_dmp.demos.synthetic import DemonstratorConfig
+
+    # Without endpoint jitter every demo is drawn with the mean start and goal. The default ("via")
+    # reach arrives obliquely after a detour and the 1.5 cm trim ends it off the goal on the detour's
+    # side; the "submovement" detour is zero outside the kept part, so its demos end near the goal.
+    cases = [("sphere", i) for i, t in enumerate(setting_templates("sphere"))
+             if t.category in ("near_start", "near_goal", "on_path")][:5] + [("cube", 28), ("cylinder", 26)]
+    sub_cfg = DemonstratorConfig(endpoint_std=0.0, detour_profile="submovement")
+    via_cfg = DemonstratorConfig(endpoint_std=0.0)
+    via_worst = 0.0
+    for shape, index in cases:
+        for d in generate_setting(shape, index, seed=0, n_demos=2, config=sub_cfg):
+            assert d.meta["detour_m"] > 0.05 and d.meta["detour_profile"] == "submovement", (shape, index)
+            assert d.meta["clearance_m"] >= d.meta["margin_m"] - 0.0021, (shape, index)
+            assert np.linalg.norm(d.positions[0] - sub_cfg.start) < 0.012, (shape, index)
+            assert np.linalg.norm(d.positions[-1] - sub_cfg.goal) < 0.012, (shape, index)
+        via = generate_setting(shape, index, seed=0, n_demos=2, config=via_cfg)
+        via_worst = max(via_worst, *(float(np.linalg.norm(d.positions[-1] - via_cfg.goal)) for d in via))
+    assert via_worst > 0.015

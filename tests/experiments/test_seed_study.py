@@ -63,3 +63,19 @@ def test_cli_passes_set_options_to_the_multi_setting_training(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["--seeds", "0", "--set", "closed_loop_stiffness"])
     assert "--set takes OPTION=VALUE" in capsys.readouterr().err
+
+
+def test_cli_passes_demonstrator_options_to_the_dataset(tmp_path, capsys):
+    out = tmp_path / "study.json"
+    assert main(["--seeds", "0", "--settings", "1", "--demos", "3", "--shapes", "sphere", "--set", "max_epochs=3",
+                 "--set", "closed_loop_rounds=0", "--set", "candidates=1",
+                 "--demonstrator", "detour_profile=submovement", "--json", str(out)]) == 0
+    study = json.loads(out.read_text())
+    assert study["demonstrator_options"] == {"detour_profile": "submovement"}
+    assert "Demonstrator options: `{\"detour_profile\": \"submovement\"}`" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        main(["--seeds", "0", "--demonstrator", "detour_profile=zigzag"])
+    assert "--demonstrator: DemonstratorConfig.detour_profile" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["--seeds", "0", "--demonstrator", "no_such_option=1"])
+    assert "--demonstrator:" in capsys.readouterr().err
