@@ -157,14 +157,26 @@ class DemonstratorConfig:
         def bad(field_name: str, why: str) -> ValueError:
             return ValueError(f"DemonstratorConfig.{field_name} = {getattr(self, field_name)!r}: {why}")
 
+        def number(field_name: str) -> float:
+            try:
+                return float(getattr(self, field_name))
+            except (TypeError, ValueError):
+                raise bad(field_name, "must be a number") from None
+
         for name in ("start", "goal"):
-            v = np.asarray(getattr(self, name), dtype=float)
+            try:
+                v = np.asarray(getattr(self, name), dtype=float)
+            except (TypeError, ValueError):
+                raise bad(name, "must be 3 finite coordinates (m)") from None
             if v.shape != (3,) or not np.all(np.isfinite(v)):
                 raise bad(name, "must be 3 finite coordinates (m)")
         if not self.length >= 0.05:
             raise bad("goal", f"is {self.length:.4f} m from the start; a reach needs at least 0.05 m")
         for name in ("margin_range", "still_range", "bow"):
-            v = np.asarray(getattr(self, name), dtype=float)
+            try:
+                v = np.asarray(getattr(self, name), dtype=float)
+            except (TypeError, ValueError):
+                raise bad(name, "must be 2 finite numbers") from None
             if v.shape != (2,) or not np.all(np.isfinite(v)):
                 raise bad(name, "must be 2 finite numbers")
         for name in ("margin_range", "still_range"):
@@ -175,16 +187,17 @@ class DemonstratorConfig:
         non_negative = ("endpoint_std", "bow_std", "noise_std", "min_clearance", "virtual_sphere_clearance",
                         "virtual_sphere_margin", "sideways_cost", "under_cost")
         for name in positive:
-            if not float(getattr(self, name)) > 0:  # also refuses NaN
+            if not number(name) > 0:  # also refuses NaN
                 raise bad(name, "must be a positive number")
         for name in non_negative:
-            if not float(getattr(self, name)) >= 0:
+            if not number(name) >= 0:
                 raise bad(name, "must be a number >= 0")
-        if not 0 <= self.duration_jitter < 1:
+        if not 0 <= number("duration_jitter") < 1:
             raise bad("duration_jitter", "must be in [0, 1)")
         if self.min_clearance > self.margin_range[0]:
             raise bad("min_clearance", f"exceeds the smallest drawn margin {self.margin_range[0]} m")
-        if int(self.trim_window) != self.trim_window or self.trim_window < 1:
+        window = number("trim_window")
+        if int(window) != window or window < 1:
             raise bad("trim_window", "must be an integer >= 1")
         if self.detour_profile not in DETOUR_PROFILES:
             raise bad("detour_profile", f"must be one of {DETOUR_PROFILES}")

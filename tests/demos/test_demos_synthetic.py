@@ -185,6 +185,8 @@ def test_virtual_sphere_berth_is_configurable() -> None:
     ("trim_window", 0, "integer >= 1"),
     ("duration_jitter", 1.5, "[0, 1)"),
     ("detour_profile", "zigzag", "must be one of"),
+    ("sideways_cost", "cheap", "must be a number"),
+    ("margin_range", ("a", "b"), "2 finite numbers"),
 ])
 def test_demonstrator_config_refuses_what_it_cannot_honour(field: str, value, message: str) -> None:
     from reactive_dmp.demos.synthetic import DemonstratorConfig
