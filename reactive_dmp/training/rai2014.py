@@ -17,7 +17,13 @@ the obstacle all features, and so C_t, vanish).
 Fit per axis (:func:`fit_rai2014`): design ``Phi_a`` (B, 110) = a-th components, columns scaled by
 their RMS (uncentred, as the model has no intercept) and the target by its RMS, then pre-pruning
 
-1. columns with near-zero variance or RMS,
+1. columns with near-zero variance or RMS: after scaling, near-constant columns; before it, columns
+   whose raw RMS is below ``min_relative_rms`` (1e-3) of the axis's largest. All features have the
+   same units (tau x velocity x kernel), and a column that small is all but inactive on the data:
+   its weight, fitted to the few rows where it is not ~0, is ill-determined and came out up to 1e8
+   in a synthetic near-goal setting, where an unroll that came closer than the demonstrations
+   diverged (2 km from the goal). The reference's "low variance" rule does not say which scale; with
+   the floor that setting's unroll ends 2.4 cm from the goal at the same training NMSE.
 2. near-duplicate columns (|uncentred correlation| > 0.999, the later one goes),
 3. while the condition number of the scaled design exceeds 100, the column with the largest
    (uncentred) variance inflation factor,
@@ -286,6 +292,7 @@ def fit_rai2014(
     p: ArrayLike, v: ArrayLike, obstacle_points: ArrayLike, duration: ArrayLike, Ct_target: ArrayLike, *,
     test_fraction: float = 0.0, seed: int = 0, max_condition: float = 100.0, threshold_lambda: float = 1e3,
     betas: ArrayLike | None = None, ks: ArrayLike | None = None, k3s: ArrayLike | None = None,
+    min_relative_rms: float = 1e-3,
 ) -> Rai2014Coupling:
     """Fit the Rai-2014 model to coupling-term targets.
 
@@ -296,6 +303,8 @@ def fit_rai2014(
         seed: seeds the hold-out split.
         max_condition: pre-pruning stops once the scaled design's condition number is at most this.
         threshold_lambda: ARD precision above which a weight is pruned (scaled units).
+        min_relative_rms: columns whose raw RMS is below this share of the axis's largest are
+            dropped before pre-pruning (module docstring, rule 1); 0 keeps them.
 
     Returns:
         The model; ``model.metadata`` holds ``nmse_train`` (3,) and, with a hold-out, ``nmse_test``,
@@ -317,6 +326,8 @@ def fit_rai2014(
         raise ValueError(f"need at least {MIN_SAMPLES} samples to fit, got {p_.shape[0]}")
     if not 0.0 <= test_fraction < 1.0:
         raise ValueError(f"test_fraction must lie in [0, 1), got {test_fraction}")
+    if not 0.0 <= min_relative_rms < 1.0:
+        raise ValueError(f"min_relative_rms must lie in [0, 1), got {min_relative_rms}")
     b_grid, k_grid, k3_grid = _grid(betas, ks, k3s)
     phi = rai2014_features(p_, v_, o_, t_, betas=b_grid, ks=k_grid, k3s=k3_grid)
     n = phi.shape[0]
@@ -329,9 +340,11 @@ def fit_rai2014(
         pa = phi[tr, :, a]
         ya = y[tr, a]
         col_rms = np.sqrt(np.mean(pa * pa, axis=0))
+        active = np.flatnonzero(col_rms >= min_relative_rms * col_rms.max()) if col_rms.max() > 0 else []
         safe = np.where(col_rms > 0, col_rms, 1.0)
         z = pa / safe
-        kept, cond = prune_columns(z, max_condition=max_condition)
+        kept_active, cond = prune_columns(z[:, active], max_condition=max_condition)
+        kept = np.asarray(active, dtype=np.int64)[kept_active]
         y_scale = float(np.sqrt(np.mean(ya * ya)))
         if kept.size == 0 or y_scale == 0.0:
             axes.append(AxisModel(kept=np.zeros(0, np.int64), col_scale=np.zeros(0), weights=np.zeros(0),
@@ -352,6 +365,7 @@ def fit_rai2014(
         "kept": [int(ax.kept.size) for ax in axes], "nonzero": [ax.n_nonzero for ax in axes],
         "condition_number": [_finite_or_none(ax.condition_number) for ax in axes],
         "max_condition": float(max_condition), "threshold_lambda": float(threshold_lambda),
+        "min_relative_rms": float(min_relative_rms),
     }
     if te.size:
         meta["nmse_test"] = nmse(model.predict_features(phi[te]), y[te]).tolist()
