@@ -121,3 +121,42 @@ def test_bad_inputs_raise(make_states) -> None:
         rai2014_features(p, v, pts[:, :2], T)
     with pytest.raises(ValueError, match="duration"):
         rai2014_features(p, v, pts, -1.0)
+
+
+def test_columns_all_but_inactive_on_the_data_are_dropped(synthetic_fit) -> None:
+    model, (p, v, pts, T, y) = synthetic_fit
+    phi = rai2014_features(p, v, pts, T)
+    assert model.metadata["min_relative_rms"] == 1e-3
+    for a, ax in enumerate(model.axes):
+        rms = np.sqrt(np.mean(phi[:, :, a] ** 2, axis=0))
+        assert np.all(ax.col_scale >= 1e-3 * rms.max() * (1 - 1e-9))
+    with pytest.raises(ValueError, match="min_relative_rms"):
+        fit_rai2014(p, v, pts, T, y, min_relative_rms=1.5)
+
+
+def test_a_near_goal_unroll_stays_near_the_goal() -> None:
+    # The synthetic cylinder just before the goal (the report's setting 107): without the raw-RMS
+    # floor the fit keeps columns of RMS ~1e-7 with weights ~1e8 and the unroll ends kilometres away.
+    from reactive_dmp.demos.synthetic import generate_baseline, generate_setting
+    from reactive_dmp.learning import baseline_primitive, training_data
+    from reactive_dmp.planning import rollout
+    from reactive_dmp.postprocess import PostProcessing
+
+    prim = baseline_primitive(generate_baseline(seed=0, n_demos=21))
+    demos = generate_setting("cylinder", 26, seed=0, n_demos=15)
+    assert demos[0].meta["category"] == "near_goal"
+    data = training_data(prim, demos)
+    rows = np.arange(0, data.n, 3)
+    durations = np.array([d.duration for d in demos])
+    n = len(demos)
+
+    def worst_goal_distance(min_relative_rms: float) -> float:
+        model = fit_rai2014(data.p[rows], data.v[rows], data.obstacle_points[rows], data.duration[rows],
+                            data.targets[rows], min_relative_rms=min_relative_rms)
+        ro = rollout(prim, starts=np.broadcast_to(prim.start, (n, 3)), goals=np.broadcast_to(prim.goal, (n, 3)),
+                     durations=durations, obstacle_points=[demos[0].obstacles[0].points()], model=model,
+                     post=PostProcessing())
+        return float(np.max(np.linalg.norm(ro.final_positions() - prim.goal, axis=1)))
+
+    assert worst_goal_distance(1e-3) < 0.05
+    assert worst_goal_distance(0.0) > 1.0  # the rule is what keeps it bounded
