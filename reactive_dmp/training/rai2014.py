@@ -20,10 +20,11 @@ their RMS (uncentred, as the model has no intercept) and the target by its RMS, 
 1. columns with near-zero variance or RMS: after scaling, near-constant columns; before it, columns
    whose raw RMS is below ``min_relative_rms`` (1e-3) of the axis's largest. All features have the
    same units (tau x velocity x kernel), and a column that small is all but inactive on the data:
-   its weight, fitted to the few rows where it is not ~0, is ill-determined and came out up to 1e8
+   its weight, fitted to the few rows where it is not ~0, is ill-determined and came out up to 8e8
    in a synthetic near-goal setting, where an unroll that came closer than the demonstrations
    diverged (2 km from the goal). The reference's "low variance" rule does not say which scale; with
-   the floor that setting's unroll ends 2.4 cm from the goal at the same training NMSE.
+   the floor that setting's unroll ends 2.4 cm from the goal, at a training NMSE of 0.60 / 0.03 / 0.42
+   (x / y / z) against 0.58 / 0.01 / 0.41.
 2. near-duplicate columns (|uncentred correlation| > 0.999, the later one goes),
 3. while the condition number of the scaled design exceeds 100, the column with the largest
    (uncentred) variance inflation factor,
