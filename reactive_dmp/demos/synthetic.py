@@ -163,22 +163,20 @@ class DemonstratorConfig:
             except (TypeError, ValueError):
                 raise bad(field_name, "must be a number") from None
 
-        for name in ("start", "goal"):
+        def finite(field_name: str, size: int, what: str) -> None:
             try:
-                v = np.asarray(getattr(self, name), dtype=float)
+                v = np.asarray(getattr(self, field_name), dtype=float)
             except (TypeError, ValueError):
-                raise bad(name, "must be 3 finite coordinates (m)") from None
-            if v.shape != (3,) or not np.all(np.isfinite(v)):
-                raise bad(name, "must be 3 finite coordinates (m)")
+                v = np.zeros(0)
+            if v.shape != (size,) or not np.all(np.isfinite(v)):
+                raise bad(field_name, f"must be {size} finite {what}")
+
+        for name in ("start", "goal"):
+            finite(name, 3, "coordinates (m)")
         if not self.length >= 0.05:
             raise bad("goal", f"is {self.length:.4f} m from the start; a reach needs at least 0.05 m")
         for name in ("margin_range", "still_range", "bow"):
-            try:
-                v = np.asarray(getattr(self, name), dtype=float)
-            except (TypeError, ValueError):
-                raise bad(name, "must be 2 finite numbers") from None
-            if v.shape != (2,) or not np.all(np.isfinite(v)):
-                raise bad(name, "must be 2 finite numbers")
+            finite(name, 2, "numbers")
         for name in ("margin_range", "still_range"):
             lo, hi = getattr(self, name)
             if not 0 <= lo <= hi:
