@@ -341,11 +341,12 @@ def fit_rai2014(
         pa = phi[tr, :, a]
         ya = y[tr, a]
         col_rms = np.sqrt(np.mean(pa * pa, axis=0))
-        active = np.flatnonzero(col_rms >= min_relative_rms * col_rms.max()) if col_rms.max() > 0 else []
+        # all-zero columns pass this floor when every column is zero; prune_columns' own rule drops them
+        active = np.flatnonzero(col_rms >= min_relative_rms * col_rms.max())
         safe = np.where(col_rms > 0, col_rms, 1.0)
         z = pa / safe
         kept_active, cond = prune_columns(z[:, active], max_condition=max_condition)
-        kept = np.asarray(active, dtype=np.int64)[kept_active]
+        kept = active[kept_active]
         y_scale = float(np.sqrt(np.mean(ya * ya)))
         if kept.size == 0 or y_scale == 0.0:
             axes.append(AxisModel(kept=np.zeros(0, np.int64), col_scale=np.zeros(0), weights=np.zeros(0),
