@@ -65,12 +65,22 @@ def test_cli_passes_set_options_to_the_multi_setting_training(tmp_path, capsys):
     assert "--set takes OPTION=VALUE" in capsys.readouterr().err
 
 
-def test_cli_passes_demonstrator_options_to_the_dataset(tmp_path, capsys):
+def test_cli_passes_demonstrator_options_to_the_dataset(tmp_path, capsys, monkeypatch):
+    import reactive_dmp.experiments.seed_study as study_module
+
+    configs = []
+
+    def recording(*args, **kwargs):
+        configs.append(kwargs.get("config"))
+        return generate_dataset(*args, **kwargs)
+
+    monkeypatch.setattr(study_module, "generate_dataset", recording)
     out = tmp_path / "study.json"
     assert main(["--seeds", "0", "--settings", "1", "--demos", "3", "--shapes", "sphere", "--set", "max_epochs=3",
                  "--set", "closed_loop_rounds=0", "--set", "candidates=1",
                  "--demonstrator", "detour_profile=submovement", "--json", str(out)]) == 0
     study = json.loads(out.read_text())
+    assert [c.detour_profile for c in configs] == ["submovement"]  # the dataset was made with it
     assert study["demonstrator_options"] == {"detour_profile": "submovement"}
     assert "Demonstrator options: `{\"detour_profile\": \"submovement\"}`" in capsys.readouterr().out
     with pytest.raises(SystemExit):
