@@ -230,6 +230,17 @@ def _rai(figures: dict[str, float], reps: int) -> None:
     from reactive_dmp.training import rai2014_features
 
     phi = rai2014_features(p, v, pts, 1.6)
+    med, mn, _ = _times(lambda: rai2014_features(p, v, pts, 1.6), reps)
+    print(f"   features alone: median {med:.3f} s, min {mn:.3f} s")
+    figures["rai2014_features_7500_median_s"] = med
+    # The features' last contraction, (kernel weights w, rotated velocities Rv) -> per-feature vectors,
+    # side by side: np.einsum as it was (unoptimised) and the batched matmul it is now.
+    w, rv = rng.random((1024, pts.shape[0], 110)), rng.random((1024, pts.shape[0], 3))
+    before, _, a = _times(lambda: np.einsum("cpf,cpk->cfk", w, rv), reps)
+    after, _, c = _times(lambda: np.matmul(w.transpose(0, 2, 1), rv), reps)
+    assert np.allclose(a, c)
+    print(f"   that contraction, 1024 states: einsum {before * 1e3:.1f} ms (before), matmul {after * 1e3:.1f} ms")
+    figures["rai2014_contraction_einsum_ms"], figures["rai2014_contraction_matmul_ms"] = before * 1e3, after * 1e3
     y = 2.0 * phi[:, 5] - 1.5 * phi[:, 37] + 3.0 * phi[:, 104]
     fit_rai2014(p[:50], v[:50], pts, 1.6, y[:50])  # warm the sklearn import
     med, mn, m = _times(lambda: fit_rai2014(p, v, pts, 1.6, y, test_fraction=0.2), reps)

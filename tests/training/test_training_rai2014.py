@@ -146,7 +146,10 @@ def test_a_near_goal_unroll_stays_near_the_goal() -> None:
     demos = generate_setting("cylinder", 26, seed=0, n_demos=15)
     assert demos[0].meta["category"] == "near_goal"
     data = training_data(prim, demos)
-    rows = np.arange(0, data.n, 3)
+    # every row, as the report fits it: an ill-conditioned fit's blow-up depends on its exact inputs
+    # (on every 3rd row it stayed bounded once the features' last contraction changed from einsum to
+    # matmul, ~1e-15 apart)
+    rows = np.arange(data.n)
     durations = np.array([d.duration for d in demos])
     n = len(demos)
 
