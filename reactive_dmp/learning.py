@@ -69,6 +69,9 @@ class _Candidate:
     result: Any = None
     check: dict[str, Any] = field(default_factory=dict)
     key: tuple = ()
+    best: tuple | None = None  # (key, result, check, round) of its best round so far
+    passed: bool = False
+    probe: dict[str, Any] = field(default_factory=dict)  # probe_check of its best round (probe_shifts)
 
 
 @dataclass
@@ -427,6 +430,7 @@ def train_from_demonstrations(
     closed_loop_stiffness: float = 1.0,
     race: bool = True,
     mirror: bool = False,
+    probe_shifts: Sequence[float] = (),
     **train_options: Any,
 ) -> ModelArtifact:
     """Train a coupling model from demonstrations and wrap it as an artifact.
@@ -490,6 +494,16 @@ def train_from_demonstrations(
             2.5 cm above the path). ``reports/synthetic-40x15-seed0/seed_study_mirror.md``. Off by default.
         race: race the candidate seeds (see ``select``); False trains each seed through all its rounds,
             one after the other, until one passes.
+        probe_shifts: with ``select="closed_loop"`` and ``candidates`` > 1, choose between the candidate
+            seeds by how they generalise. Each candidate's best round is unrolled on the training
+            settings with each obstacle moved by each of these distances (m) along local +-y and +-z
+            (:func:`probe_check`, no labels needed); the one with the fewest probe hits plus training
+            settings failing the closed-loop check wins (ties: the closed-loop order). With ``race``
+            every candidate runs its rounds up to :data:`RACE_FROM_ROUND` (no early leader), is probed,
+            and only the probe's choice runs the remaining rounds; without, every candidate runs all
+            its rounds (each stops when it passes) before the probe. The kept net is the chosen
+            candidate's best round. ``training["probe"]`` records each candidate's probe. Empty
+            (default): off.
         closed_loop_rounds: at most this many rounds of closed-loop data aggregation
             (:func:`closed_loop_rows`, DAgger): the net is unrolled on the training settings, the states
             it reaches are added with the demonstrations' mean labels (every ``row_stride``-th step),
@@ -513,6 +527,7 @@ def train_from_demonstrations(
         raise ValueError(f"row_stride must be 'auto' or an integer >= 1, got {row_stride!r}")
     if int(closed_loop_rounds) < 0:
         raise ValueError(f"closed_loop_rounds must be >= 0, got {closed_loop_rounds}")
+    _check_probe_shifts(probe_shifts)
     primitive = primitive or baseline_primitive(baseline_demos)
     post = post or PostProcessing()
     data = training_data(primitive, demos, goal_init=target_goal)
@@ -564,6 +579,8 @@ def train_from_demonstrations(
             X, Y = np.concatenate([X, xm]), np.concatenate([Y, ym])
         n_cand = 1 if select == "first" else int(candidates)
         n_rounds = int(closed_loop_rounds)
+        probing = bool(len(probe_shifts)) and n_cand > 1
+        probe_summary: dict[str, Any] | None = None
         # Racing: each seed in turn runs rounds 0..screen; one that then nearly passes goes on at once,
         # otherwise the next seed gets its turn, and only the one nearest to passing runs the rest.
         screen = min(RACE_FROM_ROUND, n_rounds) if race and n_cand > 1 else n_rounds
@@ -612,9 +629,18 @@ def train_from_demonstrations(
             # smallest summed shortfall (a net that misses the goal by 1 cm more does not win by
             # clearing the obstacle by a few mm more), then the largest clearance
             cand.key = (not check["passed"], check["n_failed"], round(check["shortfall"], 4), -check["clearance_min"])
+            if cand.best is None or cand.key < cand.best[0]:
+                cand.best = (cand.key, result, check, rnd)
             if best is None or cand.key < best[0]:
                 best = (cand.key, result, check, cand.seed)
             return bool(check["passed"])
+
+        def probe(cand: _Candidate) -> None:
+            """Probe ``cand``'s best round so far (:func:`probe_check`)."""
+            assert cand.best is not None
+            _, result, _, rnd = cand.best
+            found = probe_check(primitive, demos, result.coupling(), shifts=probe_shifts, post=post)
+            cand.probe = {"seed": cand.seed, "round": rnd, **{k: v for k, v in found.items() if k != "per_setting"}}
 
         pool: list[_Candidate] = []
         leader: _Candidate | None = None
@@ -622,14 +648,32 @@ def train_from_demonstrations(
         for j in range(n_cand):
             cand = _Candidate(index=j, seed=int(seed) + 1000 * j, X=X, Y=Y)
             pool.append(cand)
-            while cand.round < screen and not passed:
-                passed = advance(cand)
-            if passed:
+            while cand.round < screen and not cand.passed:
+                cand.passed = advance(cand)
+            if probing:  # every candidate is screened: the probe decides between them
+                probe(cand)
+                continue
+            if cand.passed:
+                passed = True
                 break
             if screen < n_rounds and cand.check["n_failed"] <= near_passing:
                 leader = cand
                 break
-        if not passed and screen < n_rounds:
+        if probing:
+            # a probe hit counts as much as a training setting that fails the closed-loop check
+            leader = min(pool, key=lambda c: (c.probe["hits"] + c.best[2]["n_failed"], c.best[0]))
+            if screen < n_rounds:  # raced: only the probe's choice runs the remaining rounds
+                for cand in pool:
+                    if cand is not leader:
+                        cand.check["raced_out"] = True
+                while leader.round < n_rounds and not leader.passed:
+                    leader.passed = advance(leader)
+                probe(leader)
+            assert leader.best is not None
+            best = (leader.best[0], leader.best[1], leader.best[2], leader.seed)
+            probe_summary = {"shifts": [float(d) for d in probe_shifts], "raced": screen < n_rounds,
+                             "candidates": [c.probe for c in pool]}
+        elif not passed and screen < n_rounds:
             leader = leader or min(pool, key=lambda c: c.key)
             for cand in pool:
                 if cand is not leader:
@@ -660,6 +704,8 @@ def train_from_demonstrations(
             metrics["closed_loop"] = {k: v for k, v in check.items() if k != "per_setting"}
             training["closed_loop_candidates"] = checks
             training["kept_seed"] = kept_seed
+        if probe_summary is not None:
+            training["probe"] = probe_summary
     return ModelArtifact.from_model(name or f"{algorithm}-seed{seed}", model, primitive, training=training,
                                     metrics=metrics, post_processing=post)
 
@@ -706,6 +752,54 @@ def closed_loop_check(primitive: Primitive, demos: Sequence[Demonstration], mode
             "clearance_min": float(min(v["clearance"] for v in per.values())),
             "d_n_min": float(min(v["d_n"] for v in per.values())),
             "goal_max": float(max(v["goal"] for v in per.values())), "per_setting": per}
+
+
+def _check_probe_shifts(shifts: Sequence[float]) -> None:
+    try:
+        values = [float(d) for d in shifts]
+    except (TypeError, ValueError):
+        raise ValueError(f"probe_shifts must be a sequence of distances in m, got {shifts!r}") from None
+    if any(not np.isfinite(d) or d <= 0 for d in values):
+        raise ValueError(f"probe_shifts must be positive finite distances (m), got {values}")
+
+
+def probe_check(primitive: Primitive, demos: Sequence[Demonstration], model: Any, *, shifts: Sequence[float],
+                post: PostProcessing | None = None) -> dict[str, Any]:
+    """How ``model`` copes with the training obstacles moved a little: a generalisation probe that needs
+    no demonstrations of the moved obstacles.
+
+    Each setting of ``demos`` (its obstacle) is moved by each distance in ``shifts`` (m) along local
+    +y, -y, +z and -z, and unrolled once from the baseline start to its goal at the setting's median
+    demonstration duration with ``post``. A probe is hit when the paper's normalised distance to the
+    moved obstacle's virtual sphere (REFERENCE §8) reaches 0.
+
+    Returns ``hits``, ``n`` (probes), ``d_n_min`` and ``per_setting`` (setting -> hits).
+    """
+    from .metrics import normalized_distance, virtual_sphere
+    from .planning import rollout
+
+    _check_probe_shifts(shifts)
+    frame = primitive.frame
+    offsets = [np.array([0.0, sy, sz]) * float(d) for d in shifts for sy, sz in ((1, 0), (-1, 0), (0, 1), (0, -1))]
+    clouds, durations, owners = [], [], []
+    for key, group in _setting_groups(demos).items():
+        pts = _single_obstacle_points(demos[group[0]])
+        duration = float(np.median([float(demos[k].duration) for k in group]))
+        for off in offsets:
+            clouds.append(pts + frame.vectors_to_world(off))
+            durations.append(duration)
+            owners.append(key)
+    clouds_w = np.stack(clouds)
+    n = clouds_w.shape[0]
+    ro = rollout(primitive, starts=np.broadcast_to(primitive.start, (n, 3)),
+                 goals=np.broadcast_to(primitive.goal, (n, 3)), durations=np.asarray(durations),
+                 obstacle_points=[clouds_w], model=model, post=post)
+    d_n = np.array([normalized_distance(ro.positions[s, :ro.n_steps[s]], *virtual_sphere(clouds_w[s])).min()
+                    for s in range(n)])
+    per: dict[str, int] = {}
+    for key, dn in zip(owners, d_n, strict=True):
+        per[key] = per.get(key, 0) + int(dn <= 0.0)
+    return {"hits": int((d_n <= 0.0).sum()), "n": int(n), "d_n_min": float(d_n.min()), "per_setting": per}
 
 
 def evaluate_unseen(artifact: ModelArtifact) -> dict[str, Any]:
