@@ -25,7 +25,7 @@ Where the network training goes beyond the paper (each switchable in :func:`trai
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -138,9 +138,11 @@ def _single_obstacle_points(demo: Demonstration) -> NDArray[np.float64]:
 
 
 TARGET_GOALS = ("reference", "unroll")
+#: Which goal G the C_t targets' spring pulls to (:func:`coupling_targets` ``end``).
+TARGET_ENDS = ("baseline", "demo")
 
 
-def coupling_targets(primitive: Primitive, traj: Trajectory, *, goal_init: str = "unroll"
+def coupling_targets(primitive: Primitive, traj: Trajectory, *, goal_init: str = "unroll", end: str = "baseline"
                      ) -> tuple[NDArray[np.float64], tuple[NDArray, NDArray, NDArray]]:
     """C_t targets of one demonstration in the primitive's local frame (REFERENCE §3), with a choice of
     the goal filter's initial value g0.
@@ -159,16 +161,26 @@ def coupling_targets(primitive: Primitive, traj: Trajectory, *, goal_init: str =
       onset push is then part of C_t, so replaying C_t from the demo's state with the unroll's goal
       filter reproduces the demo.
 
+    ``end``: the goal G of the targets' goal filter. ``"baseline"`` (default, REFERENCE §3): the baseline's
+    goal, so a demonstration that ends off it (a detour that arrives obliquely and is trimmed 1.5 cm
+    short, or a human's imprecise end) books the spring's pull towards its own end to C_t, about
+    ``alpha_z*beta_z`` (156) per m of offset for most of the movement. ``"demo"``: the demonstration's own
+    last position, as the baseline primitive's fit treats each baseline demo; C_t then holds no goal
+    offset, and an unroll to the baseline goal ends there, its detour shifted by the offset.
+
     Returns C_t (N, 3) and the demo's (positions, velocities, accelerations) in the local frame, each (N, 3).
     """
     if goal_init not in TARGET_GOALS:
         raise ValueError(f"goal_init must be one of {TARGET_GOALS}, got {goal_init!r}")
-    return coupling_term_targets(primitive, traj, frame=primitive.frame, goal_init=goal_init)  # type: ignore[arg-type]
+    if end not in TARGET_ENDS:
+        raise ValueError(f"target end must be one of {TARGET_ENDS}, got {end!r}")
+    towards = primitive if end == "baseline" else replace(primitive, goal=np.array(traj.positions[-1], dtype=float))
+    return coupling_term_targets(towards, traj, frame=primitive.frame, goal_init=goal_init)  # type: ignore[arg-type]
 
 
-def training_data(primitive: Primitive, demos: Sequence[Demonstration], *, goal_init: str = "unroll"
-                  ) -> TrainingData:
-    """C_t targets (:func:`coupling_targets`, ``goal_init``) and one-step-shifted features of every
+def training_data(primitive: Primitive, demos: Sequence[Demonstration], *, goal_init: str = "unroll",
+                  end: str = "baseline") -> TrainingData:
+    """C_t targets (:func:`coupling_targets`, ``goal_init``, ``end``) and one-step-shifted features of every
     avoidance demonstration."""
     if not demos:
         raise ValueError("need at least one avoidance demonstration")
@@ -177,7 +189,7 @@ def training_data(primitive: Primitive, demos: Sequence[Demonstration], *, goal_
     for k, demo in enumerate(demos):
         pts_world = _single_obstacle_points(demo)
         traj = as_trajectory(demo)
-        ct, (y, yd, _) = coupling_targets(primitive, traj, goal_init=goal_init)
+        ct, (y, yd, _) = coupling_targets(primitive, traj, goal_init=goal_init, end=end)
         pts = frame.points_to_local(pts_world)
         p, v = y[:-1], yd[:-1]
         m = p.shape[0]
@@ -423,6 +435,7 @@ def train_from_demonstrations(
     augment_size: float = 0.0,
     row_stride: int | str = "auto",
     target_goal: str = "unroll",
+    target_end: str = "baseline",
     closed_loop_rounds: int = 3,
     fade_aware: bool = True,
     post: PostProcessing | None = None,
@@ -468,6 +481,13 @@ def train_from_demonstrations(
             ``"auto"`` (:func:`auto_row_stride`).
         target_goal: the goal filter's start in the C_t targets, ``"unroll"`` (g0 = the demo's first
             position, as the unroll) or ``"reference"`` (continuity at t = 0); see :func:`coupling_targets`.
+        target_end: the goal the C_t targets' spring pulls to, ``"baseline"`` (REFERENCE §3) or
+            ``"demo"`` (each demonstration's own end); see :func:`coupling_targets` ``end``. Measured
+            with the seed study (``--set target_end=demo``, ``synthetic/4`` demos, training seeds 0-3):
+            the worst final goal distance on the training settings falls (medians per shape 1.7 / 2.0 /
+            2.4 cm against 2.1 / 2.7 / 3.5 cm), but the unseen spheres get 21 hits against 10, 13 of
+            them the cylinder model's (a detour shifted by the 1.5-3 cm end offset passes closer).
+            ``reports/synthetic-40x15-seed0/seed_study_target_end.md``. Default ``"baseline"``.
         closed_loop_jitter: also unroll each setting with its obstacle moved this far (m) along local
             +-y and +-z, labelled like the unmoved one (:func:`closed_loop_rows` ``jitter``); 0 = off.
             Measured on the 63 unseen spheres (seeds 0 and 1, 1.5 cm): fewer hits for the sphere and
@@ -530,7 +550,9 @@ def train_from_demonstrations(
     _check_probe_shifts(probe_shifts)
     primitive = primitive or baseline_primitive(baseline_demos)
     post = post or PostProcessing()
-    data = training_data(primitive, demos, goal_init=target_goal)
+    if target_end not in TARGET_ENDS:
+        raise ValueError(f"target_end must be one of {TARGET_ENDS}, got {target_end!r}")
+    data = training_data(primitive, demos, goal_init=target_goal, end=target_end)
     full_data = data
     row_stride = auto_row_stride(data.n * (2 if mirror else 1)) if row_stride == "auto" else int(row_stride)
     if row_stride > 1:
@@ -549,7 +571,8 @@ def train_from_demonstrations(
         from .metrics import nmse
 
         metrics = {"nmse_train": nmse(pred, data.targets).tolist()}
-        training = {"algorithm": "rai2014", "seed": seed, "data": summary, "target_goal": target_goal}
+        training = {"algorithm": "rai2014", "seed": seed, "data": summary, "target_goal": target_goal,
+                    "target_end": target_end}
         if callable(progress):
             progress(1.0, {"stage": "done"})
     else:
@@ -696,7 +719,7 @@ def train_from_demonstrations(
                 metrics[f"nmse_{part}"] = nmse_per_axis(pred, data.targets[clean]).tolist()
             metrics["nmse_trainer"] = {"train": s["nmse_train"], "test": s["nmse_test"]}
         training = {"algorithm": algorithm, "seed": seed, "data": summary, "result": s, "select": select,
-                    "target_goal": target_goal, "fade_aware": bool(fade_aware),
+                    "target_goal": target_goal, "target_end": target_end, "fade_aware": bool(fade_aware),
                     "closed_loop_rounds": int(closed_loop_rounds), "mirror": bool(mirror),
                     "augment": {"copies": int(augment), "std": list(map(float, augment_std)),
                                 "stiffness": float(augment_stiffness), "size_jitter": float(augment_size)}}

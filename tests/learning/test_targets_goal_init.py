@@ -64,3 +64,30 @@ def test_training_data_uses_the_unroll_targets_by_default(setup):
     np.testing.assert_allclose(training_data(prim, [demo], goal_init="reference").targets, ct_ref[1:])
     with pytest.raises(ValueError, match="goal_init"):
         coupling_targets(prim, as_trajectory(demo), goal_init="nope")
+
+
+def test_demo_end_targets_bring_the_replay_to_the_baseline_goal(setup):
+    """``end="baseline"`` (the reference's G) books the demo's end offset to C_t: the replay ends where
+    the demo ends, off the baseline goal. ``end="demo"`` leaves it to the spring: the replay ends on
+    the baseline goal, the demonstrated path shifted by no more than that offset."""
+    prim, demo = setup
+    goal = prim.frame.points_to_local(prim.goal)
+    ct_base, _ = coupling_targets(prim, as_trajectory(demo), end="baseline")
+    ct_demo, _ = coupling_targets(prim, as_trajectory(demo), end="demo")
+    replay_base, y = _replay(prim, demo, ct_base)
+    replay_demo, _ = _replay(prim, demo, ct_demo)
+    offset = np.linalg.norm(y[-1] - goal)
+    assert offset > 0.01  # a detour trimmed 1.5 cm short of its oblique arrival
+    assert np.linalg.norm(replay_base[-1] - y[-1]) < 2e-3
+    assert np.linalg.norm(replay_demo[-1] - goal) < 3e-3
+    assert np.abs(replay_demo - y)[:, 1:].max() < offset + 2e-3
+
+
+def test_bad_target_end_is_refused(setup):
+    prim, demo = setup
+    with pytest.raises(ValueError, match="target end"):
+        coupling_targets(prim, as_trajectory(demo), end="goal")
+    from reactive_dmp.learning import train_from_demonstrations
+
+    with pytest.raises(ValueError, match="target_end"):
+        train_from_demonstrations([], [demo], primitive=prim, target_end="start")
