@@ -486,7 +486,8 @@ def train_from_demonstrations(
             with the seed study (``--set target_end=demo``, ``synthetic/4`` demos, training seeds 0-3):
             the worst final goal distance on the training settings falls (medians per shape 1.7 / 2.0 /
             2.4 cm against 2.1 / 2.7 / 3.5 cm), but the unseen spheres get 21 hits against 10, 13 of
-            them the cylinder model's (a detour shifted by the 1.5-3 cm end offset passes closer).
+            them the cylinder model's (our reading, not shown: the detour, shifted by the 1.5-3 cm end
+            offset, passes closer).
             ``reports/synthetic-40x15-seed0/seed_study_target_end.md``. Default ``"baseline"``.
         closed_loop_jitter: also unroll each setting with its obstacle moved this far (m) along local
             +-y and +-z, labelled like the unmoved one (:func:`closed_loop_rows` ``jitter``); 0 = off.

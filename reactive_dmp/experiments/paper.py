@@ -158,7 +158,8 @@ def per_setting(dataset: Dataset, primitive: Primitive, cfg: ExperimentConfig, p
         art = train_from_demonstrations([], demos, seed=cfg.seed, primitive=primitive, progress=False,
                                         **{**cfg.per_setting_options, **cfg.train_options})
         t_nn = time.perf_counter() - t0
-        data = training_data(primitive, demos, goal_init=cfg.train_options.get("target_goal", "unroll"))
+        data = training_data(primitive, demos, goal_init=cfg.train_options.get("target_goal", "unroll"),
+                             end=cfg.train_options.get("target_end", "baseline"))  # the NN's targets
         obstacle = demos[0].obstacles[0]
         durations = _demo_durations(demos)
         row: dict[str, Any] = {"setting": setting, "shape": demos[0].shape,
