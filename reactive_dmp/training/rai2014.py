@@ -132,7 +132,7 @@ def rai2014_features(
         rad3 = np.exp(-dist2[:, :, None] * k3_grid)
         w1 = (ang[:, :, :, None] * rad[:, :, None, :]).reshape(e - s, n_pts, n_b * n_k)
         w = np.concatenate([w1, rad3], axis=2)  # (C, P, F)
-        # a batched matmul: numpy's einsum runs this contraction unoptimised, ~20x slower
+        # a batched matmul: numpy's einsum runs this contraction unoptimised, ~14x slower (training bench)
         out[s:e] = np.matmul(w.transpose(0, 2, 1), rv) * (tau[s:e] / n_pts)[:, None, None]
     return out
 
