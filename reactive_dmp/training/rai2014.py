@@ -26,8 +26,19 @@ their RMS (uncentred, as the model has no intercept) and the target by its RMS, 
    the floor that setting's unroll ends 2.4 cm from the goal, at a training NMSE of 0.60 / 0.03 / 0.42
    (x / y / z) against 0.58 / 0.01 / 0.41.
 2. near-duplicate columns (|uncentred correlation| > 0.999, the later one goes),
-3. while the condition number of the scaled design exceeds 100, the column with the largest
-   (uncentred) variance inflation factor,
+3. columns the scaled design cannot tell from the others to working precision: a column-pivoted QR
+   (:func:`scipy.linalg.qr`) ranks the columns from the most to the least independent, and those
+   past the numerical rank (``|R_ii| <=`` :data:`RANK_TOLERANCE` ``|R_00|``) go;
+4. while the condition number of the scaled design exceeds 100, the column with the largest
+   (uncentred) variance inflation factor, computed from the design's QR factor R,
+
+
+Rules 3 and 4 replace a VIF loop on the inverse of the Gram matrix ``Z^T Z``. The kernel columns are
+so nearly collinear that the Gram matrix was numerically singular (condition number inf, first VIFs
+~1e16), so which column went first was rounding noise: a ~5e-16 change of the features (einsum to
+matmul) changed the kept columns in all 42 of 42 synthetic settings checked. On R (condition number
+cond(Z), not cond(Z)^2) 7 of the 42 still change: the R diagonal decays smoothly through the rank
+cut, with no gap, so near-ties remain there.
 
 then scikit-learn's :class:`~sklearn.linear_model.ARDRegression` (no intercept); weights whose
 precision exceeds 1e3 (in the scaled units: a weight of ~3% of the target RMS per unit-RMS feature)
@@ -43,6 +54,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
 
 from ..coupling import write_json_atomic
@@ -253,12 +265,17 @@ def _finite_or_none(x: float) -> float | None:
     return float(x) if np.isfinite(x) else None
 
 
+#: Pre-pruning rule 3: a pivoted-QR diagonal entry at most this share of the first marks a column the
+#: design cannot tell from the ones before it (cond(Z) <= ~1e6 after it, so rule 4's VIFs are accurate).
+RANK_TOLERANCE = 1e-6
+
+
 def prune_columns(z: NDArray[np.float64], *, max_condition: float = 100.0, dup_corr: float = 0.999,
                   var_tol: float = 1e-10) -> tuple[NDArray[np.int64], float]:
     """Pre-pruning of a design matrix ``z`` (B, F) whose columns are scaled to unit RMS.
 
     Returns the kept column indices (ascending) and the condition number (2-norm) of ``z[:, kept]``.
-    See the module docstring for the three rules.
+    See the module docstring for the rules (2-4 here; rule 1's raw-RMS floor is :func:`fit_rai2014`'s).
     """
     b, f = z.shape
     rms = np.sqrt(np.mean(z * z, axis=0))
@@ -272,21 +289,23 @@ def prune_columns(z: NDArray[np.float64], *, max_condition: float = 100.0, dup_c
     for i in range(len(keep)):
         if all(abs(gram[i, j]) <= dup_corr for j in kept2):
             kept2.append(i)
-    idx = [keep[i] for i in kept2]
-    g = gram[np.ix_(kept2, kept2)]
+    # rules 3 and 4 on the QR factor R (Z^T Z = R^T R): cond(R) = cond(Z), the Gram matrix's is its square
+    cols = [keep[i] for i in kept2]
+    _, r, piv = scipy.linalg.qr(z[:, cols], mode="economic", pivoting=True)
+    r_abs = np.abs(np.diag(r))
+    rank = int(np.count_nonzero(r_abs > RANK_TOLERANCE * r_abs[0]))
+    idx = [cols[i] for i in sorted(piv[:rank])]
     while True:
-        # cond(z_kept) = sqrt(cond(gram)): eigenvalues of the small Gram matrix, not an SVD of z.
-        ev = np.linalg.eigvalsh(g)
-        cond = float(np.sqrt(ev[-1] / ev[0])) if ev[0] > 0 else float("inf")
+        r = scipy.linalg.qr(z[:, idx], mode="r")[0][: len(idx)]
+        sv = scipy.linalg.svdvals(r)
+        cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
         if cond <= max_condition or len(idx) <= 1:
             break
-        try:
-            vif = np.diag(np.linalg.inv(g))
-        except np.linalg.LinAlgError:
-            vif = np.diag(np.linalg.pinv(g))
-        worst = int(np.argmax(np.where(np.isfinite(vif) & (vif > 0), vif, np.inf)))
+        # uncentred VIF_j = b * [(Z^T Z)^-1]_jj = b * |row j of R^-1|^2
+        r_inv = scipy.linalg.solve_triangular(r, np.eye(len(idx)))
+        vif = b * np.sum(r_inv * r_inv, axis=1)
+        worst = int(np.argmax(np.where(np.isfinite(vif), vif, np.inf)))
         del idx[worst]
-        g = np.delete(np.delete(g, worst, axis=0), worst, axis=1)
     return np.asarray(idx, dtype=np.int64), cond
 
 

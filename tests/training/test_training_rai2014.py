@@ -134,21 +134,20 @@ def test_columns_all_but_inactive_on_the_data_are_dropped(synthetic_fit) -> None
         fit_rai2014(p, v, pts, T, y, min_relative_rms=1.5)
 
 
-def test_a_near_goal_unroll_stays_near_the_goal() -> None:
-    # The synthetic cylinder just before the goal (the report's setting 107): without the raw-RMS
-    # floor the fit keeps columns of RMS ~1e-7 with weights ~1e8 and the unroll ends kilometres away.
+def test_the_floor_keeps_an_unroll_near_the_goal() -> None:
+    # The synthetic cube below the path (template 3): without the raw-RMS floor the fit keeps columns
+    # all but inactive on the data, with huge weights, and the unroll ends metres from the goal (18 m
+    # when this test was written; before the QR-based pruning, the report's setting 107 did this).
     from reactive_dmp.demos.synthetic import generate_baseline, generate_setting
     from reactive_dmp.learning import baseline_primitive, training_data
     from reactive_dmp.planning import rollout
     from reactive_dmp.postprocess import PostProcessing
 
     prim = baseline_primitive(generate_baseline(seed=0, n_demos=21))
-    demos = generate_setting("cylinder", 26, seed=0, n_demos=15)
-    assert demos[0].meta["category"] == "near_goal"
+    demos = generate_setting("cube", 3, seed=0, n_demos=15)
+    assert demos[0].meta["category"] == "below"
     data = training_data(prim, demos)
-    # every row, as the report fits it: an ill-conditioned fit's blow-up depends on its exact inputs
-    # (on every 3rd row it stayed bounded once the features' last contraction changed from einsum to
-    # matmul, ~1e-15 apart)
+    # every row, as the report fits it: which fit blows up depends on its exact inputs
     rows = np.arange(data.n)
     durations = np.array([d.duration for d in demos])
     n = len(demos)
