@@ -286,6 +286,10 @@ def _at_phase(phase: NDArray[np.float64], phase_demo: NDArray[np.float64], value
     return np.stack([np.interp(phase, phase_demo, values[:, j]) for j in range(values.shape[1])], axis=1)
 
 
+#: The local directions (+y, -y, +z, -z) a training obstacle is moved along by
+#: :func:`closed_loop_rows` (``jitter``) and :func:`probe_check`.
+SIDE_SHIFTS = tuple(np.array([0.0, sy, sz]) for sy, sz in ((1, 0), (-1, 0), (0, 1), (0, -1)))
+
 #: Closed-loop rows (:func:`closed_loop_rows`) come from this many unrolls per setting, at quantiles of
 #: its demonstrations' durations: the unrolls of neighbouring durations nearly coincide.
 CLOSED_LOOP_UNROLLS = 3
@@ -334,7 +338,7 @@ def closed_loop_rows(primitive: Primitive, demos: Sequence[Demonstration], data:
         scenes = [(float(d), np.zeros(3)) for d in np.unique(np.quantile(all_durations, levels))]
         if jitter > 0:
             median = float(np.median(all_durations))
-            scenes += [(median, np.array([0.0, sy, sz]) * jitter) for sy, sz in ((1, 0), (-1, 0), (0, 1), (0, -1))]
+            scenes += [(median, direction * jitter) for direction in SIDE_SHIFTS]
         pts_world = _single_obstacle_points(demos[group[0]])
         clouds_world = np.stack([pts_world + frame.vectors_to_world(shift) for _, shift in scenes])
         ro = rollout(primitive, starts=np.broadcast_to(primitive.start, (len(scenes), 3)),
@@ -804,7 +808,7 @@ def probe_check(primitive: Primitive, demos: Sequence[Demonstration], model: Any
 
     _check_probe_shifts(shifts)
     frame = primitive.frame
-    offsets = [np.array([0.0, sy, sz]) * float(d) for d in shifts for sy, sz in ((1, 0), (-1, 0), (0, 1), (0, -1))]
+    offsets = [direction * float(d) for d in shifts for direction in SIDE_SHIFTS]
     clouds, durations, owners = [], [], []
     for key, group in _setting_groups(demos).items():
         pts = _single_obstacle_points(demos[group[0]])

@@ -32,6 +32,9 @@ their RMS (uncentred, as the model has no intercept) and the target by its RMS, 
 4. while the condition number of the scaled design exceeds 100, the column with the largest
    (uncentred) variance inflation factor, computed from the design's QR factor R,
 
+then scikit-learn's :class:`~sklearn.linear_model.ARDRegression` (no intercept); weights whose
+precision exceeds 1e3 (in the scaled units: a weight of ~3% of the target RMS per unit-RMS feature)
+are pruned to 0.
 
 Rules 3 and 4 replace a VIF loop on the inverse of the Gram matrix ``Z^T Z``. The kernel columns are
 so nearly collinear that the Gram matrix was numerically singular (condition number inf, first VIFs
@@ -39,10 +42,6 @@ so nearly collinear that the Gram matrix was numerically singular (condition num
 matmul) changed the kept columns in all 42 of 42 synthetic settings checked. On R (condition number
 cond(Z), not cond(Z)^2) 7 of the 42 still change: the R diagonal decays smoothly through the rank
 cut, with no gap, so near-ties remain there.
-
-then scikit-learn's :class:`~sklearn.linear_model.ARDRegression` (no intercept); weights whose
-precision exceeds 1e3 (in the scaled units: a weight of ~3% of the target RMS per unit-RMS feature)
-are pruned to 0.
 """
 
 from __future__ import annotations
