@@ -162,3 +162,27 @@ def test_the_floor_keeps_an_unroll_near_the_goal() -> None:
 
     assert worst_goal_distance(1e-3) < 0.05
     assert worst_goal_distance(0.0) > 1.0  # the rule is what keeps it bounded
+
+
+@pytest.mark.parametrize("shape", ["sphere", "cube"])
+def test_pruning_does_not_follow_rounding_noise(shape: str) -> None:
+    """The kernel columns are nearly collinear: a relative change of 1e-15 in the design must not
+    change which columns the pre-pruning keeps (with VIFs from the inverse of the Gram matrix it did,
+    in 10 (sphere) and 11 (cube) of these 15 perturbations when this test was written)."""
+    from reactive_dmp.demos.synthetic import generate_baseline, generate_setting
+    from reactive_dmp.learning import baseline_primitive, training_data
+    from reactive_dmp.training.rai2014 import prune_columns, rai2014_features
+
+    prim = baseline_primitive(generate_baseline(seed=0, n_demos=5))
+    demos = generate_setting(shape, 0, seed=0, n_demos=5)
+    data = training_data(prim, demos)
+    phi = rai2014_features(data.p, data.v, data.obstacle_points, data.duration)
+    for axis in range(3):
+        pa = phi[:, :, axis]
+        rms = np.sqrt(np.mean(pa * pa, axis=0))
+        z = (pa / np.where(rms > 0, rms, 1.0))[:, rms >= 1e-3 * rms.max()]
+        kept, cond = prune_columns(z)
+        assert cond <= 100.0 and kept.size > 0
+        for k in range(5):
+            noisy = z * (1.0 + 1e-15 * np.random.default_rng(k).standard_normal(z.shape))
+            np.testing.assert_array_equal(prune_columns(noisy)[0], kept)
