@@ -290,22 +290,27 @@ def prune_columns(z: NDArray[np.float64], *, max_condition: float = 100.0, dup_c
             kept2.append(i)
     # rules 3 and 4 on the QR factor R (Z^T Z = R^T R): cond(R) = cond(Z), the Gram matrix's is its square
     cols = [keep[i] for i in kept2]
-    _, r, piv = scipy.linalg.qr(z[:, cols], mode="economic", pivoting=True)
+    r, piv = scipy.linalg.qr(z[:, cols], mode="r", pivoting=True)
     r_abs = np.abs(np.diag(r))
     rank = int(np.count_nonzero(r_abs > RANK_TOLERANCE * r_abs[0]))
-    idx = [cols[i] for i in sorted(piv[:rank])]
+    order = np.argsort(piv[:rank])  # the kept columns back in ascending order
+    idx = [cols[i] for i in piv[:rank][order]]
+    # Z[:, S] = Q R[:, S] with Q orthonormal, so the R factor of any column subset of Z is that of the
+    # same columns of the small (rank x rank) R: one pass over the B rows, then only F x F work per drop
+    r_kept = r[:rank, :rank][:, order]
+    pos = list(range(len(idx)))
     while True:
-        r = scipy.linalg.qr(z[:, idx], mode="r")[0][: len(idx)]
+        r = scipy.linalg.qr(r_kept[:, pos], mode="r")[0][: len(pos)]
         sv = scipy.linalg.svdvals(r)
         cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
-        if cond <= max_condition or len(idx) <= 1:
+        if cond <= max_condition or len(pos) <= 1:
             break
         # uncentred VIF_j = b * [(Z^T Z)^-1]_jj = b * |row j of R^-1|^2
-        r_inv = scipy.linalg.solve_triangular(r, np.eye(len(idx)))
+        r_inv = scipy.linalg.solve_triangular(r, np.eye(len(pos)))
         vif = b * np.sum(r_inv * r_inv, axis=1)
         worst = int(np.argmax(np.where(np.isfinite(vif), vif, np.inf)))
-        del idx[worst]
-    return np.asarray(idx, dtype=np.int64), cond
+        del pos[worst]
+    return np.asarray([idx[i] for i in pos], dtype=np.int64), cond
 
 
 def fit_rai2014(
