@@ -89,6 +89,25 @@ def test_pruning_bounds_condition_number(synthetic_fit) -> None:
     assert cond <= 100.0 and np.isclose(np.linalg.cond(z[:, kept]), cond, rtol=1e-6)
 
 
+def test_pruning_drops_the_columns_a_direct_vif_loop_drops() -> None:
+    # Near-collinear groups (noise 1e-3: cond ~1e3, well within what inverting Z^T Z resolves), so the
+    # textbook loop on the Gram matrix is exact enough to check the loop on the small R factor against.
+    rng = np.random.default_rng(3)
+    base = rng.standard_normal((600, 4))
+    mix = np.column_stack([base, base[:, :2] @ [0.6, 0.8], base[:, 1:3] @ [1.0, -0.5], base @ [0.3, 0.3, 0.3, 0.9],
+                           rng.standard_normal((600, 3))])
+    z = mix + 1e-3 * rng.standard_normal(mix.shape)
+    z = z / np.sqrt(np.mean(z * z, axis=0))
+    kept, cond = prune_columns(z)
+    idx = list(range(z.shape[1]))
+    while np.linalg.cond(z[:, idx]) > 100.0:
+        vif = z.shape[0] * np.diag(np.linalg.inv(z[:, idx].T @ z[:, idx]))
+        del idx[int(np.argmax(vif))]
+    assert len(idx) < z.shape[1] - 2  # the loop had work to do
+    np.testing.assert_array_equal(kept, idx)
+    assert np.isclose(cond, np.linalg.cond(z[:, idx]), rtol=1e-9)
+
+
 def test_json_round_trip(synthetic_fit, tmp_path) -> None:
     model, (p, v, pts, T, _) = synthetic_fit
     back = Rai2014Coupling.from_json_dict(json.loads(json.dumps(model.to_json_dict())))
