@@ -553,10 +553,10 @@ def train_from_demonstrations(
     if int(closed_loop_rounds) < 0:
         raise ValueError(f"closed_loop_rounds must be >= 0, got {closed_loop_rounds}")
     _check_probe_shifts(probe_shifts)
-    primitive = primitive or baseline_primitive(baseline_demos)
-    post = post or PostProcessing()
     if target_end not in TARGET_ENDS:
         raise ValueError(f"target_end must be one of {TARGET_ENDS}, got {target_end!r}")
+    primitive = primitive or baseline_primitive(baseline_demos)
+    post = post or PostProcessing()
     data = training_data(primitive, demos, goal_init=target_goal, end=target_end)
     full_data = data
     row_stride = auto_row_stride(data.n * (2 if mirror else 1)) if row_stride == "auto" else int(row_stride)
