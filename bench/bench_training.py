@@ -229,8 +229,7 @@ def _rai(figures: dict[str, float], reps: int) -> None:
         [np.sqrt(1 - el**2) * np.cos(az), np.sqrt(1 - el**2) * np.sin(az), el])
     from reactive_dmp.training import rai2014_features
 
-    phi = rai2014_features(p, v, pts, 1.6)
-    med, mn, _ = _times(lambda: rai2014_features(p, v, pts, 1.6), reps)
+    med, mn, phi = _times(lambda: rai2014_features(p, v, pts, 1.6), reps)
     print(f"   features alone: median {med:.3f} s, min {mn:.3f} s")
     figures["rai2014_features_7500_median_s"] = med
     # The features' last contraction, (kernel weights w, rotated velocities Rv) -> per-feature vectors,
