@@ -9,10 +9,12 @@ III do, and prints one row per shape and seed plus the median and range over the
 
 Run: ``python -m reactive_dmp.experiments.seed_study --seeds 0,1,2,3 [--data-seed 0] [--settings 40]
 [--demos 15] [--shapes sphere cube cylinder] [--set OPTION=VALUE ...] [--demonstrator OPTION=VALUE ...]
-[--json FILE]``; ``--set`` passes a training option of :func:`reactive_dmp.learning.train_from_demonstrations`
-to the multi-setting models and ``--demonstrator`` an option of
-:class:`reactive_dmp.demos.synthetic.DemonstratorConfig` to the dataset (values are read as JSON where
-they parse, else as strings), to compare a variant over the same seeds.
+[--json FILE] [--save-models DIR]``; ``--set`` passes a training option of
+:func:`reactive_dmp.learning.train_from_demonstrations` to the multi-setting models and ``--demonstrator``
+an option of :class:`reactive_dmp.demos.synthetic.DemonstratorConfig` to the dataset (values are read as JSON where
+they parse, else as strings), to compare a variant over the same seeds. ``--save-models`` keeps every
+trained model as an artifact ``DIR/{shape}-seed{seed}.json``, to study the seeds' nets further (their
+unrolls, ensembles) without training them again.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import argparse
 import json
 import time
 from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -35,9 +38,10 @@ COLUMNS = ("multi_hits", "multi_goal_max_m", "unseen_hits", "unseen_d_n_min", "u
 
 
 def seed_study(seeds: list[int], cfg: ExperimentConfig | None = None, progress: Progress | None = print, *,
-               demonstrator: dict[str, Any] | None = None) -> dict[str, Any]:
+               demonstrator: dict[str, Any] | None = None, models_dir: str | Path | None = None) -> dict[str, Any]:
     """Train and score every shape's multi-setting model for each training seed on one dataset
-    (generated with ``cfg.seed`` and the :class:`DemonstratorConfig` options ``demonstrator``).
+    (generated with ``cfg.seed`` and the :class:`DemonstratorConfig` options ``demonstrator``); with
+    ``models_dir``, each model is also saved there as ``{shape}-seed{seed}.json``.
     Returns ``{"rows": [...], "summary": {shape: {column: {median, min, max}}}, ...}``; a row holds the
     shape, the seed and :data:`COLUMNS`."""
     if not seeds:
@@ -47,11 +51,15 @@ def seed_study(seeds: list[int], cfg: ExperimentConfig | None = None, progress: 
     dataset = generate_dataset(seed=cfg.seed, shapes=cfg.shapes, n_settings=cfg.n_settings, n_demos=cfg.n_demos,
                                n_baseline=cfg.n_baseline, config=DemonstratorConfig(**demonstrator))
     primitive = baseline_primitive(dataset.baseline())
+    if models_dir is not None:
+        Path(models_dir).mkdir(parents=True, exist_ok=True)
     rows: list[dict[str, Any]] = []
     for seed in seeds:
         ms = multi_setting(dataset, primitive, replace(cfg, seed=int(seed)))
         for shape, table in ms["shapes"].items():
             ours = table["Unrolled"]
+            if models_dir is not None:
+                ms["models"][shape].save(Path(models_dir) / f"{shape}-seed{int(seed)}.json")
             result = run_unseen(primitive, ms["models"][shape].coupling_model())
             u = result.summary()
             rows.append({"shape": shape, "seed": int(seed), "multi_hits": ours["hits"],
@@ -105,6 +113,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--demonstrator", action="append", default=[], metavar="OPTION=VALUE",
                     help="a DemonstratorConfig option for the dataset, e.g. detour_profile=submovement (repeatable)")
     ap.add_argument("--json", help="also write the study to this file")
+    ap.add_argument("--save-models", metavar="DIR",
+                    help="also save every trained model in DIR ({shape}-seed{seed}.json)")
     args = ap.parse_args(argv)
     try:
         seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
@@ -133,7 +143,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = ExperimentConfig(seed=args.data_seed, shapes=tuple(args.shapes), n_settings=args.settings,
                            n_demos=args.demos, multi_setting_options={**defaults, **options})
     t0 = time.perf_counter()
-    study = seed_study(seeds, cfg, demonstrator=demonstrator)
+    study = seed_study(seeds, cfg, demonstrator=demonstrator, models_dir=args.save_models)
     print(study_markdown(study))
     print(f"\n{len(seeds)} seeds in {time.perf_counter() - t0:.0f} s" + (f", options {options}" if options else ""))
     if args.json:

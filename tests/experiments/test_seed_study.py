@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+from reactive_dmp.artifacts import ModelArtifact
 from reactive_dmp.demos.synthetic import generate_dataset
 from reactive_dmp.experiments.paper import ExperimentConfig
 from reactive_dmp.experiments.seed_study import COLUMNS, main, seed_study, study_markdown
@@ -20,9 +21,9 @@ def _small() -> ExperimentConfig:
     return cfg
 
 
-def test_each_row_is_the_model_that_seed_trains():
+def test_each_row_is_the_model_that_seed_trains(tmp_path):
     cfg = _small()
-    study = seed_study([0, 7], cfg, progress=None)
+    study = seed_study([0, 7], cfg, progress=None, models_dir=tmp_path / "models")
     assert [(r["shape"], r["seed"]) for r in study["rows"]] == [("sphere", 0), ("sphere", 7)]
     # seed 7's row: the same training done directly, scored on the 63 unseen spheres
     ds = generate_dataset(seed=cfg.seed, shapes=cfg.shapes, n_settings=2, n_demos=3, n_baseline=5)
@@ -35,6 +36,11 @@ def test_each_row_is_the_model_that_seed_trains():
     assert row["unseen_d_n_min"] == direct["obstacle_distance_min"]
     hits = run_unseen(prim, art.coupling_model()).hits
     assert row["unseen_hit_settings"] == (np.flatnonzero(hits) + 1).tolist()
+    # the saved model is that one
+    assert sorted(p.name for p in (tmp_path / "models").iterdir()) == ["sphere-seed0.json", "sphere-seed7.json"]
+    saved = ModelArtifact.load(tmp_path / "models" / "sphere-seed7.json")
+    assert saved.coupling == art.coupling
+    assert run_unseen(prim, saved.coupling_model()).summary() == direct
     s = study["summary"]["sphere"]
     for c in COLUMNS:
         values = [r[c] for r in study["rows"]]
@@ -54,8 +60,9 @@ def test_cli_passes_set_options_to_the_multi_setting_training(tmp_path, capsys):
     out = tmp_path / "study.json"
     assert main(["--seeds", "3", "--settings", "1", "--demos", "3", "--shapes", "sphere", "--set", "max_epochs=4",
                  "--set", "closed_loop_rounds=1", "--set", "candidates=1", "--set", "closed_loop_stiffness=2",
-                 "--json", str(out)]) == 0
+                 "--json", str(out), "--save-models", str(tmp_path / "m")]) == 0
     study = json.loads(out.read_text())
+    assert ModelArtifact.load(tmp_path / "m" / "sphere-seed3.json").kind == "nn"
     assert study["multi_setting_options"] == {"restarts": 1, "max_epochs": 4, "closed_loop_rounds": 1,
                                               "candidates": 1, "closed_loop_stiffness": 2}
     assert [r["seed"] for r in study["rows"]] == [3]
