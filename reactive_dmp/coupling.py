@@ -15,7 +15,7 @@ unscaling ``y = (a - y_ymin) / y_gain + y_offset``.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
@@ -234,6 +234,12 @@ class NeuralCoupling:
         """``obstacle_points`` may also be a prepared :class:`reactive_dmp.features.ObstacleBatch`."""
         return self.params.forward(obstacle_features(p, v, obstacle_points, duration))
 
+    def scaled(self, gain: float) -> NeuralCoupling:
+        """The same network with its output multiplied by ``gain`` (folded into the output scaling, so
+        the compiled unroll still applies)."""
+        p = self.params
+        return NeuralCoupling(replace(p, y_gain=p.y_gain / gain, y_offset=p.y_offset * gain))
+
     def packed_network(self):  # noqa: ANN201 - reactive_dmp._fused.PackedNet
         """The network in the compiled kernel's layout (:mod:`reactive_dmp._fused`), built once; None if
         it is too wide for that path."""
@@ -262,6 +268,30 @@ class NeuralCoupling:
         except (OSError, json.JSONDecodeError) as exc:
             raise ValueError(f"cannot read network file {str(path)!r}: {exc}") from exc
         return cls(MinMaxMLP.from_json_dict(data))
+
+
+class ScaledCoupling:
+    """Any coupling model with its output multiplied by a constant gain."""
+
+    def __init__(self, model: CouplingModel, gain: float) -> None:
+        self.model, self.gain = model, float(gain)
+        self.name = getattr(model, "name", "model")
+
+    def coupling_term(self, p, v, obstacle_points, duration) -> NDArray[np.float64]:  # noqa: ANN001
+        return self.gain * np.asarray(self.model.coupling_term(p, v, obstacle_points, duration), dtype=float)
+
+
+def scaled_coupling(model: CouplingModel, gain: float) -> CouplingModel:
+    """``model`` with its coupling term multiplied by ``gain`` > 0 (the model itself for gain 1 or no
+    coupling; a learned network stays one, so it keeps the compiled unroll)."""
+    gain = float(gain)
+    if not (np.isfinite(gain) and gain > 0):
+        raise ValueError(f"coupling gain must be positive, got {gain}")
+    if gain == 1.0 or isinstance(model, NoCoupling):
+        return model
+    if isinstance(model, NeuralCoupling):
+        return model.scaled(gain)
+    return ScaledCoupling(model, gain)
 
 
 def write_json_atomic(path: str | Path, data: Any) -> None:

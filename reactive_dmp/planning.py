@@ -14,10 +14,11 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from . import _fused
-from .coupling import CouplingModel, NoCoupling
+from .coupling import CouplingModel, NoCoupling, scaled_coupling
 from .dmp import DMPState, Primitive, dmp_step, forcing_sequence, n_steps, tau_reciprocal
 from .features import REFERENCE_DURATION, ObstacleBatch
 from .frames import FrameRule, LocalFrame, as_point, batch_local_frames
+from .metrics import virtual_sphere
 from .postprocess import PostProcessing
 
 
@@ -166,6 +167,94 @@ def rollout(
         vel, acc = np.einsum("snk,sjk->snj", vel, rot), np.einsum("snk,sjk->snj", acc, rot)
     return Rollout(t=np.arange(n_max) * dt, positions=world, velocities=vel, accelerations=acc, coupling=cts,
                    n_steps=steps, rotations=rot, origins=org, positions_local=pos)
+
+
+@dataclass(frozen=True)
+class PlanCheck:
+    """A plan-time clearance check (not the paper's; see :func:`checked_rollout`).
+
+    Attributes:
+        gains: the coupling gains tried, in this order; the first is the model as trained (1).
+        margin: the normalised distance d_n (to each obstacle's virtual sphere, the paper's metric)
+            a planned unroll must keep everywhere to pass.
+    """
+
+    gains: tuple[float, ...] = (1.0, 1.25, 1.5, 2.0, 3.0)
+    margin: float = 0.3
+
+    def __post_init__(self) -> None:
+        gains = tuple(float(g) for g in self.gains)
+        if not gains or not all(np.isfinite(g) and g > 0 for g in gains):
+            raise ValueError(f"plan check gains must be positive numbers, got {self.gains!r}")
+        if not np.isfinite(self.margin):
+            raise ValueError(f"plan check margin must be finite, got {self.margin!r}")
+        object.__setattr__(self, "gains", gains)
+        object.__setattr__(self, "margin", float(self.margin))
+
+
+@dataclass
+class CheckedRollout:
+    """The unrolls :func:`checked_rollout` chose: ``rollout`` (S scenes), the coupling ``gains`` (S,)
+    they were unrolled with, their smallest d_n over the obstacles ``min_distance`` (S,), and
+    ``passed`` (S,): whether that is above the check's margin."""
+
+    rollout: Rollout
+    gains: NDArray[np.float64]
+    min_distance: NDArray[np.float64]
+    passed: NDArray[np.bool_]
+
+
+def checked_rollout(primitive: Primitive, starts: ArrayLike | None = None, goals: ArrayLike | None = None, *,
+                    durations: ArrayLike | None = None, obstacle_points: Sequence[ArrayLike] = (),
+                    model: CouplingModel | None = None, post: PostProcessing | None = None,
+                    dt: float | None = None, frame_rule: FrameRule | None = None, backend: Backend = "auto",
+                    check: PlanCheck | None = None) -> CheckedRollout:
+    """:func:`rollout`, with each scene's plan checked for clearance before it is used.
+
+    A learned coupling term can be too weak for an obstacle unlike its training ones. The planner
+    knows the obstacle points it feeds the features, so it can predict each unroll and check it: a
+    scene whose unroll comes within ``check.margin`` (d_n) of an obstacle's virtual sphere is unrolled
+    again with the coupling term scaled by the next of ``check.gains``. Each scene keeps the first
+    gain that passes, or, if none does, the one with the largest clearance. Scenes that pass with the
+    first gain are unrolled once. The arguments are those of :func:`rollout`.
+    """
+    check = check or PlanCheck()
+    model = model or NoCoupling()
+    first = rollout(primitive, starts, goals, durations=durations, obstacle_points=obstacle_points,
+                    model=scaled_coupling(model, check.gains[0]), post=post, dt=dt, frame_rule=frame_rule,
+                    backend=backend)
+    s_count = first.positions.shape[0]
+    spheres = [[virtual_sphere(pts[s]) for s in range(s_count)] for pts in _obstacle_batches(obstacle_points, s_count)]
+
+    def clearance(ro: Rollout) -> NDArray[np.float64]:
+        valid = np.arange(ro.positions.shape[1])[None, :] < ro.n_steps[:, None]
+        out = np.full(s_count, np.inf)
+        for per_scene in spheres:
+            c = np.array([cs[0] for cs in per_scene])
+            r = np.array([cs[1] for cs in per_scene])
+            d = (np.linalg.norm(ro.positions - c[:, None, :], axis=-1) - r[:, None]) / r[:, None]
+            out = np.minimum(out, np.where(valid, d, np.inf).min(axis=1))
+        return out
+
+    best = clearance(first)
+    gains = np.full(s_count, check.gains[0])
+    chosen = first
+    for gain in check.gains[1:]:
+        failing = best <= check.margin
+        if not failing.any():
+            break
+        ro = rollout(primitive, starts, goals, durations=durations, obstacle_points=obstacle_points,
+                     model=scaled_coupling(model, gain), post=post, dt=dt, frame_rule=frame_rule, backend=backend)
+        d = clearance(ro)
+        take = failing & ((d > check.margin) | (d > best))
+        if take.any():
+            if chosen is first:  # copy before the first change: the first rollout's arrays stay as they were
+                chosen = Rollout(**{f: np.array(getattr(first, f)) for f in Rollout.__dataclass_fields__})
+            for f in ("positions", "velocities", "accelerations", "coupling", "positions_local", "n_steps",
+                      "rotations", "origins"):
+                getattr(chosen, f)[take] = getattr(ro, f)[take]
+            best[take], gains[take] = d[take], gain
+    return CheckedRollout(rollout=chosen, gains=gains, min_distance=best, passed=best > check.margin)
 
 
 def _use_compiled(model: CouplingModel, backend: Backend) -> bool:

@@ -25,7 +25,7 @@ from ..dmp import Primitive
 from ..learning import baseline_primitive, train_from_demonstrations, training_data
 from ..metrics import goal_distance, nmse, normalized_distance, virtual_sphere
 from ..obstacles import Obstacle
-from ..planning import rollout
+from ..planning import PlanCheck, rollout
 from ..postprocess import PostProcessing
 from .unseen import PAPER_TABLE_III, run_unseen
 
@@ -69,6 +69,9 @@ class ExperimentConfig:
     per_setting_options: dict[str, Any] = field(default_factory=lambda: {"candidates": 3, "race": False})
     rai2014: bool = True
     all_shapes_model: bool = True
+    # Table III once more with the plan-time clearance check (reactive_dmp.planning.checked_rollout);
+    # None = the paper's rows only.
+    plan_check: PlanCheck | None = field(default_factory=PlanCheck)
 
 
 # --- scoring ---------------------------------------------------------------------------------------
@@ -232,11 +235,20 @@ def multi_setting(dataset: Dataset, primitive: Primitive, cfg: ExperimentConfig,
     return out
 
 
-def unseen_settings(primitive: Primitive, models: dict[str, CouplingModel]) -> dict[str, Any]:
-    """The 63 unseen spheres with each model (Table III)."""
+#: Table III's extra rows: each model again with the plan-time clearance check (not the paper's).
+PLAN_CHECK_SUFFIX = " + plan check"
+
+
+def unseen_settings(primitive: Primitive, models: dict[str, CouplingModel], check: PlanCheck | None = None
+                    ) -> dict[str, Any]:
+    """The 63 unseen spheres with each model (Table III); with ``check``, every model once more with
+    :func:`reactive_dmp.planning.checked_rollout` (rows named ``name + PLAN_CHECK_SUFFIX``)."""
     rows = {"Initial": run_unseen(primitive, NoCoupling()).summary()}
     for name, model in models.items():
         rows[name] = run_unseen(primitive, model).summary()
+    if check is not None:
+        for name, model in models.items():
+            rows[name + PLAN_CHECK_SUFFIX] = run_unseen(primitive, model, check=check).summary()
     return rows
 
 
@@ -417,8 +429,9 @@ def run_experiments(which: str, out_dir: str | Path, cfg: ExperimentConfig | Non
         dataset = generate_dataset(seed=cfg.seed, shapes=cfg.shapes, n_settings=cfg.n_settings,
                                    n_demos=cfg.n_demos, n_baseline=cfg.n_baseline)
     primitive = baseline_primitive(dataset.baseline())
-    results: dict[str, Any] = {"config": {**cfg.__dict__, "shapes": list(cfg.shapes)}, "commit": _git_commit(),
-                               "command": command, "n_demos": len(dataset.demos)}
+    check = None if cfg.plan_check is None else {"gains": list(cfg.plan_check.gains), "margin": cfg.plan_check.margin}
+    results: dict[str, Any] = {"config": {**cfg.__dict__, "shapes": list(cfg.shapes), "plan_check": check},
+                               "commit": _git_commit(), "command": command, "n_demos": len(dataset.demos)}
     figures: list[str] = []
     md = [f"# Experiments report\n\nCommand: `{command or 'run_experiments(' + repr(which) + ')'}`  \n"
           f"Commit: `{results['commit']}`  \nDataset: {len(dataset.demos)} demonstrations "
@@ -453,10 +466,18 @@ def run_experiments(which: str, out_dir: str | Path, cfg: ExperimentConfig | Non
             art = train_from_demonstrations([], demos, seed=cfg.seed, primitive=primitive, progress=False,
                                             name="multi-all", **{**cfg.train_options, **cfg.multi_setting_options})
             models["all shapes"] = art.coupling_model()
-        un = unseen_settings(primitive, models)
+        un = unseen_settings(primitive, models, cfg.plan_check)
         results["unseen"] = un
+        checked = ""
+        if cfg.plan_check is not None:
+            pc = cfg.plan_check
+            checked = (f" Rows marked \"{PLAN_CHECK_SUFFIX.strip()}\" are not the paper's: each plan is "
+                       f"unrolled first and, where it comes within d_n = {pc.margin:g} of the sphere, again "
+                       f"with the coupling term scaled by {', '.join(f'{g:g}' for g in pc.gains[1:])} in turn "
+                       "(the first that passes, else the clearest; `reactive_dmp.planning.checked_rollout`).")
         md.append("## Unseen settings (Table III)\n\n63 spheres (r = 5 cm) around the baseline path, each shape's "
-                  "multi-setting model (and one trained on all shapes).\n\n" + table_iii_markdown(un) + "\n")
+                  "multi-setting model (and one trained on all shapes)." + checked + "\n\n" + table_iii_markdown(un)
+                  + "\n")
     real = real_samples(real_data_dir, cfg)
     if real is not None:
         results["real_samples"] = real

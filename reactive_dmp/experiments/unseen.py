@@ -16,7 +16,7 @@ from ..coupling import CouplingModel
 from ..dmp import Primitive
 from ..metrics import goal_distance, normalized_distance, summarize
 from ..obstacles import reference_sphere_points
-from ..planning import Rollout, rollout
+from ..planning import PlanCheck, Rollout, checked_rollout, rollout
 from ..postprocess import PostProcessing
 
 SPHERE_RADIUS = 0.05  # m
@@ -57,20 +57,25 @@ class UnseenResult:
     min_step: NDArray[np.int64]
     goal_distance: NDArray[np.float64]
     rollout: Rollout
+    gains: NDArray[np.float64] | None = None  # with a plan check: each scene's coupling gain
 
     @property
     def hits(self) -> NDArray[np.bool_]:
         return self.min_distance <= 0.0
 
     def summary(self) -> dict[str, float | int]:
-        return summarize(self.min_distance, self.goal_distance)
+        out = summarize(self.min_distance, self.goal_distance)
+        if self.gains is not None:  # how many plans the check changed
+            out["scaled_plans"] = int(np.sum(self.gains != 1.0))
+        return out
 
     def to_json_dict(self) -> dict:
         return {
             "summary": self.summary(),
             "settings": [
                 {"index": i + 1, "center": c.tolist(), "min_distance": float(d), "min_step": int(k),
-                 "goal_distance": float(g), "hit": bool(d <= 0.0)}
+                 "goal_distance": float(g), "hit": bool(d <= 0.0),
+                 **({} if self.gains is None else {"coupling_gain": float(self.gains[i])})}
                 for i, (c, d, k, g) in enumerate(
                     zip(self.centers, self.min_distance, self.min_step, self.goal_distance, strict=True))
             ],
@@ -78,13 +83,20 @@ class UnseenResult:
 
 
 def run_unseen(primitive: Primitive, model: CouplingModel | None = None, *,
-               post: PostProcessing | None = None) -> UnseenResult:
-    """Unroll the primitive against the 63 unseen spheres (batched) and score each."""
+               post: PostProcessing | None = None, check: PlanCheck | None = None) -> UnseenResult:
+    """Unroll the primitive against the 63 unseen spheres (batched) and score each; with ``check``,
+    each plan goes through :func:`reactive_dmp.planning.checked_rollout` first."""
     centers = unseen_sphere_centers(primitive.start, primitive.goal)
     points = np.stack([reference_sphere_points(c, SPHERE_RADIUS) for c in centers])
-    ro = rollout(primitive, obstacle_points=[points], model=model, post=post,
-                 starts=np.broadcast_to(primitive.start, centers.shape),
-                 goals=np.broadcast_to(primitive.goal, centers.shape))
+    kw = {"obstacle_points": [points], "model": model, "post": post,
+          "starts": np.broadcast_to(primitive.start, centers.shape),
+          "goals": np.broadcast_to(primitive.goal, centers.shape)}
+    gains = None
+    if check is None:
+        ro = rollout(primitive, **kw)
+    else:
+        checked = checked_rollout(primitive, check=check, **kw)
+        ro, gains = checked.rollout, checked.gains
     d = normalized_distance(ro.positions, centers[:, None, :], SPHERE_RADIUS)
     return UnseenResult(centers=centers, min_distance=d.min(axis=1), min_step=d.argmin(axis=1),
-                        goal_distance=goal_distance(ro.final_positions(), primitive.goal), rollout=ro)
+                        goal_distance=goal_distance(ro.final_positions(), primitive.goal), rollout=ro, gains=gains)

@@ -32,6 +32,7 @@ def test_all_outputs_written(report):
                     "823 real samples"):
         assert heading in md
     assert "(paper)" in md and "(ours)" in md
+    assert "| sphere + plan check (ours) |" in md and "are not the paper's" in md
 
 
 def test_tables_are_consistent_with_scenarios(report):
@@ -48,8 +49,14 @@ def test_tables_are_consistent_with_scenarios(report):
     # sphere can be larger than a cube or cylinder, so its hits may not be 0)
     assert table["Demonstrations"]["true_shape_hits"] == 0
     assert table["Demonstrations"]["clearance_min_m"] > 0.01
-    assert set(results["unseen"]) == {"Initial", "sphere", "cube", "cylinder", "all shapes"}
+    models = {"sphere", "cube", "cylinder", "all shapes"}
+    assert set(results["unseen"]) == {"Initial", *models, *(m + " + plan check" for m in models)}
     assert results["unseen"]["Initial"]["n"] == 63
+    for m in models:  # the check keeps a plan or swaps it for a clearer one, never a closer one
+        plain, checked = results["unseen"][m], results["unseen"][m + " + plan check"]
+        assert checked["hits"] <= plain["hits"]
+        assert checked["obstacle_distance_min"] >= plain["obstacle_distance_min"]
+        assert 0 <= checked["scaled_plans"] <= 63
     real = results["real_samples"]
     assert real["n"] == 823 and len(real["ours"]["nmse_test"]) == 3
 
