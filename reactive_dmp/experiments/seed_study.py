@@ -5,7 +5,8 @@ Levenberg-Marquardt system solved by Cholesky instead of LU) end in different ne
 hits on the 63 unseen spheres differ as much as those of two seeds do. One seed's Table III is then
 one draw. This study trains each shape's multi-setting model (:func:`.paper.multi_setting`, the
 experiment's options) once per training seed on the same demonstrations, scores it as Tables II and
-III do, and prints one row per shape and seed plus the median and range over the seeds.
+III do (Table III also with the plan check, :func:`reactive_dmp.planning.checked_rollout`), and prints
+one row per shape and seed plus the median and range over the seeds.
 
 Run: ``python -m reactive_dmp.experiments.seed_study --seeds 0,1,2,3 [--data-seed 0] [--settings 40]
 [--demos 15] [--shapes sphere cube cylinder] [--set OPTION=VALUE ...] [--demonstrator OPTION=VALUE ...]
@@ -30,11 +31,13 @@ import numpy as np
 
 from ..demos.synthetic import DemonstratorConfig, generate_dataset
 from ..learning import baseline_primitive
+from ..planning import PlanCheck
 from .paper import ExperimentConfig, Progress, multi_setting
 from .unseen import run_unseen
 
 #: Per shape and seed: what the study reports (Table II's training-setting row, Table III's row).
-COLUMNS = ("multi_hits", "multi_goal_max_m", "unseen_hits", "unseen_d_n_min", "unseen_goal_max_m", "train_s")
+COLUMNS = ("multi_hits", "multi_goal_max_m", "unseen_hits", "unseen_d_n_min", "unseen_goal_max_m", "train_s",
+           "checked_unseen_hits", "checked_unseen_goal_max_m")
 
 
 def seed_study(seeds: list[int], cfg: ExperimentConfig | None = None, progress: Progress | None = print, *,
@@ -62,14 +65,18 @@ def seed_study(seeds: list[int], cfg: ExperimentConfig | None = None, progress: 
                 ms["models"][shape].save(Path(models_dir) / f"{shape}-seed{int(seed)}.json")
             result = run_unseen(primitive, ms["models"][shape].coupling_model())
             u = result.summary()
+            checked = run_unseen(primitive, ms["models"][shape].coupling_model(), check=cfg.plan_check or PlanCheck())
+            c = checked.summary()
             rows.append({"shape": shape, "seed": int(seed), "multi_hits": ours["hits"],
                          "multi_goal_max_m": ours["goal_distance_max"], "unseen_hits": u["hits"],
                          "unseen_d_n_min": u["obstacle_distance_min"], "unseen_goal_max_m": u["goal_distance_max"],
-                         "train_s": table["train_s"],
+                         "train_s": table["train_s"], "checked_unseen_hits": c["hits"],
+                         "checked_unseen_goal_max_m": c["goal_distance_max"],
                          # which of the 63 (counting from 1, as the reference) were hit: where a variant fails
                          "unseen_hit_settings": (np.flatnonzero(result.hits) + 1).tolist()})
             if progress:
-                progress(f"seed {seed} {shape}: training-setting hits {ours['hits']}, unseen hits {u['hits']}, "
+                progress(f"seed {seed} {shape}: training-setting hits {ours['hits']}, unseen hits {u['hits']} "
+                         f"({c['hits']} with the plan check), "
                          f"{table['train_s']:.1f} s")
     summary = {}
     for shape in dict.fromkeys(r["shape"] for r in rows):
@@ -85,16 +92,16 @@ def study_markdown(study: dict[str, Any]) -> str:
     options = study.get("multi_setting_options")
     demonstrator = study.get("demonstrator_options")
     head = ("| shape | seed | hits, own training settings | goal max (m) | unseen hits | unseen d_n min "
-            "| unseen goal max (m) | training (s) |")
+            "| unseen goal max (m) | training (s) | unseen hits, plan check | unseen goal max, plan check (m) |")
     if options:
         head = f"Multi-setting training options: `{json.dumps(options, sort_keys=True)}`\n\n" + head
     if demonstrator:
         head = f"Demonstrator options: `{json.dumps(demonstrator, sort_keys=True)}`\n\n" + head
-    lines = [head, "|" + "---|" * 8]
+    lines = [head, "|" + "---|" * 10]
     for r in study["rows"]:
         lines.append(f"| {r['shape']} | {r['seed']} | {r['multi_hits']} | {r['multi_goal_max_m']:.3f} | "
                      f"{r['unseen_hits']} | {r['unseen_d_n_min']:.3f} | {r['unseen_goal_max_m']:.3f} | "
-                     f"{r['train_s']:.1f} |")
+                     f"{r['train_s']:.1f} | {r['checked_unseen_hits']} | {r['checked_unseen_goal_max_m']:.3f} |")
     for shape, s in study["summary"].items():
         cells = [f"{s[c]['median']:.3g} [{s[c]['min']:.3g}, {s[c]['max']:.3g}]" for c in COLUMNS]
         lines.append(f"| {shape} | median [min, max] | " + " | ".join(cells) + " |")

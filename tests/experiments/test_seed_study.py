@@ -13,6 +13,7 @@ from reactive_dmp.experiments.paper import ExperimentConfig
 from reactive_dmp.experiments.seed_study import COLUMNS, main, seed_study, study_markdown
 from reactive_dmp.experiments.unseen import run_unseen
 from reactive_dmp.learning import baseline_primitive, train_from_demonstrations
+from reactive_dmp.planning import PlanCheck
 
 
 def _small() -> ExperimentConfig:
@@ -34,6 +35,9 @@ def test_each_row_is_the_model_that_seed_trains(tmp_path):
     row = study["rows"][1]
     assert row["unseen_hits"] == direct["hits"]
     assert row["unseen_d_n_min"] == direct["obstacle_distance_min"]
+    checked = run_unseen(prim, art.coupling_model(), check=PlanCheck()).summary()
+    assert row["checked_unseen_hits"] == checked["hits"] <= row["unseen_hits"]
+    assert row["checked_unseen_goal_max_m"] == checked["goal_distance_max"]
     hits = run_unseen(prim, art.coupling_model()).hits
     assert row["unseen_hit_settings"] == (np.flatnonzero(hits) + 1).tolist()
     # the saved model is that one
