@@ -42,8 +42,14 @@ def cmd_reproduce_unseen(args: argparse.Namespace) -> int:
     label = f"ours: {'NN ' + Path(args.network).name if args.network else 'Initial (no coupling)'}"
     paper = PAPER_TABLE_III["cylinder" if args.network else "initial"]
     paper_label = "paper: cylinder-trained NN" if args.network else "paper: Initial"
+    rows = [(label, summary), (paper_label, paper)]
+    if args.plan_check:
+        from .planning import PlanCheck
+
+        checked = run_unseen(primitive, model, check=PlanCheck())
+        rows.append(("ours + plan check", checked.summary()))
     print("Unseen settings (63 spheres, r = 0.05 m), paper Table III columns")
-    print(_table([(label, summary), (paper_label, paper)], UNSEEN_COLUMNS))
+    print(_table(rows, UNSEEN_COLUMNS))
     worst = int(result.min_distance.argmin())
     print(f"closest approach: setting {worst + 1} (counting from 1), d_n = {result.min_distance[worst]:.3f}")
     if args.json:
@@ -62,6 +68,8 @@ def build_parser() -> argparse.ArgumentParser:
     unseen.add_argument("--primitive", required=True, help="authors' primitive directory (prim1/)")
     unseen.add_argument("--network", help="network directory in the authors' export format")
     unseen.add_argument("--json", help="write every number to this JSON file")
+    unseen.add_argument("--plan-check", action="store_true",
+                        help="add a row with the plan-time clearance check (reactive_dmp.planning.checked_rollout)")
     unseen.set_defaults(func=cmd_reproduce_unseen)
 
     from . import cli_extra

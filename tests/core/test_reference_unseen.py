@@ -88,6 +88,18 @@ def test_cli_prints_both_rows_and_writes_json(tmp_path):
     assert data["settings"][17]["min_distance"] == pytest.approx(0.0288, abs=1e-3)
 
 
+def test_cli_adds_the_plan_check_row_on_request():
+    proc = subprocess.run(
+        [sys.executable, "-m", "reactive_dmp.cli", "reproduce", "unseen", "--primitive", str(AUTHORS_PRIMITIVE_DIR),
+         "--network", str(AUTHORS_NETWORK_DIR), "--plan-check"],
+        capture_output=True, text=True, timeout=120, check=True,
+    )
+    row = next(line for line in proc.stdout.splitlines() if line.startswith("ours + plan check"))
+    # the authors' net passes sphere 18 at d_n = 0.029; checked, that plan is scaled up and clears 0.3
+    goal_mean, goal_max, obst_mean, obst_min, hits = row.split()[-5:]
+    assert int(hits) == 0 and float(obst_min) > 0.3
+
+
 def test_cli_refuses_a_bad_network_dir(tmp_path):
     (tmp_path / "IW1_1.txt").write_text("not numbers\n")
     proc = subprocess.run(
