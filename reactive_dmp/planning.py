@@ -224,16 +224,28 @@ def checked_rollout(primitive: Primitive, starts: ArrayLike | None = None, goals
                     model=scaled_coupling(model, check.gains[0]), post=post, dt=dt, frame_rule=frame_rule,
                     backend=backend)
     s_count = first.positions.shape[0]
-    spheres = [[virtual_sphere(pts[s]) for s in range(s_count)] for pts in _obstacle_batches(obstacle_points, s_count)]
+    # each obstacle's virtual sphere per scene; a cloud of identical points has none (radius 0), and
+    # is left out of the check (d_n = +inf), as the metrics leave it out
+    centers, radii = [], []
+    for pts in _obstacle_batches(obstacle_points, s_count):
+        c, r = np.zeros((s_count, 3)), np.full(s_count, np.inf)
+        for s in range(s_count):
+            try:
+                c[s], r[s] = virtual_sphere(pts[s])
+            except ValueError:
+                pass
+        centers.append(c)
+        radii.append(r)
 
     def clearance(ro: Rollout) -> NDArray[np.float64]:
         valid = np.arange(ro.positions.shape[1])[None, :] < ro.n_steps[:, None]
         out = np.full(s_count, np.inf)
-        for per_scene in spheres:
-            c = np.array([cs[0] for cs in per_scene])
-            r = np.array([cs[1] for cs in per_scene])
-            d = (np.linalg.norm(ro.positions - c[:, None, :], axis=-1) - r[:, None]) / r[:, None]
-            out = np.minimum(out, np.where(valid, d, np.inf).min(axis=1))
+        for c, r in zip(centers, radii, strict=True):
+            measurable = np.isfinite(r)
+            r = np.where(measurable, r, 1.0)[:, None]
+            d = (np.linalg.norm(ro.positions - c[:, None, :], axis=-1) - r) / r
+            d = np.where(valid & measurable[:, None], d, np.inf)
+            out = np.minimum(out, d.min(axis=1))
         return out
 
     best = clearance(first)

@@ -104,3 +104,13 @@ def test_a_scaled_model_is_the_model_times_its_gain(authors_network):
 def test_bad_plan_checks_are_refused(kw, match):
     with pytest.raises(ValueError, match=match):
         PlanCheck(**kw)
+
+
+def test_an_obstacle_without_a_virtual_sphere_is_left_out_of_the_check(authors_primitive, authors_network, spheres):
+    point = np.repeat(spheres[31][:1], 4, axis=0)  # four identical points: no virtual sphere
+    out = checked_rollout(authors_primitive, obstacle_points=[point], model=authors_network)
+    assert out.min_distance[0] == np.inf and out.passed[0] and out.gains[0] == 1.0
+    both = checked_rollout(authors_primitive, obstacle_points=[point, spheres[31]], model=authors_network)
+    alone = checked_rollout(authors_primitive, obstacle_points=[spheres[31]], model=authors_network)
+    assert both.min_distance[0] == pytest.approx(_min_dn(both.rollout, [spheres[31][None]])[0])
+    assert both.gains[0] == alone.gains[0]
