@@ -30,22 +30,33 @@ def warm_up() -> bool:
 
 
 def rollout_arrays(art: Any, coupled: bool, post: Any, starts: Any, goals: Any, durations: Any,
-                   obstacle_points: list[Any]) -> dict[str, Any]:
+                   obstacle_points: list[Any], check: dict[str, Any] | None = None) -> dict[str, Any]:
     """Unroll S scenes with the artifact's primitive (and model when ``coupled``): one batched
-    ``reactive_dmp.planning.rollout`` (the compiled kernel for the learned network). Returns arrays
-    shaped like ``Rollout``'s (positions, velocities: world frame; coupling: local frame)."""
+    ``reactive_dmp.planning.rollout`` (the compiled kernel for the learned network), or with ``check``
+    (``PlanCheck`` fields) ``checked_rollout``. Returns arrays shaped like ``Rollout``'s (positions,
+    velocities: world frame; coupling: local frame), and with ``check`` each scene's ``gains`` and
+    ``passed``."""
     from reactive_dmp.coupling import NoCoupling
-    from reactive_dmp.planning import rollout
+    from reactive_dmp.planning import PlanCheck, checked_rollout, rollout
 
     model = art.coupling_model() if coupled else NoCoupling()
-    r = rollout(art.primitive, starts, goals, durations=durations, obstacle_points=obstacle_points, model=model,
-                post=post)
+    extra: dict[str, Any] = {}
+    if check is not None and coupled:
+        checked = checked_rollout(art.primitive, starts, goals, durations=durations, obstacle_points=obstacle_points,
+                                  model=model, post=post, check=PlanCheck(gains=tuple(check["gains"]),
+                                                                          margin=check["margin"]))
+        r = checked.rollout
+        extra = {"gains": checked.gains, "passed": checked.passed}
+    else:
+        r = rollout(art.primitive, starts, goals, durations=durations, obstacle_points=obstacle_points, model=model,
+                    post=post)
     return {"positions": r.positions, "velocities": r.velocities, "coupling": r.coupling, "n_steps": r.n_steps,
-            "rotations": r.rotations, "origins": r.origins}
+            "rotations": r.rotations, "origins": r.origins, **extra}
 
 
 def run_rollout(key: Any, artifact_json: dict[str, Any], coupled: bool, post: dict[str, Any], starts: Any,
-                goals: Any, durations: Any, obstacle_points: list[Any]) -> dict[str, Any]:
+                goals: Any, durations: Any, obstacle_points: list[Any], check: dict[str, Any] | None = None
+                ) -> dict[str, Any]:
     """:func:`rollout_arrays` in the worker, with the artifact parsed once per model."""
     from reactive_dmp.artifacts import ModelArtifact
     from reactive_dmp.postprocess import PostProcessing
@@ -58,4 +69,4 @@ def run_rollout(key: Any, artifact_json: dict[str, Any], coupled: bool, post: di
             _ARTIFACTS.popitem(last=False)
     else:
         _ARTIFACTS.move_to_end(key)
-    return rollout_arrays(art, coupled, PostProcessing(**post), starts, goals, durations, obstacle_points)
+    return rollout_arrays(art, coupled, PostProcessing(**post), starts, goals, durations, obstacle_points, check)

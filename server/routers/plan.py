@@ -14,7 +14,8 @@ router = APIRouter(prefix="/plan", tags=["plan"])
 @router.post("", response_model=PlanResponse, summary="Plan one scene or a batch ('scenes')")
 def plan(body: PlanRequest, services: ServicesDep) -> Response:
     post = body.post_processing.model_dump(exclude_none=True) if body.post_processing else None
-    result = services.plan.plan(body.scene_dicts(), model_id=body.model_id, post_processing=post,
+    check = body.plan_check.model_dump() if body.plan_check else None
+    result = services.plan.plan(body.scene_dicts(), model_id=body.model_id, post_processing=post, plan_check=check,
                                 include_uncoupled=body.include_uncoupled,
                                 include_velocities=body.include_velocities, every=body.every, arrays=True)
     # Serialised directly: the result is large; validating it against PlanResponse (which documents its

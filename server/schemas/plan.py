@@ -28,6 +28,22 @@ class PostProcessingSpec(BaseModel):
     fade_gain: float | None = Field(default=None, ge=0)
 
 
+class PlanCheckSpec(BaseModel):
+    """The plan-time clearance check (``reactive_dmp.planning.checked_rollout``; not the paper's): a
+    coupled plan that comes within ``margin`` (d_n, virtual sphere) of an obstacle is unrolled again with
+    the coupling term scaled by each of ``gains`` in turn; the first that passes is kept, else the clearest."""
+
+    margin: float = Field(default=0.3, ge=-1.0, le=10.0, description="d_n a plan must keep from every obstacle")
+    gains: list[float] = Field(default_factory=lambda: [1.0, 1.25, 1.5, 2.0, 3.0], min_length=1, max_length=8,
+                               description="coupling gains tried in this order (the first is the plan as is)")
+
+    @model_validator(mode="after")
+    def _positive_gains(self) -> PlanCheckSpec:
+        if not all(0.0 < g <= 10.0 for g in self.gains):
+            raise ValueError(f"plan_check.gains must lie in (0, 10], got {self.gains}")
+        return self
+
+
 class PlanRequest(BaseModel):
     """One scene (start, goal, obstacles, duration) or a batch in ``scenes``."""
 
@@ -43,6 +59,8 @@ class PlanRequest(BaseModel):
     model_id: int | None = Field(default=None, ge=0, le=2**63 - 1,
                                  description="model to plan with (default the active one)")
     post_processing: PostProcessingSpec | None = None
+    plan_check: PlanCheckSpec | None = Field(default=None, description="check each coupled plan's clearance "
+                                             "and scale its coupling term where it comes too close (default off)")
     include_uncoupled: bool = True
     include_velocities: bool = False
     every: int = Field(default=1, ge=1, le=1000, description="return every k-th sample")
@@ -75,10 +93,16 @@ class PathMetrics(BaseModel):
     hit: bool
 
 
+class PlanCheckResult(BaseModel):
+    coupling_gain: float = Field(description="the gain the coupled plan was unrolled with")
+    passed: bool = Field(description="whether the plan keeps the check's margin from every obstacle")
+
+
 class PathPublic(BaseModel):
     positions: list[list[float | None]]
     velocities: list[list[float | None]] | None = None
     metrics: PathMetrics
+    plan_check: PlanCheckResult | None = Field(default=None, description="with plan_check: its outcome")
 
 
 class ScenePlan(BaseModel):

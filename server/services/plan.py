@@ -71,6 +71,7 @@ class _Unroll:
     n_steps: int
     rotation: NDArray[np.float64]
     origin: NDArray[np.float64]
+    check: dict[str, Any] | None = None  # with a plan check: {"coupling_gain", "passed"}
 
 
 @dataclass
@@ -80,6 +81,7 @@ class _Item:
     post: PostProcessing
     coupled: bool
     scene: Scene
+    check: dict[str, Any] | None = None  # PlanCheck fields (gains as a tuple), coupled plans only
     future: Future = field(default_factory=Future)
 
 
@@ -241,9 +243,14 @@ class PlanService:
         return ActiveModel(model_id, self.registry.artifact(model_id))
 
     def plan(self, scenes: Sequence[dict[str, Any]], *, model_id: int | None = None,
-             post_processing: dict[str, Any] | None = None, include_uncoupled: bool = True,
-             include_velocities: bool = False, every: int = 1, arrays: bool = False) -> dict[str, Any]:
+             post_processing: dict[str, Any] | None = None, plan_check: dict[str, Any] | None = None,
+             include_uncoupled: bool = True, include_velocities: bool = False, every: int = 1,
+             arrays: bool = False) -> dict[str, Any]:
         """Plan S scenes (dicts with start, goal, obstacles, duration?) and return a JSON-ready result.
+
+        ``plan_check`` (``reactive_dmp.planning.PlanCheck`` fields, ``{}`` for its defaults) checks each
+        coupled plan's clearance (``checked_rollout``); each coupled path then has ``"plan_check":
+        {"coupling_gain", "passed"}``.
 
         Returns ``{"model": {...}, "scenes": [{"t", "coupled": {"positions", "velocities"?, "metrics"},
         "uncoupled": {...} | None, "coupling", "frame": {"rotation", "origin"}}]}``; positions and velocities
@@ -265,9 +272,18 @@ class PlanService:
                 post = replace(post, **post_processing)
             except TypeError as exc:
                 raise ValueError(f"post_processing: {exc}") from exc
+        check = None
+        if plan_check is not None:
+            from reactive_dmp.planning import PlanCheck
+
+            try:
+                pc = PlanCheck(**plan_check)
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"plan_check: {exc}") from exc
+            check = {"gains": pc.gains, "margin": pc.margin}
         label = "scene" if len(scenes) == 1 else "scenes[{}]"
         parsed = [parse_scene(s, art.primitive.duration, label.format(i)) for i, s in enumerate(scenes)]
-        coupled = [self._submit(model.id, art, post, True, s) for s in parsed]
+        coupled = [self._submit(model.id, art, post, True, s, check) for s in parsed]
         uncoupled = [self._uncoupled(model.id, art, s) if include_uncoupled else None for s in parsed]
         out = []
         dt = art.primitive.config.dt
@@ -287,6 +303,8 @@ class PlanService:
             }
             if include_velocities:
                 entry["coupled"]["velocities"] = _finite(c.velocities[idx], arrays)
+            if c.check is not None:
+                entry["coupled"]["plan_check"] = c.check
             if u is not None:
                 entry["uncoupled"] = {"positions": _finite(u.positions[idx], arrays),
                                       "metrics": _metrics(u.positions[: u.n_steps], scene)}
@@ -320,10 +338,13 @@ class PlanService:
         fut.add_done_callback(remember)
         return fut
 
-    def _submit(self, model_id: int, art: ModelArtifact, post: PostProcessing, coupled: bool, scene: Scene) -> Future:
+    def _submit(self, model_id: int, art: ModelArtifact, post: PostProcessing, coupled: bool, scene: Scene,
+                check: dict[str, Any] | None = None) -> Future:
         layout = tuple(p.shape[0] for p in scene.points) if coupled else ()
-        key = (id(art), model_id, post if coupled else None, coupled, layout)
-        item = _Item(key, art, post, coupled, scene)
+        check = check if coupled else None
+        check_key = None if check is None else (check["gains"], check["margin"])
+        key = (id(art), model_id, post if coupled else None, coupled, layout, check_key)
+        item = _Item(key, art, post, coupled, scene, check)
         with self._cv:
             if self._closed:
                 raise RuntimeError("plan service is closed")
@@ -368,7 +389,7 @@ class PlanService:
                 try:
                     fut = pool.submit(run_rollout, (first.key[1], id(first.artifact)),
                                       self._artifact_json(first.artifact), first.coupled, first.post.to_dict(),
-                                      starts, goals, durations, obstacle_points)
+                                      starts, goals, durations, obstacle_points, first.check)
                 except BrokenProcessPool as exc:
                     self._fall_back(pool, exc)
                 else:
@@ -377,7 +398,7 @@ class PlanService:
             from ..plan_worker import rollout_arrays
 
             arrays = rollout_arrays(first.artifact, first.coupled, first.post, starts, goals, durations,
-                                    obstacle_points)
+                                    obstacle_points, first.check)
         except Exception as exc:
             self._slots.release()
             for it in group:
@@ -411,6 +432,9 @@ class PlanService:
         self.stats["rollouts"] += 1
         for i, it in enumerate(group):
             n = int(r["n_steps"][i])
+            check = None
+            if "gains" in r:
+                check = {"coupling_gain": float(r["gains"][i]), "passed": bool(r["passed"][i])}
             it.future.set_result(_Unroll(positions=r["positions"][i, :n], velocities=r["velocities"][i, :n],
                                          coupling=r["coupling"][i, :n], n_steps=n, rotation=r["rotations"][i],
-                                         origin=r["origins"][i]))
+                                         origin=r["origins"][i], check=check))

@@ -513,3 +513,37 @@ def test_a_job_cancelled_while_the_dispatcher_starts_it_is_not_started(tmp_path:
             training.submit(JobParams(shapes=["sphere"], closed_loop_rounds=-1))
     finally:
         services.close()
+
+
+def test_plan_check_scales_only_a_plan_that_comes_too_close(srv: RunningServer, authors_primitive) -> None:  # noqa: ANN001
+    """The authors' net passes unseen sphere 18 within d_n 0.1: with the plan check that plan is unrolled
+    again with a larger coupling gain and clears the margin; a far sphere's plan stays as it is."""
+    from reactive_dmp.experiments.unseen import SPHERE_RADIUS, unseen_sphere_centers
+
+    start, goal = authors_primitive.start.tolist(), authors_primitive.goal.tolist()
+    near = unseen_sphere_centers(authors_primitive.start, authors_primitive.goal)[17].tolist()
+    far = (np.asarray(near) + [0.0, 0.0, 0.5]).tolist()
+    scenes = [sphere_scene({"kind": "sphere", "position": c, "radius": SPHERE_RADIUS}, start, goal)
+              for c in (near, far)]
+    with srv.client() as c:
+        plain = c.post(f"{API}/plan", json={"scenes": scenes, "include_uncoupled": False})
+        assert plain.status_code == 200, plain.text
+        checked = c.post(f"{API}/plan", json={"scenes": scenes, "include_uncoupled": False, "plan_check": {}})
+        assert checked.status_code == 200, checked.text
+        p_near, p_far = plain.json()["scenes"]
+        c_near, c_far = checked.json()["scenes"]
+        assert "plan_check" not in p_near["coupled"]  # off unless asked for
+        assert p_near["coupled"]["metrics"]["min_normalized_distance"] < 0.3  # within the default margin
+        assert c_near["coupled"]["plan_check"]["coupling_gain"] > 1.0
+        assert c_near["coupled"]["plan_check"]["passed"] is True
+        assert c_near["coupled"]["metrics"]["min_normalized_distance"] > 0.3
+        assert c_far["coupled"]["plan_check"] == {"coupling_gain": 1.0, "passed": True}
+        assert c_far["coupled"]["positions"] == p_far["coupled"]["positions"]
+        # a margin no gain can keep: the clearest plan is kept and reported as not passed
+        strict = c.post(f"{API}/plan", json={"scenes": scenes[:1], "plan_check": {"margin": 9.0, "gains": [1, 2]}})
+        assert strict.status_code == 200, strict.text
+        assert strict.json()["scenes"][0]["coupled"]["plan_check"]["passed"] is False
+        for bad in ({"gains": [-1.0]}, {"gains": []}, {"margin": "x"}, {"gains": [1.0] * 9}):
+            r = c.post(f"{API}/plan", json={"scenes": scenes[:1], "plan_check": bad})
+            assert r.status_code == 422, (bad, r.text)
+            assert "plan_check" in r.text
