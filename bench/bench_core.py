@@ -23,7 +23,7 @@ from reactive_dmp.coupling import NeuralCoupling, load_authors_network  # noqa: 
 from reactive_dmp.dmp import load_authors_primitive  # noqa: E402
 from reactive_dmp.experiments.unseen import run_unseen  # noqa: E402
 from reactive_dmp.obstacles import reference_sphere_points  # noqa: E402
-from reactive_dmp.planning import DMPController, rollout  # noqa: E402
+from reactive_dmp.planning import DMPController, PlanCheck, rollout  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "gsutanto_dmp_learn_obs_avoid" / "static_obs"
 PRIM = DATA / "learned_prims_params" / "position" / "prim1"
@@ -66,13 +66,20 @@ def bench_step(prim, net, n: int = 20000) -> dict:
 
 
 def bench_unseen(prim, net, repeats: int) -> dict:
-    run_unseen(prim, net)
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        run_unseen(prim, net)
-        times.append(time.perf_counter() - t0)
-    return {"unseen63_s_median": float(np.median(times)), "unseen63_s_min": float(np.min(times))}
+    """The 63 unseen settings, batched; beside it the same with the plan check (which unrolls the
+    plans that come too close again: one of the 63 for the authors' net)."""
+    out = {}
+    for name, check in (("unseen63", None), ("unseen63_checked", PlanCheck())):
+        result = run_unseen(prim, net, check=check)
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            run_unseen(prim, net, check=check)
+            times.append(time.perf_counter() - t0)
+        out.update({f"{name}_s_median": float(np.median(times)), f"{name}_s_min": float(np.min(times))})
+        if check is not None:
+            out["unseen63_checked_scaled_plans"] = float(result.summary()["scaled_plans"])
+    return out
 
 
 def bench_random_scenes(prim, net, n_scenes: int = 1000, repeats: int = 3) -> dict:

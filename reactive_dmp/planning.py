@@ -237,10 +237,13 @@ def checked_rollout(primitive: Primitive, starts: ArrayLike | None = None, goals
         centers.append(c)
         radii.append(r)
 
-    def clearance(ro: Rollout) -> NDArray[np.float64]:
+    def clearance(ro: Rollout, scenes: NDArray[np.int64] | None = None) -> NDArray[np.float64]:
+        """Smallest d_n of each of ``ro``'s unrolls (of the scenes ``scenes``, default all)."""
         valid = np.arange(ro.positions.shape[1])[None, :] < ro.n_steps[:, None]
-        out = np.full(s_count, np.inf)
+        out = np.full(ro.positions.shape[0], np.inf)
         for c, r in zip(centers, radii, strict=True):
+            if scenes is not None:
+                c, r = c[scenes], r[scenes]
             measurable = np.isfinite(r)
             r = np.where(measurable, r, 1.0)[:, None]
             d = (np.linalg.norm(ro.positions - c[:, None, :], axis=-1) - r) / r
@@ -250,22 +253,38 @@ def checked_rollout(primitive: Primitive, starts: ArrayLike | None = None, goals
 
     best = clearance(first)
     gains = np.full(s_count, check.gains[0])
-    chosen = first
+    chosen: Rollout | None = None
+    starts_a = _batch_points(primitive.start if starts is None else starts, "starts", s_count)
+    goals_a = _batch_points(primitive.goal if goals is None else goals, "goals", s_count)
+    dur = np.broadcast_to(np.asarray(primitive.duration if durations is None else durations, float), (s_count,))
+    obstacles = _obstacle_batches(obstacle_points, s_count)
+    n_max = first.positions.shape[1]
     for gain in check.gains[1:]:
-        failing = best <= check.margin
-        if not failing.any():
+        failing = np.flatnonzero(best <= check.margin)
+        if failing.size == 0:
             break
-        ro = rollout(primitive, starts, goals, durations=durations, obstacle_points=obstacle_points,
-                     model=scaled_coupling(model, gain), post=post, dt=dt, frame_rule=frame_rule, backend=backend)
-        d = clearance(ro)
-        take = failing & ((d > check.margin) | (d > best))
-        if take.any():
-            if chosen is first:  # copy before the first change: the first rollout's arrays stay as they were
-                chosen = Rollout(**{f: np.array(getattr(first, f)) for f in Rollout.__dataclass_fields__})
-            for f in ("positions", "velocities", "accelerations", "coupling", "positions_local", "n_steps",
-                      "rotations", "origins"):
-                getattr(chosen, f)[take] = getattr(ro, f)[take]
-            best[take], gains[take] = d[take], gain
+        # only the failing scenes are unrolled again
+        ro = rollout(primitive, starts_a[failing], goals_a[failing], durations=dur[failing],
+                     obstacle_points=[o[failing] for o in obstacles], model=scaled_coupling(model, gain), post=post,
+                     dt=dt, frame_rule=frame_rule, backend=backend)
+        d = np.full(s_count, -np.inf)
+        d[failing] = clearance(ro, failing)
+        take = (d > check.margin) | (d > best)  # False outside ``failing``
+        if not take.any():
+            continue
+        if chosen is None:  # copy before the first change: the first rollout's arrays stay as they were
+            chosen = Rollout(**{f: np.array(getattr(first, f)) for f in Rollout.__dataclass_fields__})
+        rows = np.flatnonzero(take[failing])  # rows of ``ro``
+        for f in ("positions", "velocities", "accelerations", "coupling", "positions_local"):
+            block = getattr(ro, f)[rows]
+            # a subset's unroll can be shorter (its longest duration): pad as rollout does, repeating
+            # each scene's last sample
+            pad = np.repeat(block[:, -1:], n_max - block.shape[1], axis=1)
+            getattr(chosen, f)[failing[rows]] = np.concatenate([block, pad], axis=1)
+        for f in ("n_steps", "rotations", "origins"):
+            getattr(chosen, f)[failing[rows]] = getattr(ro, f)[rows]
+        best[failing[rows]], gains[failing[rows]] = d[failing[rows]], gain
+    chosen = first if chosen is None else chosen
     return CheckedRollout(rollout=chosen, gains=gains, min_distance=best, passed=best > check.margin)
 
 

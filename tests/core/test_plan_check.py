@@ -114,3 +114,23 @@ def test_an_obstacle_without_a_virtual_sphere_is_left_out_of_the_check(authors_p
     alone = checked_rollout(authors_primitive, obstacle_points=[spheres[31]], model=authors_network)
     assert both.min_distance[0] == pytest.approx(_min_dn(both.rollout, [spheres[31][None]])[0])
     assert both.gains[0] == alone.gains[0]
+
+
+def test_a_rechecked_scene_shorter_than_the_batch_is_padded_as_rollout_pads(authors_primitive, authors_network,
+                                                                           spheres):
+    # scene 0 comes too close (sphere 18, the default duration), scene 1 is a far sphere and twice as long
+    clouds = np.stack([spheres[17], spheres[17] + np.array([0.0, 0.0, 0.5])])
+    durations = np.array([authors_primitive.duration, 2.0 * authors_primitive.duration])
+    starts = np.broadcast_to(authors_primitive.start, (2, 3))
+    out = checked_rollout(authors_primitive, starts, durations=durations, obstacle_points=[clouds],
+                          model=authors_network)
+    assert out.gains[0] > 1.0 and out.gains[1] == 1.0
+    alone = rollout(authors_primitive, durations=durations[0], obstacle_points=[clouds[0]],
+                    model=authors_network.scaled(out.gains[0]))
+    n = int(alone.n_steps[0])
+    assert out.rollout.n_steps[0] == n < out.rollout.positions.shape[1]
+    for f in ("positions", "velocities", "accelerations", "coupling", "positions_local"):
+        got, want = getattr(out.rollout, f)[0], getattr(alone, f)[0]
+        np.testing.assert_allclose(got[:n], want[:n], rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(got[n:], np.repeat(want[n - 1:n], got.shape[0] - n, axis=0))
+    np.testing.assert_allclose(out.rollout.final_positions()[0], alone.final_positions()[0], atol=1e-12)
