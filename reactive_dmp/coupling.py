@@ -237,6 +237,7 @@ class NeuralCoupling:
     def scaled(self, gain: float) -> NeuralCoupling:
         """The same network with its output multiplied by ``gain`` (folded into the output scaling, so
         the compiled unroll still applies)."""
+        gain = _positive_gain(gain)
         p = self.params
         return NeuralCoupling(replace(p, y_gain=p.y_gain / gain, y_offset=p.y_offset * gain))
 
@@ -270,11 +271,18 @@ class NeuralCoupling:
         return cls(MinMaxMLP.from_json_dict(data))
 
 
+def _positive_gain(gain: float) -> float:
+    g = float(gain)
+    if not (np.isfinite(g) and g > 0):
+        raise ValueError(f"coupling gain must be positive, got {gain}")
+    return g
+
+
 class ScaledCoupling:
     """Any coupling model with its output multiplied by a constant gain."""
 
     def __init__(self, model: CouplingModel, gain: float) -> None:
-        self.model, self.gain = model, float(gain)
+        self.model, self.gain = model, _positive_gain(gain)
         self.name = getattr(model, "name", "model")
 
     def coupling_term(self, p, v, obstacle_points, duration) -> NDArray[np.float64]:  # noqa: ANN001
@@ -284,10 +292,7 @@ class ScaledCoupling:
 def scaled_coupling(model: CouplingModel, gain: float) -> CouplingModel:
     """``model`` with its coupling term multiplied by ``gain`` > 0 (the model itself for gain 1 or no
     coupling; a learned network stays one, so it keeps the compiled unroll)."""
-    gain = float(gain)
-    if not (np.isfinite(gain) and gain > 0):
-        raise ValueError(f"coupling gain must be positive, got {gain}")
-    if gain == 1.0 or isinstance(model, NoCoupling):
+    if _positive_gain(gain) == 1.0 or isinstance(model, NoCoupling):
         return model
     if isinstance(model, NeuralCoupling):
         return model.scaled(gain)
