@@ -259,7 +259,8 @@ def checked_rollout(primitive: Primitive, starts: ArrayLike | None = None, goals
     dur = np.broadcast_to(np.asarray(primitive.duration if durations is None else durations, float), (s_count,))
     obstacles = _obstacle_batches(obstacle_points, s_count)
     n_max = first.positions.shape[1]
-    for gain in check.gains[1:]:
+    # without a coupling term a gain changes nothing: one unroll is all there is to check
+    for gain in check.gains[1:] if not isinstance(model, NoCoupling) else ():
         failing = np.flatnonzero(best <= check.margin)
         if failing.size == 0:
             break

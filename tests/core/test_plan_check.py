@@ -134,3 +134,15 @@ def test_a_rechecked_scene_shorter_than_the_batch_is_padded_as_rollout_pads(auth
         np.testing.assert_allclose(got[:n], want[:n], rtol=0, atol=1e-12)
         np.testing.assert_array_equal(got[n:], np.repeat(want[n - 1:n], got.shape[0] - n, axis=0))
     np.testing.assert_allclose(out.rollout.final_positions()[0], alone.final_positions()[0], atol=1e-12)
+
+
+def test_without_coupling_the_check_only_measures(authors_primitive, spheres, monkeypatch):
+    import reactive_dmp.planning as planning
+
+    calls = []
+    real = planning.rollout
+    monkeypatch.setattr(planning, "rollout", lambda *a, **k: calls.append(1) or real(*a, **k))
+    out = checked_rollout(authors_primitive, obstacle_points=[spheres[31]], model=None)
+    assert len(calls) == 1  # no gain can change an uncoupled unroll
+    assert not out.passed[0] and out.gains[0] == 1.0  # the straight path runs through the sphere
+    assert out.min_distance[0] < 0
