@@ -526,9 +526,12 @@ def test_plan_check_scales_only_a_plan_that_comes_too_close(srv: RunningServer, 
     scenes = [sphere_scene({"kind": "sphere", "position": c, "radius": SPHERE_RADIUS}, start, goal)
               for c in (near, far)]
     with srv.client() as c:
-        plain = c.post(f"{API}/plan", json={"scenes": scenes, "include_uncoupled": False})
+        # the authors' model by id: another test may have activated a model it trained
+        authors = next(m["id"] for m in c.get(f"{API}/models").json()["items"] if m["name"] == "authors-cyl-multi")
+        body = {"scenes": scenes, "model_id": authors}
+        plain = c.post(f"{API}/plan", json={**body, "include_uncoupled": False})
         assert plain.status_code == 200, plain.text
-        checked = c.post(f"{API}/plan", json={"scenes": scenes, "include_uncoupled": False, "plan_check": {}})
+        checked = c.post(f"{API}/plan", json={**body, "include_uncoupled": False, "plan_check": {}})
         assert checked.status_code == 200, checked.text
         p_near, p_far = plain.json()["scenes"]
         c_near, c_far = checked.json()["scenes"]
@@ -540,10 +543,11 @@ def test_plan_check_scales_only_a_plan_that_comes_too_close(srv: RunningServer, 
         assert c_far["coupled"]["plan_check"] == {"coupling_gain": 1.0, "passed": True}
         assert c_far["coupled"]["positions"] == p_far["coupled"]["positions"]
         # a margin no gain can keep: the clearest plan is kept and reported as not passed
-        strict = c.post(f"{API}/plan", json={"scenes": scenes[:1], "plan_check": {"margin": 9.0, "gains": [1, 2]}})
+        one = {"scenes": scenes[:1], "model_id": authors}
+        strict = c.post(f"{API}/plan", json={**one, "plan_check": {"margin": 9.0, "gains": [1, 2]}})
         assert strict.status_code == 200, strict.text
         assert strict.json()["scenes"][0]["coupled"]["plan_check"]["passed"] is False
         for bad in ({"gains": [-1.0]}, {"gains": []}, {"margin": "x"}, {"gains": [1.0] * 9}):
-            r = c.post(f"{API}/plan", json={"scenes": scenes[:1], "plan_check": bad})
+            r = c.post(f"{API}/plan", json={**one, "plan_check": bad})
             assert r.status_code == 422, (bad, r.text)
             assert "plan_check" in r.text
