@@ -226,8 +226,9 @@ def checked_rollout(primitive: Primitive, starts: ArrayLike | None = None, goals
     s_count = first.positions.shape[0]
     # each obstacle's virtual sphere per scene; a cloud of identical points has none (radius 0), and
     # is left out of the check (d_n = +inf), as the metrics leave it out
+    obstacles = _obstacle_batches(obstacle_points, s_count)
     centers, radii = [], []
-    for pts in _obstacle_batches(obstacle_points, s_count):
+    for pts in obstacles:
         c, r = np.zeros((s_count, 3)), np.full(s_count, np.inf)
         for s in range(s_count):
             try:
@@ -257,7 +258,6 @@ def checked_rollout(primitive: Primitive, starts: ArrayLike | None = None, goals
     starts_a = _batch_points(primitive.start if starts is None else starts, "starts", s_count)
     goals_a = _batch_points(primitive.goal if goals is None else goals, "goals", s_count)
     dur = np.broadcast_to(np.asarray(primitive.duration if durations is None else durations, float), (s_count,))
-    obstacles = _obstacle_batches(obstacle_points, s_count)
     n_max = first.positions.shape[1]
     # without a coupling term a gain changes nothing: one unroll is all there is to check
     for gain in check.gains[1:] if not isinstance(model, NoCoupling) else ():

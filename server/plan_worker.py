@@ -30,21 +30,20 @@ def warm_up() -> bool:
 
 
 def rollout_arrays(art: Any, coupled: bool, post: Any, starts: Any, goals: Any, durations: Any,
-                   obstacle_points: list[Any], check: dict[str, Any] | None = None) -> dict[str, Any]:
+                   obstacle_points: list[Any], check: Any = None) -> dict[str, Any]:
     """Unroll S scenes with the artifact's primitive (and model when ``coupled``): one batched
     ``reactive_dmp.planning.rollout`` (the compiled kernel for the learned network), or with ``check``
-    (``PlanCheck`` fields) ``checked_rollout``. Returns arrays shaped like ``Rollout``'s (positions,
+    (a ``reactive_dmp.planning.PlanCheck``) ``checked_rollout``. Returns arrays shaped like ``Rollout``'s (positions,
     velocities: world frame; coupling: local frame), and with ``check`` each scene's ``gains`` and
     ``passed``."""
     from reactive_dmp.coupling import NoCoupling
-    from reactive_dmp.planning import PlanCheck, checked_rollout, rollout
+    from reactive_dmp.planning import checked_rollout, rollout
 
     model = art.coupling_model() if coupled else NoCoupling()
     extra: dict[str, Any] = {}
     if check is not None and coupled:
         checked = checked_rollout(art.primitive, starts, goals, durations=durations, obstacle_points=obstacle_points,
-                                  model=model, post=post, check=PlanCheck(gains=tuple(check["gains"]),
-                                                                          margin=check["margin"]))
+                                  model=model, post=post, check=check)
         r = checked.rollout
         extra = {"gains": checked.gains, "passed": checked.passed}
     else:
@@ -55,8 +54,7 @@ def rollout_arrays(art: Any, coupled: bool, post: Any, starts: Any, goals: Any, 
 
 
 def run_rollout(key: Any, artifact_json: dict[str, Any], coupled: bool, post: dict[str, Any], starts: Any,
-                goals: Any, durations: Any, obstacle_points: list[Any], check: dict[str, Any] | None = None
-                ) -> dict[str, Any]:
+                goals: Any, durations: Any, obstacle_points: list[Any], check: Any = None) -> dict[str, Any]:
     """:func:`rollout_arrays` in the worker, with the artifact parsed once per model."""
     from reactive_dmp.artifacts import ModelArtifact
     from reactive_dmp.postprocess import PostProcessing

@@ -81,7 +81,7 @@ class _Item:
     post: PostProcessing
     coupled: bool
     scene: Scene
-    check: dict[str, Any] | None = None  # PlanCheck fields (gains as a tuple), coupled plans only
+    check: Any = None  # the reactive_dmp.planning.PlanCheck of a coupled plan, if any
     future: Future = field(default_factory=Future)
 
 
@@ -277,10 +277,9 @@ class PlanService:
             from reactive_dmp.planning import PlanCheck
 
             try:
-                pc = PlanCheck(**plan_check)
+                check = PlanCheck(**plan_check)
             except (TypeError, ValueError) as exc:
                 raise ValueError(f"plan_check: {exc}") from exc
-            check = {"gains": pc.gains, "margin": pc.margin}
         label = "scene" if len(scenes) == 1 else "scenes[{}]"
         parsed = [parse_scene(s, art.primitive.duration, label.format(i)) for i, s in enumerate(scenes)]
         coupled = [self._submit(model.id, art, post, True, s, check) for s in parsed]
@@ -339,11 +338,10 @@ class PlanService:
         return fut
 
     def _submit(self, model_id: int, art: ModelArtifact, post: PostProcessing, coupled: bool, scene: Scene,
-                check: dict[str, Any] | None = None) -> Future:
+                check: Any = None) -> Future:
         layout = tuple(p.shape[0] for p in scene.points) if coupled else ()
-        check = check if coupled else None
-        check_key = None if check is None else (check["gains"], check["margin"])
-        key = (id(art), model_id, post if coupled else None, coupled, layout, check_key)
+        check = check if coupled else None  # a PlanCheck is frozen, so it keys the batch as it is
+        key = (id(art), model_id, post if coupled else None, coupled, layout, check)
         item = _Item(key, art, post, coupled, scene, check)
         with self._cv:
             if self._closed:
