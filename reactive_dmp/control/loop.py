@@ -274,6 +274,7 @@ class ControlLoop:
         self._model: CouplingModel = model or NoCoupling()
         self._post = post or PostProcessing()
         self.tracker = tracker if tracker is not None else ObstacleTracker()
+        self.tracker.restart_clock()  # this loop's time starts at 0, whoever sampled the tracker before
         self.dt = 1.0 / cfg.rate_hz
         self._robot = robot.copy()  # used by the tick only
         self._reset_robot = robot.copy()  # used by ``reset`` callers only (under _reset_lock)

@@ -90,6 +90,7 @@ class ObstacleTracker:
         self._running = True
         self._next_k: int | None = None  # index of the next sample instant to capture
         self._t_first: float | None = None
+        self._last_now = -math.inf
         self._queue: deque[_Frame] = deque()
         self._held: _Frame | None = None
         self._seq = 0
@@ -136,6 +137,15 @@ class ObstacleTracker:
         with self._lock:
             self._running = True
             self._next_k = None
+
+    def restart_clock(self) -> None:
+        """Forget the caller's clock: the next ``sample`` may start again at any time (a new control
+        loop, whose clock starts at 0, taking over this tracker). Frames in flight and the held frame are
+        dropped, so the first estimate on the new clock is captured on it; ``seq`` keeps counting."""
+        with self._lock:
+            self._t_first, self._next_k, self._last_now = None, None, -math.inf
+            self._queue.clear()
+            self._held = None
 
     # ---------------------------------------------------------------- true obstacles
     @property
@@ -199,8 +209,17 @@ class ObstacleTracker:
         return _Frame(instant + self._latency, instant, ids, obs)
 
     def sample(self, now: float) -> ObstacleEstimate:
-        """The latest released frame at time ``now`` (s, the caller's clock; non-decreasing)."""
+        """The latest released frame at time ``now`` (s, the caller's clock; non-decreasing).
+
+        Raises:
+            ValueError: ``now`` is earlier than the previous call's (a new clock needs
+                :meth:`restart_clock` first; the frames would otherwise be held with a negative age).
+        """
         with self._lock:
+            if now < self._last_now - 1e-9:
+                raise ValueError(f"tracker clock went backwards ({now:.6f} s after {self._last_now:.6f} s): "
+                                 "call restart_clock() when a new clock takes over")
+            self._last_now = max(self._last_now, now)
             if self._t_first is None:
                 self._t_first = now
             if self._running:

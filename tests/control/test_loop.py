@@ -155,6 +155,28 @@ def test_moving_obstacle_is_followed(wam, authors_primitive, authors_network):
     assert moved.summary()["ee_hits"] == 0
 
 
+def test_a_loop_taking_over_a_tracker_sees_the_obstacles_of_now(wam, authors_primitive, authors_network):
+    # the service builds a new loop on the same tracker when the active model changes; the new loop's
+    # clock starts at 0 while the tracker last sampled the old loop's later time
+    p = authors_primitive
+    tracker = ObstacleTracker()
+    old = ControlLoop(wam, p, model=authors_network, tracker=tracker)
+    old.run_for(2.0)  # idle: time passes, the tracker holds an empty frame
+    old.shutdown()
+    for key, obstacle in scene_obstacles("unseen:25", p).items():  # the bare plan hits this sphere
+        tracker.add(key, obstacle)
+    new = ControlLoop(wam, p, model=authors_network, tracker=tracker)
+    new.run()
+    new.run_for(0.5)
+    snap = new.snapshot()
+    assert len(snap.obstacles_estimated) == 1 and 0.0 <= snap.estimate_age < 0.04 + 1e-9
+    new.run_for(3.0)
+    s, h = new.summary(), new.history()
+    assert s["status"] == "finished", s
+    assert np.abs(h["coupling"]).max() > 5.0  # the coupling term reacts to the sphere ...
+    assert s["ee_hits"] == 0 and s["min_ee_clearance_m"] > 0.0  # ... and the arm keeps clear of it
+
+
 def test_goal_change_mid_run_converges(wam, authors_primitive):
     loop = _loop(wam, authors_primitive)
     loop.run()

@@ -96,3 +96,18 @@ def test_concurrent_changes_and_samples():
     for t in threads:
         t.join()
     assert not errors
+
+
+def test_a_new_clock_needs_restart_clock_and_then_sees_the_current_scene():
+    tr = ObstacleTracker(25.0, obstacles={"s": _sphere()})
+    assert tr.sample(30.0).ids == ("s",)
+    tr.remove("s")
+    tr.add("t", _sphere(1.0))
+    # a clock that starts again at 0 would otherwise hold the old frame with a negative age
+    with pytest.raises(ValueError, match="backwards"):
+        tr.sample(0.0)
+    seq = tr.sample(30.0).seq
+    tr.restart_clock()
+    est = tr.sample(0.0)
+    assert est.ids == ("t",) and est.age == 0.0 and est.seq == seq + 1  # captured on the new clock
+    assert tr.sample(0.5).age < 0.04  # and it keeps capturing
