@@ -14,7 +14,10 @@ unscaling ``y = (a - y_ymin) / y_gain + y_offset``.
 
 from __future__ import annotations
 
+import io
 import json
+import re
+from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
@@ -173,8 +176,77 @@ def _minmax_gain(lo: NDArray[np.float64], hi: NDArray[np.float64]) -> NDArray[np
 
 # --- the authors' exported format -------------------------------------------------------------------
 
-_AUTHORS_FILES = ("IW1_1", "b1", "LW2_1", "b2", "LW3_2", "b3", "x1_step1_xoffset", "x1_step1_gain",
-                  "x1_step1_ymin", "y1_step1_xoffset", "y1_step1_gain", "y1_step1_ymin")
+_AUTHORS_SCALING_FILES = ("x1_step1_xoffset", "x1_step1_gain", "x1_step1_ymin",
+                          "y1_step1_xoffset", "y1_step1_gain", "y1_step1_ymin")
+_AUTHORS_LAYER_FILE = re.compile(r"^(?:IW1_1|b[1-9][0-9]*|LW[1-9][0-9]*_[1-9][0-9]*)$")
+#: Most layers an authors'-format network may have (a guard against absurd uploads, not a MATLAB limit).
+MAX_AUTHORS_LAYERS = 16
+
+
+def is_authors_network_file(file_name: str) -> bool:
+    """Whether ``file_name`` (a base name) is one of the authors' exported network files: the
+    mapminmax settings ``x1_step1_*`` / ``y1_step1_*``, ``IW1_1``, ``b<k>`` or ``LW<k>_<k-1>`` (``.txt``)."""
+    stem, dot, ext = file_name.rpartition(".")
+    return bool(dot) and ext == "txt" and (stem in _AUTHORS_SCALING_FILES or bool(_AUTHORS_LAYER_FILE.match(stem)))
+
+
+def authors_network_from_texts(texts: Mapping[str, str | bytes], *, where: str = "network") -> MinMaxMLP:
+    """Parse the authors' exported network from its text files, given as ``{base name: content}``.
+
+    The layers are ``IW1_1`` (input weights, hidden_1 x 17) with bias ``b1``, then ``LW<k>_<k-1>``
+    with ``b<k>`` for k = 2 .. n; n is the number of ``b<k>`` files, so any number of hidden layers
+    and any widths load (MATLAB ``genFunction`` names them so). A layer file without its partner, or
+    one beyond the chain, is an error naming it; ``where`` names the source in messages.
+    """
+    def table(name: str, matrix: bool) -> NDArray[np.float64]:
+        key = f"{name}.txt"
+        if key not in texts:
+            raise ValueError(f"{where} lacks {key}")
+        raw = texts[key]
+        text = raw.decode("utf-8", errors="replace") if isinstance(raw, bytes) else raw
+        try:
+            # ndmin=2 keeps an N x 1 matrix (a layer fed by one unit) N x 1 instead of turning it into a row
+            arr = np.loadtxt(io.StringIO(text), dtype=float, ndmin=2 if matrix else 1)
+        except ValueError as exc:
+            raise ValueError(f"{where}: {key} is not a numeric table ({exc})") from exc
+        if arr.size == 0:
+            raise ValueError(f"{where}: {key} is empty")
+        return arr if matrix else arr.reshape(-1)
+
+    stems = {k.rpartition(".")[0] for k in texts if is_authors_network_file(k)}
+    n_layers = 0
+    while f"b{n_layers + 1}" in stems:
+        n_layers += 1
+    if n_layers == 0:
+        raise ValueError(f"{where} lacks b1.txt")
+    if n_layers > MAX_AUTHORS_LAYERS:
+        raise ValueError(f"{where} has {n_layers} layers, at most {MAX_AUTHORS_LAYERS} are supported")
+    chain = {"IW1_1", *(f"b{k}" for k in range(1, n_layers + 1)), *(f"LW{k}_{k - 1}" for k in range(2, n_layers + 1))}
+    stray = sorted(st for st in stems - chain - set(_AUTHORS_SCALING_FILES))
+    if stray:
+        verb = "does" if len(stray) == 1 else "do"
+        raise ValueError(f"{where}: {', '.join(s + '.txt' for s in stray)} {verb} not fit the chain of layers "
+                         f"IW1_1, LW2_1, ... with biases b1 .. b{n_layers}")
+    missing = [f"{name}.txt" for name in ("IW1_1", *_AUTHORS_SCALING_FILES) if name not in stems]
+    if missing:
+        raise ValueError(f"{where} lacks {', '.join(missing)}")
+    weights = [table("IW1_1", True), *(table(f"LW{k}_{k - 1}", True) for k in range(2, n_layers + 1))]
+    biases = [table(f"b{k}", False) for k in range(1, n_layers + 1)]
+    sc = {name: table(name, False) for name in _AUTHORS_SCALING_FILES}
+    if biases[-1].size != sc["y1_step1_xoffset"].size:
+        nxt = n_layers + 1
+        raise ValueError(f"{where}: the last layer (b{n_layers}.txt) has {biases[-1].size} outputs but "
+                         f"y1_step1_xoffset.txt scales {sc['y1_step1_xoffset'].size}: are LW{nxt}_{n_layers}.txt "
+                         f"and b{nxt}.txt missing?")
+    try:
+        return MinMaxMLP(
+            weights=weights, biases=biases,
+            x_offset=sc["x1_step1_xoffset"], x_gain=sc["x1_step1_gain"], x_ymin=float(sc["x1_step1_ymin"][0]),
+            y_offset=sc["y1_step1_xoffset"], y_gain=sc["y1_step1_gain"], y_ymin=float(sc["y1_step1_ymin"][0]),
+            output_activation="tanh",
+        )
+    except ValueError as exc:
+        raise ValueError(f"{where}: {exc}") from exc
 
 
 def load_authors_network(directory: str | Path) -> MinMaxMLP:
@@ -182,36 +254,20 @@ def load_authors_network(directory: str | Path) -> MinMaxMLP:
 
     The directory holds whitespace-separated text files ``IW1_1.txt`` (20x17), ``b1.txt``,
     ``LW2_1.txt`` (10x20), ``b2.txt``, ``LW3_2.txt`` (3x10), ``b3.txt`` and the mapminmax settings
-    ``x1_step1_{xoffset,gain,ymin}.txt`` and ``y1_step1_{xoffset,gain,ymin}.txt``. Layer sizes are
-    read from the files, so any hidden widths load. The output layer is evaluated with tanh (REFERENCE
-    §5: the bounded output caps C_t at its training range).
+    ``x1_step1_{xoffset,gain,ymin}.txt`` and ``y1_step1_{xoffset,gain,ymin}.txt``. The number of
+    layers and their sizes are read from the files (:func:`authors_network_from_texts`). The output
+    layer is evaluated with tanh (REFERENCE §5: the bounded output caps C_t at its training range).
     """
     d = Path(directory)
     if not d.is_dir():
         raise ValueError(f"network directory {str(d)!r} does not exist")
-    arrays: dict[str, NDArray[np.float64]] = {}
-    for name in _AUTHORS_FILES:
-        path = d / f"{name}.txt"
-        if not path.is_file():
-            raise ValueError(f"network directory {str(d)!r} lacks {path.name}")
-        try:
-            arrays[name] = np.atleast_1d(np.loadtxt(path, dtype=float))
-        except ValueError as exc:
-            raise ValueError(f"{path.name}: not a numeric table ({exc})") from exc
-    as2d = {k: np.atleast_2d(arrays[k]) for k in ("IW1_1", "LW2_1", "LW3_2")}
-    try:
-        return MinMaxMLP(
-            weights=[as2d["IW1_1"], as2d["LW2_1"], as2d["LW3_2"]],
-            biases=[arrays["b1"], arrays["b2"], arrays["b3"]],
-            x_offset=arrays["x1_step1_xoffset"], x_gain=arrays["x1_step1_gain"],
-            x_ymin=float(arrays["x1_step1_ymin"].reshape(-1)[0]),
-            y_offset=arrays["y1_step1_xoffset"], y_gain=arrays["y1_step1_gain"],
-            y_ymin=float(arrays["y1_step1_ymin"].reshape(-1)[0]),
-            output_activation="tanh",
-            metadata={"source": "authors_export", "path": str(d)},
-        )
-    except ValueError as exc:
-        raise ValueError(f"network in {str(d)!r}: {exc}") from exc
+    texts: dict[str, str | bytes] = {}
+    for path in d.iterdir():
+        if path.is_file() and is_authors_network_file(path.name):
+            texts[path.name] = path.read_bytes()
+    params = authors_network_from_texts(texts, where=f"network directory {str(d)!r}")
+    params.metadata = {"source": "authors_export", "path": str(d)}
+    return params
 
 
 class NeuralCoupling:

@@ -11,7 +11,6 @@ from __future__ import annotations
 import hashlib
 import io
 import logging
-import tempfile
 import threading
 import uuid
 import zipfile
@@ -21,16 +20,13 @@ from pathlib import Path, PurePosixPath
 from typing import Any
 
 from reactive_dmp.artifacts import ModelArtifact
-from reactive_dmp.coupling import NeuralCoupling, load_authors_network
+from reactive_dmp.coupling import NeuralCoupling, authors_network_from_texts, is_authors_network_file
 
 from ..storage import ModelRecord, Storage
 from .errors import Conflict, NotFound, PayloadTooLarge
 
 log = logging.getLogger(__name__)
 
-#: The authors' exported network files (``load_authors_network``), without the ``.txt`` suffix.
-AUTHORS_NETWORK_FILES = ("IW1_1", "b1", "LW2_1", "b2", "LW3_2", "b3", "x1_step1_xoffset", "x1_step1_gain",
-                         "x1_step1_ymin", "y1_step1_xoffset", "y1_step1_gain", "y1_step1_ymin")
 MAX_ZIP_MEMBERS = 64
 
 
@@ -49,8 +45,9 @@ def _sha256_file(path: Path) -> str:
 def read_network_zip(data: bytes, *, max_total: int) -> dict[str, bytes]:
     """The authors' network files from a zip, read in memory with size limits (never extracted by name).
 
-    Only members whose base name is one of :data:`AUTHORS_NETWORK_FILES` + ``.txt`` are read; the
-    declared and the actual uncompressed sizes are both bounded by ``max_total`` in sum.
+    Only members whose base name is an authors' network file
+    (:func:`reactive_dmp.coupling.is_authors_network_file`) are read; the declared and the actual
+    uncompressed sizes are both bounded by ``max_total`` in sum.
     """
     try:
         zf = zipfile.ZipFile(io.BytesIO(data))
@@ -60,14 +57,13 @@ def read_network_zip(data: bytes, *, max_total: int) -> dict[str, bytes]:
         infos = zf.infolist()
         if len(infos) > MAX_ZIP_MEMBERS:
             raise PayloadTooLarge(f"network archive has {len(infos)} members, at most {MAX_ZIP_MEMBERS} allowed")
-        wanted = {f"{n}.txt" for n in AUTHORS_NETWORK_FILES}
         out: dict[str, bytes] = {}
         total = 0
         for info in infos:
             if info.is_dir():
                 continue
             base = PurePosixPath(info.filename.replace("\\", "/")).name
-            if base not in wanted:
+            if not is_authors_network_file(base):
                 continue
             if base in out:
                 raise ValueError(f"network archive holds {base} twice")
@@ -83,19 +79,15 @@ def read_network_zip(data: bytes, *, max_total: int) -> dict[str, bytes]:
 
 
 def network_from_files(files: dict[str, bytes]) -> NeuralCoupling:
-    """Build the coupling network from the authors' text files given as ``{file name: bytes}``.
-
-    Files are written to a private temporary folder under the fixed names of
-    :data:`AUTHORS_NETWORK_FILES` (never under a client-given path) and read by ``load_authors_network``.
-    """
+    """Build the coupling network from the authors' text files given as ``{file name: bytes}`` (parsed
+    in memory by their base names; any number of layers, see
+    :func:`reactive_dmp.coupling.authors_network_from_texts`)."""
     by_base = {PurePosixPath(k.replace("\\", "/")).name: v for k, v in files.items()}
-    missing = [f"{n}.txt" for n in AUTHORS_NETWORK_FILES if f"{n}.txt" not in by_base]
-    if missing:
-        raise ValueError(f"authors' network format needs the files {missing} (got {sorted(by_base)})")
-    with tempfile.TemporaryDirectory(prefix="rdmp-net-") as tmp:
-        for n in AUTHORS_NETWORK_FILES:
-            (Path(tmp) / f"{n}.txt").write_bytes(by_base[f"{n}.txt"])
-        params = load_authors_network(tmp)
+    network_files = {k: v for k, v in by_base.items() if is_authors_network_file(k)}
+    if not network_files:
+        raise ValueError("authors' network format needs the files IW1_1.txt, b1.txt, LW2_1.txt, b2.txt, ... and "
+                         f"x1_step1_*.txt, y1_step1_*.txt (got {sorted(by_base)})")
+    params = authors_network_from_texts(network_files, where="uploaded network")
     params.metadata = {"source": "authors_export_upload"}
     return NeuralCoupling(params)
 

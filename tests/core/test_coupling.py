@@ -71,6 +71,51 @@ def test_authors_loader_reads_other_widths(tmp_path):
         load_authors_network(tmp_path)
 
 
+def _write_authors_network(folder, widths, rng) -> None:
+    """Random weights in the authors' file layout for layer sizes 17 -> widths -> 3."""
+    sizes = [17, *widths, 3]
+    for k in range(1, len(sizes)):
+        w = rng.uniform(-1.0, 1.0, size=(sizes[k], sizes[k - 1]))
+        np.savetxt(folder / ("IW1_1.txt" if k == 1 else f"LW{k}_{k - 1}.txt"), w)
+        np.savetxt(folder / f"b{k}.txt", rng.uniform(-1.0, 1.0, size=sizes[k]))
+    for side, n in (("x", 17), ("y", 3)):
+        np.savetxt(folder / f"{side}1_step1_xoffset.txt", rng.uniform(-1.0, 0.0, size=n))
+        np.savetxt(folder / f"{side}1_step1_gain.txt", rng.uniform(0.5, 2.0, size=n))
+        (folder / f"{side}1_step1_ymin.txt").write_text("-1\n")
+
+
+@pytest.mark.parametrize("widths", [(30,), (15, 8), (20, 1), (1, 10), (12, 8, 5)])
+def test_authors_loader_reads_any_chain_of_layers(tmp_path, widths):
+    rng = np.random.default_rng(len(widths))
+    _write_authors_network(tmp_path, widths, rng)
+    net = NeuralCoupling(load_authors_network(tmp_path))
+    assert net.params.layer_sizes == [17, *widths, 3]
+    # the loaded net computes what its files say: a forward pass by hand from the same files
+    x = rng.normal(size=(4, 17))
+    a = (x - np.loadtxt(tmp_path / "x1_step1_xoffset.txt")) * np.loadtxt(tmp_path / "x1_step1_gain.txt") - 1
+    n = len(widths) + 1
+    for k in range(1, n + 1):
+        w = np.loadtxt(tmp_path / ("IW1_1.txt" if k == 1 else f"LW{k}_{k - 1}.txt"), ndmin=2)
+        a = a @ w.T + np.loadtxt(tmp_path / f"b{k}.txt", ndmin=1)
+        a = np.tanh(a) if k == n else np.maximum(a, 0)
+    expected = (a + 1) / np.loadtxt(tmp_path / "y1_step1_gain.txt") + np.loadtxt(tmp_path / "y1_step1_xoffset.txt")
+    np.testing.assert_allclose(net.predict(x), expected, rtol=1e-12, atol=1e-12)
+
+
+def test_authors_loader_names_the_file_that_breaks_the_chain(tmp_path):
+    _write_authors_network(tmp_path, (20, 10), np.random.default_rng(0))
+    np.savetxt(tmp_path / "LW4_3.txt", np.ones((3, 3)))  # a fourth layer's weights without b4
+    with pytest.raises(ValueError, match="LW4_3.txt does not fit"):
+        load_authors_network(tmp_path)
+    (tmp_path / "LW4_3.txt").unlink()
+    (tmp_path / "b2.txt").unlink()  # the chain ends at b1, so LW2_1 and LW3_2 are strays
+    with pytest.raises(ValueError, match="LW2_1.txt, LW3_2.txt, b3.txt do not fit"):
+        load_authors_network(tmp_path)
+    (tmp_path / "b1.txt").unlink()
+    with pytest.raises(ValueError, match="lacks b1.txt"):
+        load_authors_network(tmp_path)
+
+
 def test_wrong_feature_count_is_refused():
     p = MinMaxMLP.from_minmax([np.ones((3, 5))], [np.zeros(3)], np.zeros(5), np.ones(5), np.zeros(3), np.ones(3))
     with pytest.raises(ValueError, match="17 features"):

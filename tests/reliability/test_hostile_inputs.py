@@ -209,7 +209,7 @@ CASES = [
     Case("model-zip-bomb", "POST", "/models/import", up("net.zip", _zip_bomb_network), (413,), "uncompressed"),
     Case("model-zip-many-members", "POST", "/models/import", up("net.zip", _zip_many_members), (413,), "members"),
     Case("model-zip-traversal", "POST", "/models/import", up("net.zip", _zip_traversal_network), (422,),
-         "needs the files"),
+         "lacks y1_step1_ymin.txt"),
     Case("model-broken-json", "POST", "/models/import", up("m.json", b'{"format": "reactive_dmp.model/1", '),
          (422,), "not valid json"),
     # --- planning --------------------------------------------------------------------------------------

@@ -221,7 +221,7 @@ def test_import_authors_network_and_delete_rules(srv: RunningServer) -> None:
         assert r.status_code == 413, r.text
         r = c.post(f"{API}/models/import", files=[("files", ("IW1_1.txt", files["IW1_1.txt"], "text/plain")),
                                                   ("files", ("b1.txt", files["b1.txt"], "text/plain"))])
-        assert r.status_code == 422 and "LW2_1.txt" in r.json()["detail"]
+        assert r.status_code == 422 and "lacks x1_step1_xoffset.txt, x1_step1_gain.txt" in r.json()["detail"]
         r = c.post(f"{API}/models/import", files=[("files", ("m.json", b'{"format": "nope"}', "application/json"))])
         assert r.status_code == 422 and "format" in r.json()["detail"]
         # artifact round trip: download one and import it back
@@ -235,6 +235,33 @@ def test_import_authors_network_and_delete_rules(srv: RunningServer) -> None:
         assert r.status_code == 409 and "active" in r.json()["detail"]
         assert c.delete(f"{API}/models/{imported['id']}").status_code == 204
         assert c.get(f"{API}/models/{imported['id']}").status_code == 404
+
+
+def test_import_authors_network_of_other_depth(srv: RunningServer, tmp_path: Path) -> None:
+    from tests.core.test_coupling import _write_authors_network
+
+    _write_authors_network(tmp_path, (30,), np.random.default_rng(3))  # one hidden layer: no LW3_2
+    files = {p.name: p.read_bytes() for p in sorted(tmp_path.glob("*.txt"))}
+    with srv.client(headers=srv.auth) as c:
+        r = c.post(f"{API}/models/import", files=[("files", (n, b, "text/plain")) for n, b in files.items()],
+                   data={"name": "one-hidden-layer"})
+        assert r.status_code == 201, r.text
+        card = c.get(f"{API}/models/{r.json()['id']}").json()["card"]
+        assert card["architecture"]["layer_sizes"] == [17, 30, 3]
+        scene = {"start": [-0.725, 2.0015, 0.9435], "goal": [-0.0622, 2.0383, 0.9402],
+                 "obstacles": [{"kind": "sphere", "position": [-0.39, 2.02, 0.94], "radius": 0.05}]}
+        r = c.post(f"{API}/plan", json={**scene, "model_id": r.json()["id"]})
+        assert r.status_code == 200, r.text
+        assert r.json()["scenes"][0]["coupled"]["metrics"]["goal_distance"] >= 0.0
+        before = c.get(f"{API}/models").json()
+        stray = {**files, "LW3_2.txt": b"1 2 3\n"}  # a second layer's weights without b3
+        r = c.post(f"{API}/models/import", files=[("files", (n, b, "text/plain")) for n, b in stray.items()])
+        assert r.status_code == 422 and "LW3_2.txt does not fit" in r.json()["detail"], r.text
+        assert "/tmp" not in r.json()["detail"]  # no server paths in the message
+        short = {n: b for n, b in files.items() if n not in ("LW2_1.txt", "b2.txt")}
+        r = c.post(f"{API}/models/import", files=[("files", (n, b, "text/plain")) for n, b in short.items()])
+        assert r.status_code == 422 and "are LW2_1.txt and b2.txt missing?" in r.json()["detail"], r.text
+        assert c.get(f"{API}/models").json() == before
 
 
 def test_cancel_a_job(srv: RunningServer) -> None:
