@@ -229,7 +229,7 @@ class Storage:
 
     @staticmethod
     def _demo_where(shape: str | Sequence[str] | None, setting: str | Sequence[str] | None,
-                    source: str | None) -> tuple[str, list[Any]]:
+                    source: str | None, n_obstacles: int | None = None) -> tuple[str, list[Any]]:
         clauses: list[str] = []
         args: list[Any] = []
         for col, value in (("shape", shape), ("setting", setting), ("source", source)):
@@ -238,6 +238,9 @@ class Storage:
             values = [value] if isinstance(value, str) else list(value)
             clauses.append(f"{col} IN ({', '.join('?' * len(values))})")
             args.extend(values)
+        if n_obstacles is not None:
+            clauses.append("json_array_length(obstacles) = ?")
+            args.append(int(n_obstacles))
         return (" WHERE " + " AND ".join(clauses)) if clauses else "", args
 
     def list_demos(self, *, shape: str | Sequence[str] | None = None, setting: str | Sequence[str] | None = None,
@@ -247,8 +250,8 @@ class Storage:
         return [_demo(r) for r in self._query(sql, [*args, -1 if limit is None else limit, offset])]
 
     def count_demos(self, *, shape: str | Sequence[str] | None = None, setting: str | Sequence[str] | None = None,
-                    source: str | None = None) -> int:
-        where, args = self._demo_where(shape, setting, source)
+                    source: str | None = None, n_obstacles: int | None = None) -> int:
+        where, args = self._demo_where(shape, setting, source, n_obstacles)
         return int(self._query(f"SELECT COUNT(*) AS n FROM demonstrations{where}", args)[0]["n"])
 
     def get_demo(self, demo_id: int) -> tuple[DemoRecord, bytes] | None:
@@ -257,9 +260,9 @@ class Storage:
             return None
         return _demo(rows[0]), bytes(rows[0]["data"])
 
-    def demo_blobs(self, *, shape: str | Sequence[str] | None = None, setting: str | Sequence[str] | None = None
-                   ) -> list[tuple[DemoRecord, bytes]]:
-        where, args = self._demo_where(shape, setting, None)
+    def demo_blobs(self, *, shape: str | Sequence[str] | None = None, setting: str | Sequence[str] | None = None,
+                   n_obstacles: int | None = None) -> list[tuple[DemoRecord, bytes]]:
+        where, args = self._demo_where(shape, setting, None, n_obstacles)
         rows = self._query(f"SELECT {_DEMO_COLS}, data FROM demonstrations{where} ORDER BY id", args)
         return [(_demo(r), bytes(r["data"])) for r in rows]
 

@@ -69,12 +69,14 @@ def _train(db_path: str, job_id: int, params: dict[str, Any], queue: Any, cancel
     from reactive_dmp.learning import evaluate_unseen, train_from_demonstrations
     from reactive_dmp.training.lm import LMConfig
 
-    from .services.demonstrations import load_stored_demos
+    from .services.demonstrations import SHAPES, load_stored_demos
     from .storage import Storage
 
     storage = Storage(db_path, read_only=True)
     try:
         baseline, demos = load_stored_demos(storage, shapes=params.get("shapes"), settings=params.get("settings"))
+        matching = [s for s in (params.get("shapes") or SHAPES) if s != "none"]
+        n_skipped = storage.count_demos(shape=matching, setting=params.get("settings")) - len(demos)
     finally:
         storage.close()
     primitive = Primitive.from_json_dict(primitive_json) if primitive_json is not None else None
@@ -122,5 +124,6 @@ def _train(db_path: str, job_id: int, params: dict[str, Any], queue: Any, cancel
     queue.put(("progress", 0.96, {"stage": "evaluating on the 63 unseen spheres"}, []))
     unseen = evaluate_unseen(artifact)
     artifact.metrics = {**artifact.metrics, "unseen": unseen}
-    artifact.training = {**artifact.training, "job_id": job_id}
+    # demonstrations among several obstacles match the job's filter but have no per-obstacle target
+    artifact.training = {**artifact.training, "job_id": job_id, "skipped_multi_obstacle_demos": n_skipped}
     queue.put(("done", artifact.to_json_dict(), unseen))

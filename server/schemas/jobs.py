@@ -15,7 +15,10 @@ class JobCreate(BaseModel):
     model_config = {"json_schema_extra": {"examples": [{"shapes": ["sphere"], "algorithm": "nn", "seed": 0,
                                                          "activate": "if_better", "max_epochs": 50}]}}
 
-    shapes: list[str] | None = Field(default=None, description="obstacle shapes to train on (default all)")
+    shapes: list[str] | None = Field(default=None, description="obstacle shapes to train on (default all); "
+                                      "only demonstrations with one obstacle each are used (the coupling term "
+                                      "is learned per obstacle), the model card counts the others as "
+                                      "training.skipped_multi_obstacle_demos")
     settings: list[str] | None = Field(default=None, description="settings to train on (default all)")
     algorithm: Literal["nn", "nn-adam", "rai2014"] = "nn"
     seed: int = Field(default=0, ge=0, le=2**31 - 1)

@@ -237,7 +237,12 @@ class DemonstrationService:
 
 def load_stored_demos(storage: Storage, *, shapes: Sequence[str] | None = None,
                       settings: Sequence[str] | None = None) -> tuple[list[Demonstration], list[Demonstration]]:
-    """(baseline demos, obstacle demos) from the database; obstacle demos filtered by shape/setting."""
+    """(baseline demos, obstacle demos) from the database; obstacle demos filtered by shape/setting.
+
+    Only demonstrations with exactly one obstacle are obstacle demos here: the coupling term is
+    learned per obstacle (its targets are one obstacle's term), so a demonstration among several
+    obstacles has no target to learn from. It stays stored and listed.
+    """
     baseline = []
     for rec, blob in storage.demo_blobs(shape="none"):
         d = read_npz(blob, name=rec.name, validate=False)
@@ -245,7 +250,8 @@ def load_stored_demos(storage: Storage, *, shapes: Sequence[str] | None = None,
         baseline.append(d)
     obstacle_shapes = [s for s in (shapes or SHAPES) if s != "none"]
     demos = []
-    for rec, blob in storage.demo_blobs(shape=obstacle_shapes, setting=list(settings) if settings else None):
+    for rec, blob in storage.demo_blobs(shape=obstacle_shapes, setting=list(settings) if settings else None,
+                                        n_obstacles=1):
         d = read_npz(blob, name=rec.name, validate=False)
         d.setting, d.source = rec.setting, rec.source
         demos.append(d)

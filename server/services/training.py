@@ -136,10 +136,13 @@ class TrainingService:
             params.max_epochs = min(params.max_epochs or self.max_epochs_cap, self.max_epochs_cap)
         obstacle_shapes = [s for s in (params.shapes or ["sphere", "cube", "box", "cylinder", "points", "mixed"])
                            if s != "none"]
-        n_demos = self.storage.count_demos(shape=obstacle_shapes, setting=params.settings)
+        n_demos = self.storage.count_demos(shape=obstacle_shapes, setting=params.settings, n_obstacles=1)
         if n_demos == 0:
-            raise ValueError(f"no stored avoidance demonstrations match shapes={params.shapes} "
-                             f"settings={params.settings}")
+            n_several = self.storage.count_demos(shape=obstacle_shapes, setting=params.settings)
+            several = (f"; {n_several} match but have several obstacles, and the coupling term is learned from "
+                       "demonstrations with one obstacle each") if n_several else ""
+            raise ValueError(f"no stored single-obstacle avoidance demonstrations match shapes={params.shapes} "
+                             f"settings={params.settings}{several}")
         n_base = self.storage.count_demos(shape="none")
         if params.primitive == "fit" and n_base == 0:
             raise ValueError("primitive 'fit' needs stored baseline (obstacle-free) demonstrations; none are stored")

@@ -135,6 +135,37 @@ def test_upload_train_activate_plan(srv: RunningServer, synthetic) -> None:  # n
         assert len(r.json()["scenes"][0]["t"]) < len(s["t"])
 
 
+def test_demonstrations_among_several_obstacles_are_kept_but_not_trained_on(server_factory, authors_artifact_path,
+                                                                            synthetic) -> None:  # noqa: ANN001
+    import copy
+
+    from reactive_dmp.obstacles import Box
+
+    baseline, demos = synthetic
+    crowded = copy.deepcopy(demos[0])  # e.g. recorded by teleoperation in a scene with two obstacles
+    crowded.name, crowded.setting = "two-obstacles", "crowded"
+    crowded.obstacles = [crowded.obstacles[0], Box(position=np.array([0.3, 1.7, 1.3]), size=np.array([0.05] * 3))]
+    srv = server_factory(default_model=authors_artifact_path)
+    with srv.client(headers=srv.auth) as c:
+        files = [("files", (f"{d.name}.npz", npz_bytes(d), "application/octet-stream"))
+                 for d in [*baseline, *demos, crowded]]
+        r = c.post(f"{API}/demonstrations", files=files)
+        assert r.status_code == 201, r.text
+        assert r.json()["created"][-1]["shape"] == "mixed"
+        r = c.post(f"{API}/jobs", json={"shapes": ["mixed"]})
+        assert r.status_code == 422 and "several obstacles" in r.json()["detail"], r.text
+        assert c.get(f"{API}/jobs").json()["total"] == 0
+        # the default job (every shape) trains on the single-obstacle ones and says what it left out
+        r = c.post(f"{API}/jobs", json={"max_epochs": 20, "restarts": 1, "candidates": 1, "closed_loop_rounds": 0})
+        assert r.status_code == 202, r.text
+        final = wait_job(c, r.json()["id"])[-1]
+        assert final["status"] == "succeeded", final
+        card = c.get(f"{API}/models/{final['model_id']}").json()["card"]
+        assert card["training"]["skipped_multi_obstacle_demos"] == 1
+        assert card["training"]["data"]["n_demos"] == len(demos)
+        assert c.get(f"{API}/demonstrations").json()["total"] == len(baseline) + len(demos) + 1
+
+
 def test_malformed_upload_stores_nothing(srv: RunningServer, synthetic) -> None:  # noqa: ANN001
     baseline, _ = synthetic
     with srv.client(headers=srv.auth) as c:
