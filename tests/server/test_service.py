@@ -224,7 +224,7 @@ def test_limits_and_validation_messages(server_factory, authors_artifact_path) -
         r = c.post(f"{API}/jobs", json={"algorithm": "svm"})
         assert r.status_code == 422 and "algorithm" in r.json()["detail"]
         r = c.post(f"{API}/jobs", json={"shapes": ["cube"]})
-        assert r.status_code == 422 and "no stored avoidance demonstrations" in r.json()["detail"]
+        assert r.status_code == 422 and "no stored single-obstacle avoidance demonstrations" in r.json()["detail"]
         assert c.get(f"{API}/jobs/12345").status_code == 404
         assert c.get(f"{API}/demonstrations/12345").status_code == 404
         assert c.get(f"{API}/sim/state").status_code == 503
