@@ -38,16 +38,31 @@ PAPER_TABLE_III = {
 
 
 def unseen_sphere_centers(start: NDArray[np.float64], goal: NDArray[np.float64]) -> NDArray[np.float64]:
-    """(63, 3) sphere centres, world frame, in the reference order ``iy + 3*ix + 21*iz``."""
-    xs = np.linspace(start[0], goal[0], N_ALONG)
+    """(63, 3) sphere centres, world frame, in the reference order ``iy + 3*ix + 21*iz``.
+
+    REFERENCE §8 lays the grid along world x, the axis the authors' reach runs along. For a movement
+    along another axis that grid would collapse onto the midpoint, so "x" here is the world axis
+    along which start and goal differ most, and "y", "z" are the other two in order; for the
+    authors' primitive this is the reference grid itself.
+    """
+    start, goal = np.asarray(start, dtype=float), np.asarray(goal, dtype=float)
+    along = int(np.argmax(np.abs(goal - start)))
+    lateral = [k for k in range(3) if k != along]
+    xs = np.linspace(start[along], goal[along], N_ALONG)
     spacing = xs[1] - xs[0]
     xs[0] -= spacing
     xs[-1] += spacing
-    mid = 0.5 * (np.asarray(start) + np.asarray(goal))
-    ys = mid[1] + np.asarray(LATERAL_OFFSETS)
-    zs = mid[2] + np.asarray(LATERAL_OFFSETS)
-    centers = [(xs[ix], ys[iy], zs[iz]) for iz in range(3) for ix in range(N_ALONG) for iy in range(3)]
-    return np.asarray(centers)
+    mid = 0.5 * (start + goal)
+    ys = mid[lateral[0]] + np.asarray(LATERAL_OFFSETS)
+    zs = mid[lateral[1]] + np.asarray(LATERAL_OFFSETS)
+    centers = np.empty((3 * N_ALONG * 3, 3))
+    i = 0
+    for iz in range(3):
+        for ix in range(N_ALONG):
+            for iy in range(3):
+                centers[i, along], centers[i, lateral[0]], centers[i, lateral[1]] = xs[ix], ys[iy], zs[iz]
+                i += 1
+    return centers
 
 
 @dataclass

@@ -35,6 +35,24 @@ def test_sphere_grid_order(authors_primitive):
     assert len(xs) == 7 and xs.min() < authors_primitive.start[0] and xs.max() > authors_primitive.goal[0]
 
 
+@pytest.mark.parametrize("axis", [1, 2])
+def test_sphere_grid_follows_a_movement_along_another_world_axis(axis):
+    # the reference lays the grid along world x; a reach along y or z gets the same grid along its axis
+    start, goal = np.array([0.4, 0.0, 0.5]), np.array([0.4, 0.0, 0.5])
+    goal[axis] += 0.6
+    goal[(axis + 1) % 3] += 0.05  # not exactly axis-aligned
+    c = unseen_sphere_centers(start, goal)
+    along = np.unique(np.round(c[:, axis], 12))
+    assert len(along) == 7 and along.min() < start[axis] and along.max() > goal[axis]
+    for k in {0, 1, 2} - {axis}:
+        mid = 0.5 * (start[k] + goal[k])
+        np.testing.assert_allclose(np.unique(np.round(c[:, k], 12)), mid + np.array([-0.025, 0.0, 0.025]))
+    # the same grid as for the x-axis reach, with the axes relabelled
+    perm = [axis, *[k for k in range(3) if k != axis]]
+    ref = unseen_sphere_centers(start[perm], goal[perm])
+    np.testing.assert_allclose(c[:, perm], ref)
+
+
 def test_initial_matches_reference(initial):
     s = initial.summary()
     assert s["hits"] == 37
