@@ -109,6 +109,21 @@ class TrainingData:
                              f"({sorted(sizes)}); per-row obstacle points (Rai-2014 features) need one number")
         return np.stack(self.clouds)[self.demo_index]
 
+    def rai2014_features(self) -> NDArray[np.float64]:
+        """The Rai-2014 features of every row (default grid), each against its own demonstration's
+        obstacle, so the obstacles may have different numbers of points."""
+        from .training.rai2014 import rai2014_features
+
+        phi: NDArray[np.float64] | None = None
+        for k in np.unique(self.demo_index):
+            rows = np.flatnonzero(self.demo_index == k)
+            part = rai2014_features(self.p[rows], self.v[rows], self.clouds[k], self.duration[rows])
+            if phi is None:
+                phi = np.empty((self.n, *part.shape[1:]))
+            phi[rows] = part
+        assert phi is not None, "training data without rows"
+        return phi
+
 
 #: Smallest fade factor a target is divided by (:func:`fade_compensated`): far past the obstacle the
 #: fade is ~0 and dividing by it would only amplify noise; the fade there wins anyway.
@@ -567,12 +582,13 @@ def train_from_demonstrations(
                             demo_index=data.demo_index[keep])
     summary = {**_data_summary(baseline_demos, demos, data), "row_stride": row_stride}
     if algorithm == "rai2014":
-        from .training.rai2014 import fit_rai2014
+        from .training.rai2014 import fit_rai2014_features
 
         if callable(progress):
             progress(0.0, {"stage": "fitting rai2014"})
-        model = fit_rai2014(data.p, data.v, data.obstacle_points, data.duration, data.targets)
-        pred = model.coupling_term(data.p, data.v, data.obstacle_points, data.duration)
+        phi = data.rai2014_features()
+        model = fit_rai2014_features(phi, data.targets)
+        pred = model.predict_features(phi)
         from .metrics import nmse
 
         metrics = {"nmse_train": nmse(pred, data.targets).tolist()}

@@ -338,23 +338,42 @@ def fit_rai2014(
     Raises:
         ValueError: bad shapes, non-finite values or fewer than 10 samples.
     """
+    p_, v_, o_, t_ = _check_state(p, v, obstacle_points, duration)
+    b_grid, k_grid, k3_grid = _grid(betas, ks, k3s)
+    phi = rai2014_features(p_, v_, o_, t_, betas=b_grid, ks=k_grid, k3s=k3_grid)
+    return fit_rai2014_features(phi, Ct_target, betas=b_grid, ks=k_grid, k3s=k3_grid, test_fraction=test_fraction,
+                                seed=seed, max_condition=max_condition, threshold_lambda=threshold_lambda,
+                                min_relative_rms=min_relative_rms)
+
+
+def fit_rai2014_features(
+    phi: ArrayLike, Ct_target: ArrayLike, *, betas: ArrayLike | None = None, ks: ArrayLike | None = None,
+    k3s: ArrayLike | None = None, test_fraction: float = 0.0, seed: int = 0, max_condition: float = 100.0,
+    threshold_lambda: float = 1e3, min_relative_rms: float = 1e-3,
+) -> Rai2014Coupling:
+    """:func:`fit_rai2014` on features already computed by :func:`rai2014_features` with the grid
+    ``betas``, ``ks``, ``k3s`` (e.g. per obstacle, when the obstacles have different numbers of points)."""
     from sklearn.exceptions import ConvergenceWarning
     from sklearn.linear_model import ARDRegression
 
-    p_, v_, o_, t_ = _check_state(p, v, obstacle_points, duration)
+    phi = np.asarray(phi, dtype=float)
+    b_grid, k_grid, k3_grid = _grid(betas, ks, k3s)
+    n_features = b_grid.size * k_grid.size + k3_grid.size
+    if phi.ndim != 3 or phi.shape[1:] != (n_features, N_AXES):
+        raise ValueError(f"features must have shape (B, {n_features}, 3) for this grid, got {phi.shape}")
+    if not np.all(np.isfinite(phi)):
+        raise ValueError("features contain non-finite values")
     y = np.asarray(Ct_target, dtype=float)
-    if y.shape != (p_.shape[0], N_AXES):
-        raise ValueError(f"Ct_target must have shape ({p_.shape[0]}, 3), got {y.shape}")
+    if y.shape != (phi.shape[0], N_AXES):
+        raise ValueError(f"Ct_target must have shape ({phi.shape[0]}, 3), got {y.shape}")
     if not np.all(np.isfinite(y)):
         raise ValueError("Ct_target contains non-finite values")
-    if p_.shape[0] < MIN_SAMPLES:
-        raise ValueError(f"need at least {MIN_SAMPLES} samples to fit, got {p_.shape[0]}")
+    if phi.shape[0] < MIN_SAMPLES:
+        raise ValueError(f"need at least {MIN_SAMPLES} samples to fit, got {phi.shape[0]}")
     if not 0.0 <= test_fraction < 1.0:
         raise ValueError(f"test_fraction must lie in [0, 1), got {test_fraction}")
     if not 0.0 <= min_relative_rms < 1.0:
         raise ValueError(f"min_relative_rms must lie in [0, 1), got {min_relative_rms}")
-    b_grid, k_grid, k3_grid = _grid(betas, ks, k3s)
-    phi = rai2014_features(p_, v_, o_, t_, betas=b_grid, ks=k_grid, k3s=k3_grid)
     n = phi.shape[0]
     if test_fraction > 0:
         tr, te = split_indices(n, (1.0 - test_fraction, test_fraction), np.random.default_rng([seed, 2014]))

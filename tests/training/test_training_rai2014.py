@@ -205,3 +205,27 @@ def test_pruning_does_not_follow_rounding_noise(shape: str) -> None:
         for k in range(5):
             noisy = z * (1.0 + 1e-15 * np.random.default_rng(k).standard_normal(z.shape))
             np.testing.assert_array_equal(prune_columns(noisy)[0], kept)
+
+
+def test_training_data_features_per_obstacle_allow_different_point_counts() -> None:
+    """Rai-2014 averages over an obstacle's points (REFERENCE §7), so obstacles described by different
+    numbers of points train together; with equal counts the per-obstacle features are the stacked ones."""
+    from reactive_dmp.demos.synthetic import generate_baseline, generate_setting
+    from reactive_dmp.learning import baseline_primitive, train_from_demonstrations, training_data
+
+    prim = baseline_primitive(generate_baseline(seed=0, n_demos=3))
+    spheres = generate_setting("sphere", 0, seed=0, n_demos=2)
+    cylinders = generate_setting("cylinder", 0, seed=0, n_demos=2)
+    assert len(spheres[0].obstacles[0].points()) != len(cylinders[0].obstacles[0].points())
+    same = training_data(prim, spheres)
+    np.testing.assert_array_equal(same.rai2014_features(),
+                                  rai2014_features(same.p, same.v, same.obstacle_points, same.duration))
+    mixed = training_data(prim, spheres + cylinders)
+    with pytest.raises(ValueError, match="different numbers of points"):
+        mixed.obstacle_points  # noqa: B018 - the stacked form cannot exist
+    phi = mixed.rai2014_features()
+    rows = mixed.demo_index == mixed.demo_index.max()  # the last cylinder demo's rows, alone
+    np.testing.assert_array_equal(phi[rows], rai2014_features(mixed.p[rows], mixed.v[rows],
+                                                              mixed.clouds[-1], mixed.duration[rows]))
+    art = train_from_demonstrations([], spheres + cylinders, algorithm="rai2014", primitive=prim)
+    assert art.kind == "rai2014" and np.all(np.isfinite(art.metrics["nmse_train"]))
