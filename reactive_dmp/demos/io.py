@@ -530,8 +530,9 @@ def _sniff(data: bytes, name: str) -> Format:
         return "json"
     first = next((ln for ln in data.decode("utf-8", "replace").splitlines() if ln.strip()
                   and not ln.lstrip().startswith("#")), "")
-    return "csv" if re.search(r"[A-Za-z_]", first.replace("e-", "").replace("e+", "").replace("nan", "")
-                              .replace("inf", "")) else "reference"
+    # a header has letters; numbers may too (1.5E-03, nan, inf), so those are removed first
+    numberless = re.sub(r"(?<=[0-9.])[eE][-+]?(?=[0-9])|nan|inf", "", first, flags=re.IGNORECASE)
+    return "csv" if re.search(r"[A-Za-z_]", numberless) else "reference"
 
 
 def load_demonstration(src: Source, format: Format | None = None, *, name: str | None = None,

@@ -63,6 +63,16 @@ def test_round_trip_through_every_format(tmp_path, demo, suffix, tol, keeps_obst
     _same(demo, sniffed, tol, obstacles=keeps_obstacles)
 
 
+@pytest.mark.parametrize("fmt", ["%.6e", "%.6E", "%.9g", "%.4f"])
+def test_reference_layout_without_a_name_is_recognised_in_any_number_format(demo, fmt) -> None:
+    raw = np.column_stack([demo.t, demo.positions, demo.velocities, demo.accelerations])
+    buf = io.StringIO()
+    np.savetxt(buf, raw, fmt=fmt)
+    back = load_demonstration(buf.getvalue().encode(), obstacles=demo.obstacles)  # no file name to go by
+    np.testing.assert_allclose(back.positions, demo.positions, atol=1e-4)
+    np.testing.assert_allclose(back.velocities, demo.velocities, atol=1e-3)  # the 10-column layout's own
+
+
 def test_npz_and_json_are_exact(tmp_path, demo) -> None:
     buf = io.BytesIO()
     write_npz(demo, buf)
