@@ -173,12 +173,18 @@ class Primitive:
             raise ValueError(f"invalid primitive description: {exc}") from exc
 
 
+#: Largest entry-wise difference (rotation, m) allowed between a stored local-frame transform and the
+#: frame rebuilt from start and goal (the authors' files agree to ~1e-15; text rounding stays far below).
+FRAME_TOLERANCE = 1e-6
+
+
 def load_authors_primitive(directory: str | Path) -> Primitive:
     """Load a primitive in the authors' ``learned_prims_params/position/primK/`` layout.
 
     Files (whitespace-separated text): ``w`` (3 x K), ``tau`` (s), ``start_global``, ``goal_global``
     (m, world), ``canonical_sys_order``, ``ctraj_local_coordinate_frame_selection`` (0 none, 1 the
-    reference blend, 2 the paper's rule).
+    reference blend, 2 the paper's rule). The local frame follows from start, goal and that rule;
+    ``T_local_to_global_H`` / ``T_global_to_local_H``, where present, must agree with it.
     """
     d = Path(directory)
     if not d.is_dir():
@@ -201,8 +207,25 @@ def load_authors_primitive(directory: str | Path) -> Primitive:
     if sel not in rules:
         raise ValueError(f"unsupported local frame selection {sel} (supported: {sorted(rules)})")
     cfg = DMPConfig(n_basis=w.shape[1], canonical_order=order)  # type: ignore[arg-type]
-    return Primitive(weights=w, duration=float(read("tau")[0]), start=read("start_global"),
+    prim = Primitive(weights=w, duration=float(read("tau")[0]), start=read("start_global"),
                      goal=read("goal_global"), frame_rule=rules[sel], config=cfg)
+    # w lives in the local frame; the frame is rebuilt from start and goal by the selection rule, so a
+    # stored transform that says otherwise means w would be read in the wrong frame
+    frame = prim.frame
+    h_l2g = np.eye(4)
+    h_l2g[:3, :3], h_l2g[:3, 3] = frame.rotation, frame.origin
+    for name, expected in (("T_local_to_global_H", h_l2g), ("T_global_to_local_H", np.linalg.inv(h_l2g))):
+        if not (d / name).is_file():
+            continue
+        stored = read(name)
+        if stored.shape != (4, 4):
+            raise ValueError(f"{name}: expected a 4 x 4 matrix, got shape {stored.shape}")
+        err = float(np.abs(stored - expected).max())
+        if not err <= FRAME_TOLERANCE:
+            raise ValueError(f"{name} differs from the local frame that ctraj_local_coordinate_frame_selection={sel} "
+                             f"gives for start_global and goal_global (by up to {err:.3g}); the weights w would "
+                             "be used in another frame than they were learned in")
+    return prim
 
 
 # --- fitting ------------------------------------------------------------------------------------------

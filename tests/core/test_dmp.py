@@ -151,3 +151,23 @@ def test_forcing_sequences_are_cached_by_their_exact_arguments(monkeypatch):
     assert np.array_equal(forcing_sequence(cfg, weights, 1.5, cfg.dt, 451), f) and len(calls) == 4
     x, v, _ = simulate(cfg, 451, cfg.dt, float(dmp_module.tau_reciprocal(1.5)), np.zeros(3), np.zeros(3))
     np.testing.assert_array_equal(f, dmp_module._phase_weights(cfg, x, v) @ weights.T)
+
+
+def test_authors_primitive_with_a_stored_frame_that_disagrees_is_refused(tmp_path):
+    import shutil
+
+    from reactive_dmp.dmp import load_authors_primitive
+    from tests.conftest import AUTHORS_PRIMITIVE_DIR
+
+    folder = tmp_path / "prim"
+    shutil.copytree(AUTHORS_PRIMITIVE_DIR, folder)  # a scratch copy under pytest's tmp_path only
+    load_authors_primitive(folder)  # the authors' own transform agrees with the rebuilt frame
+    h = np.loadtxt(folder / "T_local_to_global_H")
+    turn = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])  # 90 degrees about local x
+    h[:3, :3] = h[:3, :3] @ turn
+    np.savetxt(folder / "T_local_to_global_H", h)
+    with pytest.raises(ValueError, match="T_local_to_global_H differs from the local frame"):
+        load_authors_primitive(folder)
+    (folder / "T_local_to_global_H").unlink()  # without transforms the rule alone decides
+    (folder / "T_global_to_local_H").unlink()
+    assert load_authors_primitive(folder).frame_rule == "reference"
