@@ -16,7 +16,10 @@
      warm time (a small numpy call: 0.9 us warm, 3 us after a 50 us sleep, 19 us after 3 ms).
 
 Scene: the Barrett WAM (or ``--robot panda``), the authors' primitive and cylinder network, unseen
-setting 25 (sphere on the path); the movement is restarted whenever it finishes.
+setting 25 (sphere on the path); the movement is restarted whenever it finishes. Section 1 also runs
+the same sphere given as a cloud of 2000 surface points (``cloud2000``), a measured obstacle of the
+size the API accepts: the sampled clearance is what the loop used for every point cloud before the
+exact path took them as zero-radius balls.
 
 Run: ``.venv/bin/python bench/bench_loop.py [--seconds 10] [--rates 300 1000] [--profile]``, or through
 the suite: ``python -m bench --only loop`` (:func:`run` returns the figures, :data:`TARGETS` the goals).
@@ -41,8 +44,26 @@ PRIMITIVE_DIR = DATA / "learned_prims_params" / "position" / "prim1"
 NETWORK_DIR = DATA / "data_multi_demo_vicon_static" / "trained_NN_params" / "cyl_multi_settings"
 
 
-def _make(robot_name: str, **cfg):  # noqa: ANN003, ANN202
-    from reactive_dmp.control import ControlLoop, LoopConfig, ObstacleTracker, scene_obstacles
+CLOUD_POINTS = 2000
+
+
+def _scene(primitive, scene: str) -> dict:  # noqa: ANN001
+    """``unseen:25``, or ``cloud2000``: that sphere as 2000 points spread evenly over its surface."""
+    from reactive_dmp.control import scene_obstacles
+    from reactive_dmp.obstacles import PointCloud
+
+    obstacles = scene_obstacles("unseen:25", primitive)
+    if scene == "unseen:25":
+        return obstacles
+    (key, sphere), = obstacles.items()
+    k = np.arange(CLOUD_POINTS) + 0.5
+    polar, azimuth = np.arccos(1 - 2 * k / CLOUD_POINTS), np.pi * (1 + 5 ** 0.5) * k  # a Fibonacci sphere
+    unit = np.column_stack([np.sin(polar) * np.cos(azimuth), np.sin(polar) * np.sin(azimuth), np.cos(polar)])
+    return {key: PointCloud(sphere.position + sphere.radius * unit)}
+
+
+def _make(robot_name: str, scene: str = "unseen:25", **cfg):  # noqa: ANN003, ANN202
+    from reactive_dmp.control import ControlLoop, LoopConfig, ObstacleTracker
     from reactive_dmp.coupling import NeuralCoupling, load_authors_network
     from reactive_dmp.dmp import load_authors_primitive
     from reactive_dmp.robot import RobotModel
@@ -50,7 +71,7 @@ def _make(robot_name: str, **cfg):  # noqa: ANN003, ANN202
     primitive = load_authors_primitive(PRIMITIVE_DIR)
     net = NeuralCoupling(load_authors_network(NETWORK_DIR))
     robot = RobotModel.wam() if robot_name == "wam" else RobotModel.panda()
-    tracker = ObstacleTracker(obstacles=scene_obstacles("unseen:25", primitive))
+    tracker = ObstacleTracker(obstacles=_scene(primitive, scene))
     loop = ControlLoop(robot, primitive, model=net, tracker=tracker, config=LoopConfig(**cfg))
     loop.run()
     return loop
@@ -69,8 +90,8 @@ def _header() -> None:
         pass
 
 
-def _sim_ticks(robot: str, fast: bool, seconds: float, profile: bool) -> np.ndarray:
-    loop = _make(robot, fast=fast, history=int(seconds * 300) + 8)
+def _sim_ticks(robot: str, fast: bool, seconds: float, profile: bool, scene: str = "unseen:25") -> np.ndarray:
+    loop = _make(robot, scene, fast=fast, history=int(seconds * 300) + 8)
     loop.run_for(0.2)  # warm-up
     if profile:
         import cProfile
@@ -100,7 +121,7 @@ REALTIME_CONFIGS: dict[str, dict] = {
 
 
 def _realtime(robot: str, rate: float, seconds: float, config: str = "shared") -> dict:
-    loop = _make(robot, rate_hz=rate, history=int(seconds * rate) + 8, **REALTIME_CONFIGS[config])
+    loop = _make(robot, rate_hz=rate, history=int(seconds * rate) + 8, **REALTIME_CONFIGS[config])  # unseen:25
     t_end = time.monotonic() + seconds
     while time.monotonic() < t_end - 1e-3:
         loop.run_for(min(1.0, t_end - time.monotonic()), realtime=True)
@@ -121,10 +142,11 @@ def run(quick: bool = False, seconds: float = 10.0, sim_seconds: float = 5.0,
     if quick:
         seconds, sim_seconds = 1.0, 0.5
     figures: dict[str, float] = {}
-    for fast, tag in ((False, "sampled"), (True, "exact")):
-        d = _sim_ticks(robot, fast, sim_seconds, False)
-        figures[f"sim_tick_{tag}_clearance_median_us"] = 1e6 * float(np.median(d))
-        figures[f"sim_tick_{tag}_clearance_p99_us"] = 1e6 * float(np.percentile(d, 99))
+    for scene, suffix in (("unseen:25", ""), ("cloud2000", "_cloud2000")):
+        for fast, tag in ((False, "sampled"), (True, "exact")):
+            d = _sim_ticks(robot, fast, sim_seconds, False, scene)
+            figures[f"sim_tick_{tag}_clearance{suffix}_median_us"] = 1e6 * float(np.median(d))
+            figures[f"sim_tick_{tag}_clearance{suffix}_p99_us"] = 1e6 * float(np.percentile(d, 99))
     for config in REALTIME_CONFIGS:
         for rate in rates:
             _realtime_figures(figures, config, rate, _realtime(robot, rate, seconds, config))
@@ -154,11 +176,12 @@ def main(argv: list[str] | None = None) -> int:
         for options in REALTIME_CONFIGS.values():
             options["prewarm"] = False
     _header()
-    print(f"\n1) tick cost, simulated time, {args.sim_seconds:g} s at 300 Hz, {args.robot}, unseen:25")
-    for fast, label in ((False, "sampled arm clearance (fast=False)"), (True, "exact sphere clearance (fast=True)")):
-        d = _sim_ticks(args.robot, fast, args.sim_seconds, args.profile)
-        print(f"   {label}  median {1e6 * np.median(d):6.1f} us   p99 {1e6 * np.percentile(d, 99):7.1f} us"
-              f"   mean {1e6 * d.mean():6.1f} us   ({d.size} ticks)")
+    for scene in ("unseen:25", "cloud2000"):
+        print(f"\n1) tick cost, simulated time, {args.sim_seconds:g} s at 300 Hz, {args.robot}, {scene}")
+        for fast, label in ((False, "sampled arm clearance (fast=False)"), (True, "exact ball clearance (fast=True)")):
+            d = _sim_ticks(args.robot, fast, args.sim_seconds, args.profile, scene)
+            print(f"   {label}  median {1e6 * np.median(d):6.1f} us   p99 {1e6 * np.percentile(d, 99):7.1f} us"
+                  f"   mean {1e6 * d.mean():6.1f} us   ({d.size} ticks)")
     print(f"\n2) real time, {args.seconds:g} s per rate and configuration (monotonic clock)")
     for config, rate in ((c, r) for c in REALTIME_CONFIGS for r in args.rates):
         s = _realtime(args.robot, rate, args.seconds, config)

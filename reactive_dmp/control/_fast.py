@@ -3,7 +3,8 @@
 The DMP, features, network and post-processing have their one-step path in the library
 (``DMPController.advance`` / ``coupling``). What is here is specific to the tick: the capsule segments
 from one forward-kinematics pass, the command clamp, and the exact capsule-to-sphere distance used
-when every obstacle is a sphere (``robot.clearance.min_clearance`` samples the segments for any shape);
+when every obstacle is a sphere or a point cloud (``robot.clearance.min_clearance`` samples the
+segments for any shape);
 ``tests/control/test_fastpath.py`` checks it against that function, and ``LoopConfig(fast=False)``
 runs the loop on the sampled path.
 """
@@ -16,18 +17,26 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .._jit import jit
-from ..obstacles import Sphere
+from ..obstacles import PointCloud, Sphere
 from ..robot._kinematics import ChainTables, forward_kinematics
 
 
-def sphere_params(obstacles: list[object]) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
-    """``(centres (K, 3), radii (K,))`` if every obstacle is a ``Sphere`` (world, m), else ``None``."""
-    if not all(type(o) is Sphere for o in obstacles):
+def ball_params(obstacles: list[object]) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+    """``(centres (K, 3), radii (K,))`` if every obstacle is a ``Sphere`` or a ``PointCloud`` (world,
+    m), else ``None``. A cloud's points are balls of radius 0: its distance is that to the nearest
+    point (``PointCloud.signed_distance``), so the exact capsule-to-sphere distance covers it too."""
+    if not all(type(o) in (Sphere, PointCloud) for o in obstacles):
         return None
-    if not obstacles:
-        return np.zeros((0, 3)), np.zeros(0)
-    return (np.array([o.position for o in obstacles], dtype=float),  # type: ignore[attr-defined]
-            np.array([o.radius for o in obstacles], dtype=float))  # type: ignore[attr-defined]
+    centres, radii = [np.zeros((0, 3))], [np.zeros(0)]
+    for o in obstacles:
+        if type(o) is Sphere:
+            centres.append(np.asarray(o.position, dtype=float)[None, :])  # type: ignore[attr-defined]
+            radii.append(np.array([o.radius], dtype=float))  # type: ignore[attr-defined]
+        else:
+            cloud = np.asarray(o.cloud, dtype=float)  # type: ignore[attr-defined]
+            centres.append(cloud)
+            radii.append(np.zeros(len(cloud)))
+    return np.ascontiguousarray(np.concatenate(centres)), np.concatenate(radii)
 
 
 class CapsuleKinematics:

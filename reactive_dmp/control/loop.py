@@ -53,7 +53,7 @@ from ..planning import DMPController, NonFiniteCoupling, warm_up_kernels
 from ..postprocess import PostProcessing
 from ..robot import DLSIK, IKConfig, RobotModel
 from ..robot.clearance import min_clearance
-from ._fast import CapsuleKinematics, clamp_command, sphere_params
+from ._fast import CapsuleKinematics, ball_params, clamp_command
 from .tracker import ObstacleEstimate, ObstacleTracker
 
 __all__ = ["ControlLoop", "LoopConfig", "LoopSnapshot", "LoopStatus", "MovementStats", "TickStats"]
@@ -361,8 +361,8 @@ class ControlLoop:
         self._true_version = -1
         self._true: Mapping[str, Obstacle] = MappingProxyType({})
         self._true_list: list[Obstacle] = []
-        self._spheres: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
-        self._sphere_list: list[tuple[list[float], float]] = []
+        # the true obstacles as balls (spheres, point clouds' points) for the exact fast path, or None
+        self._balls: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
         self._arm_clear, self._arm_link = math.inf, ""
         self._ee_clear = math.inf
         self._track_err = 0.0
@@ -750,8 +750,8 @@ class ControlLoop:
         sleep the caches are cold (on a VM each call then costs several times its warm time), and this
         runs in the spin window before the release instead of in the tick. Pure calls only."""
         q = self._q_cmd
-        if self._spheres is not None and self._spheres[0].shape[0]:
-            self._kin.sphere_clearances(q, *self._spheres)  # what _measure calls with spheres
+        if self._balls is not None and self._balls[0].shape[0]:
+            self._kin.sphere_clearances(q, *self._balls)  # what _measure calls with balls
         else:
             self._kin.ee_position(q)
         self.controller.coupling()
@@ -792,9 +792,7 @@ class ControlLoop:
         version, true = self.tracker.true_state()
         self._true_version, self._true = version, MappingProxyType(true)
         self._true_list = list(true.values())
-        self._spheres = sphere_params(self._true_list)
-        self._sphere_list = [] if self._spheres is None else \
-            list(zip(self._spheres[0].tolist(), self._spheres[1].tolist(), strict=True))
+        self._balls = ball_params(self._true_list)
 
     def _track(self) -> tuple[str | None, NDArray[np.float64] | None]:
         """Coupling -> DMP -> IK; returns (fault reason, joint candidate)."""
@@ -879,9 +877,9 @@ class ControlLoop:
         model = self._pin_model
         obstacles = self._true_list
         arm_due = obstacles and (self._tick_count % self.config.arm_clearance_every == 0)
-        fast_arm = arm_due and self._fast and self._spheres is not None
-        if fast_arm:  # ee position, ee and whole-arm clearance to the spheres, in one pass
-            ee, ee_clear, arm_clear, k = self._kin.sphere_clearances(q, *self._spheres)  # type: ignore[misc]
+        fast_arm = arm_due and self._fast and self._balls is not None
+        if fast_arm:  # ee position, ee and whole-arm clearance to the balls, in one pass
+            ee, ee_clear, arm_clear, k = self._kin.sphere_clearances(q, *self._balls)  # type: ignore[misc]
         else:
             ee = self._kin.ee_position(q)
         self._ee = ee
@@ -894,15 +892,16 @@ class ControlLoop:
             pin.framesForwardKinematics(model, self._cmd_data, self._q_cmd)
             c = self._cmd_data.oMf[self._ee_id].translation.tolist()
             self._cmd_err = math.dist(c, r)
-        spheres = self._spheres
+        balls = self._balls
         if not obstacles:
             self._ee_clear, self._arm_clear, self._arm_link = math.inf, math.inf, ""
             return
         if fast_arm:
             self._ee_clear, self._arm_clear, self._arm_link = ee_clear, arm_clear, self._kin.names[k]
             return
-        if spheres is not None:
-            self._ee_clear = min(math.dist(ee, c) - r for c, r in self._sphere_list)
+        if balls is not None:
+            centres, radii = balls
+            self._ee_clear = float(np.min(np.linalg.norm(centres - np.asarray(ee), axis=1) - radii))
         else:
             p = np.array(ee)
             self._ee_clear = min(float(o.signed_distance(p)) for o in obstacles)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from reactive_dmp.control._fast import capsule_sphere_clearance, sphere_params
+from reactive_dmp.control._fast import ball_params, capsule_sphere_clearance
 from reactive_dmp.obstacles import Sphere
 from reactive_dmp.robot import min_clearance
 
@@ -15,12 +15,12 @@ def test_capsule_sphere_clearance_matches_sampled_clearance(wam):
         q = wam.random_configuration(rng)
         spheres = [Sphere(position=rng.uniform([-1, 1, 0.5], [0, 2.5, 1.5]), radius=0.05) for _ in range(2)]
         a, b = wam.capsule_segments(q)
-        exact, k = capsule_sphere_clearance(a, b, wam.capsule_radii, *sphere_params(spheres))
+        exact, k = capsule_sphere_clearance(a, b, wam.capsule_radii, *ball_params(spheres))
         sampled, link = min_clearance(wam, q, spheres, spacing=0.002)
         assert exact <= sampled + 1e-12 and sampled - exact < 1e-3
         if sampled - exact < 1e-4:
             assert wam.capsule_names[k] == link
-    assert sphere_params([]) is not None and sphere_params([object()]) is None
+    assert ball_params([]) is not None and ball_params([object()]) is None
 
 
 def _compiled_and_fallback(robot):  # noqa: ANN001, ANN202
@@ -58,7 +58,7 @@ def test_one_pass_sphere_clearances_match_the_separate_steps(wam, panda):
             q = robot.random_configuration(rng)
             spheres = [Sphere(position=rng.uniform([-1, 1, 0.5], [0, 2.5, 1.5]), radius=rng.uniform(0.02, 0.1))
                        for _ in range(int(rng.integers(1, 4)))]
-            centres, radii = sphere_params(spheres)
+            centres, radii = ball_params(spheres)
             ee_ref = robot.ee_position(q)
             a, b = robot.capsule_segments(q)
             arm_ref, k_ref = capsule_sphere_clearance(a, b, kin.radii, centres, radii)
@@ -67,3 +67,22 @@ def test_one_pass_sphere_clearances_match_the_separate_steps(wam, panda):
                 ee, ee_clear, arm, idx = k.sphere_clearances(q, centres, radii)
                 np.testing.assert_allclose(ee, ee_ref, atol=1e-12)
                 assert abs(ee_clear - ee_clear_ref) < 1e-9 and abs(arm - arm_ref) < 1e-12 and idx == k_ref
+
+
+def test_point_clouds_take_the_exact_path_as_zero_radius_balls(wam):
+    """A point cloud's distance is that to its nearest point, so its points are balls of radius 0: the
+    exact capsule distance to them agrees with the library's sampled clearance, mixed with spheres too."""
+    from reactive_dmp.obstacles import Box, PointCloud
+
+    rng = np.random.default_rng(7)
+    for _ in range(10):
+        q = wam.random_configuration(rng)
+        cloud = PointCloud(rng.uniform([-1, 1, 0.5], [0, 2.5, 1.5], size=(500, 3)))
+        obstacles = [cloud, Sphere(position=rng.uniform([-1, 1, 0.5], [0, 2.5, 1.5]), radius=0.05)]
+        centres, radii = ball_params(obstacles)
+        assert centres.shape == (501, 3) and np.count_nonzero(radii) == 1
+        a, b = wam.capsule_segments(q)
+        exact, k = capsule_sphere_clearance(a, b, wam.capsule_radii, centres, radii)
+        sampled, link = min_clearance(wam, q, obstacles, spacing=0.002)
+        assert exact <= sampled + 1e-12 and sampled - exact < 1e-3
+    assert ball_params([cloud, Box(position=np.zeros(3), size=np.ones(3) * 0.1)]) is None
