@@ -265,7 +265,7 @@ def real_samples(data_dir: Path | None, cfg: ExperimentConfig) -> dict[str, Any]
     from ..coupling import load_authors_network
     from ..training.nn import train_coupling_network
 
-    x, y = np.loadtxt(x_path), np.loadtxt(y_path)
+    x, y = np.loadtxt(x_path, ndmin=2), np.loadtxt(y_path, ndmin=2)  # one row stays a (1, 17) table
     # Only the trainer's own options apply: these are bare feature/target rows, no demonstrations.
     trainer_keys = ("max_epochs", "restarts", "hidden", "algorithm", "num_threads", "nmse_threshold")
     result = train_coupling_network(x, y, seed=cfg.seed, **{k: v for k, v in cfg.train_options.items()

@@ -78,3 +78,14 @@ def test_score_unrolls_measures_the_virtual_sphere(authors_primitive):
 def test_unknown_experiment_is_refused(tmp_path):
     with pytest.raises(ValueError, match="per-setting"):
         run_experiments("everything", tmp_path)
+
+
+def test_real_samples_with_a_single_row_are_refused_by_count(tmp_path) -> None:  # noqa: ANN001
+    from reactive_dmp.experiments.paper import real_samples
+
+    folder = tmp_path / "static_obs" / "neural_nets" / "pmnn" / "unroll_test_dataset"
+    folder.mkdir(parents=True)
+    np.savetxt(folder / "subsampled_test_unroll_prim_1_X_raw_obs_avoid.txt", np.ones((1, 17)))
+    np.savetxt(folder / "subsampled_test_unroll_prim_1_Ct_target_obs_avoid.txt", np.ones((1, 3)))
+    with pytest.raises(ValueError, match="need at least .* samples to train, got 1"):
+        real_samples(tmp_path, ExperimentConfig())
