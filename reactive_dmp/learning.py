@@ -393,6 +393,68 @@ def closed_loop_rows(primitive: Primitive, demos: Sequence[Demonstration], data:
     return np.concatenate(xs), np.concatenate(ys)
 
 
+#: :func:`far_obstacle_rows`: nearest obstacle point to the straight start-goal segment, m. The
+#: demonstrator detours only where its keep-out (a few cm of margin) meets the path; its own "far"
+#: settings lie 0.3-0.4 m off it.
+FAR_MIN_DISTANCE = 0.25
+FAR_MAX_DISTANCE = 2.0
+
+
+def far_obstacle_rows(primitive: Primitive, data: TrainingData, *, scenes: int, seed: int = 0, stride: int = 1,
+                      min_distance: float = FAR_MIN_DISTANCE, max_distance: float = FAR_MAX_DISTANCE
+                      ) -> tuple[NDArray, NDArray]:
+    """Rows that teach "an obstacle far from the path needs no coupling term" (target C_t = 0).
+
+    A demonstrator who reaches past a far obstacle moves as without it, so the coupling term there is
+    zero; a net that saw only a few far settings extrapolates instead (a ReLU net linearly, up to its
+    bounded output) and bends the path for an obstacle metres away. Each of ``scenes`` scenes takes
+    one training obstacle (its points, local frame) and one demonstrated duration at random, moves the
+    obstacle so that its nearest point lies ``min_distance``..``max_distance`` (log-uniform) from the
+    start-goal segment, in a random direction around it and anywhere from 20 % before the start to
+    20 % past the goal, and unrolls the primitive without coupling; its states (every ``stride``-th,
+    the one-step shift as everywhere) are labelled 0. Seeded by ``seed``.
+    """
+    from .planning import rollout
+
+    n = int(scenes)
+    if n <= 0:
+        return np.empty((0, data.features.shape[1])), np.empty((0, data.targets.shape[1]))
+    if not 0 < min_distance < max_distance:
+        raise ValueError(f"need 0 < min_distance < max_distance, got {min_distance}, {max_distance}")
+    rng = np.random.default_rng([seed, 7])
+    frame = primitive.frame
+    length = float(np.linalg.norm(frame.points_to_local(primitive.goal)))
+    durations = np.unique(data.duration)
+    clouds, taus = [], []
+    for _ in range(n):
+        cloud = data.clouds[int(rng.integers(len(data.clouds)))]
+        cloud = cloud - cloud.mean(axis=0)
+        angle = rng.uniform(0.0, 2.0 * np.pi)
+        direction = np.array([0.0, np.cos(angle), np.sin(angle)])
+        along = rng.uniform(-0.2, 1.2) * length
+        gap = float(np.exp(rng.uniform(np.log(min_distance), np.log(max_distance))))
+        placed = cloud + np.array([along, 0.0, 0.0])
+        # push out along ``direction`` until the nearest point is ``gap`` from the segment [0, L] on local x
+        for _ in range(3):
+            near = np.clip(placed[:, 0], 0.0, length)
+            d = np.linalg.norm(placed - np.column_stack([near, np.zeros((len(placed), 2))]), axis=1).min()
+            placed = placed + direction * (gap - d)
+        clouds.append(frame.points_to_world(placed))
+        taus.append(float(durations[int(rng.integers(durations.size))]))
+    tau = np.array(taus)
+    ro = rollout(primitive, starts=np.broadcast_to(primitive.start, (n, 3)),
+                 goals=np.broadcast_to(primitive.goal, (n, 3)), durations=tau)
+    xs = []
+    for k in range(n):
+        m = int(ro.n_steps[k])
+        p = frame.points_to_local(ro.positions[k, :m])
+        v = frame.vectors_to_local(ro.velocities[k, :m])
+        take = slice(0, m - 1, int(stride))
+        xs.append(obstacle_features(p[:-1][take], v[:-1][take], frame.points_to_local(clouds[k]), tau[k]))
+    x = np.concatenate(xs)
+    return x, np.zeros((len(x), data.targets.shape[1]))
+
+
 #: Racing (``train_from_demonstrations(race=True)``): the candidate seeds are compared after this closed-loop
 #: round. Not round 0, the open-loop net: the later winner is often behind there (the cylinder
 #: multi-setting model of the report at cc3cc18 kept seed 1000, which failed 34 settings after round 0
@@ -463,6 +525,7 @@ def train_from_demonstrations(
     race: bool = True,
     mirror: bool = False,
     probe_shifts: Sequence[float] = (),
+    far_scenes: int = 0,
     **train_options: Any,
 ) -> ModelArtifact:
     """Train a coupling model from demonstrations and wrap it as an artifact.
@@ -544,6 +607,9 @@ def train_from_demonstrations(
             its rounds (each stops when it passes) before the probe. The kept net is the chosen
             candidate's best round. ``training["probe"]`` records each candidate's probe. Empty
             (default): off.
+        far_scenes: add the rows of this many scenes with a training obstacle 0.25-2 m from the path
+            and C_t = 0 targets (:func:`far_obstacle_rows`, every ``row_stride``-th step) to the fit
+            rows; 0: off.
         closed_loop_rounds: at most this many rounds of closed-loop data aggregation
             (:func:`closed_loop_rows`, DAgger): the net is unrolled on the training settings, the states
             it reaches are added with the demonstrations' mean labels (every ``row_stride``-th step),
@@ -567,6 +633,8 @@ def train_from_demonstrations(
         raise ValueError(f"row_stride must be 'auto' or an integer >= 1, got {row_stride!r}")
     if int(closed_loop_rounds) < 0:
         raise ValueError(f"closed_loop_rounds must be >= 0, got {closed_loop_rounds}")
+    if int(far_scenes) < 0:
+        raise ValueError(f"far_scenes must be >= 0, got {far_scenes}")
     _check_probe_shifts(probe_shifts)
     if target_end not in TARGET_ENDS:
         raise ValueError(f"target_end must be one of {TARGET_ENDS}, got {target_end!r}")
@@ -617,6 +685,9 @@ def train_from_demonstrations(
                 ya = fade_compensated(ya, np.tile(data.p[:, 0], int(augment)), np.tile(o_max, int(augment)), post)
             X, Y = np.concatenate([X, xa]), np.concatenate([Y, ya])
             test_rows = np.concatenate([held_out + c * data.n for c in range(int(augment) + 1)])
+        if far_scenes:  # fit rows: "far from the path, no coupling" (far_obstacle_rows)
+            xf, yf = far_obstacle_rows(primitive, data, scenes=int(far_scenes), seed=seed, stride=row_stride)
+            X, Y = np.concatenate([X, xf]), np.concatenate([Y, yf])
         if mirror:  # a mirrored test row stays a test row
             xm, ym = mirrored_rows(X, Y)
             test_rows = np.concatenate([test_rows, test_rows + len(X)])
@@ -742,6 +813,7 @@ def train_from_demonstrations(
         training = {"algorithm": algorithm, "seed": seed, "data": summary, "result": s, "select": select,
                     "target_goal": target_goal, "target_end": target_end, "fade_aware": bool(fade_aware),
                     "closed_loop_rounds": int(closed_loop_rounds), "mirror": bool(mirror),
+                    "far_scenes": int(far_scenes),
                     "augment": {"copies": int(augment), "std": list(map(float, augment_std)),
                                 "stiffness": float(augment_stiffness), "size_jitter": float(augment_size)}}
         if check is not None:
