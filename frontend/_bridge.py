@@ -26,7 +26,7 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-POST_STEPS = ("zero_x", "fade_past_obstacle", "drop_beyond_goal")
+POST_STEPS = ("zero_x", "fade_past_obstacle", "drop_beyond_goal", "far_gate")
 """The post-processing steps the GUI switches (``reactive_dmp.postprocess.PostProcessing`` fields)."""
 
 

@@ -45,7 +45,8 @@ _DOT_FASTMATH = {"reassoc", "contract", "nsz", "arcp"}
 # dmp_p indices
 P_AZ, P_BZ, P_AG, P_AV, P_BV, P_AS, P_ORDER, P_DUR_SCALE = 0, 1, 2, 3, 4, 5, 6, 7
 P_ZERO_X, P_FADE, P_DROP, P_FINITE, P_FADE_GAIN, P_COUPLED = 8, 9, 10, 11, 12, 13
-N_DMP_P = 14
+P_GATE, P_GATE_MARGIN, P_BOX = 14, 15, 16  # far_gate: flag, margin, box lo (4) then hi (4) at P_BOX..P_BOX+7
+N_DMP_P = 24
 N_STATE = 22
 S_Y, S_Z, S_YD, S_YDD, S_G, S_GOAL, S_X, S_V, S_TAU, S_AMP = 0, 3, 6, 9, 12, 15, 18, 19, 20, 21
 MAX_WIDTH = 512  # wider networks take the numpy path (the padded layout grows as width^2)
@@ -107,6 +108,16 @@ def _coupling(st, pts, meta, offsets, net_W, net_B, net_sizes, out_scale, out_sh
         if i3 < 0:
             i3 = i2
         oc0, oc1, oc2 = meta[m, 0] - y0, meta[m, 1] - y1, meta[m, 2] - y2
+        dist = math.sqrt(oc0 * oc0 + oc1 * oc1 + oc2 * oc2)
+        gate = 1.0
+        if p[P_GATE] != 0.0:  # far_gate (PostProcessing.gate): beyond the training range, no term
+            excess = max(oc0 - p[P_BOX + 4], p[P_BOX] - oc0, oc1 - p[P_BOX + 5], p[P_BOX + 1] - oc1,
+                         oc2 - p[P_BOX + 6], p[P_BOX + 2] - oc2, dist - p[P_BOX + 7])
+            if excess > 0.0:
+                u = excess / p[P_GATE_MARGIN]
+                if u >= 1.0:
+                    continue  # the term is zero: skip the nearest points and the network
+                gate = 1.0 - u * u * (3.0 - 2.0 * u)
         feat[0], feat[1], feat[2] = oc0, oc1, oc2
         for a in range(3):
             ya = st[S_Y + a]
@@ -114,7 +125,7 @@ def _coupling(st, pts, meta, offsets, net_W, net_B, net_sizes, out_scale, out_sh
             feat[4 + 3 * a] = pts[i2, a] - ya
             feat[5 + 3 * a] = pts[i3, a] - ya
         feat[12], feat[13], feat[14] = v0 * scale, v1 * scale, v2 * scale
-        feat[15] = math.sqrt(oc0 * oc0 + oc1 * oc1 + oc2 * oc2)
+        feat[15] = dist
         n1x, n1y, n1z = feat[3], feat[6], feat[9]
         denom = math.sqrt(n1x * n1x + n1y * n1y + n1z * n1z) * speed
         feat[16] = (n1x * v0 + n1y * v1 + n1z * v2) / denom if denom > 0.0 else -1.0
@@ -130,6 +141,8 @@ def _coupling(st, pts, meta, offsets, net_W, net_B, net_sizes, out_scale, out_sh
         c2 = scratch[out_row, 2] * out_scale[2] + out_shift[2]
         if not (math.isfinite(c0) and math.isfinite(c1) and math.isfinite(c2)):
             raw_bad = True
+        if gate != 1.0:
+            c0, c1, c2 = c0 * gate, c1 * gate, c2 * gate
         if p[P_ZERO_X] != 0.0:
             c0 = 0.0
         if p[P_FADE] != 0.0 and y0 > x_max:
@@ -361,8 +374,9 @@ def initial_states(start: NDArray, goal: NDArray, tau_r: NDArray, amplitude: NDA
     return st
 
 
-def params(cfg, post, coupled: bool, duration_scale: float = 1.0) -> NDArray[np.float64]:  # noqa: ANN001
-    """The ``dmp_p`` vector from a DMPConfig and a PostProcessing."""
+def params(cfg, post, coupled: bool, duration_scale: float = 1.0,  # noqa: ANN001
+           box: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+    """The ``dmp_p`` vector from a DMPConfig, a PostProcessing and the network's ``far_gate_box``."""
     p = np.zeros(N_DMP_P)
     p[[P_AZ, P_BZ, P_AG, P_AV, P_BV, P_AS]] = (cfg.alpha_z, cfg.beta_z, cfg.alpha_g, cfg.alpha_v, cfg.beta_v,
                                                cfg.alpha_s)
@@ -372,6 +386,9 @@ def params(cfg, post, coupled: bool, duration_scale: float = 1.0) -> NDArray[np.
                                                       float(post.drop_beyond_goal), float(post.finite_only))
     p[P_FADE_GAIN] = post.fade_gain
     p[P_COUPLED] = float(coupled)
+    if post.far_gate and box is not None:
+        p[P_GATE], p[P_GATE_MARGIN] = 1.0, post.far_gate_margin
+        p[P_BOX:P_BOX + 8] = np.asarray(box, dtype=float).reshape(8)
     return p
 
 

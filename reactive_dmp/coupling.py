@@ -28,6 +28,8 @@ from numpy.typing import ArrayLike, NDArray
 from .features import N_FEATURES, obstacle_features
 
 N_OUTPUTS = 3
+#: The features ``far_gate`` reads (0-based): o_c - p (x, y, z) and |o_c - p|.
+GATE_FEATURES = (0, 1, 2, 15)
 
 
 @runtime_checkable
@@ -107,6 +109,10 @@ class MinMaxMLP:
     @property
     def n_inputs(self) -> int:
         return int(self.weights[0].shape[1])
+
+    def input_range(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """``(lo, hi)`` (n_in,) the inputs that the scaling maps onto [x_ymin, 1]: the training range."""
+        return self.x_offset.copy(), self.x_offset + (1.0 - self.x_ymin) / self.x_gain
 
     @property
     def layer_sizes(self) -> list[int]:
@@ -281,6 +287,13 @@ class NeuralCoupling:
             raise ValueError(f"network must map {N_FEATURES} features to {N_OUTPUTS} outputs, "
                              f"got layer sizes {params.layer_sizes}")
         self.params = params
+
+    @property
+    def far_gate_box(self) -> NDArray[np.float64]:
+        """(2, 4) the training minima and maxima of o_c - p (x, y, z) and of its norm (features 1-3 and
+        16), for the post-processing's ``far_gate``."""
+        lo, hi = self.params.input_range()
+        return np.stack([lo[list(GATE_FEATURES)], hi[list(GATE_FEATURES)]])
 
     def predict(self, features: ArrayLike) -> NDArray[np.float64]:
         """C_t (B, 3) from precomputed features (B, 17)."""

@@ -526,6 +526,7 @@ def train_from_demonstrations(
     mirror: bool = False,
     probe_shifts: Sequence[float] = (),
     far_scenes: int = 0,
+    far_distance: tuple[float, float] = (FAR_MIN_DISTANCE, FAR_MAX_DISTANCE),
     **train_options: Any,
 ) -> ModelArtifact:
     """Train a coupling model from demonstrations and wrap it as an artifact.
@@ -607,9 +608,9 @@ def train_from_demonstrations(
             its rounds (each stops when it passes) before the probe. The kept net is the chosen
             candidate's best round. ``training["probe"]`` records each candidate's probe. Empty
             (default): off.
-        far_scenes: add the rows of this many scenes with a training obstacle 0.25-2 m from the path
-            and C_t = 0 targets (:func:`far_obstacle_rows`, every ``row_stride``-th step) to the fit
-            rows; 0: off.
+        far_scenes: add the rows of this many scenes with a training obstacle ``far_distance`` (m,
+            nearest point to the start-goal segment) from the path and C_t = 0 targets
+            (:func:`far_obstacle_rows`, every ``row_stride``-th step) to the fit rows; 0: off.
         closed_loop_rounds: at most this many rounds of closed-loop data aggregation
             (:func:`closed_loop_rows`, DAgger): the net is unrolled on the training settings, the states
             it reaches are added with the demonstrations' mean labels (every ``row_stride``-th step),
@@ -686,7 +687,8 @@ def train_from_demonstrations(
             X, Y = np.concatenate([X, xa]), np.concatenate([Y, ya])
             test_rows = np.concatenate([held_out + c * data.n for c in range(int(augment) + 1)])
         if far_scenes:  # fit rows: "far from the path, no coupling" (far_obstacle_rows)
-            xf, yf = far_obstacle_rows(primitive, data, scenes=int(far_scenes), seed=seed, stride=row_stride)
+            xf, yf = far_obstacle_rows(primitive, data, scenes=int(far_scenes), seed=seed, stride=row_stride,
+                                       min_distance=float(far_distance[0]), max_distance=float(far_distance[1]))
             X, Y = np.concatenate([X, xf]), np.concatenate([Y, yf])
         if mirror:  # a mirrored test row stays a test row
             xm, ym = mirrored_rows(X, Y)
@@ -813,7 +815,7 @@ def train_from_demonstrations(
         training = {"algorithm": algorithm, "seed": seed, "data": summary, "result": s, "select": select,
                     "target_goal": target_goal, "target_end": target_end, "fade_aware": bool(fade_aware),
                     "closed_loop_rounds": int(closed_loop_rounds), "mirror": bool(mirror),
-                    "far_scenes": int(far_scenes),
+                    "far_scenes": int(far_scenes), "far_distance": [float(d) for d in far_distance],
                     "augment": {"copies": int(augment), "std": list(map(float, augment_std)),
                                 "stiffness": float(augment_stiffness), "size_jitter": float(augment_size)}}
         if check is not None:

@@ -90,7 +90,7 @@ def coupled_term(model: CouplingModel, post: PostProcessing, p: NDArray, v: NDAr
     for pts in obstacles_local:
         arg = pts.points if isinstance(pts, ObstacleBatch) and not prepared else pts
         ct = np.array(model.coupling_term(p, v, arg, duration), dtype=float)
-        total += post.apply(ct, p, pts, goal_local)
+        total += post.apply(ct, p, pts, goal_local, getattr(model, "far_gate_box", None))
     return total
 
 
@@ -159,7 +159,7 @@ def rollout(
         pos, world, vel, acc, cts = _fused.unroll(
             _fused.initial_states(start_l, goal_l, tau_reciprocal(dur), np.broadcast_to(amplitude, (s_count,))),
             steps, dur / REFERENCE_DURATION, forcing, which, pts, meta, offsets, net,
-            _fused.params(cfg, post, net is not None), dt, rot, org)
+            _fused.params(cfg, post, net is not None, box=getattr(model, "far_gate_box", None)), dt, rot, org)
     else:
         pos, vel, acc, cts = _unroll_numpy(primitive, dt, dur, steps, start_l, goal_l, amplitude, obstacles_local,
                                            model, post)
@@ -375,7 +375,7 @@ class DMPController:
         self._net = _packed(self._model)
         self._uncoupled = isinstance(self._model, NoCoupling)
         self._p = _fused.params(self.primitive.config, self._post, self._net is not None,
-                                self.duration / REFERENCE_DURATION)
+                                self.duration / REFERENCE_DURATION, box=getattr(self._model, "far_gate_box", None))
 
     @property
     def model(self) -> CouplingModel:
@@ -480,7 +480,7 @@ class DMPController:
             raw = np.array(self.model.coupling_term(p, v, batch.points, self.duration), dtype=float).reshape(1, 3)
             if check_finite and not np.all(np.isfinite(raw)):
                 raise NonFiniteCoupling(f"coupling model {self.model.name!r} returned {raw[0].tolist()}")
-            ct += self.post.apply(raw, p, batch, goal)[0]
+            ct += self.post.apply(raw, p, batch, goal, getattr(self.model, "far_gate_box", None))[0]
         return ct
 
     def step(self, coupling: ArrayLike | None = None) -> StepOutput:

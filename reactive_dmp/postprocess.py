@@ -9,8 +9,16 @@ Three independent steps, each switchable:
 3. ``drop_beyond_goal``: an obstacle entirely beyond the goal (``goal_x < min_k o_k,x``) gives no
    coupling.
 
-A last guard, ``finite_only``, replaces non-finite outputs by zero (the control loop also stops on
-them); it is not part of the paper and can be switched off.
+Two guards that are not the paper's, each switchable:
+
+- ``far_gate``: a network is trusted only on the obstacle positions it was trained on. Where the
+  obstacle's centroid lies farther from the end effector than in any training row (along a local
+  axis, below or above that axis's training range, or in distance), the coupling term fades out
+  over ``far_gate_margin`` (m, smoothstep) and is zero beyond. A net extrapolates there (a ReLU net
+  linearly, up to its bounded output): without the gate a sphere 1-2 m from the path bent our models'
+  paths by 20-30 cm. Only models that know their training range (``far_gate_box``: the network,
+  from its input scaling) are gated; obstacles nearer than the training range are never gated.
+- ``finite_only`` replaces non-finite outputs by zero (the control loop also stops on them).
 """
 
 from __future__ import annotations
@@ -32,10 +40,17 @@ class PostProcessing:
     drop_beyond_goal: bool = True
     finite_only: bool = True
     fade_gain: float = 10.0
+    far_gate: bool = True
+    far_gate_margin: float = 0.1
+
+    def __post_init__(self) -> None:
+        margin = float(self.far_gate_margin)
+        if not (np.isfinite(margin) and margin > 0):
+            raise ValueError(f"far_gate_margin must be a positive number of metres, got {self.far_gate_margin}")
 
     @classmethod
     def off(cls) -> PostProcessing:
-        return cls(zero_x=False, fade_past_obstacle=False, drop_beyond_goal=False, finite_only=False)
+        return cls(zero_x=False, fade_past_obstacle=False, drop_beyond_goal=False, finite_only=False, far_gate=False)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -49,8 +64,21 @@ class PostProcessing:
         past = np.maximum(p_x - o_max, 0.0)
         return np.exp(-self.fade_gain * past * past)
 
+    def gate(self, relative: NDArray[np.float64], box: NDArray[np.float64] | None) -> NDArray[np.float64]:
+        """The factor ``far_gate`` multiplies the term by, for centroid-minus-position vectors
+        ``relative`` (B, 3) and a model's ``box`` (2, 4): the training minima and maxima of the three
+        components and of the distance (all ones when the step is off or the model has no box)."""
+        rel = np.asarray(relative, dtype=float)
+        if not self.far_gate or box is None:
+            return np.ones(rel.shape[:-1])
+        lo, hi = np.asarray(box, dtype=float)
+        dist = np.linalg.norm(rel, axis=-1)
+        excess = np.maximum(np.max(np.maximum(rel - hi[:3], lo[:3] - rel), axis=-1), dist - hi[3])
+        u = np.clip(excess / self.far_gate_margin, 0.0, 1.0)
+        return 1.0 - u * u * (3.0 - 2.0 * u)
+
     def apply(self, ct: NDArray[np.float64], p: NDArray[np.float64], obstacle_points: NDArray[np.float64],
-              goal: NDArray[np.float64]) -> NDArray[np.float64]:
+              goal: NDArray[np.float64], box: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
         """Post-process coupling terms in place and return them.
 
         Args:
@@ -58,12 +86,16 @@ class PostProcessing:
             p: (B, 3) end-effector positions the terms were computed at, local frame, m.
             obstacle_points: (B, P, 3) or (P, 3) obstacle points, or an ObstacleBatch, local frame, m.
             goal: (B, 3) or (3,) goal positions, local frame, m.
+            box: the model's ``far_gate_box`` (see :meth:`gate`), or None (no gate).
         """
         if isinstance(obstacle_points, ObstacleBatch):
-            o_max, o_min = obstacle_points.x_max, obstacle_points.x_min
+            o_max, o_min, centroid = obstacle_points.x_max, obstacle_points.x_min, obstacle_points.centroid
         else:
-            ox = np.asarray(obstacle_points)[..., 0]
-            o_max, o_min = ox.max(axis=-1), ox.min(axis=-1)
+            arr = np.asarray(obstacle_points)
+            ox = arr[..., 0]
+            o_max, o_min, centroid = ox.max(axis=-1), ox.min(axis=-1), arr.mean(axis=-2)
+        if self.far_gate and box is not None:
+            ct *= self.gate(centroid - p, box)[:, None]
         if self.zero_x:
             ct[:, 0] = 0.0
         if self.fade_past_obstacle:

@@ -26,6 +26,9 @@ class PostProcessingSpec(BaseModel):
     drop_beyond_goal: bool | None = None
     finite_only: bool | None = None
     fade_gain: float | None = Field(default=None, ge=0)
+    far_gate: bool | None = Field(default=None, description="no coupling for an obstacle farther away than "
+                                  "the network's training range (not the paper's)")
+    far_gate_margin: float | None = Field(default=None, gt=0, le=10, description="m over which far_gate fades")
 
 
 class PlanCheckSpec(BaseModel):

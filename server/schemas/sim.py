@@ -46,4 +46,5 @@ class DurationBody(BaseModel):
 class CouplingBody(BaseModel):
     enabled: bool | None = Field(default=None, description="coupling term on/off")
     post_processing: dict[str, bool | float] | None = Field(
-        default=None, description="zero_x, fade_past_obstacle, drop_beyond_goal, finite_only, fade_gain")
+        default=None, description="zero_x, fade_past_obstacle, drop_beyond_goal, finite_only, fade_gain, far_gate, "
+                                 "far_gate_margin")
