@@ -27,6 +27,7 @@ from ..metrics import goal_distance, nmse, normalized_distance, virtual_sphere
 from ..obstacles import Obstacle
 from ..planning import PlanCheck, rollout
 from ..postprocess import PostProcessing
+from .far import far_markdown, run_far
 from .unseen import PAPER_TABLE_III, run_unseen
 
 SHAPES = ("sphere", "cube", "cylinder")
@@ -478,6 +479,13 @@ def run_experiments(which: str, out_dir: str | Path, cfg: ExperimentConfig | Non
         md.append("## Unseen settings (Table III)\n\n63 spheres (r = 5 cm) around the baseline path, each shape's "
                   "multi-setting model (and one trained on all shapes)." + checked + "\n\n" + table_iii_markdown(un)
                   + "\n")
+        far = {name: run_far(primitive, model) for name, model in models.items()}
+        results["far_obstacles"] = far
+        md.append("## Far obstacles (not in the paper)\n\nSpheres (r = 5 cm) whose surface lies 0.15-2 m from the "
+                  "start-goal segment, 24 per distance (8 directions at a quarter, half and three quarters of the "
+                  "way): the largest deviation of each plan from the uncoupled path, median / max over the 24, in "
+                  "cm, with the post-processing's `far_gate` (no coupling beyond the network's training range; "
+                  "on by default) and without (`reactive_dmp.experiments.far`).\n\n" + far_markdown(far) + "\n")
     real = real_samples(real_data_dir, cfg)
     if real is not None:
         results["real_samples"] = real

@@ -74,3 +74,16 @@ def test_compiled_numpy_and_controller_agree_inside_the_margin(authors_primitive
     ctl.set_obstacles([pts[k]])
     path = np.array([ctl.step().position for _ in range(int(b.n_steps[k]))])
     np.testing.assert_allclose(path, b.positions[k, :len(path)], atol=1e-9)
+
+
+@pytest.mark.parametrize("gap", [0.15, 1.0])
+def test_far_spheres_lie_the_given_gap_from_the_path(authors_primitive, gap):
+    from reactive_dmp.experiments.far import RADIUS, far_sphere_centers
+
+    p = authors_primitive
+    c = far_sphere_centers(p, gap)
+    axis = (p.goal - p.start) / np.linalg.norm(p.goal - p.start)
+    along = (c - p.start) @ axis
+    assert c.shape == (24, 3) and np.all((along > 0) & (along < np.linalg.norm(p.goal - p.start)))
+    to_segment = np.linalg.norm(c - p.start - along[:, None] * axis, axis=1)
+    np.testing.assert_allclose(to_segment - RADIUS, gap, atol=1e-9)

@@ -29,7 +29,7 @@ def test_all_outputs_written(report):
     assert set(data) >= {"per_setting", "multi_setting", "unseen", "real_samples", "commit", "config"}
     md = (out / "report.md").read_text()
     for heading in ("Per setting (Table I)", "Multi setting (Table II)", "Unseen settings (Table III)",
-                    "823 real samples"):
+                    "Far obstacles (not in the paper)", "823 real samples"):
         assert heading in md
     assert "(paper)" in md and "(ours)" in md
     assert "| sphere + plan check (ours) |" in md and "are not the paper's" in md
@@ -59,6 +59,12 @@ def test_tables_are_consistent_with_scenarios(report):
         assert 0 <= checked["scaled_plans"] <= 63
     real = results["real_samples"]
     assert real["n"] == 823 and len(real["ours"]["nmse_test"]) == 3
+    assert set(results["far_obstacles"]) == models
+    for far in results["far_obstacles"].values():
+        assert set(far["gated"]) == {"0.15", "0.3", "0.5", "1", "2"}
+        # 2 m away is beyond any training obstacle: the gate leaves the plan exactly the uncoupled one
+        assert far["gated"]["2"]["deviation_max"] < 1e-9
+        assert far["ungated"]["2"]["deviation_max"] >= far["gated"]["2"]["deviation_max"]
 
 
 def test_score_unrolls_measures_the_virtual_sphere(authors_primitive):
