@@ -611,6 +611,11 @@ def train_from_demonstrations(
         far_scenes: add the rows of this many scenes with a training obstacle ``far_distance`` (m,
             nearest point to the start-goal segment) from the path and C_t = 0 targets
             (:func:`far_obstacle_rows`, every ``row_stride``-th step) to the fit rows; 0: off.
+            Measured with the seed study (seeds 0-3, session 12): ``far_scenes=80`` (0.25-2 m) keeps
+            spheres 0.4-2 m away from bending the plans but gives 20 unseen hits against 10 and
+            54-69 s training medians; ``far_scenes=40, far_distance=(0.5, 3)`` gave 14 on seed 0
+            alone. The post-processing's ``far_gate`` stops the far deflection without retraining
+            and without changing the unseen results, so this stays off.
         closed_loop_rounds: at most this many rounds of closed-loop data aggregation
             (:func:`closed_loop_rows`, DAgger): the net is unrolled on the training settings, the states
             it reaches are added with the demonstrations' mean labels (every ``row_stride``-th step),
