@@ -85,6 +85,10 @@ def test_coupling_switches_reach_the_loop(services: Any, scene: Any) -> None:
     scene.gui_post["zero_x"].value = True
     assert type(services.simulation.loop.model) is not NoCoupling
     assert services.simulation.loop.post.zero_x is True
+    scene.gui_post["far_gate"].value = False  # the project's own guard switches like the paper's steps
+    assert services.simulation.loop.post.far_gate is False
+    scene.gui_post["far_gate"].value = True
+    assert services.simulation.loop.post.far_gate is True
 
 
 def test_teleop_records_a_demonstration_with_the_obstacles(services: Any, scene: Any) -> None:

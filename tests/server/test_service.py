@@ -295,6 +295,23 @@ def test_import_authors_network_of_other_depth(srv: RunningServer, tmp_path: Pat
         assert c.get(f"{API}/models").json() == before
 
 
+def test_plan_far_gate_keeps_a_far_sphere_from_bending_the_plan(srv: RunningServer) -> None:
+    start, goal = [-0.725, 2.0015, 0.9435], [-0.0622, 2.0383, 0.9402]
+    far = {"kind": "sphere", "position": [-0.39, 2.02, -0.06], "radius": 0.05}  # a metre below the path
+    with srv.client() as c:
+        authors = next(m["id"] for m in c.get(f"{API}/models").json()["items"] if m["name"] == "authors-cyl-multi")
+        body = {"start": start, "goal": goal, "obstacles": [far], "model_id": authors}
+        gated = c.post(f"{API}/plan", json=body).json()
+        ungated = c.post(f"{API}/plan", json={**body, "post_processing": {"far_gate": False}}).json()
+        assert gated["post_processing"]["far_gate"] is True and ungated["post_processing"]["far_gate"] is False
+        g, u = gated["scenes"][0], ungated["scenes"][0]
+        assert g["coupled"]["positions"] == g["uncoupled"]["positions"]
+        bend = np.abs(np.asarray(u["coupled"]["positions"]) - np.asarray(u["uncoupled"]["positions"])).max()
+        assert bend > 0.1, bend
+        r = c.post(f"{API}/plan", json={**body, "post_processing": {"far_gate_margin": 0}})
+        assert r.status_code == 422 and "far_gate_margin" in r.text
+
+
 def test_cancel_a_job(srv: RunningServer) -> None:
     with srv.client(headers=srv.auth) as c:
         r = c.post(f"{API}/jobs", json={"shapes": ["sphere"], "max_epochs": 5000, "restarts": 5})
