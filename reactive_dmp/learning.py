@@ -646,6 +646,10 @@ def train_from_demonstrations(
         raise ValueError(f"target_end must be one of {TARGET_ENDS}, got {target_end!r}")
     primitive = primitive or baseline_primitive(baseline_demos)
     post = post or PostProcessing()
+    # The closed-loop rounds, check and probe judge the net itself: without the far gate, a guard for
+    # obstacles beyond the training range (which the training obstacles themselves define), so that
+    # neither the states aggregated nor the kept round depend on it. The artifact stores ``post``.
+    train_post = replace(post, far_gate=False)
     data = training_data(primitive, demos, goal_init=target_goal, end=target_end)
     full_data = data
     row_stride = auto_row_stride(data.n * (2 if mirror else 1)) if row_stride == "auto" else int(row_stride)
@@ -729,7 +733,7 @@ def train_from_demonstrations(
                                                 cancel=cancel, test_index=test_rows, **train_options)
             else:
                 xc, yc = closed_loop_rows(primitive, demos, full_data, cand.result.coupling(), stride=row_stride,
-                                          post=post, fade_aware=fade_aware, jitter=closed_loop_jitter,
+                                          post=train_post, fade_aware=fade_aware, jitter=closed_loop_jitter,
                                           stiffness=closed_loop_stiffness)
                 if mirror:
                     xm, ym = mirrored_rows(xc, yc)
@@ -744,7 +748,7 @@ def train_from_demonstrations(
                 best = ((), result, None, cand.seed)
                 return False
             check = closed_loop_check(primitive, demos, result.coupling(), clearance_margin=clearance_margin,
-                                      goal_tolerance=goal_tolerance, post=post)
+                                      goal_tolerance=goal_tolerance, post=train_post)
             cand.check = {"seed": cand.seed, "round": rnd, **{k: v for k, v in check.items() if k != "per_setting"}}
             checks.append(cand.check)
             # among nets that fail, the one nearest to passing: fewest failed settings, then the
@@ -761,7 +765,7 @@ def train_from_demonstrations(
             """Probe ``cand``'s best round so far (:func:`probe_check`)."""
             assert cand.best is not None
             _, result, _, rnd = cand.best
-            found = probe_check(primitive, demos, result.coupling(), shifts=probe_shifts, post=post)
+            found = probe_check(primitive, demos, result.coupling(), shifts=probe_shifts, post=train_post)
             cand.probe = {"seed": cand.seed, "round": rnd, **{k: v for k, v in found.items() if k != "per_setting"}}
 
         pool: list[_Candidate] = []
