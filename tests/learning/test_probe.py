@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -102,7 +104,9 @@ def test_kept_net_reproduces_its_recorded_probe(primitive):
     art = train_from_demonstrations([], demos, seed=0, primitive=primitive, candidates=2,
                                     probe_shifts=(0.015, 0.03), **OPTS)
     kept = next(c for c in art.training["probe"]["candidates"] if c["seed"] == art.training["kept_seed"])
-    again = probe_check(primitive, demos, art.coupling_model(), shifts=(0.015, 0.03), post=art.post_processing)
+    # training probes the net itself, without the far gate (a guard for obstacles beyond its training range)
+    again = probe_check(primitive, demos, art.coupling_model(), shifts=(0.015, 0.03),
+                        post=replace(art.post_processing, far_gate=False))
     assert again["hits"] == kept["hits"] and again["n"] == kept["n"] == 8
     assert np.isclose(again["d_n_min"], kept["d_n_min"])
     assert kept["hits"] == min(c["hits"] for c in art.training["probe"]["candidates"])
