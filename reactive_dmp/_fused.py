@@ -90,6 +90,17 @@ def _coupling(st, pts, meta, offsets, net_W, net_B, net_sizes, out_scale, out_sh
         x_min, x_max = meta[m, 3], meta[m, 4]
         if p[P_DROP] != 0.0 and goal_x < x_min:
             continue  # the post-processing zeroes this obstacle's term: skip its network
+        oc0, oc1, oc2 = meta[m, 0] - y0, meta[m, 1] - y1, meta[m, 2] - y2
+        dist = math.sqrt(oc0 * oc0 + oc1 * oc1 + oc2 * oc2)
+        gate = 1.0
+        if p[P_GATE] != 0.0:  # far_gate (PostProcessing.gate): beyond the training range, no term
+            excess = max(oc0 - p[P_BOX + 4], p[P_BOX] - oc0, oc1 - p[P_BOX + 5], p[P_BOX + 1] - oc1,
+                         oc2 - p[P_BOX + 6], p[P_BOX + 2] - oc2, dist - p[P_BOX + 7])
+            if excess > 0.0:
+                u = excess / p[P_GATE_MARGIN]
+                if u >= 1.0:
+                    continue  # the term is zero: skip the nearest points and the network
+                gate = 1.0 - u * u * (3.0 - 2.0 * u)
         lo, hi = offsets[m], offsets[m + 1]
         # three nearest points, ascending; strict '<' keeps the lower index on ties (a stable sort)
         i1 = i2 = i3 = -1
@@ -107,17 +118,6 @@ def _coupling(st, pts, meta, offsets, net_W, net_B, net_sizes, out_scale, out_sh
             i2 = i1
         if i3 < 0:
             i3 = i2
-        oc0, oc1, oc2 = meta[m, 0] - y0, meta[m, 1] - y1, meta[m, 2] - y2
-        dist = math.sqrt(oc0 * oc0 + oc1 * oc1 + oc2 * oc2)
-        gate = 1.0
-        if p[P_GATE] != 0.0:  # far_gate (PostProcessing.gate): beyond the training range, no term
-            excess = max(oc0 - p[P_BOX + 4], p[P_BOX] - oc0, oc1 - p[P_BOX + 5], p[P_BOX + 1] - oc1,
-                         oc2 - p[P_BOX + 6], p[P_BOX + 2] - oc2, dist - p[P_BOX + 7])
-            if excess > 0.0:
-                u = excess / p[P_GATE_MARGIN]
-                if u >= 1.0:
-                    continue  # the term is zero: skip the nearest points and the network
-                gate = 1.0 - u * u * (3.0 - 2.0 * u)
         feat[0], feat[1], feat[2] = oc0, oc1, oc2
         for a in range(3):
             ya = st[S_Y + a]
