@@ -223,6 +223,8 @@ def authors_network_from_texts(texts: Mapping[str, str | bytes], *, where: str =
     n_layers = 0
     while f"b{n_layers + 1}" in stems:
         n_layers += 1
+    if f"LW{n_layers + 1}_{n_layers}" in stems:  # the next layer's weights without their biases
+        raise ValueError(f"{where} lacks b{n_layers + 1}.txt (for LW{n_layers + 1}_{n_layers}.txt)")
     if n_layers == 0:
         raise ValueError(f"{where} lacks b1.txt")
     if n_layers > MAX_AUTHORS_LAYERS:
@@ -290,10 +292,29 @@ class NeuralCoupling:
 
     @property
     def far_gate_box(self) -> NDArray[np.float64]:
-        """(2, 4) the training minima and maxima of o_c - p (x, y, z) and of its norm (features 1-3 and
-        16), for the post-processing's ``far_gate``."""
-        lo, hi = self.params.input_range()
-        return np.stack([lo[list(GATE_FEATURES)], hi[list(GATE_FEATURES)]])
+        """(2, 4) the training minima and maxima of o_c - p (x, y, z; each range widened to include 0)
+        and of its norm (features 1-3 and 16), for the post-processing's ``far_gate``: from
+        ``params.metadata["feature_min"]`` / ``["feature_max"]`` where training recorded them over
+        every row it used (held-out and closed-loop rows included), else from the input scaling
+        (the authors' nets)."""
+        p = self.params
+        lo, hi = p.input_range()
+        meta = p.metadata
+        try:
+            f_lo = np.asarray(meta["feature_min"], dtype=float).reshape(-1)
+            f_hi = np.asarray(meta["feature_max"], dtype=float).reshape(-1)
+        except (KeyError, TypeError, ValueError):
+            f_lo = f_hi = None
+        if f_lo is not None and f_hi is not None and f_lo.shape == f_hi.shape == lo.shape \
+                and np.all(np.isfinite(f_lo)) and np.all(np.isfinite(f_hi)):
+            lo, hi = np.minimum(lo, f_lo), np.maximum(hi, f_hi)  # never narrower than the scaling's range
+        box = np.stack([lo[list(GATE_FEATURES)], hi[list(GATE_FEATURES)]])
+        # Each axis's range is widened to include 0, so only an obstacle farther away along it than in
+        # training is gated: a net trained with the obstacle always 10-16 cm above the hand (o_c - p,z
+        # in [0.10, 0.16]) must not fade out when the hand comes closer below it (0.08).
+        box[0, :3] = np.minimum(box[0, :3], 0.0)
+        box[1, :3] = np.maximum(box[1, :3], 0.0)
+        return box
 
     def predict(self, features: ArrayLike) -> NDArray[np.float64]:
         """C_t (B, 3) from precomputed features (B, 17)."""

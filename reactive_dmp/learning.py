@@ -35,7 +35,7 @@ from .artifacts import ModelArtifact
 from .demos.types import Demonstration
 from .dmp import DMPConfig, Primitive, Trajectory, coupling_term_targets, fit_primitive, tau_reciprocal
 from .features import MIRROR_Y_SIGNS, obstacle_features
-from .frames import FrameRule
+from .frames import FrameRule, local_axes
 from .postprocess import PostProcessing
 
 ProgressCallback = Callable[[float, dict[str, Any]], None]
@@ -423,23 +423,25 @@ def far_obstacle_rows(primitive: Primitive, data: TrainingData, *, scenes: int, 
         raise ValueError(f"need 0 < min_distance < max_distance, got {min_distance}, {max_distance}")
     rng = np.random.default_rng([seed, 7])
     frame = primitive.frame
-    length = float(np.linalg.norm(frame.points_to_local(primitive.goal)))
+    start, goal = primitive.start, primitive.goal
+    axes = local_axes(start, goal, "reference")  # along the segment, then two across it (any frame rule)
+    length = float(np.linalg.norm(goal - start))
     durations = np.unique(data.duration)
     clouds, taus = [], []
     for _ in range(n):
-        cloud = data.clouds[int(rng.integers(len(data.clouds)))]
+        cloud = frame.points_to_world(data.clouds[int(rng.integers(len(data.clouds)))])
         cloud = cloud - cloud.mean(axis=0)
         angle = rng.uniform(0.0, 2.0 * np.pi)
-        direction = np.array([0.0, np.cos(angle), np.sin(angle)])
+        direction = np.cos(angle) * axes[:, 1] + np.sin(angle) * axes[:, 2]
         along = rng.uniform(-0.2, 1.2) * length
         gap = float(np.exp(rng.uniform(np.log(min_distance), np.log(max_distance))))
-        placed = cloud + np.array([along, 0.0, 0.0])
-        # push out along ``direction`` until the nearest point is ``gap`` from the segment [0, L] on local x
+        placed = cloud + start + along * axes[:, 0]
+        # push out along ``direction`` until the nearest point is ``gap`` from the start-goal segment
         for _ in range(3):
-            near = np.clip(placed[:, 0], 0.0, length)
-            d = np.linalg.norm(placed - np.column_stack([near, np.zeros((len(placed), 2))]), axis=1).min()
+            t = np.clip((placed - start) @ axes[:, 0], 0.0, length)
+            d = np.linalg.norm(placed - start - t[:, None] * axes[:, 0], axis=1).min()
             placed = placed + direction * (gap - d)
-        clouds.append(frame.points_to_world(placed))
+        clouds.append(placed)
         taus.append(float(durations[int(rng.integers(durations.size))]))
     tau = np.array(taus)
     ro = rollout(primitive, starts=np.broadcast_to(primitive.start, (n, 3)),
@@ -808,6 +810,11 @@ def train_from_demonstrations(
                 passed = advance(leader)
         assert best is not None
         _, result, check, kept_seed = best
+        # The far gate's range: every row a round trained on, held-out and closed-loop rows included
+        # (the input scaling saw round 0's fit rows only).
+        seen = np.concatenate([X, *(c.X for c in pool)])
+        result.params.metadata = {**result.params.metadata, "feature_min": seen.min(axis=0).tolist(),
+                                  "feature_max": seen.max(axis=0).tolist()}
         model = result.coupling()
         s = result.summary()
         metrics: dict[str, Any] = {"nmse_train": s["nmse_train"], "nmse_test": s["nmse_test"],

@@ -44,8 +44,8 @@ class PostProcessing:
     far_gate_margin: float = 0.1
 
     def __post_init__(self) -> None:
-        margin = float(self.far_gate_margin)
-        if not (np.isfinite(margin) and margin > 0):
+        margin = self.far_gate_margin
+        if isinstance(margin, bool) or not isinstance(margin, int | float) or not (np.isfinite(margin) and margin > 0):
             raise ValueError(f"far_gate_margin must be a positive number of metres, got {self.far_gate_margin}")
 
     @classmethod
@@ -95,7 +95,9 @@ class PostProcessing:
             ox = arr[..., 0]
             o_max, o_min, centroid = ox.max(axis=-1), ox.min(axis=-1), arr.mean(axis=-2)
         if self.far_gate and box is not None:
-            ct *= self.gate(centroid - p, box)[:, None]
+            g = np.broadcast_to(self.gate(centroid - p, box), ct.shape[:1])
+            ct[g == 0.0] = 0.0  # a gated term is zero even where the net gave inf (as the compiled kernel)
+            ct *= g[:, None]
         if self.zero_x:
             ct[:, 0] = 0.0
         if self.fade_past_obstacle:

@@ -760,7 +760,13 @@ class ControlLoop:
     def _tick(self, now: float, deadline: float | None, wake: float) -> None:
         t0 = time.perf_counter()
         applied = self._drain(notify=False) if self._commands else ()
-        est = self.tracker.sample(now)
+        try:
+            est = self.tracker.sample(now)
+        except ValueError as exc:  # e.g. another loop's clock on the same tracker: stop, never die
+            est = ObstacleEstimate(self._est.ids, self._est.obstacles, self._est.stamp, math.inf, self._est.seq) \
+                if self._est is not None else ObstacleEstimate((), (), -math.inf, math.inf, 0)
+            if self._status in _ACTIVE:
+                self._begin_brake(LoopStatus.SAFETY_STOP, f"obstacle tracker: {exc}")
         if est.seq != self._est_seq:
             self._load_estimate(est)
         self._est = est

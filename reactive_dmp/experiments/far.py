@@ -17,6 +17,7 @@ from numpy.typing import NDArray
 
 from ..coupling import CouplingModel
 from ..dmp import Primitive
+from ..frames import local_axes
 from ..obstacles import Sphere
 from ..planning import rollout
 from ..postprocess import PostProcessing
@@ -28,13 +29,14 @@ ALONG = (0.25, 0.5, 0.75)
 
 
 def far_sphere_centers(primitive: Primitive, gap: float) -> NDArray[np.float64]:
-    """(24, 3) world-frame centres of the spheres ``gap`` m (surface) from the path."""
-    frame = primitive.frame
-    length = float(np.linalg.norm(frame.points_to_local(primitive.goal)))
+    """(24, 3) world-frame centres of the spheres ``gap`` m (surface) from the start-goal segment
+    (whatever the primitive's local-frame rule)."""
+    start, goal = primitive.start, primitive.goal
+    axes = local_axes(start, goal, "reference")  # columns: along the segment, then two across it
+    length = float(np.linalg.norm(goal - start))
     r = gap + RADIUS
-    local = [[f * length, r * np.cos(a), r * np.sin(a)]
-             for f in ALONG for a in np.linspace(0.0, 2.0 * np.pi, N_DIRECTIONS, endpoint=False)]
-    return frame.points_to_world(np.asarray(local))
+    return np.array([start + f * length * axes[:, 0] + r * (np.cos(a) * axes[:, 1] + np.sin(a) * axes[:, 2])
+                     for f in ALONG for a in np.linspace(0.0, 2.0 * np.pi, N_DIRECTIONS, endpoint=False)])
 
 
 def run_far(primitive: Primitive, model: CouplingModel, post: PostProcessing | None = None) -> dict[str, dict]:

@@ -177,6 +177,21 @@ def test_a_loop_taking_over_a_tracker_sees_the_obstacles_of_now(wam, authors_pri
     assert s["ee_hits"] == 0 and s["min_ee_clearance_m"] > 0.0  # ... and the arm keeps clear of it
 
 
+def test_two_loops_sampling_one_tracker_is_a_safety_stop_not_a_dead_loop(wam, authors_primitive):
+    tracker = ObstacleTracker()
+    old = ControlLoop(wam, authors_primitive, tracker=tracker)
+    old.run_for(1.0)
+    new = ControlLoop(wam, authors_primitive, tracker=tracker)  # restarts the tracker's clock
+    new.run()
+    new.step_once()
+    old.step_once()  # the old loop, still ticking, samples at its own (later) time
+    new.step_once()  # the new loop's clock is behind: refused by the tracker
+    snap = new.snapshot()
+    assert snap.status is LoopStatus.SAFETY_STOP and "backwards" in snap.reason
+    new.step_once()  # and it keeps ticking (braking), no exception
+    assert new.snapshot().tick > snap.tick
+
+
 def test_goal_change_mid_run_converges(wam, authors_primitive):
     loop = _loop(wam, authors_primitive)
     loop.run()

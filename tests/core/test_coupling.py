@@ -105,11 +105,14 @@ def test_authors_loader_reads_any_chain_of_layers(tmp_path, widths):
 def test_authors_loader_names_the_file_that_breaks_the_chain(tmp_path):
     _write_authors_network(tmp_path, (20, 10), np.random.default_rng(0))
     np.savetxt(tmp_path / "LW4_3.txt", np.ones((3, 3)))  # a fourth layer's weights without b4
-    with pytest.raises(ValueError, match="LW4_3.txt does not fit"):
+    with pytest.raises(ValueError, match=r"lacks b4.txt \(for LW4_3.txt\)"):
         load_authors_network(tmp_path)
     (tmp_path / "LW4_3.txt").unlink()
-    (tmp_path / "b2.txt").unlink()  # the chain ends at b1, so LW2_1 and LW3_2 are strays
-    with pytest.raises(ValueError, match="LW2_1.txt, LW3_2.txt, b3.txt do not fit"):
+    (tmp_path / "b2.txt").unlink()  # the second layer's weights are there, its biases not
+    with pytest.raises(ValueError, match=r"lacks b2.txt \(for LW2_1.txt\)"):
+        load_authors_network(tmp_path)
+    (tmp_path / "LW2_1.txt").unlink()  # now the chain ends at b1, so LW3_2 and b3 are strays
+    with pytest.raises(ValueError, match="LW3_2.txt, b3.txt do not fit"):
         load_authors_network(tmp_path)
     (tmp_path / "b1.txt").unlink()
     with pytest.raises(ValueError, match="lacks b1.txt"):

@@ -30,9 +30,17 @@ def test_gate_factor(relative, factor):
     assert post.gate(rel, None)[0] == 1.0  # a model without a training range is not gated
 
 
-def test_a_margin_must_be_positive():
+@pytest.mark.parametrize("margin", [0.0, -0.1, float("nan"), True])
+def test_a_margin_must_be_a_positive_number(margin):
     with pytest.raises(ValueError, match="far_gate_margin"):
-        PostProcessing(far_gate_margin=0.0)
+        PostProcessing(far_gate_margin=margin)
+
+
+def test_a_fully_gated_term_is_zero_even_where_the_net_gave_inf():
+    post = PostProcessing(finite_only=False)
+    far = np.array([[2.0, 0.0, 0.0], [2.1, 0.0, 0.0]])  # 2 m ahead: beyond the box's 0.8 m distance
+    ct = post.apply(np.array([[np.inf, 1.0, -np.inf]]), np.zeros((1, 3)), far, np.array([3.0, 0, 0]), BOX)
+    np.testing.assert_array_equal(ct, [[0.0, 0.0, 0.0]])
 
 
 def test_a_far_sphere_no_longer_bends_the_authors_plan(authors_primitive, authors_network):
@@ -76,14 +84,53 @@ def test_compiled_numpy_and_controller_agree_inside_the_margin(authors_primitive
     np.testing.assert_allclose(path, b.positions[k, :len(path)], atol=1e-9)
 
 
-@pytest.mark.parametrize("gap", [0.15, 1.0])
-def test_far_spheres_lie_the_given_gap_from_the_path(authors_primitive, gap):
+@pytest.mark.parametrize(("gap", "rule"), [(0.15, "reference"), (1.0, "reference"), (0.5, "identity")])
+def test_far_spheres_lie_the_given_gap_from_the_path(authors_primitive, gap, rule):
+    from dataclasses import replace
+
     from reactive_dmp.experiments.far import RADIUS, far_sphere_centers
 
-    p = authors_primitive
+    p = replace(authors_primitive, frame_rule=rule)  # "identity": no local frame, the origin not at the start
     c = far_sphere_centers(p, gap)
     axis = (p.goal - p.start) / np.linalg.norm(p.goal - p.start)
     along = (c - p.start) @ axis
     assert c.shape == (24, 3) and np.all((along > 0) & (along < np.linalg.norm(p.goal - p.start)))
     to_segment = np.linalg.norm(c - p.start - along[:, None] * axis, axis=1)
     np.testing.assert_allclose(to_segment - RADIUS, gap, atol=1e-9)
+
+
+def test_the_box_covers_every_training_row_and_zero(authors_network):
+    """Training records the range of every row it used (the input scaling saw only round 0's fit
+    rows); each axis's range includes 0, so a hand nearer the obstacle than in training is not gated."""
+    from dataclasses import replace
+
+    from reactive_dmp.coupling import NeuralCoupling
+    from reactive_dmp.demos.synthetic import generate_baseline, generate_setting
+    from reactive_dmp.learning import auto_row_stride, baseline_primitive, train_from_demonstrations, training_data
+
+    params = authors_network.params
+    lo, hi = params.input_range()
+    narrow_lo, narrow_hi = lo.copy(), hi.copy()
+    narrow_lo[2], narrow_hi[2] = 0.10, 0.16
+    recorded = NeuralCoupling(replace(params, metadata={"feature_min": (narrow_lo - 0.5).tolist(),
+                                                        "feature_max": narrow_hi.tolist()}))
+    only_above = NeuralCoupling(replace(params, x_offset=narrow_lo, x_gain=2.0 / (narrow_hi - narrow_lo)))
+    assert only_above.far_gate_box[0, 2] == 0.0  # trained with the obstacle always 10-16 cm above the hand
+    box = recorded.far_gate_box
+    idx = [0, 1, 2, 15]
+    want_lo = np.minimum(lo, narrow_lo - 0.5)[idx]  # the wider of the scaling's and the recorded range
+    want_hi = np.maximum(hi, narrow_hi)[idx]
+    want_lo[:3], want_hi[:3] = np.minimum(want_lo[:3], 0.0), np.maximum(want_hi[:3], 0.0)  # and 0 on each axis
+    np.testing.assert_array_equal(box, [want_lo, want_hi])
+    assert PostProcessing().gate(np.array([[0.0, 0.0, 0.02]]), only_above.far_gate_box)[0] == 1.0  # nearer: kept
+
+    primitive = baseline_primitive(generate_baseline(seed=0, n_demos=3))
+    demos = generate_setting("cube", 30, seed=0, n_demos=3)
+    art = train_from_demonstrations([], demos, seed=0, primitive=primitive, max_epochs=20, closed_loop_rounds=1,
+                                    candidates=1)
+    data = training_data(primitive, demos)
+    rows = data.features[::auto_row_stride(data.n)]  # the demonstrated rows training used
+    meta = art.coupling_model().params.metadata
+    scaling_lo, scaling_hi = art.coupling_model().params.input_range()
+    assert np.all(np.array(meta["feature_min"]) <= np.minimum(rows.min(axis=0), scaling_lo) + 1e-12)
+    assert np.all(np.array(meta["feature_max"]) >= np.maximum(rows.max(axis=0), scaling_hi) - 1e-12)

@@ -285,9 +285,9 @@ def test_import_authors_network_of_other_depth(srv: RunningServer, tmp_path: Pat
         assert r.status_code == 200, r.text
         assert r.json()["scenes"][0]["coupled"]["metrics"]["goal_distance"] >= 0.0
         before = c.get(f"{API}/models").json()
-        stray = {**files, "LW3_2.txt": b"1 2 3\n"}  # a second layer's weights without b3
+        stray = {**files, "LW3_2.txt": b"1 2 3\n"}  # a further layer's weights without b3
         r = c.post(f"{API}/models/import", files=[("files", (n, b, "text/plain")) for n, b in stray.items()])
-        assert r.status_code == 422 and "LW3_2.txt does not fit" in r.json()["detail"], r.text
+        assert r.status_code == 422 and "lacks b3.txt (for LW3_2.txt)" in r.json()["detail"], r.text
         assert "/tmp" not in r.json()["detail"]  # no server paths in the message
         short = {n: b for n, b in files.items() if n not in ("LW2_1.txt", "b2.txt")}
         r = c.post(f"{API}/models/import", files=[("files", (n, b, "text/plain")) for n, b in short.items()])
