@@ -235,6 +235,19 @@ class DemonstrationService:
             raise NotFound(f"demonstration {demo_id} does not exist")
 
 
+def obstacle_shapes(shapes: Sequence[str] | None) -> list[str]:
+    """The obstacle shapes a training job's ``shapes`` filter means (None: every one; never "none")."""
+    return [s for s in (shapes or SHAPES) if s != "none"]
+
+
+def count_multi_obstacle_demos(storage: Storage, *, shapes: Sequence[str] | None = None,
+                               settings: Sequence[str] | None = None) -> int:
+    """Stored demonstrations that match the filter but have several obstacles (left out by
+    :func:`load_stored_demos`)."""
+    kw = {"shape": obstacle_shapes(shapes), "setting": list(settings) if settings else None}
+    return storage.count_demos(**kw) - storage.count_demos(**kw, n_obstacles=1)
+
+
 def load_stored_demos(storage: Storage, *, shapes: Sequence[str] | None = None,
                       settings: Sequence[str] | None = None) -> tuple[list[Demonstration], list[Demonstration]]:
     """(baseline demos, obstacle demos) from the database; obstacle demos filtered by shape/setting.
@@ -248,9 +261,8 @@ def load_stored_demos(storage: Storage, *, shapes: Sequence[str] | None = None,
         d = read_npz(blob, name=rec.name, validate=False)
         d.setting, d.source = rec.setting, rec.source
         baseline.append(d)
-    obstacle_shapes = [s for s in (shapes or SHAPES) if s != "none"]
     demos = []
-    for rec, blob in storage.demo_blobs(shape=obstacle_shapes, setting=list(settings) if settings else None,
+    for rec, blob in storage.demo_blobs(shape=obstacle_shapes(shapes), setting=list(settings) if settings else None,
                                         n_obstacles=1):
         d = read_npz(blob, name=rec.name, validate=False)
         d.setting, d.source = rec.setting, rec.source

@@ -24,6 +24,7 @@ from typing import Any
 from reactive_dmp.artifacts import ModelArtifact
 
 from ..storage import FINAL_STATUSES, JobRecord, Storage
+from .demonstrations import count_multi_obstacle_demos, obstacle_shapes
 from .errors import Conflict, NotFound
 from .models import ModelRegistry, unseen_summary
 
@@ -134,11 +135,10 @@ class TrainingService:
         params.check()
         if self.max_epochs_cap is not None:
             params.max_epochs = min(params.max_epochs or self.max_epochs_cap, self.max_epochs_cap)
-        obstacle_shapes = [s for s in (params.shapes or ["sphere", "cube", "box", "cylinder", "points", "mixed"])
-                           if s != "none"]
-        n_demos = self.storage.count_demos(shape=obstacle_shapes, setting=params.settings, n_obstacles=1)
+        n_demos = self.storage.count_demos(shape=obstacle_shapes(params.shapes), setting=params.settings,
+                                           n_obstacles=1)
         if n_demos == 0:
-            n_several = self.storage.count_demos(shape=obstacle_shapes, setting=params.settings)
+            n_several = count_multi_obstacle_demos(self.storage, shapes=params.shapes, settings=params.settings)
             several = (f"; {n_several} match but have several obstacles, and the coupling term is learned from "
                        "demonstrations with one obstacle each") if n_several else ""
             raise ValueError(f"no stored single-obstacle avoidance demonstrations match shapes={params.shapes} "
