@@ -296,7 +296,13 @@ class NeuralCoupling:
         and of its norm (features 1-3 and 16), for the post-processing's ``far_gate``: from
         ``params.metadata["feature_min"]`` / ``["feature_max"]`` where training recorded them over
         every row it used (held-out and closed-loop rows included), else from the input scaling
-        (the authors' nets)."""
+        (the authors' nets). Built once per ``params`` (the numpy unroll asks at every step)."""
+        cached = self.__dict__.get("_gate_box")
+        if cached is None or cached[0] is not self.params:
+            cached = self.__dict__["_gate_box"] = (self.params, self._far_gate_box())
+        return cached[1]
+
+    def _far_gate_box(self) -> NDArray[np.float64]:
         p = self.params
         lo, hi = p.input_range()
         meta = p.metadata

@@ -87,10 +87,11 @@ def coupled_term(model: CouplingModel, post: PostProcessing, p: NDArray, v: NDAr
     if isinstance(model, NoCoupling):
         return total
     prepared = getattr(model, "accepts_prepared_obstacles", False)
+    box = getattr(model, "far_gate_box", None)
     for pts in obstacles_local:
         arg = pts.points if isinstance(pts, ObstacleBatch) and not prepared else pts
         ct = np.array(model.coupling_term(p, v, arg, duration), dtype=float)
-        total += post.apply(ct, p, pts, goal_local, getattr(model, "far_gate_box", None))
+        total += post.apply(ct, p, pts, goal_local, box)
     return total
 
 
@@ -374,8 +375,9 @@ class DMPController:
         self._post = post or PostProcessing()
         self._net = _packed(self._model)
         self._uncoupled = isinstance(self._model, NoCoupling)
+        self._box = getattr(self._model, "far_gate_box", None)
         self._p = _fused.params(self.primitive.config, self._post, self._net is not None,
-                                self.duration / REFERENCE_DURATION, box=getattr(self._model, "far_gate_box", None))
+                                self.duration / REFERENCE_DURATION, box=self._box)
 
     @property
     def model(self) -> CouplingModel:
@@ -480,7 +482,7 @@ class DMPController:
             raw = np.array(self.model.coupling_term(p, v, batch.points, self.duration), dtype=float).reshape(1, 3)
             if check_finite and not np.all(np.isfinite(raw)):
                 raise NonFiniteCoupling(f"coupling model {self.model.name!r} returned {raw[0].tolist()}")
-            ct += self.post.apply(raw, p, batch, goal, getattr(self.model, "far_gate_box", None))[0]
+            ct += self.post.apply(raw, p, batch, goal, self._box)[0]
         return ct
 
     def step(self, coupling: ArrayLike | None = None) -> StepOutput:

@@ -13,11 +13,12 @@ Two guards that are not the paper's, each switchable:
 
 - ``far_gate``: a network is trusted only on the obstacle positions it was trained on. Where the
   obstacle's centroid lies farther from the end effector than in any training row (along a local
-  axis, below or above that axis's training range, or in distance), the coupling term fades out
+  axis, whose training range is widened to include 0, or in distance), the coupling term fades out
   over ``far_gate_margin`` (m, smoothstep) and is zero beyond. A net extrapolates there (a ReLU net
-  linearly, up to its bounded output): without the gate a sphere 1-2 m from the path bent our models'
-  paths by 20-30 cm. Only models that know their training range (``far_gate_box``: the network,
-  from its input scaling) are gated; obstacles nearer than the training range are never gated.
+  linearly, up to its bounded output): without the gate a sphere 1-2 m from the path bent our
+  models' paths by 12-27 cm (median; the report's "Far obstacles" table). Only models that know
+  their training range (``far_gate_box``: the network, from the range its training recorded, else
+  its input scaling) are gated; obstacles nearer than in training are never gated.
 - ``finite_only`` replaces non-finite outputs by zero (the control loop also stops on them).
 """
 
