@@ -117,7 +117,9 @@ def obstacle_features(
         oc = None
     b, n_pts = o.shape[0], o.shape[1]
     rel = o - p[:, None, :]  # (B, P, 3)
-    dist2 = np.einsum("bpk,bpk->bp", rel, rel)
+    # x*x + y*y + z*z in this order, as the compiled kernel sums it: the same rounding, so both
+    # backends break an exact tie of distances (a point cloud symmetric about p) the same way.
+    dist2 = rel[..., 0] * rel[..., 0] + rel[..., 1] * rel[..., 1] + rel[..., 2] * rel[..., 2]
     order = _nearest_indices(dist2)
     if n_pts < N_NEAREST:
         order = np.concatenate([order, np.repeat(order[:, -1:], N_NEAREST - n_pts, axis=1)], axis=1)

@@ -89,6 +89,17 @@ def test_equidistant_points_pick_the_lowest_indices_like_a_stable_sort(authors_p
     _assert_same(a, b)
 
 
+def test_a_sphere_centred_on_the_start_gives_both_backends_the_same_nearest_points(authors_primitive,
+                                                                                   authors_network):
+    """At the start the hand sits on the sphere's centre point: its shell points are equidistant up to
+    the last bit of the squared distances, so a tie break only agrees if both backends round those sums
+    alike (x*x + y*y + z*z in one order; numpy's einsum rounded some differently)."""
+    pts = Sphere(authors_primitive.start, radius=0.05).points()
+    a, b = _both(authors_primitive, obstacle_points=[pts], model=authors_network)
+    _assert_same(a, b)
+    assert np.abs(a.coupling[0, 0]).max() > 1.0  # the first, tied step has a term to disagree on
+
+
 @pytest.mark.parametrize("sizes,activation", [((17, 64, 32, 16, 3), "tanh"), ((17, 5, 3), "linear"),
                                               ((17, 3), "tanh")])
 def test_any_network_widths_and_output_activation(authors_primitive, sizes, activation):
