@@ -34,15 +34,18 @@ def cmd_reproduce_unseen(args: argparse.Namespace) -> int:
     from .coupling import NeuralCoupling, load_authors_network
     from .dmp import load_authors_primitive
     from .experiments.unseen import PAPER_TABLE_III, run_unseen
+    from .paper_setup import is_authors_setup
 
     primitive = load_authors_primitive(args.primitive)
     model = NeuralCoupling(load_authors_network(args.network)) if args.network else None
     result = run_unseen(primitive, model)
     summary = result.summary()
     label = f"ours: {'NN ' + Path(args.network).name if args.network else 'Initial (no coupling)'}"
-    paper = PAPER_TABLE_III["cylinder" if args.network else "initial"]
-    paper_label = "paper: cylinder-trained NN" if args.network else "paper: Initial"
-    rows = [(label, summary), (paper_label, paper)]
+    rows = [(label, summary)]
+    authors_reach = is_authors_setup(primitive.start, primitive.goal, primitive.duration)
+    if authors_reach:
+        paper = PAPER_TABLE_III["cylinder" if args.network else "initial"]
+        rows.append(("paper: cylinder-trained NN" if args.network else "paper: Initial", paper))
     if args.plan_check:
         from .planning import PlanCheck
 
@@ -50,6 +53,9 @@ def cmd_reproduce_unseen(args: argparse.Namespace) -> int:
         rows.append(("ours + plan check", checked.summary()))
     print("Unseen settings (63 spheres, r = 0.05 m), paper Table III columns")
     print(_table(rows, UNSEEN_COLUMNS))
+    if not authors_reach:
+        print("(no paper row: the paper's numbers are for the authors' reach, and this primitive's start, goal "
+              "or duration differ from it)")
     worst = int(result.min_distance.argmin())
     print(f"closest approach: setting {worst + 1} (counting from 1), d_n = {result.min_distance[worst]:.3f}")
     if args.json:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 
@@ -104,6 +105,21 @@ def test_cli_prints_both_rows_and_writes_json(tmp_path):
     first = data["settings"][0]
     assert set(first) >= {"center", "min_distance", "min_step", "goal_distance", "hit"}
     assert data["settings"][17]["min_distance"] == pytest.approx(0.0288, abs=1e-3)
+
+
+def test_cli_leaves_out_the_paper_row_for_another_primitive(tmp_path):
+    """The paper's Table III is for the authors' 1.61 s reach; the same primitive slowed to 2.5 s is
+    another movement, so its unrolls are shown alone."""
+    prim = tmp_path / "prim"
+    shutil.copytree(AUTHORS_PRIMITIVE_DIR, prim)
+    (prim / "tau").write_text("2.5\n")
+    proc = subprocess.run(
+        [sys.executable, "-m", "reactive_dmp.cli", "reproduce", "unseen", "--primitive", str(prim)],
+        capture_output=True, text=True, timeout=120, check=True,
+    )
+    assert "ours: Initial" in proc.stdout
+    assert "paper:" not in proc.stdout
+    assert "no paper row" in proc.stdout
 
 
 def test_cli_adds_the_plan_check_row_on_request():
