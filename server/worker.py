@@ -69,13 +69,13 @@ def _train(db_path: str, job_id: int, params: dict[str, Any], queue: Any, cancel
     from reactive_dmp.learning import evaluate_unseen, train_from_demonstrations
     from reactive_dmp.training.lm import LMConfig
 
-    from .services.demonstrations import count_multi_obstacle_demos, load_stored_demos
+    from .services.demonstrations import load_stored_demos
     from .storage import Storage
 
     storage = Storage(db_path, read_only=True)
     try:
-        baseline, demos = load_stored_demos(storage, shapes=params.get("shapes"), settings=params.get("settings"))
-        n_skipped = count_multi_obstacle_demos(storage, shapes=params.get("shapes"), settings=params.get("settings"))
+        baseline, demos, n_skipped = load_stored_demos(storage, shapes=params.get("shapes"),
+                                                       settings=params.get("settings"))
     finally:
         storage.close()
     primitive = Primitive.from_json_dict(primitive_json) if primitive_json is not None else None

@@ -8,7 +8,7 @@ import json
 import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -243,28 +243,40 @@ def obstacle_shapes(shapes: Sequence[str] | None) -> list[str]:
 def count_multi_obstacle_demos(storage: Storage, *, shapes: Sequence[str] | None = None,
                                settings: Sequence[str] | None = None) -> int:
     """Stored demonstrations that match the filter but have several obstacles (left out by
-    :func:`load_stored_demos`)."""
+    :func:`load_stored_demos`, which counts them itself in the same read)."""
     kw = {"shape": obstacle_shapes(shapes), "setting": list(settings) if settings else None}
     return storage.count_demos(**kw) - storage.count_demos(**kw, n_obstacles=1)
 
 
+class StoredDemos(NamedTuple):
+    """What a training job reads from the database (:func:`load_stored_demos`)."""
+
+    baseline: list[Demonstration]
+    demos: list[Demonstration]
+    n_multi_obstacle: int  # matched the filter but have several obstacles, so are left out of ``demos``
+
+
 def load_stored_demos(storage: Storage, *, shapes: Sequence[str] | None = None,
-                      settings: Sequence[str] | None = None) -> tuple[list[Demonstration], list[Demonstration]]:
-    """(baseline demos, obstacle demos) from the database; obstacle demos filtered by shape/setting.
+                      settings: Sequence[str] | None = None) -> StoredDemos:
+    """Baseline demos and obstacle demos (filtered by shape/setting) from the database.
 
     Only demonstrations with exactly one obstacle are obstacle demos here: the coupling term is
     learned per obstacle (its targets are one obstacle's term), so a demonstration among several
-    obstacles has no target to learn from. It stays stored and listed.
+    obstacles has no target to learn from. It stays stored and listed, and is counted in
+    ``n_multi_obstacle``; the demos and that count come from one query, so an upload in between
+    cannot make them disagree.
     """
     baseline = []
     for rec, blob in storage.demo_blobs(shape="none"):
         d = read_npz(blob, name=rec.name, validate=False)
         d.setting, d.source = rec.setting, rec.source
         baseline.append(d)
-    demos = []
-    for rec, blob in storage.demo_blobs(shape=obstacle_shapes(shapes), setting=list(settings) if settings else None,
-                                        n_obstacles=1):
+    demos, n_multi = [], 0
+    for rec, blob in storage.demo_blobs(shape=obstacle_shapes(shapes), setting=list(settings) if settings else None):
+        if len(rec.obstacles) != 1:
+            n_multi += 1
+            continue
         d = read_npz(blob, name=rec.name, validate=False)
         d.setting, d.source = rec.setting, rec.source
         demos.append(d)
-    return baseline, demos
+    return StoredDemos(baseline, demos, n_multi)
