@@ -349,13 +349,14 @@ class TrainingService:
                                 loss_curve=run.loss, finished_at=time.time())
         self._notify(run.job_id)
 
-    def _incumbent_summary(self, model_id: int) -> dict[str, Any] | None:
-        """The active model's benchmark summary; computed (and stored on its card) if missing."""
-        summary = unseen_summary(self.registry.record(model_id).card)
-        if summary is None:
-            from reactive_dmp.learning import evaluate_unseen
+    def _incumbent_summary(self, model_id: int) -> dict[str, Any]:
+        """The active model's benchmark summary, computed now, as the candidate's was: a summary stored on
+        its card may come from an older version of the unroll or post-processing (one from before the
+        far gate, say), and the candidate is compared like for like. The card is updated where it differs."""
+        from reactive_dmp.learning import evaluate_unseen
 
-            summary = evaluate_unseen(self.registry.artifact(model_id))
+        summary = evaluate_unseen(self.registry.artifact(model_id))
+        if unseen_summary(self.registry.record(model_id).card) != summary:
             self.registry.update_metrics(model_id, {"unseen": summary})
         return summary
 

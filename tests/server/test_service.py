@@ -517,6 +517,29 @@ def test_services_work_in_process_without_http(tmp_path: Path, authors_artifact_
         services.close()
 
 
+def test_if_better_scores_the_active_model_anew_not_by_its_stored_card(tmp_path: Path,
+                                                                        authors_artifact_path: Path) -> None:
+    """A card's benchmark numbers can date from an older unroll or post-processing; ``if_better``
+    compares a candidate against the active model scored now, and corrects the card."""
+    from server.services import build_services
+    from server.settings import Settings
+
+    services = build_services(Settings(data_dir=tmp_path, default_model_path=authors_artifact_path, token=TOKEN,
+                                       sim_enabled=False))
+    services.start()
+    try:
+        active = services.models.active()
+        assert active is not None
+        stale = {"hits": 63, "obstacle_distance_min": -1.0, "n": 63}
+        services.models.update_metrics(active.id, {"unseen": stale})
+        summary = services.training._incumbent_summary(active.id)
+        # the authors' net on the 63 spheres (REFERENCE §8): 0 hits, closest d_n 0.029
+        assert summary["hits"] == 0 and summary["obstacle_distance_min"] == pytest.approx(0.029, abs=2e-3)
+        assert services.models.record(active.id).card["metrics"]["unseen"] == summary
+    finally:
+        services.close()
+
+
 def test_tokens_are_redacted_from_logs() -> None:
     import logging
 
