@@ -435,12 +435,20 @@ class ControlLoop:
         d = self._duration if duration is None else float(duration)
         if not (math.isfinite(d) and d > 0):
             raise ValueError(f"duration must be positive, got {d}")
+        if goal is not None:
+            self._check_within_reach(g, "goal")
         q0 = self._solve_start(s)
         self._submit(_Command("reset", (q0, s, g, d, bool(run))))
 
     def set_goal(self, goal: ArrayLike) -> None:
-        """Move the goal G (world frame, m) now; the DMP's goal filter makes the change smooth."""
-        self._submit(_Command("goal", (as_point(goal, "goal"),)))
+        """Move the goal G (world frame, m) now; the DMP's goal filter makes the change smooth.
+
+        A goal beyond the arm's reach is refused (ValueError): the DMP would race its reference towards
+        it while the arm cannot follow, and the tracking-error phase stop would hold the movement there.
+        """
+        g = as_point(goal, "goal")
+        self._check_within_reach(g, "goal")
+        self._submit(_Command("goal", (g,)))
 
     def set_start(self, start: ArrayLike) -> None:
         """Set the start (world frame, m) used by the next ``reset``."""
@@ -650,12 +658,7 @@ class ControlLoop:
         cache = self._q_cache
         if cache is not None and cache[0] == key:
             return cache[1]
-        centre, radius = self._reach
-        with np.errstate(over="ignore"):  # absurd coordinates: an infinite distance, refused below
-            distance = float(np.linalg.norm(start - centre))
-        if not distance <= radius + self.config.start_tolerance_m:  # no IK for a point no arm pose reaches
-            raise ValueError(f"start {start.tolist()} is not reachable by {self.robot.name}: {distance:.3g} m from its "
-                             f"first joint, which reaches at most {radius:.3f} m")
+        self._check_within_reach(start, "start")  # no IK for a point no arm pose reaches
         with self._reset_lock:
             res = self._reset_ik.solve(start, self._reset_robot.home, 3000, tol=1e-5)
         if not res.position_error <= self.config.start_tolerance_m:
@@ -664,10 +667,18 @@ class ControlLoop:
         self._q_cache = (key, res.q)
         return res.q.copy()
 
+    def _check_within_reach(self, point: NDArray[np.float64], name: str) -> None:
+        centre, radius = self._reach
+        with np.errstate(over="ignore"):  # absurd coordinates: an infinite distance, refused below
+            distance = float(np.linalg.norm(point - centre))
+        if not distance <= radius + self.config.start_tolerance_m:
+            raise ValueError(f"{name} {point.tolist()} is not reachable by {self.robot.name}: {distance:.3g} m "
+                             f"from its first joint, which reaches at most {radius:.3f} m")
+
     def _apply_reset(self, q0: NDArray[np.float64], start: NDArray[np.float64], goal: NDArray[np.float64],
                      duration: float, run: bool) -> None:
+        self.controller.reset(start, goal, duration)  # first: it refuses (start == goal, say) before any change
         self._start, self._goal, self._duration = start, goal, duration
-        self.controller.reset(start, goal, duration)
         self._q = q0.copy()
         self._q_cmd = q0.copy()
         self._qd = np.zeros(self.robot.nv)

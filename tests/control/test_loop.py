@@ -331,6 +331,33 @@ def test_unreachable_start_is_refused(wam, authors_primitive):
             loop.reset(start=[1e300, 0.0, 0.0])
 
 
+def test_unreachable_goal_is_refused_and_the_movement_goes_on(wam, authors_primitive):
+    """A goal 100 m away would make the DMP race its reference out of the arm's reach, where the
+    tracking-error phase stop holds it for good: it is refused and the movement keeps its goal."""
+    loop = _loop(wam, authors_primitive)
+    loop.run()
+    loop.run_for(0.2)
+    with pytest.raises(ValueError, match="goal .* not reachable"):
+        loop.set_goal([100.0, 2.0, 0.9])
+    with pytest.raises(ValueError, match="goal .* not reachable"):
+        loop.reset(goal=[100.0, 2.0, 0.9])
+    loop.run_for(authors_primitive.duration + 1.0)
+    snap = loop.snapshot()
+    assert snap.status == "finished", snap.status
+    assert np.linalg.norm(np.asarray(snap.ee_position) - authors_primitive.goal) < 0.02
+
+
+def test_a_refused_start_leaves_the_loop_as_it_was(wam, authors_primitive):
+    """A start on the goal is refused (no local frame), and the next reset still has the old start."""
+    loop = _loop(wam, authors_primitive)
+    with pytest.raises(ValueError, match="coincide"):
+        loop.reset(start=authors_primitive.goal)
+    loop.reset(run=True)  # the old start: accepted
+    loop.run_for(authors_primitive.duration + 1.0)
+    snap = loop.snapshot()
+    assert snap.status == "finished" and np.linalg.norm(np.asarray(snap.ee_position) - authors_primitive.goal) < 0.02
+
+
 def test_switching_coupling_off_while_running_reaches_the_controller(wam, authors_primitive, authors_network):
     """``loop.model = NoCoupling()`` (the scene's and the API's coupling switch) changes the very next
     ticks: the coupling term drops to zero and the arm heads into the obstacle it was avoiding."""
