@@ -9,11 +9,13 @@ untrusted artifact can never run code; it is written atomically.
 from __future__ import annotations
 
 import json
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from . import jsonio
 from .coupling import CouplingModel, MinMaxMLP, NeuralCoupling, NoCoupling, write_json_atomic
 from .dmp import Primitive
 from .features import FEATURE_NAMES, REFERENCE_DURATION
@@ -114,14 +116,20 @@ class ModelArtifact:
                 raise ValueError(f"model artifact lacks field {key!r}")
         if not isinstance(data["name"], str) or not data["name"].strip():
             raise ValueError("model artifact field 'name' must be a non-empty string")
+        for key in ("post_processing", "training", "metrics"):
+            if not isinstance(data.get(key, {}), dict):
+                raise ValueError(f"model artifact field {key!r} must be a JSON object")
         try:
             post = PostProcessing(**data.get("post_processing", {}))
-        except TypeError as exc:
+        except (TypeError, ValueError) as exc:
             raise ValueError(f"model artifact field 'post_processing': {exc}") from exc
+        created = data.get("created_at", time.time())
+        if isinstance(created, bool) or not isinstance(created, int | float) or not math.isfinite(created):
+            raise ValueError(f"model artifact field 'created_at' must be a time in seconds, got {created!r}")
         art = cls(name=data["name"], kind=data["kind"], coupling=data["coupling"] or {},
                   primitive=Primitive.from_json_dict(data["primitive"]), post_processing=post,
                   training=dict(data.get("training", {})), metrics=dict(data.get("metrics", {})),
-                  created_at=float(data.get("created_at", time.time())))
+                  created_at=float(created))
         art.coupling_model()  # validates the parameters now, not at first use
         return art
 
@@ -134,7 +142,7 @@ class ModelArtifact:
         try:
             if path.stat().st_size > MAX_ARTIFACT_BYTES:
                 raise ValueError(f"model artifact {path.name} is larger than {MAX_ARTIFACT_BYTES} bytes")
-            data = json.loads(path.read_text())
+            data = jsonio.loads(path.read_text())
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise ValueError(f"cannot read model artifact {path.name}: {exc}") from exc
         return cls.from_json_dict(data)
@@ -145,7 +153,7 @@ class ModelArtifact:
         if len(raw) > MAX_ARTIFACT_BYTES:
             raise ValueError(f"model artifact is larger than {MAX_ARTIFACT_BYTES} bytes")
         try:
-            data = json.loads(raw)
+            data = jsonio.loads(raw)
         except (UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise ValueError(f"model artifact is not valid JSON: {exc}") from exc
         return cls.from_json_dict(data)

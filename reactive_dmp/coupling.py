@@ -103,6 +103,13 @@ class MinMaxMLP:
             raise ValueError("network parameters must be finite")
         if np.any(self.x_gain <= 0) or np.any(self.y_gain <= 0):
             raise ValueError("scaling gains must be positive")
+        for name in ("x_ymin", "y_ymin"):
+            # mapminmax's lower end (MATLAB's default -1); a huge one swamps the scaled values in rounding
+            value = np.asarray(getattr(self, name), dtype=float)
+            if value.size != 1 or not (np.isfinite(value.item()) and abs(value.item()) <= 1e3):
+                raise ValueError(f"{name} must be one finite number of at most 1e3 in magnitude (mapminmax's lower "
+                                 f"end, usually -1), got {getattr(self, name)!r}")
+            setattr(self, name, float(value.item()))
         if self.output_activation not in ("tanh", "linear"):
             raise ValueError(f"output_activation must be 'tanh' or 'linear', got {self.output_activation!r}")
 

@@ -45,9 +45,17 @@ class PostProcessing:
     far_gate_margin: float = 0.1
 
     def __post_init__(self) -> None:
+        # Checked here, as it is built from artifacts and request bodies: a string or NaN gain would
+        # otherwise surface at the first unroll (or, NaN, silently zero every term).
+        for name in ("zero_x", "fade_past_obstacle", "drop_beyond_goal", "finite_only", "far_gate"):
+            if not isinstance(getattr(self, name), bool | np.bool_):
+                raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
+        gain = self.fade_gain
+        if isinstance(gain, bool) or not isinstance(gain, int | float) or not (np.isfinite(gain) and gain >= 0):
+            raise ValueError(f"fade_gain must be a non-negative number (1/m^2), got {gain!r}")
         margin = self.far_gate_margin
         if isinstance(margin, bool) or not isinstance(margin, int | float) or not (np.isfinite(margin) and margin > 0):
-            raise ValueError(f"far_gate_margin must be a positive number of metres, got {self.far_gate_margin}")
+            raise ValueError(f"far_gate_margin must be a positive number of metres, got {self.far_gate_margin!r}")
 
     @classmethod
     def off(cls) -> PostProcessing:

@@ -37,6 +37,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from .. import jsonio
 from ..obstacles import Obstacle, PointCloud, Sphere, obstacle_from_dict
 from .types import Dataset, Demonstration, DemonstrationError
 from .validate import validate_demonstration
@@ -419,13 +420,20 @@ def read_npz(src: Source, *, name: str | None = None, validate: bool = True,
     obs_text = text("obstacles_json")
     if obs_text is not None:
         try:
-            obstacles = _obstacles_from_json(json.loads(obs_text), label, "obstacles_json")
+            obstacles = _obstacles_from_json(jsonio.loads(obs_text), label, "obstacles_json")
         except json.JSONDecodeError as exc:
             raise DemonstrationError(f"is not valid JSON ({exc.msg})", name=label, field="obstacles_json") from exc
     elif "obstacle_points" in arrays:
         obstacles = [_points_obstacle(arrays["obstacle_points"], label, "obstacle_points")]
     meta_text = text("meta_json")
-    meta = json.loads(meta_text) if meta_text else {}
+    meta: Any = {}
+    if meta_text:
+        try:
+            meta = jsonio.loads(meta_text)
+        except json.JSONDecodeError as exc:
+            raise DemonstrationError(f"is not valid JSON ({exc.msg})", name=label, field="meta_json") from exc
+        if not isinstance(meta, dict):
+            raise DemonstrationError(f"must be a JSON object, got {type(meta).__name__}", name=label, field="meta_json")
     for key in ("t", "positions", "velocities", "accelerations"):
         if key in arrays and arrays[key].dtype.kind not in "biuf":
             raise DemonstrationError(f"must be numeric, got dtype {arrays[key].dtype}", name=label, field=key)
@@ -499,7 +507,7 @@ def read_json(src: Source, *, name: str | None = None, validate: bool = True) ->
     """A JSON file or bytes holding the REST body of one demo."""
     data, label = _read_source(src, name)
     try:
-        body = json.loads(_decode(data, label))
+        body = jsonio.loads(_decode(data, label))
     except json.JSONDecodeError as exc:
         raise DemonstrationError(f"is not valid JSON ({exc.msg}, line {exc.lineno})", name=label) from exc
     return demonstration_from_json(body, name=label, validate=validate)

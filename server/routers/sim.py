@@ -11,6 +11,8 @@ from typing import TYPE_CHECKING, Any
 
 from fastapi import APIRouter, Query, WebSocket, WebSocketDisconnect, status
 
+from reactive_dmp import jsonio
+
 from ..deps import RequireToken, ServicesDep
 from ..schemas.sim import CouplingBody, DurationBody, ObstacleCreated, PointBody, SimObstacleCreate, SimObstacleUpdate
 from ..security import tokens_equal
@@ -178,7 +180,7 @@ async def state_stream(websocket: WebSocket, rate: float = Query(default=30.0),
             raw = await websocket.receive_text()
             first, state["first"] = state["first"], False
             try:
-                msg = json.loads(raw)
+                msg = jsonio.loads(raw)
                 if not isinstance(msg, dict):
                     raise ValueError("messages must be JSON objects")
             except ValueError as exc:

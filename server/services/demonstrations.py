@@ -12,6 +12,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from reactive_dmp import jsonio
 from reactive_dmp.demos.io import (
     demonstration_from_json,
     demonstration_to_json,
@@ -95,7 +96,7 @@ def parse_obstacles(raw: str | list[Any] | None, label: str = "obstacles") -> li
     items = raw
     if isinstance(raw, str):
         try:
-            items = json.loads(raw)
+            items = jsonio.loads(raw)
         except json.JSONDecodeError as exc:
             raise DemonstrationError(f"is not valid JSON ({exc.msg})", field=label) from exc
     if not isinstance(items, list):

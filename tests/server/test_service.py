@@ -230,6 +230,45 @@ def test_limits_and_validation_messages(server_factory, authors_artifact_path) -
         assert c.get(f"{API}/sim/state").status_code == 503
 
 
+def test_hostile_files_are_refused_with_their_reason_and_change_nothing(srv: RunningServer, synthetic) -> None:  # noqa: ANN001
+    """Contents that parse but are not what they claim (JSON nested past Python's recursion limit, a meta
+    that is not an object, wrongly typed post-processing, a non-finite scaling) get 422 naming the field,
+    where they had given 500s, or been stored, or silently zeroed a network's term."""
+    baseline, _ = synthetic
+    deep = "[" * 100_000 + "]" * 100_000
+    files = {p.name: p.read_bytes() for p in sorted(AUTHORS_NETWORK_DIR.glob("*.txt"))}
+    with srv.client(headers=srv.auth) as c:
+        n_demos = c.get(f"{API}/demonstrations").json()["total"]
+        models_before = c.get(f"{API}/models").json()
+        r = c.post(f"{API}/demonstrations", files=[("files", ("deep.json", deep.encode(), "application/json"))])
+        assert r.status_code == 422 and "deep.json" in r.json()["detail"] and "nested" in r.json()["detail"], r.text
+        r = c.post(f"{API}/demonstrations", files=[("files", ("g.csv", csv_bytes(baseline[0]), "text/csv"))],
+                   data={"obstacles": deep})
+        assert r.status_code == 422 and "obstacles" in r.json()["detail"], r.text
+        arrays = dict(np.load(io.BytesIO(npz_bytes(baseline[0])), allow_pickle=False))
+        for meta in ("[1, 2]", "null", deep):
+            buf = io.BytesIO()
+            np.savez(buf, **{**arrays, "meta_json": np.array(meta)})
+            r = c.post(f"{API}/demonstrations", files=[("files", ("m.npz", buf.getvalue(), "application/zip"))])
+            assert r.status_code == 422 and "meta_json" in r.json()["detail"], (meta[:10], r.text)
+        art = json.loads(c.get(f"{API}/models/{models_before['active_id']}/artifact").content)
+        for field, value, named in (("post_processing", {"fade_gain": "abc"}, "fade_gain"),
+                                    ("post_processing", {"zero_x": 3.5}, "zero_x"),
+                                    ("training", [1, 2], "training"), ("created_at", None, "created_at")):
+            bad = json.dumps({**art, field: value}).encode()
+            r = c.post(f"{API}/models/import", files=[("files", ("m.json", bad, "application/json"))])
+            assert r.status_code == 422 and named in r.json()["detail"], (field, value, r.text)
+        deep_object = '{"format": ' * 100_000 + "1" + "}" * 100_000
+        r = c.post(f"{API}/models/import", files=[("files", ("m.json", deep_object.encode(), "application/json"))])
+        assert r.status_code == 422 and "nested" in r.json()["detail"], r.text
+        for name, value in (("y1_step1_ymin.txt", b"inf\n"), ("x1_step1_ymin.txt", b"1e300\n")):
+            r = c.post(f"{API}/models/import", files=[("files", (n, value if n == name else b, "text/plain"))
+                                                      for n, b in files.items()])
+            assert r.status_code == 422 and "ymin" in r.json()["detail"], (name, r.text)
+        assert c.get(f"{API}/demonstrations").json()["total"] == n_demos
+        assert c.get(f"{API}/models").json() == models_before
+
+
 def test_import_authors_network_and_delete_rules(srv: RunningServer) -> None:
     files = {p.name: p.read_bytes() for p in sorted(AUTHORS_NETWORK_DIR.glob("*.txt"))}
     with srv.client(headers=srv.auth) as c:
@@ -436,6 +475,9 @@ def test_sim_rest_and_websocket(srv: RunningServer) -> None:
         assert r.status_code == 200 and r.json() == {**r.json(), "enabled": False}
         assert r.json()["post_processing"]["zero_x"] is False
         assert c.put(f"{API}/sim/coupling", json={"post_processing": {"bogus": True}}).status_code == 422
+        for bad in ({"fade_gain": -5}, {"zero_x": 3.5}):  # what /plan refuses, the loop refuses too
+            r = c.put(f"{API}/sim/coupling", json={"post_processing": bad})
+            assert r.status_code == 422 and next(iter(bad)) in r.json()["detail"], r.text
         assert c.put(f"{API}/sim/coupling", json={"enabled": True, "post_processing": {"zero_x": True}}).json()[
             "enabled"] is True
         assert c.post(f"{API}/sim/pause").status_code == 200
