@@ -12,8 +12,9 @@ from .common import Page
 class JobCreate(BaseModel):
     """Start a training job on the stored demonstrations."""
 
-    model_config = {"json_schema_extra": {"examples": [{"shapes": ["sphere"], "algorithm": "nn", "seed": 0,
-                                                         "activate": "if_better", "max_epochs": 50}]}}
+    # extra fields refused: a misspelt option ("max_epoch") would otherwise train with the default
+    model_config = {"extra": "forbid", "json_schema_extra": {"examples": [
+        {"shapes": ["sphere"], "algorithm": "nn", "seed": 0, "activate": "if_better", "max_epochs": 50}]}}
 
     shapes: list[str] | None = Field(default=None, description="obstacle shapes to train on (default all); "
                                       "only demonstrations with one obstacle each are used (the coupling term "

@@ -21,6 +21,8 @@ class SceneSpec(BaseModel):
 
 
 class PostProcessingSpec(BaseModel):
+    model_config = {"extra": "forbid"}  # a misspelt switch would otherwise leave the step as it is
+
     zero_x: bool | None = None
     fade_past_obstacle: bool | None = None
     drop_beyond_goal: bool | None = None
@@ -35,6 +37,8 @@ class PlanCheckSpec(BaseModel):
     """The plan-time clearance check (``reactive_dmp.planning.checked_rollout``; not the paper's): a
     coupled plan that comes within ``margin`` (d_n, virtual sphere) of an obstacle is unrolled again with
     the coupling term scaled by each of ``gains`` in turn; the first that passes is kept, else the clearest."""
+
+    model_config = {"extra": "forbid"}
 
     margin: float = Field(default=0.3, ge=-1.0, le=10.0, description="d_n a plan must keep from every obstacle")
     gains: list[float] = Field(default_factory=lambda: [1.0, 1.25, 1.5, 2.0, 3.0], min_length=1, max_length=8,

@@ -30,6 +30,7 @@ import orjson
 from numpy.typing import NDArray
 
 from reactive_dmp.artifacts import ModelArtifact
+from reactive_dmp.dmp import n_steps
 from reactive_dmp.metrics import goal_distance, normalized_distance, virtual_sphere
 from reactive_dmp.obstacles import Obstacle, obstacle_from_dict
 from reactive_dmp.postprocess import PostProcessing
@@ -45,6 +46,9 @@ MAX_DURATION_S = 20.0
 MAX_COORDINATE_M = 100.0
 MAX_OBSTACLES = 16
 MAX_OBSTACLE_POINTS = 4096
+#: Steps of one unroll (T / dt + 1): 20 s at 1 kHz. An imported artifact may carry any dt; one with a
+#: tiny dt would otherwise hold the shared planner (and gigabytes) for a single public request.
+MAX_STEPS = 20_001
 _CACHE_SIZE = 512
 
 
@@ -270,7 +274,7 @@ class PlanService:
         if post_processing:
             try:
                 post = replace(post, **post_processing)
-            except TypeError as exc:
+            except (TypeError, ValueError) as exc:
                 raise ValueError(f"post_processing: {exc}") from exc
         check = None
         if plan_check is not None:
@@ -282,6 +286,10 @@ class PlanService:
                 raise ValueError(f"plan_check: {exc}") from exc
         label = "scene" if len(scenes) == 1 else "scenes[{}]"
         parsed = [parse_scene(s, art.primitive.duration, label.format(i)) for i, s in enumerate(scenes)]
+        longest = max(p.duration for p in parsed)
+        if n_steps(longest, art.primitive.config.dt) > MAX_STEPS:
+            raise ValueError(f"a {longest:g} s plan at the model's dt of {art.primitive.config.dt:g} s takes more than "
+                             f"{MAX_STEPS} steps; use a shorter duration or a model with a coarser dt")
         coupled = [self._submit(model.id, art, post, True, s, check) for s in parsed]
         uncoupled = [self._uncoupled(model.id, art, s) if include_uncoupled else None for s in parsed]
         out = []

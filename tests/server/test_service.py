@@ -267,6 +267,20 @@ def test_hostile_files_are_refused_with_their_reason_and_change_nothing(srv: Run
             assert r.status_code == 422 and "ymin" in r.json()["detail"], (name, r.text)
         assert c.get(f"{API}/demonstrations").json()["total"] == n_demos
         assert c.get(f"{API}/models").json() == models_before
+        # a model with a fine dt is fine, but a long plan with it would hold the shared planner
+        fine = {**art, "primitive": {**art["primitive"], "config": {**art["primitive"]["config"], "dt": 1e-4}}}
+        r = c.post(f"{API}/models/import", files=[("files", ("m.json", json.dumps(fine).encode(), "application/json"))])
+        assert r.status_code == 201, r.text
+        scene = {"start": [-0.725, 2.0015, 0.9435], "goal": [-0.0622, 2.0383, 0.9402], "model_id": r.json()["id"]}
+        assert c.post(f"{API}/plan", json={**scene, "duration": 1.0}).status_code == 200
+        r = c.post(f"{API}/plan", json={**scene, "duration": 20.0})
+        assert r.status_code == 422 and "steps" in r.json()["detail"], r.text
+        c.delete(f"{API}/models/{scene['model_id']}").raise_for_status()
+        # misspelt options are refused, not dropped
+        r = c.post(f"{API}/jobs", json={"max_epoch": 5})
+        assert r.status_code == 422 and "max_epoch" in r.json()["detail"], r.text
+        r = c.post(f"{API}/plan", json={**scene, "model_id": None, "post_processing": {"banana": True}})
+        assert r.status_code == 422 and "banana" in r.json()["detail"], r.text
 
 
 def test_import_authors_network_and_delete_rules(srv: RunningServer) -> None:
