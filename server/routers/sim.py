@@ -103,6 +103,8 @@ CONTROL_TYPES = ("run", "start", "pause", "reset", "set_goal", "set_start", "add
 
 
 def _control(sim: SimulationService, msg: dict[str, Any]) -> Any:
+    from ..services.simulation import checked_obstacle_id  # loaded with the service that called us
+
     kind = msg.get("type")
     if kind in ("run", "start"):
         return sim.run()
@@ -119,12 +121,12 @@ def _control(sim: SimulationService, msg: dict[str, Any]) -> Any:
         new_id, obstacle = sim.add_obstacle(spec, msg.get("id"))
         return {"id": new_id, "obstacle": obstacle}
     if kind in ("move_obstacle", "update_obstacle"):
-        oid = str(msg.get("id"))
+        oid = checked_obstacle_id(msg.get("id"))
         fields = {k: msg[k] for k in ("position", "wxyz") if k in msg}
         fields.update(msg.get("obstacle") or {})
         return {"id": oid, "obstacle": sim.update_obstacle(oid, fields)}
     if kind == "remove_obstacle":
-        sim.remove_obstacle(str(msg.get("id")))
+        sim.remove_obstacle(checked_obstacle_id(msg.get("id")))
         return {"id": msg.get("id")}
     raise ValueError(f"unknown message type {kind!r}; expected 'auth' or one of {list(CONTROL_TYPES)}")
 

@@ -14,7 +14,8 @@ class PointBody(BaseModel):
 
 
 class SimObstacleCreate(ObstacleSpec):
-    id: str | None = Field(default=None, max_length=64, description="optional id (default generated)")
+    id: str | None = Field(default=None, max_length=64, pattern=r"^[A-Za-z0-9._-]+$",
+                           description="optional id (default generated): letters, digits, '.', '_', '-'")
 
 
 class SimObstacleUpdate(BaseModel):

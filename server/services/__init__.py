@@ -85,8 +85,9 @@ class Services:
         active = self.models.active()
         db_ok = self.storage.ping()
         sim = self.simulation.health() if self.simulation is not None else {"enabled": False}
+        loop_ok = not sim.get("enabled") or bool(sim.get("ok"))  # an enabled 300 Hz loop must be running
         return {
-            "status": "ok" if db_ok and active is not None else "degraded",
+            "status": "ok" if db_ok and active is not None and loop_ok else "degraded",
             "database": {"ok": db_ok, "path": str(self.storage.path)},
             "model": None if active is None else {"id": active.id, "name": active.artifact.name,
                                                   "kind": active.artifact.kind},

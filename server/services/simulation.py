@@ -11,6 +11,7 @@ from __future__ import annotations
 import itertools
 import logging
 import math
+import re
 import threading
 import time
 from dataclasses import replace
@@ -26,6 +27,26 @@ from reactive_dmp.robot import RobotModel
 
 from .errors import Conflict, NotFound
 from .models import ActiveModel, ModelRegistry
+from .plan import MAX_OBSTACLE_POINTS
+
+#: Obstacle ids appear in URL paths (PUT/DELETE /sim/obstacles/{id}): letters, digits, '.', '_', '-'.
+OBSTACLE_ID = re.compile(r"[A-Za-z0-9._-]{1,64}")
+
+
+def checked_obstacle_id(obstacle_id: Any) -> str:
+    """An obstacle id as the REST paths and the WebSocket accept it; ValueError otherwise."""
+    if not isinstance(obstacle_id, str) or not OBSTACLE_ID.fullmatch(obstacle_id):
+        raise ValueError(f"obstacle id must be 1-64 letters, digits, '.', '_' or '-', got {obstacle_id!r}")
+    return obstacle_id
+
+
+def _checked_obstacle(spec: dict[str, Any]) -> Any:
+    # the same point limit as /plan: a 100,000-point cloud made a third of the 300 Hz ticks miss
+    obstacle = obstacle_from_dict(spec)
+    n = obstacle.points().shape[0]
+    if n > MAX_OBSTACLE_POINTS:
+        raise ValueError(f"an obstacle may have at most {MAX_OBSTACLE_POINTS} points, got {n}")
+    return obstacle
 
 log = logging.getLogger(__name__)
 
@@ -202,13 +223,14 @@ class SimulationService:
                 "post_processing": None if loop is None else loop.post.to_dict()}
 
     def add_obstacle(self, spec: dict[str, Any], obstacle_id: str | None = None) -> tuple[str, dict[str, Any]]:
-        obstacle = obstacle_from_dict(spec)
+        obstacle = _checked_obstacle(spec)
         with self._lock:
+            existing = self.tracker.true_obstacles()
             if obstacle_id is None:
-                existing = self.tracker.true_obstacles()
                 obstacle_id = next(f"obstacle-{i}" for i in self._ids if f"obstacle-{i}" not in existing)
-            elif not obstacle_id.strip():
-                raise ValueError("obstacle id must be a non-empty string")
+            elif checked_obstacle_id(obstacle_id) in existing:
+                raise Conflict(f"obstacle {obstacle_id!r} exists; move or replace it with PUT /sim/obstacles/"
+                               f"{obstacle_id} (WebSocket: update_obstacle)")
             self.tracker.add(obstacle_id, obstacle)
         return obstacle_id, obstacle.to_dict()
 
@@ -218,7 +240,7 @@ class SimulationService:
         if obstacle_id not in current:
             raise NotFound(f"obstacle {obstacle_id!r} does not exist")
         if fields.get("kind") is not None:
-            obstacle = obstacle_from_dict(fields)
+            obstacle = _checked_obstacle(fields)
             self.tracker.add(obstacle_id, obstacle)
             return obstacle.to_dict()
         if fields.get("position") is None and fields.get("wxyz") is None:

@@ -378,6 +378,17 @@ def test_cancel_a_job(srv: RunningServer) -> None:
         assert any(j["id"] == job_id for j in c.get(f"{API}/jobs").json()["items"])
 
 
+def test_health_is_503_while_the_enabled_loop_is_down(server_factory, authors_artifact_path) -> None:  # noqa: ANN001
+    srv = server_factory(default_model=authors_artifact_path)
+    with srv.client() as c:
+        ok = c.get("/healthz")
+        assert ok.status_code == 200 and ok.json()["status"] == "ok" and ok.json()["loop"]["ok"] is True
+        srv.server.config.app.state.services.simulation.close()  # the loop gone, as when it cannot be built
+        down = c.get("/healthz")
+        assert down.status_code == 503 and down.json()["status"] == "degraded", down.text
+        assert down.json()["loop"]["ok"] is False and down.json()["database"]["ok"] is True
+
+
 def test_restart_keeps_demonstrations_and_models(server_factory, authors_artifact_path, synthetic) -> None:  # noqa: ANN001
     baseline, _ = synthetic
     first = server_factory(default_model=authors_artifact_path, sim_enabled=False)
@@ -442,6 +453,17 @@ def test_sim_rest_and_websocket(srv: RunningServer) -> None:
         assert r.status_code == 200 and r.json()["obstacle"]["position"] == [-0.4, 2.1, 1.25]
         assert c.put(f"{API}/sim/obstacles/nope", json={"position": [0, 0, 0]}).status_code == 404
         assert c.post(f"{API}/sim/obstacles", json={"kind": "blob"}).status_code == 422
+        # ids live in URL paths; an existing one is moved with PUT, not silently replaced by a POST
+        r = c.post(f"{API}/sim/obstacles", json={"kind": "sphere", "position": [0, 0, 0], "radius": 0.05, "id": oid})
+        assert r.status_code == 409 and "PUT" in r.json()["detail"], r.text
+        r = c.post(f"{API}/sim/obstacles", json={"kind": "sphere", "position": [0, 0, 0], "radius": 0.05, "id": "a/b"})
+        assert r.status_code == 422, r.text
+        # as many points as /plan takes, no more: 100,000 had made a third of the 300 Hz ticks miss
+        cloud = np.random.default_rng(0).normal(size=(4097, 3)).round(4).tolist()
+        r = c.post(f"{API}/sim/obstacles", json={"kind": "points", "points": cloud})
+        assert r.status_code == 422 and "4096" in r.json()["detail"], r.text
+        r = c.put(f"{API}/sim/goal", json={"position": [100.0, 2.0, 0.9]})
+        assert r.status_code == 422 and "not reachable" in r.json()["detail"], r.text
         start_before = c.get(f"{API}/sim/state").json()
         r = c.put(f"{API}/sim/start", json={"position": [1e12, 2.0, 1.0]})  # far out of any arm's reach
         assert r.status_code == 422 and "not reachable" in r.json()["detail"]
@@ -475,6 +497,15 @@ def test_sim_rest_and_websocket(srv: RunningServer) -> None:
             assert _next_non_state(ws)["type"] == "ack"
             ws.send(json.dumps({"type": "warp"}))
             assert "unknown message type" in _next_non_state(ws)["detail"]
+            ws.send(json.dumps({"type": "move_obstacle", "id": 5, "position": [0, 0, 0]}))
+            assert "obstacle id must be" in _next_non_state(ws)["detail"]
+            ws.send(json.dumps({"type": "add_obstacle", "id": "x" * 65, "obstacle": {"kind": "sphere", "radius": 0.05,
+                                                                                    "position": [0, 0, 0]}}))
+            assert "obstacle id must be" in _next_non_state(ws)["detail"]
+            ws.send("[" * 100_000 + "]" * 100_000)  # the receiver survives a message nested past the parser
+            assert "nested" in _next_non_state(ws)["detail"]
+            ws.send(json.dumps({"type": "pause"}))
+            assert _next_non_state(ws)["type"] == "ack"
         with connect(ws_url + f"?rate=20&token={srv.token}") as ws:
             ws.send(json.dumps({"type": "pause"}))
             assert _next_non_state(ws)["type"] == "ack"
