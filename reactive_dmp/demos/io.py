@@ -476,6 +476,15 @@ def demonstration_to_json(demo: Demonstration) -> dict[str, Any]:
     }
 
 
+def _json_text(body: dict[str, Any], key: str, default: str, label: str) -> str:
+    value = body.get(key, default)
+    if value is None:
+        return default
+    if not isinstance(value, str):
+        raise DemonstrationError(f"must be a string, got {type(value).__name__}", name=label, field=key)
+    return value
+
+
 def demonstration_from_json(body: Any, *, name: str | None = None, validate: bool = True) -> Demonstration:
     """A demo from a parsed REST body (see the module docstring); raises DemonstrationError naming the field."""
     label = name or "<json>"
@@ -492,14 +501,14 @@ def demonstration_from_json(body: Any, *, name: str | None = None, validate: boo
         raise DemonstrationError("must be an object", name=label, field="meta")
     try:
         demo = Demonstration(body["t"], body["positions"], body.get("velocities"), body.get("accelerations"),
-                             obstacles=obstacles, setting=str(body.get("setting", "baseline")),
-                             source=str(body.get("source", "upload")), name=label, meta=dict(meta))
+                             obstacles=obstacles, setting=_json_text(body, "setting", "baseline", label),
+                             source=_json_text(body, "source", "upload", label), name=label, meta=dict(meta))
     except DemonstrationError:
         raise
     except (TypeError, ValueError) as exc:
         raise DemonstrationError(str(exc), name=label) from exc
     _finish(demo, validate)
-    demo.name = str(body.get("name", "")) or ("" if label == "<json>" else Path(label).stem)
+    demo.name = _json_text(body, "name", "", label) or ("" if label == "<json>" else Path(label).stem)
     return demo
 
 

@@ -184,6 +184,12 @@ class DemonstrationService:
         """Store all demos in one transaction (all or nothing)."""
         rows = []
         for d in demos:
+            # every way in (files, JSON, the scene) ends here: labels as the multipart form limits them
+            for field in ("setting", "source"):
+                if _check_label(getattr(d, field), field) != getattr(d, field):
+                    raise DemonstrationError("must not start or end with white space", name=d.name, field=field)
+            if len(d.name or "") > 200:
+                raise DemonstrationError("must be at most 200 characters", name=d.name[:40] + "...", field="name")
             buf = io.BytesIO()
             write_npz(d, buf)
             data = buf.getvalue()

@@ -265,6 +265,11 @@ def test_hostile_files_are_refused_with_their_reason_and_change_nothing(srv: Run
             r = c.post(f"{API}/models/import", files=[("files", (n, value if n == name else b, "text/plain"))
                                                       for n, b in files.items()])
             assert r.status_code == 422 and "ymin" in r.json()["detail"], (name, r.text)
+        body = json.loads(json.dumps({"t": baseline[0].t.tolist(), "positions": baseline[0].positions.tolist()}))
+        for field, value, why in (("setting", {"a": 1}, "string"), ("setting", "x" * 101, "100 characters"),
+                                  ("name", "n" * 201, "200 characters")):
+            r = c.post(f"{API}/demonstrations/json", json={**body, field: value})
+            assert r.status_code == 422 and field in r.json()["detail"] and why in r.json()["detail"], r.text
         assert c.get(f"{API}/demonstrations").json()["total"] == n_demos
         assert c.get(f"{API}/models").json() == models_before
         # a model with a fine dt is fine, but a long plan with it would hold the shared planner
