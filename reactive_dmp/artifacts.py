@@ -86,8 +86,11 @@ class ModelArtifact:
         """The model card: everything but the weights."""
         arch: dict[str, Any] = {"kind": self.kind}
         if self.kind == "nn":
-            arch.update(layer_sizes=self.coupling.get("layer_sizes"), hidden_activation="relu",
-                        output_activation=self.coupling.get("output_activation", "tanh"),
+            net = self.coupling_model()
+            assert isinstance(net, NeuralCoupling)
+            params = net.params  # the network's own sizes, not a stored "layer_sizes" field
+            arch.update(layer_sizes=params.layer_sizes, hidden_activation="relu",
+                        output_activation=params.output_activation,
                         scaling="min-max to [-1, 1]")
         return {
             "name": self.name, "kind": self.kind, "architecture": arch, "features": FEATURE_SPEC,

@@ -281,6 +281,13 @@ def test_hostile_files_are_refused_with_their_reason_and_change_nothing(srv: Run
         r = c.post(f"{API}/plan", json={**scene, "duration": 20.0})
         assert r.status_code == 422 and "steps" in r.json()["detail"], r.text
         c.delete(f"{API}/models/{scene['model_id']}").raise_for_status()
+        # the card tells the network's real layers, whatever a stored "layer_sizes" field claims
+        fib = {**art, "coupling": {**art["coupling"], "layer_sizes": [17, 3]}}
+        r = c.post(f"{API}/models/import", files=[("files", ("m.json", json.dumps(fib).encode(), "application/json"))])
+        assert r.status_code == 201, r.text
+        card = c.get(f"{API}/models/{r.json()['id']}").json()["card"]
+        assert card["architecture"]["layer_sizes"] == [17, 20, 10, 3]
+        c.delete(f"{API}/models/{r.json()['id']}").raise_for_status()
         # misspelt options are refused, not dropped
         r = c.post(f"{API}/jobs", json={"max_epoch": 5})
         assert r.status_code == 422 and "max_epoch" in r.json()["detail"], r.text
