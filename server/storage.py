@@ -305,7 +305,11 @@ class Storage:
 
     def delete_model(self, model_id: int) -> bool:
         with self.transaction() as c:
-            return c.execute("DELETE FROM models WHERE id = ? AND active = 0", (model_id,)).rowcount > 0
+            if c.execute("DELETE FROM models WHERE id = ? AND active = 0", (model_id,)).rowcount == 0:
+                return False
+            # the jobs that made it keep their record but no longer point at a model that is gone
+            c.execute("UPDATE jobs SET model_id = NULL WHERE model_id = ?", (model_id,))
+            return True
 
     # --- jobs -------------------------------------------------------------------------------------
 

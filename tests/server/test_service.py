@@ -748,3 +748,21 @@ def test_plan_check_scales_only_a_plan_that_comes_too_close(srv: RunningServer, 
             r = c.post(f"{API}/plan", json={**one, "plan_check": bad})
             assert r.status_code == 422, (bad, r.text)
             assert "plan_check" in r.text
+
+
+def test_deleting_a_model_unlinks_the_jobs_that_made_it(tmp_path: Path) -> None:
+    from server.storage import Storage
+
+    storage = Storage(tmp_path / "db.sqlite")
+    try:
+        keep = storage.insert_model(name="a", kind="nn", card={}, artifact_path="a.json", sha256="0", origin="t",
+                                    activate=True)
+        gone = storage.insert_model(name="b", kind="nn", card={}, artifact_path="b.json", sha256="1", origin="t")
+        jobs = [storage.insert_job({}), storage.insert_job({})]
+        storage.update_job(jobs[0], model_id=gone)
+        storage.update_job(jobs[1], model_id=keep)
+        assert storage.delete_model(keep) is False  # the active one stays, and so does its job's link
+        assert storage.delete_model(gone) is True
+        assert [storage.get_job(j).model_id for j in jobs] == [None, keep]
+    finally:
+        storage.close()
