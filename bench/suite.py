@@ -7,8 +7,11 @@ leave ``SKIPPED: dict[str, str]`` (thing -> why it was not measured) and ``NOTES
 
 The runner imports each registered module (a missing module or one that raises is reported and
 skipped, never faked), times it, prints a table with the targets and pass/miss, and writes
-``results.json`` (default ``bench/results.json``) and ``BENCHMARKS.md`` (default at the repository root)
-with the machine, CPU model, load, Python and library versions, date and git commit.
+``results.json`` and ``BENCHMARKS.md`` with the machine, CPU model, load, Python and library versions,
+date and git commit. Where they go: ``--out DIR`` if given; else a full run publishes them
+(``bench/results.json`` and ``BENCHMARKS.md`` at the repository root, both checked in), while a
+``--quick`` run, and a full run in which a bench errored (unless ``--force``), write them into the
+git-ignored ``bench-local/`` and leave the published ones as they are.
 """
 
 from __future__ import annotations
@@ -31,6 +34,8 @@ from typing import Any
 
 BENCH_DIR = Path(__file__).resolve().parent
 ROOT = BENCH_DIR.parent
+#: where runs that are not published go (under ROOT, git-ignored): --quick, or a full run with errors
+LOCAL_DIR_NAME = "bench-local"
 
 #: suite name -> module (in the order they run)
 REGISTRY: dict[str, str] = {
@@ -310,12 +315,17 @@ def _earlier_runs(env: dict[str, Any], results: dict[str, Any]) -> list[str]:
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="python -m bench", description="Run the benchmark suite.")
-    parser.add_argument("--quick", action="store_true", help="fast smoke run (few repeats; seconds per bench)")
+    parser.add_argument("--quick", action="store_true",
+                        help=f"fast smoke run (few repeats; seconds per bench); without --out it writes into "
+                             f"{LOCAL_DIR_NAME}/ (git-ignored), never the published BENCHMARKS.md")
     parser.add_argument("--only", action="append", default=[], metavar="NAME",
                         help=f"run only these benches (repeat or comma-separate): {', '.join(REGISTRY)}")
     parser.add_argument("--out", type=Path, default=None, metavar="DIR",
-                        help="write results.json and BENCHMARKS.md into DIR "
-                             "(default: bench/results.json and ./BENCHMARKS.md)")
+                        help="write results.json and BENCHMARKS.md into DIR (default: a full run publishes "
+                             f"bench/results.json and ./BENCHMARKS.md; --quick writes {LOCAL_DIR_NAME}/)")
+    parser.add_argument("--force", action="store_true",
+                        help="publish a full run even if a bench errored (without it such a run writes "
+                             f"{LOCAL_DIR_NAME}/ and exits 1)")
     parser.add_argument("--strict", action="store_true", help="exit 1 if a target is missed or a bench errors")
     parser.add_argument("--merge", action="store_true",
                         help="keep the other benches of the existing results.json (each marked with the run it "
@@ -363,7 +373,15 @@ def main(argv: list[str] | None = None) -> int:
     env["shared"] = bool(env["load_before"] and max(env["load_before"][0], env["load_after"][0]) > 0.5 * cpus)
     print()
     print_table(results)
-    out_dir = args.out
+    errored = [n for n, e in results.items() if e["status"] == "error"]
+    out_dir, refused = args.out, False
+    if out_dir is None and args.quick:
+        out_dir = ROOT / LOCAL_DIR_NAME
+        print(f"\nquick run: writing {out_dir}, not the published BENCHMARKS.md (a full run, or --out DIR)")
+    elif out_dir is None and errored and not args.force:
+        out_dir, refused = ROOT / LOCAL_DIR_NAME, True
+        print(f"\n{', '.join(errored)} errored: writing {out_dir}; the published BENCHMARKS.md and "
+              "bench/results.json stay as they were (--force publishes this run anyway)", file=sys.stderr)
     json_path = (out_dir / "results.json") if out_dir else BENCH_DIR / "results.json"
     md_path = (out_dir / "BENCHMARKS.md") if out_dir else ROOT / "BENCHMARKS.md"
     json_path.parent.mkdir(parents=True, exist_ok=True)
@@ -377,6 +395,8 @@ def main(argv: list[str] | None = None) -> int:
                                     indent=2, allow_nan=True) + "\n")
     write_markdown(md_path, env, results, command)
     print(f"\nwrote {json_path} and {md_path}")
+    if refused:
+        return 1
     missed = any(t["pass"] is False for e in results.values() for t in e.get("targets", {}).values())
-    errored = any(e["status"] == "error" for e in results.values())
-    return 1 if args.strict and (missed or errored) else 0
+    errored_any = any(e["status"] == "error" for e in results.values())
+    return 1 if args.strict and (missed or errored_any) else 0

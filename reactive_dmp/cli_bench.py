@@ -24,6 +24,8 @@ def _bench(args: argparse.Namespace) -> int:
 
 
 def register_cli(sub: argparse._SubParsersAction) -> None:
-    b = sub.add_parser("bench", help="run the benchmark suite (python -m bench); extra arguments pass through")
-    b.add_argument("bench_args", nargs=argparse.REMAINDER, help="e.g. --quick, --only core")
+    b = sub.add_parser("bench", help="run the benchmark suite (python -m bench); extra arguments pass through. "
+                       "A full run publishes BENCHMARKS.md and bench/results.json; --quick writes bench-local/")
+    b.add_argument("bench_args", nargs=argparse.REMAINDER,
+                   help="e.g. --quick, --only core, --out DIR (see python -m bench --help)")
     b.set_defaults(func=_bench)

@@ -129,3 +129,52 @@ def test_merge_keeps_the_other_benches_and_says_which_run_they_come_from(tmp_pat
     # Without --merge the file holds this run only.
     assert bench_main(["--quick", "--only", "core", "--out", str(tmp_path)]) == 0
     assert list(_read(tmp_path)[0]["benchmarks"]) == ["core"]
+
+
+def _fake_suite(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, *, boom: bool) -> tuple[Path, Path]:
+    """A fake checkout under ``tmp_path`` with published files holding a sentinel; returns their paths."""
+    pkg = tmp_path / "fakebench2"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "good.py").write_text("def run(quick=False):\n    return {'speed_per_s': 12.0}\n")
+    (pkg / "boom.py").write_text("def run(quick=False):\n    raise RuntimeError('kaboom')\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    registry = {"good": "fakebench2.good"} | ({"boom": "fakebench2.boom"} if boom else {})
+    monkeypatch.setattr(suite, "REGISTRY", registry)
+    root = tmp_path / "checkout"
+    (root / "bench").mkdir(parents=True)
+    monkeypatch.setattr(suite, "ROOT", root)
+    monkeypatch.setattr(suite, "BENCH_DIR", root / "bench")
+    published_md, published_json = root / "BENCHMARKS.md", root / "bench" / "results.json"
+    published_md.write_text("published\n")
+    published_json.write_text('{"published": true}\n')
+    return published_md, published_json
+
+
+def test_quick_run_never_writes_the_published_files(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    md, js = _fake_suite(tmp_path, monkeypatch, boom=True)
+    for argv in (["--quick"], ["--quick", "--force"], ["--quick", "--merge"]):
+        suite.main(argv)
+        assert md.read_text() == "published\n" and js.read_text() == '{"published": true}\n', argv
+    local = suite.ROOT / suite.LOCAL_DIR_NAME
+    data, report = _read(local)
+    assert data["environment"]["quick"] and "kaboom" in report
+
+
+def test_full_run_with_an_error_is_not_published_unless_forced(tmp_path: Path,
+                                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    md, js = _fake_suite(tmp_path, monkeypatch, boom=True)
+    assert suite.main([]) == 1
+    assert md.read_text() == "published\n" and js.read_text() == '{"published": true}\n'
+    assert _read(suite.ROOT / suite.LOCAL_DIR_NAME)[0]["benchmarks"]["boom"]["status"] == "error"
+    assert suite.main(["--merge"]) == 1
+    assert md.read_text() == "published\n"
+    assert suite.main(["--force"]) == 0
+    assert "kaboom" in md.read_text() and json.loads(js.read_text())["benchmarks"]["boom"]["status"] == "error"
+
+
+def test_full_run_without_errors_publishes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    md, js = _fake_suite(tmp_path, monkeypatch, boom=False)
+    assert suite.main([]) == 0
+    assert "| good | speed_per_s |" in md.read_text()
+    assert json.loads(js.read_text())["benchmarks"]["good"]["figures"] == {"speed_per_s": 12.0}
