@@ -41,5 +41,7 @@ def register_cli(sub: argparse._SubParsersAction) -> None:
     exp.add_argument("--row-stride", type=int, help="train on every k-th sample (default: auto, 3 per setting)")
     exp.add_argument("--closed-loop-rounds", type=int,
                      help="closed-loop (DAgger) rounds at most, 0 = the paper's training (default 3)")
-    exp.add_argument("--real-data", help="authors' data folder (gsutanto_dmp_learn_obs_avoid) for the 823 samples")
+    exp.add_argument("--real-data", metavar="DIR",
+                     help="authors' data folder gsutanto_dmp_learn_obs_avoid (the one holding static_obs/) for "
+                          "the 823 real samples; checked before anything runs")
     exp.set_defaults(func=_run)

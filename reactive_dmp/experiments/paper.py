@@ -253,16 +253,33 @@ def unseen_settings(primitive: Primitive, models: dict[str, CouplingModel], chec
     return rows
 
 
+REAL_SAMPLES_SUBDIR = Path("static_obs") / "neural_nets" / "pmnn" / "unroll_test_dataset"
+REAL_SAMPLES_FILES = ("subsampled_test_unroll_prim_1_X_raw_obs_avoid.txt",
+                      "subsampled_test_unroll_prim_1_Ct_target_obs_avoid.txt")
+
+
+def real_sample_paths(data_dir: str | Path) -> tuple[Path, Path]:
+    """The (features, targets) files of the authors' 823 real samples under ``data_dir`` (the
+    ``gsutanto_dmp_learn_obs_avoid`` folder); raises ValueError naming the first one that is missing."""
+    base = Path(data_dir)
+    paths = tuple(base / REAL_SAMPLES_SUBDIR / name for name in REAL_SAMPLES_FILES)
+    for path in paths:
+        if not path.is_file():
+            hint = ""
+            if base.name == "static_obs" or (base / "neural_nets").is_dir():
+                hint = f"; pass the folder that holds static_obs/ ({base.parent}), not static_obs itself"
+            raise ValueError(f"real data: {path} not found (the authors' data folder "
+                             f"gsutanto_dmp_learn_obs_avoid is expected){hint}")
+    return paths[0], paths[1]
+
+
 def real_samples(data_dir: Path | None, cfg: ExperimentConfig) -> dict[str, Any] | None:
-    """NN trained on the authors' 823 real samples (80/20) and the authors' own net on them."""
+    """NN trained on the authors' 823 real samples (80/20) and the authors' own net on them; None without
+    ``data_dir``. Raises ValueError if ``data_dir`` lacks the samples (:func:`real_sample_paths`)."""
     if data_dir is None:
         return None
     static = Path(data_dir) / "static_obs"
-    sample_dir = static / "neural_nets" / "pmnn" / "unroll_test_dataset"
-    x_path = sample_dir / "subsampled_test_unroll_prim_1_X_raw_obs_avoid.txt"
-    y_path = sample_dir / "subsampled_test_unroll_prim_1_Ct_target_obs_avoid.txt"
-    if not (x_path.is_file() and y_path.is_file()):
-        return None
+    x_path, y_path = real_sample_paths(data_dir)
     from ..coupling import load_authors_network
     from ..training.nn import train_coupling_network
 
@@ -416,11 +433,15 @@ def run_experiments(which: str, out_dir: str | Path, cfg: ExperimentConfig | Non
     """Run ``which`` in {"per-setting", "multi-setting", "unseen", "all"} and write the report to ``out_dir``.
 
     Writes ``results.json`` (every number), ``report.md`` (the paper's tables, ours beside the
-    paper's) and PNG figures. Returns the results dict.
+    paper's) and PNG figures. Returns the results dict. ``real_data_dir`` (the authors'
+    ``gsutanto_dmp_learn_obs_avoid`` folder) adds the NMSE on their 823 real samples; a folder without
+    them raises ValueError before anything runs.
     """
     if which not in ("per-setting", "multi-setting", "unseen", "all"):
         raise ValueError(f"experiment must be per-setting, multi-setting, unseen or all, got {which!r}")
     cfg = cfg or ExperimentConfig()
+    if real_data_dir is not None:
+        real_sample_paths(real_data_dir)  # a wrong folder fails now, not after the experiments
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()

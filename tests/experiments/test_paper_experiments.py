@@ -95,3 +95,30 @@ def test_real_samples_with_a_single_row_are_refused_by_count(tmp_path) -> None: 
     np.savetxt(folder / "subsampled_test_unroll_prim_1_Ct_target_obs_avoid.txt", np.ones((1, 3)))
     with pytest.raises(ValueError, match="need at least .* samples to train, got 1"):
         real_samples(tmp_path, ExperimentConfig())
+
+
+@pytest.mark.parametrize("folder, hint", [("missing", None), ("static_obs", "not static_obs itself")])
+def test_a_wrong_real_data_folder_fails_before_anything_runs(tmp_path, monkeypatch, folder, hint) -> None:  # noqa: ANN001
+    import reactive_dmp.demos.synthetic as synthetic
+
+    def never(**kw):  # noqa: ANN003, ANN202
+        raise AssertionError("the experiments ran before the real-data folder was checked")
+
+    monkeypatch.setattr(synthetic, "generate_dataset", never)
+    data_dir = tmp_path / "nope" if folder == "missing" else SHARED_DATA / "static_obs"
+    out = tmp_path / "out"
+    with pytest.raises(ValueError, match="subsampled_test_unroll_prim_1_X_raw_obs_avoid.txt") as info:
+        run_experiments("per-setting", out, real_data_dir=data_dir, progress=None)
+    assert str(data_dir) in str(info.value)
+    assert hint is None or hint in str(info.value)
+    assert not out.exists()
+
+
+def test_cli_reports_a_wrong_real_data_folder(tmp_path, capsys) -> None:  # noqa: ANN001
+    from reactive_dmp.cli import main
+
+    rc = main(["experiment", "per-setting", "--out", str(tmp_path / "out"), "--settings", "1", "--demos", "1",
+               "--baseline", "1", "--real-data", str(tmp_path / "nope")])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: real data: ") and "unroll_test_dataset" in err
