@@ -46,10 +46,12 @@ def cmd_reproduce_unseen(args: argparse.Namespace) -> int:
     if authors_reach:
         paper = PAPER_TABLE_III["cylinder" if args.network else "initial"]
         rows.append(("paper: cylinder-trained NN" if args.network else "paper: Initial", paper))
+    checked = check = None
     if args.plan_check:
         from .planning import PlanCheck
 
-        checked = run_unseen(primitive, model, check=PlanCheck())
+        check = PlanCheck()
+        checked = run_unseen(primitive, model, check=check)
         rows.append(("ours + plan check", checked.summary()))
     print("Unseen settings (63 spheres, r = 0.05 m), paper Table III columns")
     print(_table(rows, UNSEEN_COLUMNS))
@@ -59,7 +61,10 @@ def cmd_reproduce_unseen(args: argparse.Namespace) -> int:
     worst = int(result.min_distance.argmin())
     print(f"closest approach: setting {worst + 1} (counting from 1), d_n = {result.min_distance[worst]:.3f}")
     if args.json:
-        write_json_atomic(args.json, result.to_json_dict())
+        data = result.to_json_dict()
+        if checked is not None:  # the checked run beside the plain one: its summary and per-setting rows
+            data["plan_check"] = {"gains": list(check.gains), "margin": check.margin, **checked.to_json_dict()}
+        write_json_atomic(args.json, data)
         print(f"wrote {args.json}")
     return 0
 
@@ -73,7 +78,8 @@ def build_parser() -> argparse.ArgumentParser:
     unseen = rep_sub.add_parser("unseen", help="the unseen-settings experiment (Table III)")
     unseen.add_argument("--primitive", required=True, help="authors' primitive directory (prim1/)")
     unseen.add_argument("--network", help="network directory in the authors' export format")
-    unseen.add_argument("--json", help="write every number to this JSON file")
+    unseen.add_argument("--json", help="write every number to this JSON file (summary, settings; with --plan-check "
+                                       "also plan_check: the checked run's gains, margin, summary and settings)")
     unseen.add_argument("--plan-check", action="store_true",
                         help="add a row with the plan-time clearance check (reactive_dmp.planning.checked_rollout)")
     unseen.set_defaults(func=cmd_reproduce_unseen)

@@ -142,3 +142,21 @@ def test_cli_refuses_a_bad_network_dir(tmp_path):
     )
     assert proc.returncode == 2
     assert "lacks" in proc.stderr or "numeric" in proc.stderr
+
+
+def test_cli_json_holds_the_plan_check_run(tmp_path):
+    out = tmp_path / "unseen.json"
+    subprocess.run(
+        [sys.executable, "-m", "reactive_dmp.cli", "reproduce", "unseen", "--primitive", str(AUTHORS_PRIMITIVE_DIR),
+         "--network", str(AUTHORS_NETWORK_DIR), "--plan-check", "--json", str(out)],
+        capture_output=True, text=True, timeout=120, check=True,
+    )
+    data = json.loads(out.read_text())
+    assert data["summary"]["hits"] == 0 and len(data["settings"]) == 63  # the plain run, as without the check
+    assert data["settings"][17]["min_distance"] == pytest.approx(0.0288, abs=1e-3)
+    pc = data["plan_check"]
+    assert pc["gains"][0] == 1.0 and pc["margin"] == pytest.approx(0.3)
+    assert len(pc["settings"]) == 63 and pc["summary"]["hits"] == 0
+    assert pc["summary"]["obstacle_distance_min"] > 0.3  # sphere 18 is re-planned with a larger gain
+    assert pc["settings"][17]["coupling_gain"] > 1.0
+    assert pc["summary"]["scaled_plans"] == sum(s["coupling_gain"] != 1.0 for s in pc["settings"])
