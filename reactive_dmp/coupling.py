@@ -396,11 +396,16 @@ def scaled_coupling(model: CouplingModel, gain: float) -> CouplingModel:
 
 
 def write_json_atomic(path: str | Path, data: Any) -> None:
-    """Write JSON to ``path`` via a temporary file and ``os.replace`` so readers never see half a file."""
+    """Write JSON to ``path`` via a temporary file and ``os.replace`` so readers never see half a file.
+
+    Raises IsADirectoryError (naming ``path``) if ``path`` is a directory."""
+    import errno
     import os
     import tempfile
 
     path = Path(path)
+    if path.is_dir():
+        raise IsADirectoryError(errno.EISDIR, "is a directory, not a file to write", str(path))
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:

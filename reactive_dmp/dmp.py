@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import functools
 import threading
+import warnings
 from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
@@ -195,9 +196,14 @@ def load_authors_primitive(directory: str | Path) -> Primitive:
         if not path.is_file():
             raise ValueError(f"primitive directory {str(d)!r} lacks {name!r}")
         try:
-            return np.atleast_1d(np.loadtxt(path, dtype=float))
+            with warnings.catch_warnings():  # an empty file: numpy warns and returns no numbers
+                warnings.simplefilter("ignore", UserWarning)
+                values = np.atleast_1d(np.loadtxt(path, dtype=float))
         except ValueError as exc:
             raise ValueError(f"{name}: not a numeric table ({exc})") from exc
+        if values.size == 0:
+            raise ValueError(f"primitive file {str(path)!r} holds no numbers")
+        return values
 
     w = np.atleast_2d(read("w"))
     order = int(read("canonical_sys_order")[0]) if (d / "canonical_sys_order").is_file() else 2

@@ -35,6 +35,7 @@ All positions are in the world frame of the authors' Vicon setup, m; times in s.
 
 from __future__ import annotations
 
+import errno
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -613,6 +614,8 @@ def demos_generate_main(out_dir: str | Path, seed: int = 0, *, shapes: tuple[str
     from .io import save_dataset, write_reference_folder
 
     out = Path(out_dir)
+    if out.exists() and not out.is_dir():  # before the generation, not after it
+        raise NotADirectoryError(errno.ENOTDIR, "exists and is not a directory", str(out))
     t0 = time.perf_counter()
     ds = generate_dataset(seed, shapes, n_settings, n_demos, n_baseline)
     t_gen = time.perf_counter() - t0

@@ -8,6 +8,7 @@ sphere (centre = mean of its points, radius = mean distance to the centre); a hi
 
 from __future__ import annotations
 
+import errno
 import json
 import subprocess
 import time
@@ -443,6 +444,8 @@ def run_experiments(which: str, out_dir: str | Path, cfg: ExperimentConfig | Non
     if real_data_dir is not None:
         real_sample_paths(real_data_dir)  # a wrong folder fails now, not after the experiments
     out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise NotADirectoryError(errno.ENOTDIR, "exists and is not a directory", str(out))
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
     if dataset is None:
