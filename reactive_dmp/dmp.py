@@ -56,8 +56,7 @@ class DMPConfig:
             raise ValueError(f"canonical_order must be 1 or 2, got {self.canonical_order}")
         if self.n_basis < 2:
             raise ValueError(f"n_basis must be at least 2, got {self.n_basis}")
-        if not (np.isfinite(self.dt) and self.dt > 0):
-            raise ValueError(f"dt must be a positive number, got {self.dt}")
+        check_dt(self.dt)
 
     @classmethod
     def paper(cls, **kw: float) -> DMPConfig:
@@ -90,6 +89,52 @@ def tau_reciprocal(duration: ArrayLike) -> NDArray[np.float64]:
     if not np.all(np.isfinite(t)) or np.any(t <= 0):
         raise ValueError(f"duration must be positive and finite, got {t.tolist()}")
     return 0.5 / t
+
+
+#: Range of the integration step dt, s: below it an unroll takes millions of steps (1e-7 s made one
+#: plan 1.6e7), above it the explicit Euler scheme needs movements of several seconds (see below).
+DT_RANGE = (1e-4, 0.1)
+
+#: Largest ``tau_r * alpha * dt`` allowed for the fastest rate alpha of the DMP (:func:`min_duration`).
+#: Explicit Euler on the critically damped transformation system (double eigenvalue ``-tau_r*alpha_z/2``)
+#: diverges beyond 4 and the goal filter beyond 2; 1 keeps a factor of 2 or more and at least
+#: ``alpha/2 + 1`` steps a movement (13 with the defaults). The paper's T = 1.6 s at 300 Hz is at 0.026.
+MAX_RATE_DT = 1.0
+
+
+def check_dt(dt: float) -> float:
+    """``dt`` as a float; ValueError unless it lies in :data:`DT_RANGE`."""
+    lo, hi = DT_RANGE
+    d = float(dt)
+    if not (np.isfinite(d) and lo <= d <= hi):
+        raise ValueError(f"dt must lie in [{lo:g}, {hi:g}] s, got {dt}")
+    return d
+
+
+def min_duration(cfg: DMPConfig, dt: float | None = None) -> float:
+    """Shortest movement duration T (s) an unroll at step ``dt`` (default ``cfg.dt``) accepts:
+    ``tau_r * max(alpha_z, alpha_g, alpha_v or alpha_s) * dt <= MAX_RATE_DT`` with ``tau_r = 0.5 / T``."""
+    dt = cfg.dt if dt is None else float(dt)
+    return 0.5 * _fastest_rate(cfg) * dt / MAX_RATE_DT
+
+
+def _fastest_rate(cfg: DMPConfig) -> float:
+    return max(cfg.alpha_z, cfg.alpha_g, cfg.alpha_v if cfg.canonical_order == 2 else cfg.alpha_s)
+
+
+def check_durations(cfg: DMPConfig, duration: ArrayLike, dt: float | None = None) -> NDArray[np.float64]:
+    """``tau_r = 0.5 / T`` (:func:`tau_reciprocal`) after checking that every T is long enough for the
+    explicit Euler scheme at step ``dt`` (:func:`min_duration`); ValueError saying the minimum if not.
+    Used by :func:`reactive_dmp.planning.rollout` and :class:`reactive_dmp.planning.DMPController`."""
+    tau_r = tau_reciprocal(duration)
+    dt = cfg.dt if dt is None else float(dt)
+    t_min = min_duration(cfg, dt)
+    t = np.asarray(duration, dtype=float)
+    if np.any(t < t_min * (1 - 1e-9)):
+        raise ValueError(f"duration {float(t.min()):g} s is too short for dt = {dt:.6g} s: the DMP's explicit Euler "
+                         f"unroll needs T >= {t_min:.4g} s (tau_r * alpha * dt <= {MAX_RATE_DT:g}, tau_r = 0.5 / T, "
+                         f"alpha = {_fastest_rate(cfg):g})")
+    return tau_r
 
 
 def n_steps(duration: float, dt: float) -> int:

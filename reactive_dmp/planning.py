@@ -15,7 +15,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from . import _fused
 from .coupling import CouplingModel, NoCoupling, scaled_coupling
-from .dmp import DMPState, Primitive, dmp_step, forcing_sequence, n_steps, tau_reciprocal
+from .dmp import DMPState, Primitive, check_dt, check_durations, dmp_step, forcing_sequence, n_steps, tau_reciprocal
 from .features import REFERENCE_DURATION, ObstacleBatch
 from .frames import FrameRule, LocalFrame, as_point, batch_local_frames
 from .metrics import virtual_sphere
@@ -116,12 +116,14 @@ def rollout(
     Args:
         primitive: the baseline primitive.
         starts, goals: (S, 3) or (3,) world frame, m; default the primitive's own.
-        durations: (S,) or scalar T, s; default the primitive's.
+        durations: (S,) or scalar T, s; default the primitive's. At least
+            :func:`reactive_dmp.dmp.min_duration` (0.042 s at the default dt): a shorter one raises
+            ValueError, as explicit Euler would go unstable.
         obstacle_points: one array per obstacle, each (S, P, 3) or (P, 3), world frame, m. Each
             obstacle's coupling term is computed and post-processed separately and the terms summed.
         model: coupling model; default none.
         post: post-processing steps; default all on.
-        dt: integration step, s; default the primitive's.
+        dt: integration step, s, in :data:`reactive_dmp.dmp.DT_RANGE`; default the primitive's.
         frame_rule: override the primitive's local-frame rule ("identity" = no local frame).
         backend: "numpy" (the reference implementation, any model), "compiled" (the fused numba
             kernel; the learned network or no coupling only) or "auto" (compiled where it applies).
@@ -130,15 +132,13 @@ def rollout(
         The batch of unrolls (world frame), with ``N = max_s round(T_s/dt) + 1`` samples.
     """
     cfg = primitive.config
-    dt = cfg.dt if dt is None else float(dt)
-    if not (np.isfinite(dt) and dt > 0):
-        raise ValueError(f"dt must be positive, got {dt}")
+    dt = cfg.dt if dt is None else check_dt(dt)
     s_count = max(np.atleast_2d(np.asarray(x)).shape[0] for x in (
         primitive.start if starts is None else starts, primitive.goal if goals is None else goals))
     starts_a = _batch_points(primitive.start if starts is None else starts, "starts", s_count)
     goals_a = _batch_points(primitive.goal if goals is None else goals, "goals", s_count)
     dur = np.broadcast_to(np.asarray(primitive.duration if durations is None else durations, float), (s_count,))
-    tau_reciprocal(dur)
+    check_durations(cfg, dur, dt)  # positive, and long enough for the explicit Euler scheme at dt
     rule = frame_rule or primitive.frame_rule
     rot, org = batch_local_frames(starts_a, goals_a, rule)
     obstacles = _obstacle_batches(obstacle_points, s_count)
@@ -359,7 +359,7 @@ class DMPController:
     def __init__(self, primitive: Primitive, *, model: CouplingModel | None = None,
                  post: PostProcessing | None = None, dt: float | None = None) -> None:
         self.primitive = primitive
-        self.dt = primitive.config.dt if dt is None else float(dt)
+        self.dt = primitive.config.dt if dt is None else check_dt(dt)
         c, d = primitive.config.basis()
         self._dmp = _fused.PackedDMP(primitive.weights, c, d)
         self.duration = primitive.duration
@@ -393,7 +393,7 @@ class DMPController:
         start = as_point(self.primitive.start if start is None else start, "start")
         goal = as_point(self.primitive.goal if goal is None else goal, "goal")
         duration = float(self.primitive.duration if duration is None else duration)
-        tau_r = float(tau_reciprocal(duration))
+        tau_r = float(check_durations(self.primitive.config, duration, self.dt))
         self.frame = LocalFrame.from_start_goal(start, goal, self.primitive.frame_rule)
         amplitude = 1.0
         if self.primitive.config.scale_amplitude:
@@ -431,8 +431,9 @@ class DMPController:
         self._st[_fused.S_GOAL:_fused.S_GOAL + 3] = self.frame.points_to_local(self.goal_world)
 
     def set_duration(self, duration: float) -> None:
-        """Change the movement's duration T (s) from now on (temporal scaling)."""
-        self._st[_fused.S_TAU] = float(tau_reciprocal(duration))
+        """Change the movement's duration T (s) from now on (temporal scaling); at least
+        :func:`reactive_dmp.dmp.min_duration` for the controller's dt, else ValueError."""
+        self._st[_fused.S_TAU] = float(check_durations(self.primitive.config, duration, self.dt))
         self._set_duration(float(duration))
 
     def _set_duration(self, duration: float) -> None:

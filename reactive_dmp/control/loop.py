@@ -46,7 +46,7 @@ import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
 from ..coupling import CouplingModel, NoCoupling
-from ..dmp import Primitive
+from ..dmp import Primitive, check_durations
 from ..frames import as_point
 from ..obstacles import Obstacle
 from ..planning import DMPController, NonFiniteCoupling, warm_up_kernels
@@ -435,6 +435,7 @@ class ControlLoop:
         d = self._duration if duration is None else float(duration)
         if not (math.isfinite(d) and d > 0):
             raise ValueError(f"duration must be positive, got {d}")
+        check_durations(self.primitive.config, d, self.dt)  # here, not in the loop's thread
         q0 = self._solve_start(s)
         self._submit(_Command("reset", (q0, s, g, d, bool(run))))
 
@@ -451,6 +452,7 @@ class ControlLoop:
         d = float(duration)
         if not (math.isfinite(d) and d > 0):
             raise ValueError(f"duration must be positive, got {d}")
+        check_durations(self.primitive.config, d, self.dt)  # too short for the DMP's Euler step: here, not in the loop
         self._submit(_Command("duration", (d,)))
 
     def set_obstacle(self, key: str, obstacle: Obstacle) -> None:

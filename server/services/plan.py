@@ -85,8 +85,14 @@ class _Item:
     future: Future = field(default_factory=Future)
 
 
-def parse_scene(data: dict[str, Any], primitive_duration: float, label: str = "scene") -> Scene:
-    """A Scene from a request dict; ValueError naming the field on any problem."""
+MIN_DURATION_S = 0.05
+
+
+def parse_scene(data: dict[str, Any], primitive_duration: float, label: str = "scene",
+                min_duration_s: float = MIN_DURATION_S) -> Scene:
+    """A Scene from a request dict; ValueError naming the field on any problem. The duration must lie in
+    [``min_duration_s``, MAX_DURATION_S] (the caller raises the minimum to the primitive's stability bound,
+    :func:`reactive_dmp.dmp.min_duration`, where that is longer: 0.042 s at the default 300 Hz)."""
     def point(key: str) -> NDArray[np.float64]:
         if data.get(key) is None:
             raise ValueError(f"{label}.{key} is required")
@@ -106,8 +112,8 @@ def parse_scene(data: dict[str, Any], primitive_duration: float, label: str = "s
         raise ValueError(f"{label}: start and goal must be at least 1 mm apart")
     duration = data.get("duration")
     duration = primitive_duration if duration is None else float(duration)
-    if not (np.isfinite(duration) and 0.05 <= duration <= MAX_DURATION_S):
-        raise ValueError(f"{label}.duration must lie in [0.05, {MAX_DURATION_S}] s, got {duration}")
+    if not (np.isfinite(duration) and min_duration_s <= duration <= MAX_DURATION_S):
+        raise ValueError(f"{label}.duration must lie in [{min_duration_s:.4g}, {MAX_DURATION_S}] s, got {duration}")
     raw = data.get("obstacles") or []
     if not isinstance(raw, list):
         raise ValueError(f"{label}.obstacles must be a list of obstacle objects")
@@ -281,7 +287,10 @@ class PlanService:
             except (TypeError, ValueError) as exc:
                 raise ValueError(f"plan_check: {exc}") from exc
         label = "scene" if len(scenes) == 1 else "scenes[{}]"
-        parsed = [parse_scene(s, art.primitive.duration, label.format(i)) for i, s in enumerate(scenes)]
+        from reactive_dmp.dmp import min_duration
+
+        shortest = max(MIN_DURATION_S, min_duration(art.primitive.config))
+        parsed = [parse_scene(s, art.primitive.duration, label.format(i), shortest) for i, s in enumerate(scenes)]
         coupled = [self._submit(model.id, art, post, True, s, check) for s in parsed]
         uncoupled = [self._uncoupled(model.id, art, s) if include_uncoupled else None for s in parsed]
         out = []

@@ -171,3 +171,50 @@ def test_authors_primitive_with_a_stored_frame_that_disagrees_is_refused(tmp_pat
     (folder / "T_local_to_global_H").unlink()  # without transforms the rule alone decides
     (folder / "T_global_to_local_H").unlink()
     assert load_authors_primitive(folder).frame_rule == "reference"
+
+
+@pytest.mark.parametrize("backend", ["numpy", "compiled"])
+def test_durations_too_short_for_explicit_euler_are_refused(authors_primitive, backend):
+    cfg = authors_primitive.config
+    t_min = dmp_module.min_duration(cfg)
+    assert t_min == pytest.approx(0.5 * 25.0 / 300.0)  # tau_r * alpha_z * dt <= 1 at 300 Hz
+    assert authors_primitive.duration > 30 * t_min  # the paper's reach is far from the bound
+    for durations in (0.015, 0.04, [authors_primitive.duration, 0.02]):
+        starts = np.broadcast_to(authors_primitive.start, (np.size(durations), 3))
+        with pytest.raises(ValueError, match=r"too short .* T >= 0\.04167 s"):
+            rollout(authors_primitive, starts, durations=durations, backend=backend)
+    # at the bound the unroll is still sane: it ends near the goal without overshooting the reach
+    ro = rollout(authors_primitive, durations=t_min, backend=backend)
+    reach = np.linalg.norm(authors_primitive.goal - authors_primitive.start)
+    assert np.all(np.isfinite(ro.positions))
+    assert np.linalg.norm(ro.final_positions()[0] - authors_primitive.goal) < 0.02
+    assert np.max(np.linalg.norm(ro.positions[0] - authors_primitive.start, axis=1)) < 1.1 * reach
+    # the bound scales with dt
+    with pytest.raises(ValueError, match=r"T >= 0\.125 s"):
+        rollout(authors_primitive, durations=0.1, dt=0.01, backend=backend)
+
+
+def test_controller_refuses_durations_too_short_for_its_dt(authors_primitive):
+    ctl = DMPController(authors_primitive)
+    with pytest.raises(ValueError, match=r"T >= 0\.04167 s"):
+        ctl.reset(duration=0.015)
+    with pytest.raises(ValueError, match="too short"):
+        ctl.set_duration(0.03)
+    ctl.set_duration(0.05)
+    coarse = DMPController(authors_primitive, dt=0.02)  # the primitive's 1.6 s is fine at 50 Hz, 0.1 s is not
+    with pytest.raises(ValueError, match=r"T >= 0\.25 s"):
+        coarse.reset(duration=0.1)
+
+
+@pytest.mark.parametrize("dt", [1e-7, 5e-5, 0.2, float("nan"), 0.0, -1 / 300])
+def test_dt_out_of_range_is_refused(authors_primitive, dt):
+    with pytest.raises(ValueError, match=r"dt must lie in \[0\.0001, 0\.1\] s"):
+        DMPConfig(dt=dt)
+    with pytest.raises(ValueError, match="dt must lie in"):
+        rollout(authors_primitive, dt=dt)
+    with pytest.raises(ValueError, match="dt must lie in"):
+        DMPController(authors_primitive, dt=dt)
+    data = authors_primitive.to_json_dict()
+    data["config"]["dt"] = dt  # an artifact with dt = 1e-7 made one REST plan run 1.6e7 steps
+    with pytest.raises(ValueError, match="dt must lie in"):
+        Primitive.from_json_dict(data)
