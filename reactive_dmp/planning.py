@@ -19,6 +19,7 @@ from .dmp import DMPState, Primitive, check_dt, check_durations, dmp_step, forci
 from .features import REFERENCE_DURATION, ObstacleBatch
 from .frames import FrameRule, LocalFrame, as_point, batch_local_frames
 from .metrics import virtual_sphere
+from .obstacles import Obstacle
 from .postprocess import PostProcessing
 
 
@@ -64,9 +65,19 @@ def _batch_points(value: ArrayLike, name: str, s: int | None = None) -> NDArray[
     return arr if s is None else np.broadcast_to(arr, (s, 3)).copy()
 
 
-def _obstacle_batches(obstacle_points: Sequence[ArrayLike], s: int) -> list[NDArray[np.float64]]:
+def _obstacle_batches(obstacle_points: Sequence[ArrayLike | Obstacle], s: int) -> list[NDArray[np.float64]]:
+    """Each obstacle's points as an (S, P, 3) array; ``obstacle_points`` is a list (or tuple) with one
+    entry per obstacle: a (P, 3) or (S, P, 3) array, or an :class:`~reactive_dmp.obstacles.Obstacle`."""
+    if isinstance(obstacle_points, np.ndarray | Obstacle):
+        what = (f"an array of shape {obstacle_points.shape}" if isinstance(obstacle_points, np.ndarray)
+                else f"a bare {type(obstacle_points).__name__}")
+        raise ValueError(f"obstacle_points must be a list with one entry per obstacle (an array (P, 3) or "
+                         f"(S, P, 3), or an Obstacle), got {what}; e.g. [points] for one obstacle, [a, b] for two, "
+                         "[np.stack(per_scene)] for one obstacle that differs between the scenes")
     out = []
     for k, pts in enumerate(obstacle_points):
+        if isinstance(pts, Obstacle):
+            pts = pts.points()
         arr = np.asarray(pts, dtype=float)
         if arr.ndim == 2:
             arr = np.broadcast_to(arr, (s, *arr.shape))
@@ -104,7 +115,7 @@ def rollout(
     goals: ArrayLike | None = None,
     *,
     durations: ArrayLike | None = None,
-    obstacle_points: Sequence[ArrayLike] = (),
+    obstacle_points: Sequence[ArrayLike | Obstacle] = (),
     model: CouplingModel | None = None,
     post: PostProcessing | None = None,
     dt: float | None = None,
@@ -119,8 +130,10 @@ def rollout(
         durations: (S,) or scalar T, s; default the primitive's. At least
             :func:`reactive_dmp.dmp.min_duration` (0.042 s at the default dt): a shorter one raises
             ValueError, as explicit Euler would go unstable.
-        obstacle_points: one array per obstacle, each (S, P, 3) or (P, 3), world frame, m. Each
-            obstacle's coupling term is computed and post-processed separately and the terms summed.
+        obstacle_points: a list with one entry per obstacle: its points (S, P, 3) or (P, 3), world
+            frame, m, or an :class:`~reactive_dmp.obstacles.Obstacle` (its ``points()``). A bare array
+            is refused (it would be ambiguous). Each obstacle's coupling term is computed and
+            post-processed separately and the terms summed.
         model: coupling model; default none.
         post: post-processing steps; default all on.
         dt: integration step, s, in :data:`reactive_dmp.dmp.DT_RANGE`; default the primitive's.
@@ -206,7 +219,7 @@ class CheckedRollout:
 
 
 def checked_rollout(primitive: Primitive, starts: ArrayLike | None = None, goals: ArrayLike | None = None, *,
-                    durations: ArrayLike | None = None, obstacle_points: Sequence[ArrayLike] = (),
+                    durations: ArrayLike | None = None, obstacle_points: Sequence[ArrayLike | Obstacle] = (),
                     model: CouplingModel | None = None, post: PostProcessing | None = None,
                     dt: float | None = None, frame_rule: FrameRule | None = None, backend: Backend = "auto",
                     check: PlanCheck | None = None) -> CheckedRollout:
@@ -440,8 +453,9 @@ class DMPController:
         self.duration = duration
         self._p[_fused.P_DUR_SCALE] = duration / REFERENCE_DURATION
 
-    def set_obstacles(self, obstacle_points: Sequence[ArrayLike]) -> None:
-        """Replace the obstacle estimate: one (P, 3) world-frame point array per obstacle."""
+    def set_obstacles(self, obstacle_points: Sequence[ArrayLike | Obstacle]) -> None:
+        """Replace the obstacle estimate: a list with one (P, 3) world-frame point array (or
+        :class:`~reactive_dmp.obstacles.Obstacle`) per obstacle."""
         checked = _obstacle_batches(obstacle_points, 1)
         self._obstacles_world = [o[0].copy() for o in checked]
         self._update_local_obstacles()

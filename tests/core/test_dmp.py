@@ -218,3 +218,30 @@ def test_dt_out_of_range_is_refused(authors_primitive, dt):
     data["config"]["dt"] = dt  # an artifact with dt = 1e-7 made one REST plan run 1.6e7 steps
     with pytest.raises(ValueError, match="dt must lie in"):
         Primitive.from_json_dict(data)
+
+
+def test_obstacle_points_must_be_a_list_per_obstacle(authors_primitive, authors_network):
+    from reactive_dmp.obstacles import Sphere
+
+    mid = 0.5 * (authors_primitive.start + authors_primitive.goal)
+    above, below = Sphere(mid + [0, 0, 0.02], radius=0.05), Sphere(mid + [0, 0, -0.02], radius=0.05)
+    stacked = np.stack([above.points(), below.points()])  # (S=2, P, 3)
+    starts = np.broadcast_to(authors_primitive.start, (2, 3))
+    for bare in (stacked, above.points(), above):
+        with pytest.raises(ValueError, match="must be a list with one entry per obstacle"):
+            rollout(authors_primitive, starts, obstacle_points=bare, model=authors_network)
+        with pytest.raises(ValueError, match="must be a list with one entry per obstacle"):
+            DMPController(authors_primitive, model=authors_network).set_obstacles(bare)
+    # Obstacle objects in the list stand for their points
+    a = rollout(authors_primitive, starts, obstacle_points=[above, below], model=authors_network)
+    b = rollout(authors_primitive, starts, obstacle_points=[above.points(), below.points()], model=authors_network)
+    np.testing.assert_array_equal(a.positions, b.positions)
+    ctl = DMPController(authors_primitive, model=authors_network)
+    ctl.set_obstacles([above])
+    c = DMPController(authors_primitive, model=authors_network)
+    c.set_obstacles([above.points()])
+    np.testing.assert_array_equal(ctl.step().position, c.step().position)
+    # the intended per-scene form: scene 0 sees the upper sphere, scene 1 the lower one
+    per_scene = rollout(authors_primitive, starts, obstacle_points=[stacked], model=authors_network)
+    alone = rollout(authors_primitive, obstacle_points=[below], model=authors_network)
+    np.testing.assert_allclose(per_scene.positions[1], alone.positions[0], atol=1e-9)
