@@ -22,8 +22,10 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scene", default="unseen:25", help="'none' or 'unseen:N' (N = 1..63, default unseen:25)")
     p.add_argument("--seconds", type=float, default=5.0, help="simulated (or real) time to run, s")
     p.add_argument("--rate", type=float, default=300.0, help="control rate, Hz (default 300)")
-    p.add_argument("--primitive", help="primitive directory in the authors' format (prim1/)")
-    p.add_argument("--network", help="network directory in the authors' export format")
+    p.add_argument("--primitive", help="primitive directory in the authors' format (prim1/); without --network it "
+                                       "runs with no coupling term (the model artifact's network is not used)")
+    p.add_argument("--network", help="network directory in the authors' export format (with --primitive, or with "
+                                     "the model artifact's primitive)")
     p.add_argument("--model", help=f"model artifact JSON (default {DEFAULT_MODEL_PATH.name} in models/)")
     p.add_argument("--latency", type=float, default=0.0, help="tracker latency, s")
     p.add_argument("--noise", type=float, default=0.0, help="tracker position noise (std), m")

@@ -37,7 +37,9 @@ def register_cli(sub: argparse._SubParsersAction) -> None:
     exp.add_argument("--max-epochs", type=int, default=0, help="cap LM epochs (0 = the paper's 1000)")
     exp.add_argument("--no-rai2014", action="store_true", help="skip the Rai-2014 baseline")
     exp.add_argument("--augment", type=int, help="input-noise copies of the training rows (learning default 0)")
-    exp.add_argument("--candidates", type=int, help="closed-loop model selection: seeds at most (default 2)")
+    exp.add_argument("--candidates", type=int,
+                     help="closed-loop model selection: seeds at most, for every model (default 3 for the "
+                          "per-setting models, 2 for the multi-setting ones)")
     exp.add_argument("--row-stride", type=int, help="train on every k-th sample (default: auto, 3 per setting)")
     exp.add_argument("--closed-loop-rounds", type=int,
                      help="closed-loop (DAgger) rounds at most, 0 = the paper's training (default 3)")
