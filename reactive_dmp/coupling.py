@@ -398,7 +398,8 @@ def scaled_coupling(model: CouplingModel, gain: float) -> CouplingModel:
 def write_json_atomic(path: str | Path, data: Any) -> None:
     """Write JSON to ``path`` via a temporary file and ``os.replace`` so readers never see half a file.
 
-    Raises IsADirectoryError (naming ``path``) if ``path`` is a directory."""
+    The file gets the mode ``open`` would give a new one (0666 less the umask), not the temporary
+    file's 0600. Raises IsADirectoryError (naming ``path``) if ``path`` is a directory."""
     import errno
     import os
     import tempfile
@@ -409,6 +410,7 @@ def write_json_atomic(path: str | Path, data: Any) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        os.fchmod(fd, 0o666 & ~_umask())
         with os.fdopen(fd, "w") as fh:
             json.dump(data, fh)
             fh.flush()
@@ -417,3 +419,20 @@ def write_json_atomic(path: str | Path, data: Any) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def _umask() -> int:
+    """The process's umask, read without changing it where Linux tells (``/proc/self/status``); else by
+    setting and restoring it (a moment in which another thread's new file would get mode 0666 & ~0o022)."""
+    import os
+
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask

@@ -53,3 +53,21 @@ def test_write_json_atomic_names_the_directory(tmp_path) -> None:  # noqa: ANN00
     with pytest.raises(IsADirectoryError) as info:
         write_json_atomic(tmp_path, {"a": 1})
     assert info.value.filename == str(tmp_path)
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o077, 0o002])
+def test_write_json_atomic_gives_the_mode_of_a_new_file(tmp_path, umask) -> None:  # noqa: ANN001
+    import os
+    import stat
+
+    from reactive_dmp.coupling import write_json_atomic
+
+    old = os.umask(umask)
+    try:
+        write_json_atomic(tmp_path / "out.json", {"a": 1})
+        (tmp_path / "plain.txt").write_text("x")  # what open() gives a new file
+    finally:
+        os.umask(old)
+    mode = stat.S_IMODE((tmp_path / "out.json").stat().st_mode)
+    assert mode == 0o666 & ~umask == stat.S_IMODE((tmp_path / "plain.txt").stat().st_mode)
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []  # the temporary file is gone
