@@ -282,12 +282,19 @@ def load_authors_primitive(directory: str | Path) -> Primitive:
 # --- fitting ------------------------------------------------------------------------------------------
 
 
+#: Largest deviation of a :class:`Trajectory`'s time steps from their mean, as a fraction of the mean:
+#: the fit integrates the phase with one step (the mean), so uneven stamps would be read at wrong phases.
+#: Resampled demonstrations (reactive_dmp.demos.preprocess) are even to rounding (~1e-13).
+TIME_STEP_TOLERANCE = 0.01
+
+
 @dataclass(frozen=True)
 class Trajectory:
     """A sampled end-effector trajectory, world frame.
 
     Attributes:
-        t: (N,) time stamps, s, strictly increasing and evenly spaced.
+        t: (N,) time stamps, s, strictly increasing and evenly spaced (steps within
+            :data:`TIME_STEP_TOLERANCE` of their mean, else ValueError).
         positions, velocities, accelerations: (N, 3) in m, m/s, m/s^2.
     """
 
@@ -317,6 +324,15 @@ class Trajectory:
             object.__setattr__(self, name, arr)
         if not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
             raise ValueError("trajectory time must be finite and strictly increasing")
+        steps = np.diff(t)
+        mean = float(np.mean(steps))
+        spread = float(np.max(np.abs(steps - mean))) / mean
+        if spread > TIME_STEP_TOLERANCE:
+            raise ValueError(
+                f"trajectory time stamps must be evenly spaced (the fit uses one step, their mean {mean:.6g} s): "
+                f"steps range from {steps.min():.6g} to {steps.max():.6g} s, up to {100 * spread:.3g} % off the mean "
+                f"(at most {100 * TIME_STEP_TOLERANCE:g} % allowed); resample the samples first, e.g. with the "
+                "resample step of reactive_dmp.demos.preprocess (preprocess(demo), or resample_uniform(t, positions))")
         object.__setattr__(self, "t", t)
 
     @property

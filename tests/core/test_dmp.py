@@ -245,3 +245,20 @@ def test_obstacle_points_must_be_a_list_per_obstacle(authors_primitive, authors_
     per_scene = rollout(authors_primitive, starts, obstacle_points=[stacked], model=authors_network)
     alone = rollout(authors_primitive, obstacle_points=[below], model=authors_network)
     np.testing.assert_allclose(per_scene.positions[1], alone.positions[0], atol=1e-9)
+
+
+def test_uneven_time_stamps_are_refused_and_resampled_ones_pass():
+    from reactive_dmp.demos.preprocess import preprocess_arrays
+    from reactive_dmp.dmp import Trajectory
+
+    demo = min_jerk_demo()
+    t = demo.t.copy()
+    t[1::2] += 0.4 / 300  # jittered by 40 % of a step, still increasing
+    with pytest.raises(ValueError, match="evenly spaced.*resample step of reactive_dmp.demos.preprocess"):
+        Trajectory.from_positions(t, demo.positions)
+    t_small = demo.t + np.where(np.arange(t.size) % 2 == 1, 0.002 / 300, 0.0)  # 0.4 %: within the tolerance
+    Trajectory.from_positions(t_small, demo.positions)
+    # the preprocessing's resampling makes the jittered samples even again
+    tt, p, v, a = preprocess_arrays(t, demo.positions, trim=False, smooth=False)
+    fitted = fit_primitive([Trajectory(tt, p, v, a)])
+    assert np.all(np.isfinite(fitted.weights))
