@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import functools
 import threading
+import warnings
 from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
@@ -55,8 +56,7 @@ class DMPConfig:
             raise ValueError(f"canonical_order must be 1 or 2, got {self.canonical_order}")
         if self.n_basis < 2:
             raise ValueError(f"n_basis must be at least 2, got {self.n_basis}")
-        if not (np.isfinite(self.dt) and self.dt > 0):
-            raise ValueError(f"dt must be a positive number, got {self.dt}")
+        check_dt(self.dt)
 
     @classmethod
     def paper(cls, **kw: float) -> DMPConfig:
@@ -89,6 +89,52 @@ def tau_reciprocal(duration: ArrayLike) -> NDArray[np.float64]:
     if not np.all(np.isfinite(t)) or np.any(t <= 0):
         raise ValueError(f"duration must be positive and finite, got {t.tolist()}")
     return 0.5 / t
+
+
+#: Range of the integration step dt, s: below it an unroll takes millions of steps (1e-7 s made one
+#: plan 1.6e7), above it the explicit Euler scheme needs movements of several seconds (see below).
+DT_RANGE = (1e-4, 0.1)
+
+#: Largest ``tau_r * alpha * dt`` allowed for the fastest rate alpha of the DMP (:func:`min_duration`).
+#: Explicit Euler on the critically damped transformation system (double eigenvalue ``-tau_r*alpha_z/2``)
+#: diverges beyond 4 and the goal filter beyond 2; 1 keeps a factor of 2 or more and at least
+#: ``alpha/2 + 1`` steps a movement (13 with the defaults). The paper's T = 1.6 s at 300 Hz is at 0.026.
+MAX_RATE_DT = 1.0
+
+
+def check_dt(dt: float) -> float:
+    """``dt`` as a float; ValueError unless it lies in :data:`DT_RANGE`."""
+    lo, hi = DT_RANGE
+    d = float(dt)
+    if not (np.isfinite(d) and lo <= d <= hi):
+        raise ValueError(f"dt must lie in [{lo:g}, {hi:g}] s, got {dt}")
+    return d
+
+
+def min_duration(cfg: DMPConfig, dt: float | None = None) -> float:
+    """Shortest movement duration T (s) an unroll at step ``dt`` (default ``cfg.dt``) accepts:
+    ``tau_r * max(alpha_z, alpha_g, alpha_v or alpha_s) * dt <= MAX_RATE_DT`` with ``tau_r = 0.5 / T``."""
+    dt = cfg.dt if dt is None else float(dt)
+    return 0.5 * _fastest_rate(cfg) * dt / MAX_RATE_DT
+
+
+def _fastest_rate(cfg: DMPConfig) -> float:
+    return max(cfg.alpha_z, cfg.alpha_g, cfg.alpha_v if cfg.canonical_order == 2 else cfg.alpha_s)
+
+
+def check_durations(cfg: DMPConfig, duration: ArrayLike, dt: float | None = None) -> NDArray[np.float64]:
+    """``tau_r = 0.5 / T`` (:func:`tau_reciprocal`) after checking that every T is long enough for the
+    explicit Euler scheme at step ``dt`` (:func:`min_duration`); ValueError saying the minimum if not.
+    Used by :func:`reactive_dmp.planning.rollout` and :class:`reactive_dmp.planning.DMPController`."""
+    tau_r = tau_reciprocal(duration)
+    dt = cfg.dt if dt is None else float(dt)
+    t_min = min_duration(cfg, dt)
+    t = np.asarray(duration, dtype=float)
+    if np.any(t < t_min * (1 - 1e-9)):
+        raise ValueError(f"duration {float(t.min()):g} s is too short for dt = {dt:.6g} s: the DMP's explicit Euler "
+                         f"unroll needs T >= {t_min:.4g} s (tau_r * alpha * dt <= {MAX_RATE_DT:g}, tau_r = 0.5 / T, "
+                         f"alpha = {_fastest_rate(cfg):g})")
+    return tau_r
 
 
 def n_steps(duration: float, dt: float) -> int:
@@ -195,9 +241,14 @@ def load_authors_primitive(directory: str | Path) -> Primitive:
         if not path.is_file():
             raise ValueError(f"primitive directory {str(d)!r} lacks {name!r}")
         try:
-            return np.atleast_1d(np.loadtxt(path, dtype=float))
+            with warnings.catch_warnings():  # an empty file: numpy warns and returns no numbers
+                warnings.simplefilter("ignore", UserWarning)
+                values = np.atleast_1d(np.loadtxt(path, dtype=float))
         except ValueError as exc:
             raise ValueError(f"{name}: not a numeric table ({exc})") from exc
+        if values.size == 0:
+            raise ValueError(f"primitive file {str(path)!r} holds no numbers")
+        return values
 
     w = np.atleast_2d(read("w"))
     order = int(read("canonical_sys_order")[0]) if (d / "canonical_sys_order").is_file() else 2
@@ -231,12 +282,19 @@ def load_authors_primitive(directory: str | Path) -> Primitive:
 # --- fitting ------------------------------------------------------------------------------------------
 
 
+#: Largest deviation of a :class:`Trajectory`'s time steps from their mean, as a fraction of the mean:
+#: the fit integrates the phase with one step (the mean), so uneven stamps would be read at wrong phases.
+#: Resampled demonstrations (reactive_dmp.demos.preprocess) are even to rounding (~1e-13).
+TIME_STEP_TOLERANCE = 0.01
+
+
 @dataclass(frozen=True)
 class Trajectory:
     """A sampled end-effector trajectory, world frame.
 
     Attributes:
-        t: (N,) time stamps, s, strictly increasing and evenly spaced.
+        t: (N,) time stamps, s, strictly increasing and evenly spaced (steps within
+            :data:`TIME_STEP_TOLERANCE` of their mean, else ValueError).
         positions, velocities, accelerations: (N, 3) in m, m/s, m/s^2.
     """
 
@@ -266,6 +324,15 @@ class Trajectory:
             object.__setattr__(self, name, arr)
         if not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
             raise ValueError("trajectory time must be finite and strictly increasing")
+        steps = np.diff(t)
+        mean = float(np.mean(steps))
+        spread = float(np.max(np.abs(steps - mean))) / mean
+        if spread > TIME_STEP_TOLERANCE:
+            raise ValueError(
+                f"trajectory time stamps must be evenly spaced (the fit uses one step, their mean {mean:.6g} s): "
+                f"steps range from {steps.min():.6g} to {steps.max():.6g} s, up to {100 * spread:.3g} % off the mean "
+                f"(at most {100 * TIME_STEP_TOLERANCE:g} % allowed); resample the samples first, e.g. with the "
+                "resample step of reactive_dmp.demos.preprocess (preprocess(demo), or resample_uniform(t, positions))")
         object.__setattr__(self, "t", t)
 
     @property

@@ -37,9 +37,13 @@ def register_cli(sub: argparse._SubParsersAction) -> None:
     exp.add_argument("--max-epochs", type=int, default=0, help="cap LM epochs (0 = the paper's 1000)")
     exp.add_argument("--no-rai2014", action="store_true", help="skip the Rai-2014 baseline")
     exp.add_argument("--augment", type=int, help="input-noise copies of the training rows (learning default 0)")
-    exp.add_argument("--candidates", type=int, help="closed-loop model selection: seeds at most (default 2)")
+    exp.add_argument("--candidates", type=int,
+                     help="closed-loop model selection: seeds at most, for every model (default 3 for the "
+                          "per-setting models, 2 for the multi-setting ones)")
     exp.add_argument("--row-stride", type=int, help="train on every k-th sample (default: auto, 3 per setting)")
     exp.add_argument("--closed-loop-rounds", type=int,
                      help="closed-loop (DAgger) rounds at most, 0 = the paper's training (default 3)")
-    exp.add_argument("--real-data", help="authors' data folder (gsutanto_dmp_learn_obs_avoid) for the 823 samples")
+    exp.add_argument("--real-data", metavar="DIR",
+                     help="authors' data folder gsutanto_dmp_learn_obs_avoid (the one holding static_obs/) for "
+                          "the 823 real samples; checked before anything runs")
     exp.set_defaults(func=_run)

@@ -171,3 +171,94 @@ def test_authors_primitive_with_a_stored_frame_that_disagrees_is_refused(tmp_pat
     (folder / "T_local_to_global_H").unlink()  # without transforms the rule alone decides
     (folder / "T_global_to_local_H").unlink()
     assert load_authors_primitive(folder).frame_rule == "reference"
+
+
+@pytest.mark.parametrize("backend", ["numpy", "compiled"])
+def test_durations_too_short_for_explicit_euler_are_refused(authors_primitive, backend):
+    cfg = authors_primitive.config
+    t_min = dmp_module.min_duration(cfg)
+    assert t_min == pytest.approx(0.5 * 25.0 / 300.0)  # tau_r * alpha_z * dt <= 1 at 300 Hz
+    assert authors_primitive.duration > 30 * t_min  # the paper's reach is far from the bound
+    for durations in (0.015, 0.04, [authors_primitive.duration, 0.02]):
+        starts = np.broadcast_to(authors_primitive.start, (np.size(durations), 3))
+        with pytest.raises(ValueError, match=r"too short .* T >= 0\.04167 s"):
+            rollout(authors_primitive, starts, durations=durations, backend=backend)
+    # at the bound the unroll is still sane: it ends near the goal without overshooting the reach
+    ro = rollout(authors_primitive, durations=t_min, backend=backend)
+    reach = np.linalg.norm(authors_primitive.goal - authors_primitive.start)
+    assert np.all(np.isfinite(ro.positions))
+    assert np.linalg.norm(ro.final_positions()[0] - authors_primitive.goal) < 0.02
+    assert np.max(np.linalg.norm(ro.positions[0] - authors_primitive.start, axis=1)) < 1.1 * reach
+    # the bound scales with dt
+    with pytest.raises(ValueError, match=r"T >= 0\.125 s"):
+        rollout(authors_primitive, durations=0.1, dt=0.01, backend=backend)
+
+
+def test_controller_refuses_durations_too_short_for_its_dt(authors_primitive):
+    ctl = DMPController(authors_primitive)
+    with pytest.raises(ValueError, match=r"T >= 0\.04167 s"):
+        ctl.reset(duration=0.015)
+    with pytest.raises(ValueError, match="too short"):
+        ctl.set_duration(0.03)
+    ctl.set_duration(0.05)
+    coarse = DMPController(authors_primitive, dt=0.02)  # the primitive's 1.6 s is fine at 50 Hz, 0.1 s is not
+    with pytest.raises(ValueError, match=r"T >= 0\.25 s"):
+        coarse.reset(duration=0.1)
+
+
+@pytest.mark.parametrize("dt", [1e-7, 5e-5, 0.2, float("nan"), 0.0, -1 / 300])
+def test_dt_out_of_range_is_refused(authors_primitive, dt):
+    with pytest.raises(ValueError, match=r"dt must lie in \[0\.0001, 0\.1\] s"):
+        DMPConfig(dt=dt)
+    with pytest.raises(ValueError, match="dt must lie in"):
+        rollout(authors_primitive, dt=dt)
+    with pytest.raises(ValueError, match="dt must lie in"):
+        DMPController(authors_primitive, dt=dt)
+    data = authors_primitive.to_json_dict()
+    data["config"]["dt"] = dt  # an artifact with dt = 1e-7 made one REST plan run 1.6e7 steps
+    with pytest.raises(ValueError, match="dt must lie in"):
+        Primitive.from_json_dict(data)
+
+
+def test_obstacle_points_must_be_a_list_per_obstacle(authors_primitive, authors_network):
+    from reactive_dmp.obstacles import Sphere
+
+    mid = 0.5 * (authors_primitive.start + authors_primitive.goal)
+    above, below = Sphere(mid + [0, 0, 0.02], radius=0.05), Sphere(mid + [0, 0, -0.02], radius=0.05)
+    stacked = np.stack([above.points(), below.points()])  # (S=2, P, 3)
+    starts = np.broadcast_to(authors_primitive.start, (2, 3))
+    for bare in (stacked, above.points(), above):
+        with pytest.raises(ValueError, match="must be a list with one entry per obstacle"):
+            rollout(authors_primitive, starts, obstacle_points=bare, model=authors_network)
+        with pytest.raises(ValueError, match="must be a list with one entry per obstacle"):
+            DMPController(authors_primitive, model=authors_network).set_obstacles(bare)
+    # Obstacle objects in the list stand for their points
+    a = rollout(authors_primitive, starts, obstacle_points=[above, below], model=authors_network)
+    b = rollout(authors_primitive, starts, obstacle_points=[above.points(), below.points()], model=authors_network)
+    np.testing.assert_array_equal(a.positions, b.positions)
+    ctl = DMPController(authors_primitive, model=authors_network)
+    ctl.set_obstacles([above])
+    c = DMPController(authors_primitive, model=authors_network)
+    c.set_obstacles([above.points()])
+    np.testing.assert_array_equal(ctl.step().position, c.step().position)
+    # the intended per-scene form: scene 0 sees the upper sphere, scene 1 the lower one
+    per_scene = rollout(authors_primitive, starts, obstacle_points=[stacked], model=authors_network)
+    alone = rollout(authors_primitive, obstacle_points=[below], model=authors_network)
+    np.testing.assert_allclose(per_scene.positions[1], alone.positions[0], atol=1e-9)
+
+
+def test_uneven_time_stamps_are_refused_and_resampled_ones_pass():
+    from reactive_dmp.demos.preprocess import preprocess_arrays
+    from reactive_dmp.dmp import Trajectory
+
+    demo = min_jerk_demo()
+    t = demo.t.copy()
+    t[1::2] += 0.4 / 300  # jittered by 40 % of a step, still increasing
+    with pytest.raises(ValueError, match="evenly spaced.*resample step of reactive_dmp.demos.preprocess"):
+        Trajectory.from_positions(t, demo.positions)
+    t_small = demo.t + np.where(np.arange(t.size) % 2 == 1, 0.002 / 300, 0.0)  # 0.4 %: within the tolerance
+    Trajectory.from_positions(t_small, demo.positions)
+    # the preprocessing's resampling makes the jittered samples even again
+    tt, p, v, a = preprocess_arrays(t, demo.positions, trim=False, smooth=False)
+    fitted = fit_primitive([Trajectory(tt, p, v, a)])
+    assert np.all(np.isfinite(fitted.weights))
