@@ -288,6 +288,13 @@ def load_authors_primitive(directory: str | Path) -> Primitive:
 TIME_STEP_TOLERANCE = 0.01
 
 
+def time_step_spread(t: ArrayLike) -> float:
+    """Largest deviation of the steps of (N,) increasing times ``t`` from their mean, as a fraction of it."""
+    steps = np.diff(np.asarray(t, dtype=float))
+    mean = float(np.mean(steps))
+    return float(np.max(np.abs(steps - mean))) / mean
+
+
 @dataclass(frozen=True)
 class Trajectory:
     """A sampled end-effector trajectory, world frame.
@@ -326,7 +333,7 @@ class Trajectory:
             raise ValueError("trajectory time must be finite and strictly increasing")
         steps = np.diff(t)
         mean = float(np.mean(steps))
-        spread = float(np.max(np.abs(steps - mean))) / mean
+        spread = time_step_spread(t)
         if spread > TIME_STEP_TOLERANCE:
             raise ValueError(
                 f"trajectory time stamps must be evenly spaced (the fit uses one step, their mean {mean:.6g} s): "

@@ -33,7 +33,16 @@ from numpy.typing import ArrayLike, NDArray
 
 from .artifacts import ModelArtifact
 from .demos.types import Demonstration
-from .dmp import DMPConfig, Primitive, Trajectory, coupling_term_targets, fit_primitive, tau_reciprocal
+from .dmp import (
+    TIME_STEP_TOLERANCE,
+    DMPConfig,
+    Primitive,
+    Trajectory,
+    coupling_term_targets,
+    fit_primitive,
+    tau_reciprocal,
+    time_step_spread,
+)
 from .features import MIRROR_Y_SIGNS, obstacle_features
 from .frames import FrameRule, local_axes
 from .postprocess import PostProcessing
@@ -42,7 +51,16 @@ ProgressCallback = Callable[[float, dict[str, Any]], None]
 
 
 def as_trajectory(demo: Demonstration) -> Trajectory:
-    """The demonstration's samples as a DMP :class:`Trajectory` (world frame)."""
+    """The demonstration's samples as a DMP :class:`Trajectory` (world frame).
+
+    Stamps further from even than a Trajectory takes (a raw capture with jitter, stored as uploaded)
+    are first resampled onto the control rate, derivatives anew (the reference's resample step alone:
+    no trim, no filter), so such a demo trains instead of failing.
+    """
+    if time_step_spread(demo.t) > TIME_STEP_TOLERANCE:
+        from .demos.preprocess import preprocess
+
+        demo = preprocess(demo, trim=False, smooth=False)
     return Trajectory(demo.t - demo.t[0], demo.positions, demo.velocities, demo.accelerations)
 
 
