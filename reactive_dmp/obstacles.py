@@ -258,6 +258,13 @@ OBSTACLE_KINDS: dict[str, type[Obstacle]] = {
 }
 
 
+_POSE_FIELDS = {"kind", "position", "wxyz"}
+_OBSTACLE_FIELDS: dict[str, set[str]] = {
+    "points": {"kind", "points"}, "sphere": _POSE_FIELDS | {"radius"}, "box": _POSE_FIELDS | {"size"},
+    "cube": _POSE_FIELDS | {"size"}, "cylinder": _POSE_FIELDS | {"radius", "height"},
+}
+
+
 def obstacle_from_dict(data: dict[str, Any]) -> Obstacle:
     """Build an obstacle from its ``to_dict`` form; raises ValueError naming a bad or missing field."""
     if not isinstance(data, dict):
@@ -265,6 +272,11 @@ def obstacle_from_dict(data: dict[str, Any]) -> Obstacle:
     kind = data.get("kind")
     if kind not in OBSTACLE_KINDS:
         raise ValueError(f"obstacle kind must be one of {sorted(OBSTACLE_KINDS)}, got {kind!r}")
+    # a misspelt size ("radus") would otherwise leave the default size in place without a word
+    unknown = sorted(set(data) - _OBSTACLE_FIELDS[kind])
+    if unknown:
+        raise ValueError(f"obstacle of kind {kind!r} has no field(s) {unknown}; it takes "
+                         f"{sorted(_OBSTACLE_FIELDS[kind])}")
     if kind == "points":
         if "points" not in data:
             raise ValueError("obstacle of kind 'points' needs 'points'")

@@ -40,7 +40,7 @@ class Settings(BaseSettings):
     max_request_bytes: int = Field(default=64 * 1024 * 1024, gt=0, description="any request body")
     max_zip_bytes: int = Field(default=2 * 1024 * 1024, gt=0, description="uncompressed total of a network zip")
     default_model_path: Path = Field(default=PROJECT_ROOT / "models" / "default.json")
-    sim_rate_hz: float = Field(default=300.0, gt=0, le=2000)
+    sim_rate_hz: float = Field(default=300.0, ge=10, le=2000)  # the DMP integrates at it: dt <= 0.1 s
     sim_realtime_priority: int | None = Field(
         default=50, ge=1, le=99,
         description="SCHED_FIFO priority of the loop thread (needs root or CAP_SYS_NICE, else the normal "

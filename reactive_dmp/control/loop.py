@@ -46,7 +46,7 @@ import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
 from ..coupling import CouplingModel, NoCoupling
-from ..dmp import Primitive, check_durations
+from ..dmp import DT_RANGE, Primitive, check_durations
 from ..frames import as_point
 from ..obstacles import Obstacle
 from ..planning import DMPController, NonFiniteCoupling, warm_up_kernels
@@ -133,6 +133,10 @@ class LoopConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"LoopConfig.{name} must be positive, got {value}")
+        lo, hi = 1.0 / DT_RANGE[1], 1.0 / DT_RANGE[0]  # the loop's rate is the DMP's integration rate
+        if not lo <= self.rate_hz <= hi:
+            raise ValueError(f"LoopConfig.rate_hz must lie in [{lo:g}, {hi:g}] Hz (the DMP integrates at the loop's "
+                             f"rate, dt = 1/rate in [{DT_RANGE[0]:g}, {DT_RANGE[1]:g}] s), got {self.rate_hz}")
         for name in ("pause_ramp_s", "spin_s", "phase_stop_gain"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"LoopConfig.{name} must be non-negative, got {getattr(self, name)}")

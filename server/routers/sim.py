@@ -73,7 +73,8 @@ def get_coupling(services: ServicesDep) -> dict[str, Any]:
 
 @router.put("/coupling", dependencies=[RequireToken], summary="Switch the coupling term / post-processing steps")
 def put_coupling(body: CouplingBody, services: ServicesDep) -> dict[str, Any]:
-    return _sim(services).set_coupling(body.enabled, body.post_processing)
+    flags = None if body.post_processing is None else body.post_processing.model_dump(exclude_none=True)
+    return _sim(services).set_coupling(body.enabled, flags)
 
 
 @router.post("/obstacles", status_code=status.HTTP_201_CREATED, response_model=ObstacleCreated,

@@ -10,6 +10,8 @@ from .common import ObstacleSpec, Vec3
 
 
 class SceneSpec(BaseModel):
+    model_config = {"extra": "forbid"}  # a misspelt "durration" would otherwise plan with the default
+
     start: Vec3
     goal: Vec3
     obstacles: list[ObstacleSpec] = Field(default_factory=list)
@@ -54,7 +56,7 @@ class PlanCheckSpec(BaseModel):
 class PlanRequest(BaseModel):
     """One scene (start, goal, obstacles, duration) or a batch in ``scenes``."""
 
-    model_config = {"json_schema_extra": {"examples": [{
+    model_config = {"extra": "forbid", "json_schema_extra": {"examples": [{
         "start": [-0.725, 2.0015, 0.9435], "goal": [-0.0622, 2.0383, 0.9402],
         "obstacles": [{"kind": "sphere", "position": [-0.39, 2.02, 0.94], "radius": 0.05}]}]}}
 

@@ -7,6 +7,7 @@ from typing import Any
 from pydantic import BaseModel, Field
 
 from .common import ObstacleSpec, Vec3
+from .plan import PostProcessingSpec
 
 
 class PointBody(BaseModel):
@@ -14,8 +15,9 @@ class PointBody(BaseModel):
 
 
 class SimObstacleCreate(ObstacleSpec):
-    id: str | None = Field(default=None, max_length=64, pattern=r"^[A-Za-z0-9._-]+$",
-                           description="optional id (default generated): letters, digits, '.', '_', '-'")
+    id: str | None = Field(default=None, max_length=64, pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]*$",
+                           description="optional id (default generated): letters, digits, '.', '_', '-', "
+                                       "beginning with a letter or digit")
 
 
 class SimObstacleUpdate(BaseModel):
@@ -46,6 +48,5 @@ class DurationBody(BaseModel):
 
 class CouplingBody(BaseModel):
     enabled: bool | None = Field(default=None, description="coupling term on/off")
-    post_processing: dict[str, bool | float] | None = Field(
-        default=None, description="zero_x, fade_past_obstacle, drop_beyond_goal, finite_only, fade_gain, far_gate, "
-                                 "far_gate_margin")
+    post_processing: PostProcessingSpec | None = Field(
+        default=None, description="the steps to switch, as in POST /plan (unnamed steps keep their setting)")

@@ -27,16 +27,18 @@ from reactive_dmp.robot import RobotModel
 
 from .errors import Conflict, NotFound
 from .models import ActiveModel, ModelRegistry
-from .plan import MAX_OBSTACLE_POINTS
+from .plan import MAX_OBSTACLE_POINTS, MAX_OBSTACLES
 
 #: Obstacle ids appear in URL paths (PUT/DELETE /sim/obstacles/{id}): letters, digits, '.', '_', '-'.
-OBSTACLE_ID = re.compile(r"[A-Za-z0-9._-]{1,64}")
+#: A leading letter or digit: "." and ".." would be resolved away as path segments by clients.
+OBSTACLE_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
 
 
 def checked_obstacle_id(obstacle_id: Any) -> str:
     """An obstacle id as the REST paths and the WebSocket accept it; ValueError otherwise."""
     if not isinstance(obstacle_id, str) or not OBSTACLE_ID.fullmatch(obstacle_id):
-        raise ValueError(f"obstacle id must be 1-64 letters, digits, '.', '_' or '-', got {obstacle_id!r}")
+        raise ValueError(f"obstacle id must be 1-64 letters, digits, '.', '_' or '-', beginning with a letter or "
+                         f"digit, got {obstacle_id!r}")
     return obstacle_id
 
 
@@ -226,6 +228,8 @@ class SimulationService:
         obstacle = _checked_obstacle(spec)
         with self._lock:
             existing = self.tracker.true_obstacles()
+            if len(existing) >= MAX_OBSTACLES:  # as /plan: the per-obstacle point cap alone bounds no tick
+                raise ValueError(f"at most {MAX_OBSTACLES} obstacles in the simulation; remove one first")
             if obstacle_id is None:
                 obstacle_id = next(f"obstacle-{i}" for i in self._ids if f"obstacle-{i}" not in existing)
             elif checked_obstacle_id(obstacle_id) in existing:

@@ -386,3 +386,11 @@ def test_realtime_priority_is_used_or_reported(wam, authors_primitive):
     assert os.sched_getscheduler(0) == os.SCHED_OTHER  # the calling thread got its policy back
     with pytest.raises(ValueError, match="realtime_priority"):
         LoopConfig(realtime_priority=0)
+
+
+def test_a_loop_rate_outside_the_dmps_dt_range_is_named():
+    from reactive_dmp.control import LoopConfig
+
+    with pytest.raises(ValueError, match=r"rate_hz must lie in \[10, 10000\] Hz"):
+        LoopConfig(rate_hz=8.0)
+    assert LoopConfig(rate_hz=10.0).rate_hz == 10.0

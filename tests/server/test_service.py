@@ -246,7 +246,7 @@ def test_hostile_files_are_refused_with_their_reason_and_change_nothing(srv: Run
                    data={"obstacles": deep})
         assert r.status_code == 422 and "obstacles" in r.json()["detail"], r.text
         arrays = dict(np.load(io.BytesIO(npz_bytes(baseline[0])), allow_pickle=False))
-        for meta in ("[1, 2]", "null", deep):
+        for meta in ("[1, 2]", "null", deep, "[" * 900 + "]" * 900):  # 900: parsed, but not servable back
             buf = io.BytesIO()
             np.savez(buf, **{**arrays, "meta_json": np.array(meta)})
             r = c.post(f"{API}/demonstrations", files=[("files", ("m.npz", buf.getvalue(), "application/zip"))])
@@ -289,6 +289,11 @@ def test_hostile_files_are_refused_with_their_reason_and_change_nothing(srv: Run
         assert card["architecture"]["layer_sizes"] == [17, 20, 10, 3]
         c.delete(f"{API}/models/{r.json()['id']}").raise_for_status()
         # misspelt options are refused, not dropped
+        r = c.post(f"{API}/plan", json={**scene, "model_id": None, "durration": 5})
+        assert r.status_code == 422 and "durration" in r.json()["detail"], r.text
+        typo = {"kind": "sphere", "position": [-0.39, 2.02, 0.94], "radus": 0.2}
+        r = c.post(f"{API}/plan", json={**scene, "model_id": None, "obstacles": [typo]})
+        assert r.status_code == 422 and "radus" in r.json()["detail"], r.text
         r = c.post(f"{API}/jobs", json={"max_epoch": 5})
         assert r.status_code == 422 and "max_epoch" in r.json()["detail"], r.text
         r = c.post(f"{API}/plan", json={**scene, "model_id": None, "post_processing": {"banana": True}})
@@ -468,8 +473,25 @@ def test_sim_rest_and_websocket(srv: RunningServer) -> None:
         # ids live in URL paths; an existing one is moved with PUT, not silently replaced by a POST
         r = c.post(f"{API}/sim/obstacles", json={"kind": "sphere", "position": [0, 0, 0], "radius": 0.05, "id": oid})
         assert r.status_code == 409 and "PUT" in r.json()["detail"], r.text
-        r = c.post(f"{API}/sim/obstacles", json={"kind": "sphere", "position": [0, 0, 0], "radius": 0.05, "id": "a/b"})
-        assert r.status_code == 422, r.text
+        for bad_id in ("a/b", ".", ".."):  # clients resolve "." and ".." away as path segments
+            r = c.post(f"{API}/sim/obstacles", json={"kind": "sphere", "position": [0, 0, 0], "radius": 0.05,
+                                                     "id": bad_id})
+            assert r.status_code == 422, (bad_id, r.text)
+        # at most /plan's 16 obstacles: the per-obstacle point cap alone would bound no tick
+        n_before = len(c.get(f"{API}/sim/state").json()["obstacles"])
+        assert n_before >= 1  # the sphere above
+        extra = []
+        for _ in range(16 - n_before):
+            r = c.post(f"{API}/sim/obstacles", json={"kind": "sphere", "position": [0.5, 0.5, 0.5], "radius": 0.01})
+            assert r.status_code == 201, r.text
+            extra.append(r.json()["id"])
+        r = c.post(f"{API}/sim/obstacles", json={"kind": "sphere", "position": [0.5, 0.5, 0.5], "radius": 0.01})
+        assert r.status_code == 422 and "at most 16" in r.json()["detail"], r.text
+        for key in extra:
+            assert c.delete(f"{API}/sim/obstacles/{key}").status_code == 204
+        # switches as 0/1 mean the same as on /plan
+        r = c.put(f"{API}/sim/coupling", json={"post_processing": {"zero_x": 1}})
+        assert r.status_code == 200 and r.json()["post_processing"]["zero_x"] is True, r.text
         # as many points as /plan takes, no more: 100,000 had made a third of the 300 Hz ticks miss
         cloud = np.random.default_rng(0).normal(size=(4097, 3)).round(4).tolist()
         r = c.post(f"{API}/sim/obstacles", json={"kind": "points", "points": cloud})
