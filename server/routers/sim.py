@@ -133,7 +133,7 @@ def _control(sim: SimulationService, msg: dict[str, Any]) -> Any:
 
 
 @router.websocket("/ws")
-async def state_stream(websocket: WebSocket, rate: float = Query(default=30.0),
+async def state_stream(websocket: WebSocket, rate: str = Query(default="30"),
                        token: str | None = Query(default=None)) -> None:
     """Streams ``{"type": "state", ...}`` at ``rate`` Hz (at most the server's limit, 60 Hz by default).
 
@@ -152,9 +152,13 @@ async def state_stream(websocket: WebSocket, rate: float = Query(default=30.0),
         await websocket.send_json({"type": "error", "detail": "the simulation loop is not available"})
         await websocket.close(code=1011)
         return
-    if not (math.isfinite(rate) and 0 < rate <= settings.max_ws_rate_hz):
+    try:  # parsed here, not by FastAPI: a refused query parameter would close the socket without a word
+        rate_hz = float(rate)
+    except ValueError:
+        rate_hz = math.nan
+    if not (math.isfinite(rate_hz) and 0 < rate_hz <= settings.max_ws_rate_hz):
         await websocket.send_json({"type": "error",
-                                   "detail": f"rate must lie in (0, {settings.max_ws_rate_hz}] Hz, got {rate}"})
+                                   "detail": f"rate must lie in (0, {settings.max_ws_rate_hz}] Hz, got {rate!r}"})
         await websocket.close(code=1008)
         return
     authorized = token is not None and tokens_equal(token, expected)
@@ -165,7 +169,7 @@ async def state_stream(websocket: WebSocket, rate: float = Query(default=30.0),
     state = {"authorized": authorized, "first": True}
 
     async def sender() -> None:
-        period = 1.0 / rate
+        period = 1.0 / rate_hz
         loop = asyncio.get_running_loop()
         next_t = loop.time()
         while True:

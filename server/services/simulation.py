@@ -247,6 +247,9 @@ class SimulationService:
             obstacle = _checked_obstacle(fields)
             self.tracker.add(obstacle_id, obstacle)
             return obstacle.to_dict()
+        unknown = sorted(set(fields) - {"position", "wxyz"})
+        if unknown:  # a misspelt "postion" would otherwise read as "no move given"
+            raise ValueError(f"a move takes position and/or wxyz (give kind to replace the obstacle), not {unknown}")
         if fields.get("position") is None and fields.get("wxyz") is None:
             raise ValueError("give position and/or wxyz to move the obstacle, or kind (and its size) to replace it")
         try:

@@ -469,6 +469,8 @@ def test_sim_rest_and_websocket(srv: RunningServer) -> None:
         r = c.put(f"{API}/sim/obstacles/{oid}", json={"position": [-0.4, 2.1, 1.25]})
         assert r.status_code == 200 and r.json()["obstacle"]["position"] == [-0.4, 2.1, 1.25]
         assert c.put(f"{API}/sim/obstacles/nope", json={"position": [0, 0, 0]}).status_code == 404
+        r = c.put(f"{API}/sim/obstacles/{oid}", json={"postion": [0, 0, 0]})
+        assert r.status_code == 422 and "postion" in r.json()["detail"], r.text
         assert c.post(f"{API}/sim/obstacles", json={"kind": "blob"}).status_code == 422
         # ids live in URL paths; an existing one is moved with PUT, not silently replaced by a POST
         r = c.post(f"{API}/sim/obstacles", json={"kind": "sphere", "position": [0, 0, 0], "radius": 0.05, "id": oid})
@@ -546,6 +548,8 @@ def test_sim_rest_and_websocket(srv: RunningServer) -> None:
         with connect(ws_url + "?token=wrong") as ws:
             assert json.loads(ws.recv(timeout=10)) == {"type": "error", "detail": "invalid token"}
         with connect(ws_url + "?rate=500") as ws:
+            assert "rate must lie" in json.loads(ws.recv(timeout=10))["detail"]
+        with connect(ws_url + "?rate=abc") as ws:  # told why, not closed without a word
             assert "rate must lie" in json.loads(ws.recv(timeout=10))["detail"]
 
         assert c.put(f"{API}/sim/goal", json={"position": [-0.06, 2.04, 0.94]}).status_code == 200
