@@ -84,6 +84,13 @@ class SimBridge:
     def set_goal(self, position: ArrayLike) -> None:
         self.sim.set_goal(np.asarray(position, dtype=float).tolist())
 
+    @staticmethod
+    def duration_range() -> tuple[float, float]:
+        """The durations (s) both the planner and the loop take (the planner's range is the narrower)."""
+        from server.services.plan import MAX_DURATION_S, MIN_DURATION_S
+
+        return MIN_DURATION_S, MAX_DURATION_S
+
     def set_duration(self, duration: float) -> None:
         """Hook ``SimulationService.set_duration(T)`` if present, else the loop's own ``set_duration``."""
         fn = getattr(self.sim, "set_duration", None)

@@ -82,19 +82,24 @@ def _segments(path: NDArray[np.float64]) -> NDArray[np.float32]:
     return np.stack([p[:-1], p[1:]], axis=1)
 
 
+#: Where "Add obstacle" places the n-th obstacle, as a fraction of the way from start to goal.
+_NEW_OBSTACLE_SLOTS = (0.5, 0.65, 0.35, 0.8, 0.2)
+
+
 def _pose_of(obstacle: Obstacle) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     d = obstacle.to_dict()
     if "position" in d:
         return np.asarray(d["position"], float), np.asarray(d.get("wxyz", (1.0, 0.0, 0.0, 0.0)), float)
-    return obstacle.center(), np.array([1.0, 0.0, 0.0, 0.0])
+    return obstacle.center, np.array([1.0, 0.0, 0.0, 0.0])
 
 
 def _geometry_key(obstacle: Obstacle) -> tuple[Any, ...]:
     d = obstacle.to_dict()
     d.pop("position", None)
     d.pop("wxyz", None)
-    if d.get("kind") == "points":
-        return ("points", len(d["points"]))
+    if d.get("kind") == "points":  # its shape about its centroid: a moved cloud keeps its drawing, a new one not
+        rel = np.asarray(d["points"], float) - obstacle.center
+        return ("points", len(d["points"]), hash(np.round(rel, 6).tobytes()))
     return tuple(sorted((k, tuple(v) if isinstance(v, list) else v) for k, v in d.items()))
 
 
@@ -326,8 +331,10 @@ class ReactiveScene:
         self._node_ids += 1
         name = f"/obstacles/o{self._node_ids}"
         position, wxyz = _pose_of(obstacle)
+        # a point cloud has no orientation of its own to set: its gizmo only translates it
+        cloud = obstacle.to_dict()["kind"] == "points"
         gizmo = self.server.scene.add_transform_controls(name, scale=0.15, position=tuple(position),
-                                                         wxyz=tuple(wxyz))
+                                                         wxyz=tuple(wxyz), disable_rotations=cloud)
         node = _ObstacleNode(key, name, gizmo, None, _geometry_key(obstacle))
         node.mesh = self._add_mesh(name, obstacle)
 
@@ -335,7 +342,7 @@ class ReactiveScene:
         def _(event: Any) -> None:
             phase = getattr(event, "phase", "update")
             node.dragging = phase != "end"
-            self.drag_obstacle(node.key, event.target.position, event.target.wxyz)
+            self.drag_obstacle(node.key, event.target.position, None if cloud else event.target.wxyz)
 
         self._obstacles[key] = node
         return node
@@ -350,7 +357,7 @@ class ReactiveScene:
         if kind == "cylinder":
             return sc.add_cylinder(f"{name}/mesh", radius=float(d["radius"]), height=float(d["height"]),
                                    color=color, opacity=0.8)
-        pts = obstacle.points() - obstacle.center()
+        pts = obstacle.points() - obstacle.center
         return sc.add_point_cloud(f"{name}/mesh", points=pts.astype(np.float32), colors=color, point_size=0.01)
 
     def _sync_obstacles(self) -> None:
@@ -457,7 +464,7 @@ class ReactiveScene:
         self._refresh_models(force=True)
 
     def _wire_gui(self) -> None:
-        self.gui_run.on_click(lambda _e: self._call(self.bridge.run))
+        self.gui_run.on_click(lambda _e: self.run_movement())
         self.gui_pause.on_click(lambda _e: self._call(self.bridge.pause))
         self.gui_reset.on_click(lambda _e: self._call(self.bridge.reset))
         self.gui_speed.on_update(lambda _e: self._apply_timing())
@@ -490,11 +497,29 @@ class ReactiveScene:
 
     # ------------------------------------------------------------ GUI actions
 
+    def run_movement(self) -> None:
+        """The Run button: start the movement (not while teleop drives the arm: it would run unseen and be
+        reset when teleop ends)."""
+        if self._teleop is not None:
+            self._notify("Run: switch teleop mode off first (the arm follows the target now)")
+            return
+        self._call(self.bridge.run)
+
     def _apply_timing(self) -> None:
+        speed = float(self.gui_speed.value)
+        wanted = float(self.gui_duration.value) / speed
+        lo, hi = self.bridge.duration_range()
+        duration = min(max(wanted, lo), hi)  # else the loop would run a movement the planner refuses to draw
+        try:
+            self.bridge.set_duration(duration)
+        except Exception as exc:  # noqa: BLE001 - refused: keep the timing the loop runs with
+            self._notify(f"set_duration: {exc}")
+            return
         with self._lock:
-            self._speed = float(self.gui_speed.value)
-            self._duration = float(self.gui_duration.value) / self._speed
-        self._call(self.bridge.set_duration, self._duration)
+            self._speed, self._duration = speed, duration
+        if duration != wanted:
+            self._notify(f"duration {wanted:g} s (duration / speed) is outside [{lo:g}, {hi:g}] s: "
+                         f"using {duration:g} s")
         self._plan_wake.set()
 
     def _obstacle_spec(self, position: NDArray[np.float64]) -> dict[str, Any]:
@@ -513,7 +538,7 @@ class ReactiveScene:
         with self._lock:
             n = len(self._obstacles)
             start, goal = self._start.copy(), self._goal.copy()
-        frac = (0.5 + 0.15 * ((n + 1) // 2) * (-1) ** n) if n else 0.5
+        frac = _NEW_OBSTACLE_SLOTS[n % len(_NEW_OBSTACLE_SLOTS)]  # within the segment, never on start or goal
         key = self._call(self.bridge.add_obstacle, self._obstacle_spec(start + frac * (goal - start)))
         if key is not None:
             self._sync_obstacles()
@@ -612,6 +637,7 @@ class ReactiveScene:
             session, self._teleop = self._teleop, None
             session.close()
             self.target_gizmo.visible = False
+            self.gui_record.label = "Start recording"  # the session and its recording are gone
             self._call(self.bridge.reset)
         if self.gui_teleop.value != enabled:
             self.gui_teleop.value = enabled
@@ -644,7 +670,9 @@ class ReactiveScene:
             return None
         record = self._call(self.bridge.store_demo, demo)
         if record is not None:
-            self.gui_teleop_info.content = f"stored demonstration #{record.id} ({record.n_samples} samples)"
+            session.clear_recording()  # saved once: a second click has nothing new to store
+            # in the message area, which stays: the teleop line is rewritten at every frame
+            self._notify(f"stored demonstration #{record.id} ({record.n_samples} samples)")
         return record
 
     # ============================================================ background threads

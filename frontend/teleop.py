@@ -94,6 +94,12 @@ class TeleopSession:
     def stop_recording(self) -> None:
         self._recording = False
 
+    def clear_recording(self) -> None:
+        """Drop what was recorded (after it was stored)."""
+        with self._lock:
+            self._recording = False
+            self._t, self._p = [], []
+
     def close(self) -> None:
         self._stop.set()
         self._thread.join(2.0)

@@ -111,6 +111,16 @@ def test_teleop_records_a_demonstration_with_the_obstacles(services: Any, scene:
         assert record.source == "teleop" and record.shape == "sphere" and record.n_samples > 50
         _, demo = services.demonstrations.get(record.id)
         assert np.linalg.norm(demo.positions[-1] - demo.positions[0]) > 0.2
+        assert f"stored demonstration #{record.id}" in scene.gui_message.content  # stays, unlike the teleop line
+        assert scene.save_teleop_demo() is None  # saved once: the second click stores no copy
+        assert services.demonstrations.count() == n0 + 1 and "nothing recorded" in scene.gui_message.content
+        scene.run_movement()  # Run while teleop drives the arm: refused, the loop stays paused
+        assert "teleop mode off" in scene.gui_message.content
+        assert services.simulation.summary()["status"] != "running"
+        scene._toggle_recording()  # recording when teleop goes off: the button must not keep saying "Stop"
+        assert scene.gui_record.label == "Stop recording"
+        scene.gui_teleop.value = False
+        assert scene.gui_record.label == "Start recording"
     finally:
         scene.gui_teleop.value = False
         services.simulation.remove_obstacle(key)
@@ -146,3 +156,26 @@ def test_viewer_choice(monkeypatch: pytest.MonkeyPatch) -> None:
     with pytest.raises(ValueError, match="viser"):
         _viewer_choice(S())
 
+
+
+def test_a_point_cloud_is_drawn_and_the_scene_keeps_updating(services: Any, scene: Any) -> None:
+    """A cloud added over the API (the scene called its centroid property as a method, and every frame
+    failed from then on), and a long duration clamped to what the planner draws."""
+    cloud = (np.array([-0.4, 2.1, 1.05]) + np.random.default_rng(0).normal(size=(30, 3)) * 0.02).tolist()
+    key, _ = services.simulation.add_obstacle({"kind": "points", "points": cloud})
+    try:
+        wait_until(lambda: key in scene.obstacle_node_names(), timeout=10)
+        frames = scene.stats.frames
+        wait_until(lambda: scene.stats.frames > frames + 5, timeout=10)
+        assert scene.stats.last_error is None, scene.stats.last_error
+    finally:
+        services.simulation.remove_obstacle(key)
+    scene.gui_speed.value = 0.5
+    scene.gui_duration.value = 20.0  # 40 s at half speed: more than the planner's 20 s
+    try:
+        wait_until(lambda: scene._duration == 20.0, timeout=5, context=lambda: scene._duration)
+        assert "using 20 s" in scene.gui_message.content
+        wait_until(lambda: services.simulation.state(max_age_s=0.0)["duration"] == 20.0, timeout=5)
+    finally:
+        scene.gui_speed.value = 1.0
+        scene.gui_duration.value = 1.6
