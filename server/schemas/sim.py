@@ -21,7 +21,10 @@ class SimObstacleCreate(ObstacleSpec):
 
 
 class SimObstacleUpdate(BaseModel):
-    """Move an obstacle (position / orientation) or replace it (give ``kind``)."""
+    """Move an obstacle (position / orientation) or replace it (give ``kind``).
+
+    A point cloud has no orientation of its own: its ``wxyz`` turns the cloud as it is now about its
+    centroid (each move composes with the ones before), where a shape's ``wxyz`` is its absolute pose."""
 
     model_config = {"extra": "allow"}
 
