@@ -92,6 +92,9 @@ class PlanRequest(BaseModel):
 class ObstacleMetrics(BaseModel):
     min_normalized_distance: float | None
     min_clearance: float | None
+    far_gated: bool | None = Field(default=None, description="coupled plan of a model with a training range, "
+                                   "far_gate on: true if the obstacle lay beyond that range at every step, so the "
+                                   "plan did not react to it (not the paper's)")
 
 
 class PathMetrics(BaseModel):

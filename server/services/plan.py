@@ -135,7 +135,11 @@ def parse_scene(data: dict[str, Any], primitive_duration: float, label: str = "s
     return Scene(start, goal, obstacles, duration)
 
 
-def _metrics(positions: NDArray[np.float64], scene: Scene) -> dict[str, Any]:
+def _metrics(positions: NDArray[np.float64], scene: Scene, gate: Any = None) -> dict[str, Any]:
+    """Clearance, goal and hit numbers of one path; with ``gate`` = (post-processing, the model's far-gate
+    box, the plan's rotation local -> world), each obstacle also says whether the far gate left it no
+    coupling at any step (``far_gated``): the model treated it as out of its range, so a user knows
+    the plan did not react to it."""
     per = []
     for obs, pts in zip(scene.obstacles, scene.points, strict=True):
         try:
@@ -144,8 +148,13 @@ def _metrics(positions: NDArray[np.float64], scene: Scene) -> dict[str, Any]:
         except ValueError:
             dn = float("nan")
         clear = float(np.min(obs.signed_distance(positions)))
-        per.append({"min_normalized_distance": dn if np.isfinite(dn) else None,
-                    "min_clearance": clear if np.isfinite(clear) else None})
+        entry: dict[str, Any] = {"min_normalized_distance": dn if np.isfinite(dn) else None,
+                                 "min_clearance": clear if np.isfinite(clear) else None}
+        if gate is not None:
+            post, box, rotation = gate
+            relative = (pts.mean(axis=0) - positions) @ rotation  # centroid - p, local frame
+            entry["far_gated"] = bool(np.all(post.gate(relative, box) == 0.0))
+        per.append(entry)
     clearances = [p["min_clearance"] for p in per if p["min_clearance"] is not None]
     normalized = [p["min_normalized_distance"] for p in per if p["min_normalized_distance"] is not None]
     clearance = min(clearances, default=None)
@@ -301,6 +310,7 @@ class PlanService:
         uncoupled = [self._uncoupled(model.id, art, s) if include_uncoupled else None for s in parsed]
         out = []
         dt = art.primitive.config.dt
+        box = getattr(art.coupling_model(), "far_gate_box", None) if post.far_gate else None
         for scene, fc, fu in zip(parsed, coupled, uncoupled, strict=True):
             c = fc.result()
             u = fu.result() if isinstance(fu, Future) else fu
@@ -310,7 +320,8 @@ class PlanService:
             entry: dict[str, Any] = {
                 "t": (idx * dt).tolist(),
                 "coupled": {"positions": _finite(c.positions[idx], arrays),
-                            "metrics": _metrics(c.positions[: c.n_steps], scene)},
+                            "metrics": _metrics(c.positions[: c.n_steps], scene,
+                                                None if box is None else (post, box, c.rotation))},
                 "coupling": _finite(c.coupling[idx], arrays),
                 "frame": {"rotation": c.rotation.tolist(), "origin": c.origin.tolist()},
                 "uncoupled": None,

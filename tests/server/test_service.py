@@ -376,6 +376,11 @@ def test_plan_far_gate_keeps_a_far_sphere_from_bending_the_plan(srv: RunningServ
         assert gated["post_processing"]["far_gate"] is True and ungated["post_processing"]["far_gate"] is False
         g, u = gated["scenes"][0], ungated["scenes"][0]
         assert g["coupled"]["positions"] == g["uncoupled"]["positions"]
+        # the answer says the model did not react to it; an on-path sphere is not gated
+        assert g["coupled"]["metrics"]["obstacles"][0]["far_gated"] is True
+        assert "far_gated" not in u["coupled"]["metrics"]["obstacles"][0]  # gate off: nothing to report
+        near = c.post(f"{API}/plan", json={**body, "obstacles": [{**far, "position": [-0.39, 2.02, 0.94]}]}).json()
+        assert near["scenes"][0]["coupled"]["metrics"]["obstacles"][0]["far_gated"] is False
         bend = np.abs(np.asarray(u["coupled"]["positions"]) - np.asarray(u["uncoupled"]["positions"])).max()
         assert bend > 0.1, bend
         r = c.post(f"{API}/plan", json={**body, "post_processing": {"far_gate_margin": 0}})
