@@ -865,9 +865,11 @@ class ReactiveScene:
         else:
             self.arrows.points = _segments(np.zeros((0, 3)))
         clearance = metrics.get("min_clearance")
+        gated = sum(bool(o.get("far_gated")) for o in metrics.get("obstacles", []))
         self.gui_plan_info.content = (
             f"model {entry['model']['name']} · predicted min clearance "
-            + ("-" if clearance is None else f"{100 * clearance:.1f} cm") + f" · plan {1e3 * plan_s:.0f} ms")
+            + ("-" if clearance is None else f"{100 * clearance:.1f} cm") + f" · plan {1e3 * plan_s:.0f} ms"
+            + (f" · {gated} obstacle(s) beyond the model's range: not avoided" if gated else ""))
         record = PlanRecord(req["version"], sig, time.perf_counter(), plan_s, coupled, uncoupled, clearance)
         self._last_plan = record
         self.stats.plans += 1

@@ -179,3 +179,14 @@ def test_a_point_cloud_is_drawn_and_the_scene_keeps_updating(services: Any, scen
     finally:
         scene.gui_speed.value = 1.0
         scene.gui_duration.value = 1.6
+
+
+def test_the_scene_says_when_the_far_gate_leaves_an_obstacle_unavoided(services: Any, scene: Any) -> None:
+    key, _ = services.simulation.add_obstacle({"kind": "sphere", "position": [-0.39, 2.02, -0.06], "radius": 0.05})
+    try:  # a metre below the path: beyond the authors' net's training range
+        wait_until(lambda: "beyond the model's range" in scene.gui_plan_info.content, timeout=15,
+                   context=lambda: scene.gui_plan_info.content)
+    finally:
+        services.simulation.remove_obstacle(key)
+    wait_until(lambda: "beyond the model's range" not in scene.gui_plan_info.content, timeout=15,
+               context=lambda: scene.gui_plan_info.content)
