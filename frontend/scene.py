@@ -99,7 +99,7 @@ def _geometry_key(obstacle: Obstacle) -> tuple[Any, ...]:
     d.pop("wxyz", None)
     if d.get("kind") == "points":  # its shape about its centroid: a moved cloud keeps its drawing, a new one not
         rel = np.asarray(d["points"], float) - obstacle.center
-        return ("points", len(d["points"]), hash(np.round(rel, 6).tobytes()))
+        return ("points", len(d["points"]), hash((np.round(rel, 6) + 0.0).tobytes()))  # + 0.0: no -0.0 bytes
     return tuple(sorted((k, tuple(v) if isinstance(v, list) else v) for k, v in d.items()))
 
 
@@ -510,13 +510,9 @@ class ReactiveScene:
         wanted = float(self.gui_duration.value) / speed
         lo, hi = self.bridge.duration_range()
         duration = min(max(wanted, lo), hi)  # else the loop would run a movement the planner refuses to draw
-        try:
-            self.bridge.set_duration(duration)
-        except Exception as exc:  # noqa: BLE001 - refused: keep the timing the loop runs with
-            self._notify(f"set_duration: {exc}")
-            return
-        with self._lock:
+        with self._lock:  # kept for the plans and for a loop that starts later (it is re-applied then)
             self._speed, self._duration = speed, duration
+        self._call(self.bridge.set_duration, duration)  # within the loop's range too: refused only without a loop
         if duration != wanted:
             self._notify(f"duration {wanted:g} s (duration / speed) is outside [{lo:g}, {hi:g}] s: "
                          f"using {duration:g} s")
@@ -539,7 +535,8 @@ class ReactiveScene:
             n = len(self._obstacles)
             start, goal = self._start.copy(), self._goal.copy()
         frac = _NEW_OBSTACLE_SLOTS[n % len(_NEW_OBSTACLE_SLOTS)]  # within the segment, never on start or goal
-        key = self._call(self.bridge.add_obstacle, self._obstacle_spec(start + frac * (goal - start)))
+        lift = np.array([0.0, 0.0, 0.06 * (n // len(_NEW_OBSTACLE_SLOTS))])  # each round of slots higher up
+        key = self._call(self.bridge.add_obstacle, self._obstacle_spec(start + frac * (goal - start) + lift))
         if key is not None:
             self._sync_obstacles()
             self.gui_selected.value = key

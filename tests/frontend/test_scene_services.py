@@ -190,3 +190,22 @@ def test_the_scene_says_when_the_far_gate_leaves_an_obstacle_unavoided(services:
         services.simulation.remove_obstacle(key)
     wait_until(lambda: "beyond the model's range" not in scene.gui_plan_info.content, timeout=15,
                context=lambda: scene.gui_plan_info.content)
+
+
+def test_a_cloud_keeps_its_drawing_when_moved_and_new_obstacles_do_not_coincide(services: Any, scene: Any) -> None:
+    from frontend.scene import _geometry_key
+    from reactive_dmp.obstacles import PointCloud
+
+    g = np.stack(np.meshgrid(*[np.linspace(-0.05, 0.05, 5)] * 3), axis=-1).reshape(-1, 3)  # centroid coordinates hit
+    key = _geometry_key(PointCloud(g))
+    assert all(_geometry_key(PointCloud(g + shift)) == key for shift in np.random.default_rng(1).normal(size=(50, 3)))
+    assert _geometry_key(PointCloud(g * 1.1)) != key  # another shape is redrawn
+    added = [scene.add_obstacle_from_gui() for _ in range(6)]
+    try:
+        _, obstacles = scene.bridge.obstacles()
+        centres = np.array([obstacles[k].center for k in added])
+        gaps = np.linalg.norm(centres[:, None] - centres[None], axis=-1) + np.eye(6)
+        assert gaps.min() > 0.02, gaps.min()
+    finally:
+        for k in added:
+            services.simulation.remove_obstacle(k)
