@@ -21,6 +21,7 @@ to the world with the frame the plan reports.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import os
 import threading
@@ -532,11 +533,16 @@ class ReactiveScene:
     def add_obstacle_from_gui(self) -> str | None:
         """The "Add obstacle" button: the GUI's shape and size, on the straight line start -> goal."""
         with self._lock:
-            n = len(self._obstacles)
             start, goal = self._start.copy(), self._goal.copy()
-        frac = _NEW_OBSTACLE_SLOTS[n % len(_NEW_OBSTACLE_SLOTS)]  # within the segment, never on start or goal
-        lift = np.array([0.0, 0.0, 0.06 * (n // len(_NEW_OBSTACLE_SLOTS))])  # each round of slots higher up
-        key = self._call(self.bridge.add_obstacle, self._obstacle_spec(start + frac * (goal - start) + lift))
+        _, current = self.bridge.obstacles()  # the tracker's, not the nodes drawn so far (they may lag)
+        taken = [o.center for o in current.values()]
+        # the first free slot: along the segment (never on start or goal), each round of slots 6 cm higher
+        for k in itertools.count():
+            frac = _NEW_OBSTACLE_SLOTS[k % len(_NEW_OBSTACLE_SLOTS)]
+            spot = start + frac * (goal - start) + np.array([0.0, 0.0, 0.06 * (k // len(_NEW_OBSTACLE_SLOTS))])
+            if all(np.linalg.norm(spot - c) > 0.03 for c in taken):
+                break
+        key = self._call(self.bridge.add_obstacle, self._obstacle_spec(spot))
         if key is not None:
             self._sync_obstacles()
             self.gui_selected.value = key
