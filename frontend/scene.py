@@ -363,10 +363,10 @@ class ReactiveScene:
 
     def _sync_obstacles(self) -> None:
         """Mirror the tracker's true obstacles (added / moved / reshaped / removed by anyone)."""
-        version, current = self.bridge.obstacles()
-        if version == self._obstacles_version:
-            return
-        with self._lock:
+        with self._lock:  # read under the lock too: an older snapshot applied after a newer one would undo it
+            version, current = self.bridge.obstacles()
+            if version == self._obstacles_version:
+                return
             for key in [k for k in self._obstacles if k not in current]:
                 node = self._obstacles.pop(key)
                 node.gizmo.remove()
