@@ -398,5 +398,4 @@ def main(argv: list[str] | None = None) -> int:
     if refused:
         return 1
     missed = any(t["pass"] is False for e in results.values() for t in e.get("targets", {}).values())
-    errored_any = any(e["status"] == "error" for e in results.values())
-    return 1 if args.strict and (missed or errored_any) else 0
+    return 1 if args.strict and (missed or errored) else 0

@@ -95,12 +95,12 @@ def _pose_of(obstacle: Obstacle) -> tuple[NDArray[np.float64], NDArray[np.float6
 
 
 def _geometry_key(obstacle: Obstacle) -> tuple[Any, ...]:
+    if obstacle.kind == "points":  # its shape about its centroid: a moved cloud keeps its drawing, a new one not
+        rel = obstacle.points() - obstacle.center
+        return ("points", len(rel), hash((np.round(rel, 6) + 0.0).tobytes()))  # + 0.0: no -0.0 bytes
     d = obstacle.to_dict()
     d.pop("position", None)
     d.pop("wxyz", None)
-    if d.get("kind") == "points":  # its shape about its centroid: a moved cloud keeps its drawing, a new one not
-        rel = np.asarray(d["points"], float) - obstacle.center
-        return ("points", len(d["points"]), hash((np.round(rel, 6) + 0.0).tobytes()))  # + 0.0: no -0.0 bytes
     return tuple(sorted((k, tuple(v) if isinstance(v, list) else v) for k, v in d.items()))
 
 
@@ -333,7 +333,7 @@ class ReactiveScene:
         name = f"/obstacles/o{self._node_ids}"
         position, wxyz = _pose_of(obstacle)
         # a point cloud has no orientation of its own to set: its gizmo only translates it
-        cloud = obstacle.to_dict()["kind"] == "points"
+        cloud = obstacle.kind == "points"
         gizmo = self.server.scene.add_transform_controls(name, scale=0.15, position=tuple(position),
                                                          wxyz=tuple(wxyz), disable_rotations=cloud)
         node = _ObstacleNode(key, name, gizmo, None, _geometry_key(obstacle))

@@ -331,10 +331,10 @@ class Trajectory:
             object.__setattr__(self, name, arr)
         if not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
             raise ValueError("trajectory time must be finite and strictly increasing")
-        steps = np.diff(t)
-        mean = float(np.mean(steps))
         spread = time_step_spread(t)
         if spread > TIME_STEP_TOLERANCE:
+            steps = np.diff(t)
+            mean = float(np.mean(steps))
             raise ValueError(
                 f"trajectory time stamps must be evenly spaced (the fit uses one step, their mean {mean:.6g} s): "
                 f"steps range from {steps.min():.6g} to {steps.max():.6g} s, up to {100 * spread:.3g} % off the mean "

@@ -15,7 +15,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from . import _fused
 from .coupling import CouplingModel, NoCoupling, scaled_coupling
-from .dmp import DMPState, Primitive, check_dt, check_durations, dmp_step, forcing_sequence, n_steps, tau_reciprocal
+from .dmp import DMPState, Primitive, check_dt, check_durations, dmp_step, forcing_sequence, n_steps
 from .features import REFERENCE_DURATION, ObstacleBatch
 from .frames import FrameRule, LocalFrame, as_point, batch_local_frames
 from .metrics import virtual_sphere
@@ -151,7 +151,7 @@ def rollout(
     starts_a = _batch_points(primitive.start if starts is None else starts, "starts", s_count)
     goals_a = _batch_points(primitive.goal if goals is None else goals, "goals", s_count)
     dur = np.broadcast_to(np.asarray(primitive.duration if durations is None else durations, float), (s_count,))
-    check_durations(cfg, dur, dt)  # positive, and long enough for the explicit Euler scheme at dt
+    tau_r = check_durations(cfg, dur, dt)  # positive, and long enough for the explicit Euler scheme at dt
     rule = frame_rule or primitive.frame_rule
     rot, org = batch_local_frames(starts_a, goals_a, rule)
     obstacles = _obstacle_batches(obstacle_points, s_count)
@@ -171,7 +171,7 @@ def rollout(
         unique_dur, which = np.unique(dur, return_inverse=True)
         forcing = np.stack([forcing_sequence(cfg, primitive.weights, T, dt, n_max) for T in unique_dur])
         pos, world, vel, acc, cts = _fused.unroll(
-            _fused.initial_states(start_l, goal_l, tau_reciprocal(dur), np.broadcast_to(amplitude, (s_count,))),
+            _fused.initial_states(start_l, goal_l, tau_r, np.broadcast_to(amplitude, (s_count,))),
             steps, dur / REFERENCE_DURATION, forcing, which, pts, meta, offsets, net,
             _fused.params(cfg, post, net is not None, box=getattr(model, "far_gate_box", None)), dt, rot, org)
     else:

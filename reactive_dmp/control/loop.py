@@ -437,11 +437,9 @@ class ControlLoop:
         s = self._start if start is None else as_point(start, "start")
         g = self._goal if goal is None else as_point(goal, "goal")
         d = self._duration if duration is None else float(duration)
-        if not (math.isfinite(d) and d > 0):
-            raise ValueError(f"duration must be positive, got {d}")
         if goal is not None:
             self._check_within_reach(g, "goal")
-        check_durations(self.primitive.config, d, self.dt)  # here, not in the loop's thread
+        check_durations(self.primitive.config, d, self.dt)  # positive, long enough: here, not in the loop's thread
         q0 = self._solve_start(s)
         self._submit(_Command("reset", (q0, s, g, d, bool(run))))
 
@@ -462,9 +460,7 @@ class ControlLoop:
     def set_duration(self, duration: float) -> None:
         """Change the movement's duration T (s) from now on."""
         d = float(duration)
-        if not (math.isfinite(d) and d > 0):
-            raise ValueError(f"duration must be positive, got {d}")
-        check_durations(self.primitive.config, d, self.dt)  # too short for the DMP's Euler step: here, not in the loop
+        check_durations(self.primitive.config, d, self.dt)  # positive, long enough: here, not in the loop's thread
         self._submit(_Command("duration", (d,)))
 
     def set_obstacle(self, key: str, obstacle: Obstacle) -> None:

@@ -92,6 +92,16 @@ class _Item:
 MIN_DURATION_S = 0.05
 
 
+def limited_obstacle(spec: Any) -> Obstacle:
+    """An obstacle from its dict (:func:`obstacle_from_dict`) within :data:`MAX_OBSTACLE_POINTS`; ValueError
+    otherwise. The planner and the simulation both take obstacles through it."""
+    obstacle = obstacle_from_dict(spec)
+    n = obstacle.points().shape[0]
+    if n > MAX_OBSTACLE_POINTS:
+        raise ValueError(f"at most {MAX_OBSTACLE_POINTS} points, got {n}")
+    return obstacle
+
+
 def parse_scene(data: dict[str, Any], primitive_duration: float, label: str = "scene",
                 min_duration_s: float = MIN_DURATION_S) -> Scene:
     """A Scene from a request dict; ValueError naming the field on any problem. The duration must lie in
@@ -126,12 +136,9 @@ def parse_scene(data: dict[str, Any], primitive_duration: float, label: str = "s
     obstacles = []
     for k, item in enumerate(raw):
         try:
-            obs = obstacle_from_dict(item)
+            obstacles.append(limited_obstacle(item))
         except (TypeError, ValueError) as exc:
             raise ValueError(f"{label}.obstacles[{k}]: {exc}") from exc
-        if obs.points().shape[0] > MAX_OBSTACLE_POINTS:
-            raise ValueError(f"{label}.obstacles[{k}]: at most {MAX_OBSTACLE_POINTS} points")
-        obstacles.append(obs)
     return Scene(start, goal, obstacles, duration)
 
 

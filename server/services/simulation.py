@@ -21,13 +21,12 @@ import numpy as np
 
 from reactive_dmp.control import ControlLoop, LoopConfig, LoopStatus, ObstacleTracker
 from reactive_dmp.coupling import NoCoupling
-from reactive_dmp.obstacles import obstacle_from_dict
 from reactive_dmp.postprocess import PostProcessing
 from reactive_dmp.robot import RobotModel
 
 from .errors import Conflict, NotFound
 from .models import ActiveModel, ModelRegistry
-from .plan import MAX_OBSTACLE_POINTS, MAX_OBSTACLES
+from .plan import MAX_OBSTACLES, limited_obstacle
 
 #: Obstacle ids appear in URL paths (PUT/DELETE /sim/obstacles/{id}): letters, digits, '.', '_', '-'.
 #: A leading letter or digit: "." and ".." would be resolved away as path segments by clients.
@@ -41,14 +40,6 @@ def checked_obstacle_id(obstacle_id: Any) -> str:
                          f"digit, got {obstacle_id!r}")
     return obstacle_id
 
-
-def _checked_obstacle(spec: dict[str, Any]) -> Any:
-    # the same point limit as /plan: a 100,000-point cloud made a third of the 300 Hz ticks miss
-    obstacle = obstacle_from_dict(spec)
-    n = obstacle.points().shape[0]
-    if n > MAX_OBSTACLE_POINTS:
-        raise ValueError(f"an obstacle may have at most {MAX_OBSTACLE_POINTS} points, got {n}")
-    return obstacle
 
 log = logging.getLogger(__name__)
 
@@ -225,7 +216,7 @@ class SimulationService:
                 "post_processing": None if loop is None else loop.post.to_dict()}
 
     def add_obstacle(self, spec: dict[str, Any], obstacle_id: str | None = None) -> tuple[str, dict[str, Any]]:
-        obstacle = _checked_obstacle(spec)
+        obstacle = limited_obstacle(spec)  # /plan's point limit: 100,000 points made a third of the ticks miss
         with self._lock:
             existing = self.tracker.true_obstacles()
             if len(existing) >= MAX_OBSTACLES:  # as /plan: the per-obstacle point cap alone bounds no tick
@@ -244,7 +235,7 @@ class SimulationService:
         if obstacle_id not in current:
             raise NotFound(f"obstacle {obstacle_id!r} does not exist")
         if fields.get("kind") is not None:
-            obstacle = _checked_obstacle(fields)
+            obstacle = limited_obstacle(fields)
             self.tracker.add(obstacle_id, obstacle)
             return obstacle.to_dict()
         unknown = sorted(set(fields) - {"position", "wxyz"})
