@@ -4,9 +4,10 @@
 the file, the field and the reason; it returns a list of warnings for suspicious but usable data.
 :func:`check_against_baseline` flags demos whose start or goal is far from the baseline's.
 
-Thresholds (SI units, world frame): fewer than 20 samples, speed above 3 m/s, acceleration above
-50 m/s^2 after light smoothing, path shorter than 5 cm, or coordinates above 10 m (millimetres) are
-refused.
+Thresholds (SI units, world frame): fewer than 20 samples, speed above 3 m/s or acceleration above
+50 m/s^2 (both after light smoothing, so marker noise at a high capture rate is not taken for
+motion), path shorter than 5 cm, coordinates above 10 m (millimetres), or a movement that never
+reaches 1 cm/s (time stamps in milliseconds or nanoseconds) are refused.
 """
 
 from __future__ import annotations
@@ -25,7 +26,9 @@ __all__ = [
     "MIN_PATH_LENGTH",
     "MIN_SAMPLES",
     "check_against_baseline",
+    "MIN_PEAK_SPEED",
     "smoothed_acceleration",
+    "smoothed_velocity",
     "validate_arrays",
     "validate_demonstration",
 ]
@@ -35,19 +38,23 @@ MAX_SPEED = 3.0  # m/s
 MAX_ACCELERATION = 50.0  # m/s^2, after light smoothing
 MIN_PATH_LENGTH = 0.05  # m
 MAX_ABS_POSITION_M = 10.0  # m; larger coordinates are taken as millimetres
-_SMOOTH_WINDOW_S = 0.05  # s, Savitzky-Golay window for the acceleration check
+#: m/s; a hand movement of at least MIN_PATH_LENGTH that never gets this fast has its time stamps in
+#: another unit than seconds (a 0.5 m reach stamped in ms peaks at under 1 mm/s)
+MIN_PEAK_SPEED = 0.01
+#: m; a single reach longer than this is not an arm's: the positions are in cm or mm
+_MAX_PLAUSIBLE_PATH_M = 3.0
+_SMOOTH_WINDOW_S = 0.05  # s, Savitzky-Golay window for the speed and acceleration checks
 
 
 def _first_bad(mask: NDArray[np.bool_]) -> int:
     return int(np.flatnonzero(mask.reshape(mask.shape[0], -1).any(axis=1))[0])
 
 
-def smoothed_acceleration(t: ArrayLike, positions: ArrayLike) -> NDArray[np.float64]:
-    """Acceleration (N', 3) m/s^2 after light smoothing, for plausibility checks.
+def _smoothed_derivative(t: ArrayLike, positions: ArrayLike, order: int) -> NDArray[np.float64]:
+    """The ``order``-th derivative (N', 3) after light smoothing, on a uniform grid at the median step.
 
-    The positions (N, 3) are linearly resampled to a uniform grid at the median time step and
-    differentiated twice with a Savitzky-Golay filter (cubic, about 50 ms window), which removes
-    marker-noise spikes but keeps real movement accelerations. Returns the samples on that grid.
+    The positions (N, 3) are linearly resampled to that grid and differentiated with a Savitzky-Golay
+    filter (cubic, about 50 ms window), which removes marker-noise spikes but keeps real movement.
     """
     tt = np.asarray(t, dtype=float)
     p = np.asarray(positions, dtype=float)
@@ -59,8 +66,23 @@ def smoothed_acceleration(t: ArrayLike, positions: ArrayLike) -> NDArray[np.floa
     if window > n:
         window = n if n % 2 else n - 1
     if window < 5:
-        return np.zeros((n, 3))
-    return savgol_filter(uniform, window, 3, deriv=2, delta=dt, axis=0)
+        return np.gradient(uniform, dt, axis=0) if order == 1 else np.zeros((n, 3))
+    return savgol_filter(uniform, window, 3, deriv=order, delta=dt, axis=0)
+
+
+def smoothed_velocity(t: ArrayLike, positions: ArrayLike) -> NDArray[np.float64]:
+    """Velocity (N', 3) m/s after light smoothing (see :func:`smoothed_acceleration`)."""
+    return _smoothed_derivative(t, positions, 1)
+
+
+def smoothed_acceleration(t: ArrayLike, positions: ArrayLike) -> NDArray[np.float64]:
+    """Acceleration (N', 3) m/s^2 after light smoothing, for plausibility checks.
+
+    The positions (N, 3) are linearly resampled to a uniform grid at the median time step and
+    differentiated twice with a Savitzky-Golay filter (cubic, about 50 ms window), which removes
+    marker-noise spikes but keeps real movement accelerations. Returns the samples on that grid.
+    """
+    return _smoothed_derivative(t, positions, 2)
 
 
 def validate_arrays(t: ArrayLike, positions: ArrayLike, *, name: str | None = None,
@@ -99,15 +121,20 @@ def validate_arrays(t: ArrayLike, positions: ArrayLike, *, name: str | None = No
         raise DemonstrationError(
             f"coordinates up to {biggest:.4g} exceed {MAX_ABS_POSITION_M:g} m: units look like millimetres; "
             "give positions in metres", name=name, field="positions")
-    speed = np.linalg.norm(np.diff(p, axis=0), axis=1) / dt
+    # smoothed first: raw differences of 0.5 mm marker noise at 1 kHz read as metres per second (and
+    # add a metre of path length to a still hand)
+    grid_dt = float(np.median(dt))
+    speed = np.linalg.norm(smoothed_velocity(tt, p), axis=1)
     peak = float(np.max(speed))
+    length = float(np.sum(speed[1:] + speed[:-1]) * 0.5 * grid_dt)
     if peak > max_speed:
         k = int(np.argmax(speed))
         hint = ""
-        if float(np.median(speed)) / 1000.0 < max_speed and float(np.median(speed)) > max_speed / 10:
-            hint = "; step sizes imply millimetres, give positions in metres"
+        if length > _MAX_PLAUSIBLE_PATH_M:
+            hint = (f"; a path of {length:.3g} m is no arm's reach: units look like centimetres or millimetres, "
+                    "give positions in metres")
         raise DemonstrationError(
-            f"speed {peak:.3g} m/s at t={tt[k]:.4g} s exceeds {max_speed:g} m/s (absurd speed){hint}",
+            f"speed {peak:.3g} m/s at t={tt[0] + k * grid_dt:.4g} s exceeds {max_speed:g} m/s (absurd speed){hint}",
             name=name, field="positions")
     acc = smoothed_acceleration(tt, p)
     acc_norm = np.linalg.norm(acc, axis=1)
@@ -115,11 +142,15 @@ def validate_arrays(t: ArrayLike, positions: ArrayLike, *, name: str | None = No
         raise DemonstrationError(
             f"acceleration {float(np.max(acc_norm)):.3g} m/s^2 (after light smoothing) exceeds "
             f"{max_acceleration:g} m/s^2 (absurd acceleration)", name=name, field="positions")
-    length = float(np.sum(np.linalg.norm(np.diff(p, axis=0), axis=1)))
     if length < min_path_length:
         raise DemonstrationError(
             f"path length {length * 100:.3g} cm is shorter than {min_path_length * 100:g} cm (path too short)",
             name=name, field="positions")
+    if peak < MIN_PEAK_SPEED:
+        raise DemonstrationError(
+            f"the movement never reaches {MIN_PEAK_SPEED * 100:g} cm/s (peak {peak:.3g} m/s over "
+            f"{tt[-1] - tt[0]:.4g} s): time stamps look like milliseconds or another unit than seconds; "
+            "give t in seconds", name=name, field="t")
     warnings: list[str] = []
     rel = np.abs(dt - np.median(dt)) / np.median(dt)
     if float(np.max(rel)) > 0.5:

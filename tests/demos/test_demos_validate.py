@@ -92,6 +92,34 @@ def test_absurd_speed_is_refused() -> None:
         validate_demonstration(Demonstration(t, p, name="fast"))
 
 
+def test_fast_reach_is_refused_without_a_units_hint() -> None:
+    t, p = _good(n=200, length=0.5, T=0.2)  # a real 0.5 m reach, too fast: metres are right
+    with pytest.raises(DemonstrationError, match="absurd speed") as err:
+        validate_demonstration(Demonstration(t, p))
+    assert "centimetres" not in str(err.value) and "millimetres" not in str(err.value)
+
+
+@pytest.mark.parametrize("noise", [0.0005, 0.001])
+def test_marker_noise_at_1khz_is_not_taken_for_speed(noise: float) -> None:
+    t, p = _good(n=1501, T=1.5)  # peak 0.63 m/s; raw differences of the noise read several m/s
+    p += np.random.default_rng(0).normal(0, noise, p.shape)
+    assert validate_demonstration(Demonstration(t, p)) == []
+
+
+def test_a_still_noisy_hand_is_not_a_path() -> None:
+    t = np.linspace(0, 1.5, 1501)
+    p = np.array([0.3, 0.1, 0.5]) + np.random.default_rng(1).normal(0, 0.0005, (1501, 3))
+    with pytest.raises(DemonstrationError, match=r"\(path too short\)"):
+        validate_demonstration(Demonstration(t, p))
+
+
+@pytest.mark.parametrize(("scale", "offset"), [(1e3, 0.0), (1e9, 1.7e18)])  # ms; epoch ns
+def test_time_stamps_in_another_unit_are_refused(scale: float, offset: float) -> None:
+    t, p = _good()
+    with pytest.raises(DemonstrationError, match=r"t: .*time stamps look like milliseconds.*give t in seconds"):
+        load_demonstration(_csv(t * scale + offset, p), name="ms.csv")
+
+
 def test_absurd_acceleration_is_refused() -> None:
     t, p = _good(n=600, T=2.0)
     p[:, 2] += 0.03 * np.sin(2 * np.pi * 8 * t)  # 1.5 m/s, 76 m/s^2
@@ -133,7 +161,7 @@ def test_millimetres_are_refused() -> None:
     # small coordinates in mm near the origin: caught by the step sizes
     t2, p2 = _good()
     p2 = (p2 - p2[0]) * 1000.0 / 100.0  # a 5 m "reach" in 1.5 s
-    with pytest.raises(DemonstrationError, match="step sizes imply millimetres"):
+    with pytest.raises(DemonstrationError, match="units look like centimetres or millimetres"):
         validate_demonstration(Demonstration(t2, p2))
 
 
