@@ -485,11 +485,21 @@ def _json_text(body: dict[str, Any], key: str, default: str, label: str) -> str:
     return value
 
 
+#: The keys of a demo's JSON body; any other is refused (a misspelt "velocity" would be dropped unseen).
+#: ``shape`` is the REST body's optional check of the obstacles' shape (the service reads it).
+JSON_KEYS = frozenset({"t", "positions", "velocities", "accelerations", "obstacles", "obstacle_points", "setting",
+                       "source", "name", "meta", "shape"})
+
+
 def demonstration_from_json(body: Any, *, name: str | None = None, validate: bool = True) -> Demonstration:
     """A demo from a parsed REST body (see the module docstring); raises DemonstrationError naming the field."""
     label = name or "<json>"
     if not isinstance(body, dict):
         raise DemonstrationError(f"must be a JSON object, got {type(body).__name__}", name=label)
+    unknown = sorted(str(k) for k in body if k not in JSON_KEYS)
+    if unknown:
+        raise DemonstrationError(f"unknown field(s) {unknown}; known: {sorted(JSON_KEYS)}", name=label,
+                                 field=unknown[0])
     for key in ("t", "positions"):
         if key not in body:
             raise DemonstrationError("is required", name=label, field=key)

@@ -12,6 +12,9 @@ from .common import ObstacleSpec, Page, Vec3
 class DemonstrationCreate(BaseModel):
     """A demonstration as JSON (world frame, SI units)."""
 
+    # a misspelt field ("velocity") would otherwise be dropped and the demo stored without it
+    model_config = {"extra": "forbid"}
+
     t: list[float] = Field(description="(N,) time stamps, s")
     positions: list[Vec3] = Field(description="(N, 3) end-effector positions, m")
     velocities: list[Vec3] | None = None

@@ -90,6 +90,12 @@ def test_json_rest_body_minimal(demo) -> None:
     assert np.allclose(d.velocities, np.gradient(demo.positions, demo.t, axis=0))
 
 
+def test_json_body_with_a_misspelt_field_is_refused(demo) -> None:
+    body = {"t": demo.t.tolist(), "positions": demo.positions.tolist(), "velocity": demo.velocities.tolist()}
+    with pytest.raises(DemonstrationError, match=r"d.json: velocity: unknown field\(s\) \['velocity'\]"):
+        load_demonstration(json.dumps(body).encode(), name="d.json")
+
+
 def test_csv_with_only_positions_gets_derivatives(tmp_path, demo) -> None:
     table = np.column_stack([demo.t, demo.positions])
     lines = ["t,x,y,z"] + [",".join(repr(float(v)) for v in row) for row in table]

@@ -267,7 +267,7 @@ def test_hostile_files_are_refused_with_their_reason_and_change_nothing(srv: Run
             assert r.status_code == 422 and "ymin" in r.json()["detail"], (name, r.text)
         body = json.loads(json.dumps({"t": baseline[0].t.tolist(), "positions": baseline[0].positions.tolist()}))
         for field, value, why in (("setting", {"a": 1}, "string"), ("setting", "x" * 101, "100 characters"),
-                                  ("name", "n" * 201, "200 characters")):
+                                  ("name", "n" * 201, "200 characters"), ("velocity", [[0, 0, 0]], "velocity")):
             r = c.post(f"{API}/demonstrations/json", json={**body, field: value})
             assert r.status_code == 422 and field in r.json()["detail"] and why in r.json()["detail"], r.text
         assert c.get(f"{API}/demonstrations").json()["total"] == n_demos
