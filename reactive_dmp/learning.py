@@ -33,6 +33,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from .artifacts import ModelArtifact
 from .demos.types import Demonstration
+from .demos.validate import BASELINE_TOLERANCE_M, check_against_baseline
 from .dmp import (
     TIME_STEP_TOLERANCE,
     DMPConfig,
@@ -682,6 +683,7 @@ def train_from_demonstrations(
     if algorithm == "rai2014":
         from .training.rai2014 import fit_rai2014_features
 
+        check: dict[str, Any] | None = None  # no closed-loop selection for Rai-2014
         if callable(progress):
             progress(0.0, {"stage": "fitting rai2014"})
         phi = data.rai2014_features()
@@ -858,8 +860,51 @@ def train_from_demonstrations(
             training["kept_seed"] = kept_seed
         if probe_summary is not None:
             training["probe"] = probe_summary
+    training["warnings"] = training_warnings(primitive, baseline_demos, demos, check,
+                                             clearance_margin=clearance_margin, goal_tolerance=goal_tolerance)
     return ModelArtifact.from_model(name or f"{algorithm}-seed{seed}", model, primitive, training=training,
                                     metrics=metrics, post_processing=post)
+
+
+#: Per-demo notes a training warning lists by name before it only counts the rest.
+_NAMED_IN_WARNING = 5
+
+
+def training_warnings(primitive: Primitive, baseline_demos: Sequence[Demonstration],
+                      demos: Sequence[Demonstration], check: dict[str, Any] | None, *,
+                      tol: float = BASELINE_TOLERANCE_M, clearance_margin: float = 0.005,
+                      goal_tolerance: float = 0.02) -> list[str]:
+    """What a user must know about a model that trained without error (the artifact keeps them under
+    ``training["warnings"]``; a REST job shows them in its ``info``).
+
+    - Demonstrations that start or end more than ``tol`` m from the baseline primitive's start or goal
+      (:func:`reactive_dmp.demos.check_against_baseline`): the coupling term is learned relative to the
+      baseline's start and goal, so a baseline among other tasks' reaches, or avoidance demos of
+      another task, teach it the wrong movement.
+    - The closed-loop check on the training settings (``check``, :func:`closed_loop_check`) failed:
+      the model does not clear, or does not reach the goal on, obstacles it was shown.
+    """
+    out: list[str] = []
+    for what, group in (("baseline", baseline_demos), ("avoidance", demos)):
+        far = [(d, m) for d in group
+               if (m := check_against_baseline(d, primitive.start, primitive.goal, tol=tol))]
+        if far:
+            named = "; ".join(m[0] for _, m in far[:_NAMED_IN_WARNING])
+            more = f"; and {len(far) - _NAMED_IN_WARNING} more" if len(far) > _NAMED_IN_WARNING else ""
+            out.append(f"{len(far)} of {len(group)} {what} demonstrations start or end more than {tol * 100:g} cm "
+                       f"from the baseline primitive's start {np.round(primitive.start, 4).tolist()} / goal "
+                       f"{np.round(primitive.goal, 4).tolist()}, so they show another movement than the one "
+                       f"the model plans: {named}{more}")
+    if check is not None and not check.get("passed", True):
+        failed = {k: v for k, v in check.get("per_setting", {}).items() if v.get("failed")}
+        worst = sorted(failed.items(), key=lambda kv: -kv[1]["shortfall"])[:_NAMED_IN_WARNING]
+        detail = "; ".join(f"setting {k}: clearance {v['clearance'] * 100:.1f} cm, d_n {v['d_n']:.2f}, goal "
+                           f"{v['goal'] * 100:.1f} cm" for k, v in worst)
+        out.append(f"the closed-loop check fails on {check['n_failed']} of {len(check.get('per_setting', {}))} "
+                   f"training settings (an unroll within {clearance_margin * 1000:g} mm of the obstacle's "
+                   f"surface, inside its virtual sphere, or ending more than {goal_tolerance * 100:g} cm from the "
+                   f"goal): {detail}")
+    return out
 
 
 def closed_loop_check(primitive: Primitive, demos: Sequence[Demonstration], model: Any, *,

@@ -75,7 +75,8 @@ def _train(db_path: str, job_id: int, params: dict[str, Any], queue: Any, cancel
     storage = Storage(db_path, read_only=True)
     try:
         baseline, demos, n_skipped = load_stored_demos(storage, shapes=params.get("shapes"),
-                                                       settings=params.get("settings"))
+                                                       settings=params.get("settings"),
+                                                       baseline_settings=params.get("baseline_settings"))
     finally:
         storage.close()
     primitive = Primitive.from_json_dict(primitive_json) if primitive_json is not None else None

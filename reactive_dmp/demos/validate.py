@@ -19,6 +19,7 @@ from scipy.signal import savgol_filter
 from .types import Demonstration, DemonstrationError
 
 __all__ = [
+    "BASELINE_TOLERANCE_M",
     "DemonstrationError",
     "MAX_ABS_POSITION_M",
     "MAX_ACCELERATION",
@@ -43,6 +44,8 @@ MAX_ABS_POSITION_M = 10.0  # m; larger coordinates are taken as millimetres
 MIN_PEAK_SPEED = 0.01
 #: m; a single reach longer than this is not an arm's: the positions are in cm or mm
 _MAX_PLAUSIBLE_PATH_M = 3.0
+#: m; a demo's start or goal farther than this from the baseline's is flagged (the issue's 10 cm)
+BASELINE_TOLERANCE_M = 0.1
 _SMOOTH_WINDOW_S = 0.05  # s, Savitzky-Golay window for the speed and acceleration checks
 
 
@@ -199,7 +202,8 @@ def validate_demonstration(demo: Demonstration, *, name: str | None = None,
     return warnings
 
 
-def check_against_baseline(demo: Demonstration, start: ArrayLike, goal: ArrayLike, *, tol: float = 0.1,
+def check_against_baseline(demo: Demonstration, start: ArrayLike, goal: ArrayLike, *,
+                           tol: float = BASELINE_TOLERANCE_M,
                            strict: bool = False, name: str | None = None) -> list[str]:
     """Compare a demo's first/last position with the baseline's start/goal (world, m).
 

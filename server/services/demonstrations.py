@@ -264,8 +264,10 @@ class StoredDemos(NamedTuple):
 
 
 def load_stored_demos(storage: Storage, *, shapes: Sequence[str] | None = None,
-                      settings: Sequence[str] | None = None) -> StoredDemos:
-    """Baseline demos and obstacle demos (filtered by shape/setting) from the database.
+                      settings: Sequence[str] | None = None,
+                      baseline_settings: Sequence[str] | None = None) -> StoredDemos:
+    """Baseline demos (filtered by ``baseline_settings``) and obstacle demos (filtered by shape/setting)
+    from the database.
 
     Only demonstrations with exactly one obstacle are obstacle demos here: the coupling term is
     learned per obstacle (its targets are one obstacle's term), so a demonstration among several
@@ -274,7 +276,8 @@ def load_stored_demos(storage: Storage, *, shapes: Sequence[str] | None = None,
     cannot make them disagree.
     """
     baseline = []
-    for rec, blob in storage.demo_blobs(shape="none"):
+    for rec, blob in storage.demo_blobs(shape="none",
+                                        setting=list(baseline_settings) if baseline_settings else None):
         d = read_npz(blob, name=rec.name, validate=False)
         d.setting, d.source = rec.setting, rec.source
         baseline.append(d)

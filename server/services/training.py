@@ -43,6 +43,7 @@ class JobParams:
 
     shapes: list[str] | None = None
     settings: list[str] | None = None
+    baseline_settings: list[str] | None = None
     algorithm: str = "nn"
     seed: int = 0
     activate: str = "never"
@@ -143,9 +144,11 @@ class TrainingService:
                        "demonstrations with one obstacle each") if n_several else ""
             raise ValueError(f"no stored single-obstacle avoidance demonstrations match shapes={params.shapes} "
                              f"settings={params.settings}{several}")
-        n_base = self.storage.count_demos(shape="none")
+        n_base = self.storage.count_demos(shape="none", setting=params.baseline_settings)
         if params.primitive == "fit" and n_base == 0:
-            raise ValueError("primitive 'fit' needs stored baseline (obstacle-free) demonstrations; none are stored")
+            which = "" if params.baseline_settings is None else f" with settings {params.baseline_settings}"
+            raise ValueError(f"primitive 'fit' needs stored baseline (obstacle-free) demonstrations{which}; "
+                             "none are stored")
         if params.primitive == "active" and self.registry.active() is None:
             raise Conflict("primitive 'active' needs an active model")
         if params.primitive == "auto" and n_base == 0 and self.registry.active() is None:
@@ -224,7 +227,7 @@ class TrainingService:
 
     def _primitive_for(self, job: JobRecord) -> dict[str, Any] | None:
         source = job.params.get("primitive", "auto")
-        n_base = self.storage.count_demos(shape="none")
+        n_base = self.storage.count_demos(shape="none", setting=job.params.get("baseline_settings"))
         if source == "fit" or (source == "auto" and n_base > 0):
             return None
         active = self.registry.active()
@@ -345,7 +348,8 @@ class TrainingService:
                            f"{incumbent_summary.get('obstacle_distance_min', float('nan')):.3f}") + ")")
         rec = self.registry.register(artifact, origin=f"job:{run.job_id}", activate=activate)
         self.storage.update_job(run.job_id, status="succeeded", progress=1.0, model_id=rec.id, activated=activate,
-                                info={"stage": "done", "activation": decision, "unseen": unseen},
+                                info={"stage": "done", "activation": decision, "unseen": unseen,
+                                      "warnings": list(artifact.training.get("warnings", []))},
                                 loss_curve=run.loss, finished_at=time.time())
         self._notify(run.job_id)
 

@@ -166,6 +166,37 @@ def test_demonstrations_among_several_obstacles_are_kept_but_not_trained_on(serv
         assert c.get(f"{API}/demonstrations").json()["total"] == len(baseline) + len(demos) + 1
 
 
+def test_a_job_selects_its_baseline_and_warns_about_demos_of_another_task(server_factory, authors_artifact_path,
+                                                                          synthetic) -> None:  # noqa: ANN001
+    import copy
+
+    baseline, demos = synthetic
+    other = []
+    for d in baseline:  # another task's baseline reaches, stored beside this one's (50 cm higher)
+        o = copy.deepcopy(d)
+        o.positions = o.positions + np.array([0.0, 0.0, 0.5])
+        o.name, o.setting = f"high-{d.name}", "high-baseline"
+        other.append(o)
+    srv = server_factory(default_model=authors_artifact_path)
+    job = {"max_epochs": 5, "restarts": 1, "candidates": 1, "closed_loop_rounds": 0}
+    with srv.client(headers=srv.auth) as c:
+        files = [("files", (f"{d.name}.npz", npz_bytes(d), "application/octet-stream"))
+                 for d in [*baseline, *other, *demos]]
+        assert c.post(f"{API}/demonstrations", files=files).status_code == 201
+        mixed = wait_job(c, c.post(f"{API}/jobs", json=job).json()["id"])[-1]
+        assert mixed["status"] == "succeeded", mixed
+        warned = mixed["info"]["warnings"]
+        assert any(w.startswith("6 of 6 baseline demonstrations start or end more than 10 cm") for w in warned), warned
+        assert any(w.startswith("3 of 3 avoidance demonstrations") for w in warned), warned
+        chosen = wait_job(c, c.post(f"{API}/jobs", json={**job, "baseline_settings": ["baseline"]}).json()["id"])[-1]
+        assert chosen["status"] == "succeeded", chosen
+        assert not any("from the baseline primitive's start" in w for w in chosen["info"]["warnings"]), chosen["info"]
+        card = c.get(f"{API}/models/{chosen['model_id']}").json()["card"]
+        assert card["training"]["data"]["n_baseline_demos"] == len(baseline), card["training"]["data"]
+        r = c.post(f"{API}/jobs", json={**job, "baseline_settings": ["nope"], "primitive": "fit"})
+        assert r.status_code == 422 and "settings ['nope']" in r.json()["detail"], r.text
+
+
 def test_malformed_upload_stores_nothing(srv: RunningServer, synthetic) -> None:  # noqa: ANN001
     baseline, _ = synthetic
     with srv.client(headers=srv.auth) as c:
