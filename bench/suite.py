@@ -316,8 +316,9 @@ def _earlier_runs(env: dict[str, Any], results: dict[str, Any]) -> list[str]:
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="python -m bench", description="Run the benchmark suite.")
     parser.add_argument("--quick", action="store_true",
-                        help=f"fast smoke run (few repeats; seconds per bench); without --out it writes into "
-                             f"{LOCAL_DIR_NAME}/ (git-ignored), never the published BENCHMARKS.md")
+                        help="fast smoke run (few repeats; seconds per bench, about a minute for the scene's); "
+                             f"without --out it writes into {LOCAL_DIR_NAME}/ (git-ignored), never the published "
+                             "BENCHMARKS.md")
     parser.add_argument("--only", action="append", default=[], metavar="NAME",
                         help=f"run only these benches (repeat or comma-separate): {', '.join(REGISTRY)}")
     parser.add_argument("--out", type=Path, default=None, metavar="DIR",

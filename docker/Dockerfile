@@ -9,8 +9,11 @@ WORKDIR /app
 RUN pip install "torch==2.13.0" --index-url https://download.pytorch.org/whl/cpu
 COPY . /app
 RUN pip install /app
-# compile the numba kernels into the image (else the first start compiles them, ~10 s)
-RUN reactive-dmp compile
+# Compile the numba kernels into the image (else the first start compiles them, 20-30 s). Run from
+# /app as the CMD runs: `python -m` puts the working directory first on sys.path, so the container
+# imports /app's sources, and numba keys its cache by the source file (the console script would
+# compile the site-packages copy, which the server never imports).
+RUN python -m reactive_dmp.cli compile
 VOLUME /data
 EXPOSE 8000 8080
 HEALTHCHECK --interval=30s --timeout=5s --start-period=60s --retries=3 \

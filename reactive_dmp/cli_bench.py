@@ -16,7 +16,19 @@ def run_suite(argv: list[str]) -> int:
         print("error: the benchmark suite lives in bench/ of a source checkout, which this install lacks",
               file=sys.stderr)
         return 2
-    return subprocess.call([sys.executable, "-m", "bench", *argv], cwd=PROJECT_ROOT)
+    return subprocess.call([sys.executable, "-m", "bench", *_absolute_out(argv)], cwd=PROJECT_ROOT)
+
+
+def _absolute_out(argv: list[str]) -> list[str]:
+    """``--out DIR`` / ``--out=DIR`` made absolute against the caller's directory: the suite runs in the
+    project root, where a relative DIR would otherwise land."""
+    out = list(argv)
+    for i, arg in enumerate(out):
+        if arg == "--out" and i + 1 < len(out):
+            out[i + 1] = str(Path(out[i + 1]).expanduser().resolve())
+        elif arg.startswith("--out="):
+            out[i] = "--out=" + str(Path(arg.split("=", 1)[1]).expanduser().resolve())
+    return out
 
 
 def _bench(args: argparse.Namespace) -> int:

@@ -30,7 +30,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m server", description=__doc__)
     parser.add_argument("--host", help="bind address (default RDMP_HOST or 127.0.0.1)")
     parser.add_argument("--port", type=int, help="port (default RDMP_PORT or 8000)")
-    parser.add_argument("--data-dir", help="data directory (default RDMP_DATA_DIR or ./data)")
+    parser.add_argument("--data-dir", help="data directory (default RDMP_DATA_DIR or data/ in the project root)")
     parser.add_argument("--scene", action="store_true", help="also start the viser scene (frontend)")
     parser.add_argument("--log-level", default="info")
     args = parser.parse_args(argv)

@@ -68,3 +68,16 @@ def test_demo_script_sets_up_and_prints_both_urls() -> None:
     assert 'RDMP_PORT="${RDMP_PORT:-8000}"' in text and 'RDMP_SCENE_PORT="${RDMP_SCENE_PORT:-8080}"' in text
     assert "/docs" in text and "scene:" in text
     assert DEMO.stat().st_mode & 0o111, "scripts/demo.sh must be executable"
+
+
+def test_image_compiles_the_sources_it_runs_and_leaves_the_developers_files_out() -> None:
+    ins = _instructions(DOCKERFILE.read_text())
+    runs = [rest for word, rest in ins if word == "RUN"]
+    workdir = [rest for word, rest in ins if word == "WORKDIR"][-1]
+    compile_run = next(r for r in runs if r.endswith(" compile"))
+    # `python -m server` in WORKDIR imports WORKDIR's sources; numba caches per source file, so the
+    # compile must import the same copy (a console script would take site-packages')
+    assert workdir == "/app" and compile_run == "python -m reactive_dmp.cli compile", compile_run
+    ignored = {ln.strip() for ln in (ROOT / ".dockerignore").read_text().splitlines()
+               if ln.strip() and not ln.startswith("#")}
+    assert {".venv", "data", ".git"} <= ignored, ignored  # data/ holds the API token and database
