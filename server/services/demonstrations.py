@@ -25,6 +25,7 @@ from reactive_dmp.obstacles import Obstacle, obstacle_from_dict
 
 from ..storage import DemoRecord, NewDemo, Storage
 from .errors import NotFound, PayloadTooLarge
+from .plan import MAX_OBSTACLE_POINTS, MAX_OBSTACLES
 
 SHAPES = ("none", "sphere", "cube", "box", "cylinder", "points", "mixed")
 #: Uncompressed total of one NPZ upload (its arrays), bytes: a demonstration of 100,000 samples with
@@ -190,6 +191,15 @@ class DemonstrationService:
                     raise DemonstrationError("must not start or end with white space", name=d.name, field=field)
             if len(d.name or "") > 200:
                 raise DemonstrationError("must be at most 200 characters", name=d.name[:40] + "...", field="name")
+            # /plan and the simulation take no more; a stored scene must be one they can replay
+            if len(d.obstacles) > MAX_OBSTACLES:
+                raise DemonstrationError(f"at most {MAX_OBSTACLES} obstacles, got {len(d.obstacles)}", name=d.name,
+                                         field="obstacles")
+            for i, ob in enumerate(d.obstacles):
+                n = ob.points().shape[0]
+                if n > MAX_OBSTACLE_POINTS:
+                    raise DemonstrationError(f"at most {MAX_OBSTACLE_POINTS} points, got {n}", name=d.name,
+                                             field=f"obstacles[{i}]")
             buf = io.BytesIO()
             write_npz(d, buf)
             data = buf.getvalue()

@@ -265,7 +265,7 @@ def test_hostile_files_are_refused_with_their_reason_and_change_nothing(srv: Run
     """Contents that parse but are not what they claim (JSON nested past Python's recursion limit, a meta
     that is not an object, wrongly typed post-processing, a non-finite scaling) get 422 naming the field,
     where they had given 500s, or been stored, or silently zeroed a network's term."""
-    baseline, _ = synthetic
+    baseline, demos = synthetic
     deep = "[" * 100_000 + "]" * 100_000
     files = {p.name: p.read_bytes() for p in sorted(AUTHORS_NETWORK_DIR.glob("*.txt"))}
     with srv.client(headers=srv.auth) as c:
@@ -301,6 +301,16 @@ def test_hostile_files_are_refused_with_their_reason_and_change_nothing(srv: Run
                                   ("name", "n" * 201, "200 characters"), ("velocity", [[0, 0, 0]], "velocity")):
             r = c.post(f"{API}/demonstrations/json", json={**body, field: value})
             assert r.status_code == 422 and field in r.json()["detail"] and why in r.json()["detail"], r.text
+        import copy
+
+        from reactive_dmp.obstacles import PointCloud
+
+        crowded = copy.deepcopy(demos[0])  # a scene /plan could not replay: more points than it takes
+        cloud = np.random.default_rng(0).normal(demos[0].obstacles[0].center, 0.03, (4097, 3))
+        crowded.obstacles = [PointCloud(cloud)]
+        big = ("files", ("big.npz", npz_bytes(crowded), "application/octet-stream"))
+        r = c.post(f"{API}/demonstrations", files=[big])
+        assert r.status_code == 422 and "obstacles[0]: at most 4096 points, got 4097" in r.json()["detail"], r.text
         assert c.get(f"{API}/demonstrations").json()["total"] == n_demos
         assert c.get(f"{API}/models").json() == models_before
         # a model with a fine dt is fine, but a long plan with it would hold the shared planner
