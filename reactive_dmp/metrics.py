@@ -7,6 +7,9 @@ from numpy.typing import ArrayLike, NDArray
 
 from .obstacles import Obstacle
 
+#: m; a virtual sphere smaller than this has no radius to normalise by
+MIN_VIRTUAL_RADIUS_M = 1e-6
+
 
 def nmse(prediction: ArrayLike, target: ArrayLike) -> NDArray[np.float64]:
     """Per-axis normalised mean squared error ``mean((pred - target)^2) / var(target)``.
@@ -35,8 +38,8 @@ def virtual_sphere(points: ArrayLike) -> tuple[NDArray[np.float64], float]:
         raise ValueError(f"obstacle points must have shape (P, 3) with P > 0, got {pts.shape}")
     c = pts.mean(axis=0)
     r = float(np.mean(np.linalg.norm(pts - c, axis=1)))
-    if r <= 0:
-        raise ValueError("obstacle points are all equal: the virtual sphere has no radius")
+    if not r > MIN_VIRTUAL_RADIUS_M:  # rounding leaves ~1e-17 m for equal points, and d_n ~1e13
+        raise ValueError("obstacle points all lie within 1 um of their mean: the virtual sphere has no radius")
     return c, r
 
 

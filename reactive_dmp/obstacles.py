@@ -1,7 +1,8 @@
 """Obstacles: spheres, boxes, cylinders and raw point clouds.
 
-Every obstacle gives the point set the coupling features use (``points``, world frame, m) and the
-true signed distance from query points to its surface (``signed_distance``: negative inside).
+Every obstacle gives the point set the coupling features use (``points``, world frame, m), the
+true signed distance from query points to its surface (``signed_distance``: negative inside) and
+whether query points are in it (``contains``: what a hit means).
 Poses are a position (m, world) and a unit quaternion in (w, x, y, z) order: rotation to the world
 frame from the obstacle's own frame.
 """
@@ -18,6 +19,36 @@ from numpy.typing import ArrayLike, NDArray
 from .frames import as_point, matrix_to_quat_wxyz, quat_wxyz_to_matrix
 
 _IDENTITY_WXYZ = (1.0, 0.0, 0.0, 0.0)
+#: m; a sparse cloud's spacing says nothing of its surface, so a path is "through" it only this close
+MAX_SURFACE_GAP_M = 0.01
+
+
+def _hull_facets(points: NDArray[np.float64]) -> NDArray[np.float64] | None:
+    """(F, 4) outward facet planes ``n.x + b <= 0`` inside of the points' convex hull, or None where the
+    points span no volume (fewer than 4, or all on a plane or a line)."""
+    if points.shape[0] < 4:
+        return None
+    from scipy.spatial import ConvexHull, QhullError
+
+    try:
+        return ConvexHull(points).equations
+    except QhullError:
+        return None
+
+
+def _inside_facets(query: NDArray[np.float64], facets: NDArray[np.float64], chunk: int = 256) -> NDArray[np.bool_]:
+    """Whether each (Q, 3) query point lies on the inner side of every (F, 4) facet plane. In chunks of
+    facets, dropping the points a chunk already puts outside: a hull of 2,000 points has 4,000 facets."""
+    inside = np.ones(len(query), dtype=bool)
+    live = np.arange(len(query))
+    for k in range(0, len(facets), chunk):
+        if live.size == 0:
+            break
+        f = facets[k:k + chunk]
+        ok = np.all(query[live] @ f[:, :3].T + f[:, 3] <= 1e-12, axis=1)
+        inside[live[~ok]] = False
+        live = live[ok]
+    return inside
 
 
 def _positive(value: float, name: str) -> float:
@@ -71,6 +102,10 @@ class Obstacle(ABC):
     def center(self) -> NDArray[np.float64]:
         """(3,) the obstacle's centre, world frame, m."""
         return self.points().mean(axis=0)
+
+    def contains(self, query: ArrayLike) -> NDArray[np.bool_]:
+        """Whether query points (..., 3) are in the obstacle or on its surface (a hit)."""
+        return self.signed_distance(query) <= 0.0
 
     @abstractmethod
     def moved(self, position: ArrayLike | None = None, wxyz: ArrayLike | None = None) -> Obstacle:
@@ -237,7 +272,46 @@ class PointCloud(Obstacle):
 
     def signed_distance(self, query: ArrayLike) -> NDArray[np.float64]:
         q = np.asarray(query, dtype=float)
-        return np.min(np.linalg.norm(q[..., None, :] - self.cloud, axis=-1), axis=-1)
+        if q.shape[-1:] != (3,):
+            raise ValueError(f"query points must have shape (..., 3), got {q.shape}")
+        # a k-d tree: the all-pairs distances of a 484-step path to 2,000 points took 100 ms
+        d, _ = self._tree().query(q.reshape(-1, 3))
+        return np.asarray(d, dtype=float).reshape(q.shape[:-1])
+
+    def _tree(self) -> Any:
+        tree = self.__dict__.get("_kdtree")
+        if tree is None:
+            from scipy.spatial import cKDTree
+
+            tree = cKDTree(self.cloud)
+            object.__setattr__(self, "_kdtree", tree)  # frozen: a cache, not part of the value
+        return tree
+
+    def contains(self, query: ArrayLike) -> NDArray[np.bool_]:
+        """Points have no inside, so the distance to the nearest one never says that a path went
+        through the object they sample. A query point is in the cloud where it lies inside the points'
+        convex hull (markers on a convex object's surface) or closer to a point than the points' own
+        spacing (:meth:`surface_gap`: through a sampled wall or sheet, whose hull has no volume)."""
+        q = np.asarray(query, dtype=float)
+        flat = q.reshape(-1, 3)
+        near = self.signed_distance(flat) <= self.surface_gap()
+        if "_hull" not in self.__dict__:
+            object.__setattr__(self, "_hull", _hull_facets(self.cloud))
+        facets = self.__dict__["_hull"]
+        if facets is not None:
+            c = self.cloud.mean(axis=0)
+            reach = float(np.max(np.linalg.norm(self.cloud - c, axis=1)))
+            maybe = np.flatnonzero(~near & (np.linalg.norm(flat - c, axis=1) <= reach))  # the rest lie outside
+            near[maybe] = _inside_facets(flat[maybe], facets)
+        return near.reshape(q.shape[:-1])
+
+    def surface_gap(self) -> float:
+        """The median distance from a point to its nearest neighbour, at most 1 cm (0 for one point):
+        how close a path may pass a point before it counts as going through the sampled surface."""
+        if self.cloud.shape[0] < 2:
+            return 0.0
+        d, _ = self._tree().query(self.cloud, k=2)
+        return float(min(np.median(d[:, 1]), MAX_SURFACE_GAP_M))
 
     def moved(self, position: ArrayLike | None = None, wxyz: ArrayLike | None = None) -> Obstacle:
         c = self.cloud.mean(axis=0)

@@ -91,7 +91,10 @@ class PlanRequest(BaseModel):
 
 class ObstacleMetrics(BaseModel):
     min_normalized_distance: float | None
-    min_clearance: float | None
+    min_clearance: float | None = Field(description="smallest true signed distance to the obstacle's surface, m "
+                                        "(a point cloud's: to its nearest point)")
+    hit: bool = Field(description="the path enters the obstacle; a point cloud is entered inside its points' "
+                                  "convex hull or through its sampled surface (closer to a point than their spacing)")
     far_gated: bool | None = Field(default=None, description="coupled plan of a model with a training range, "
                                    "far_gate on: true if the obstacle lay beyond that range at every step, so the "
                                    "plan did not react to it (not the paper's)")
@@ -102,7 +105,7 @@ class PathMetrics(BaseModel):
     min_clearance: float | None = Field(description="smallest true signed distance to any obstacle surface, m")
     min_normalized_distance: float | None = Field(description="paper's d_n = (|p - c| - r) / r, virtual sphere")
     goal_distance: float = Field(description="|p_end - goal|, m")
-    hit: bool
+    hit: bool = Field(description="the path enters any obstacle (see ObstacleMetrics.hit)")
 
 
 class PlanCheckResult(BaseModel):

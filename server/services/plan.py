@@ -156,7 +156,8 @@ def _metrics(positions: NDArray[np.float64], scene: Scene, gate: Any = None) -> 
             dn = float("nan")
         clear = float(np.min(obs.signed_distance(positions)))
         entry: dict[str, Any] = {"min_normalized_distance": dn if np.isfinite(dn) else None,
-                                 "min_clearance": clear if np.isfinite(clear) else None}
+                                 "min_clearance": clear if np.isfinite(clear) else None,
+                                 "hit": bool(np.any(obs.contains(positions)))}
         if gate is not None:
             post, box, rotation = gate
             relative = (pts.mean(axis=0) - positions) @ rotation  # centroid - p, local frame
@@ -170,7 +171,7 @@ def _metrics(positions: NDArray[np.float64], scene: Scene, gate: Any = None) -> 
         "min_clearance": clearance,
         "min_normalized_distance": min(normalized, default=None),
         "goal_distance": float(goal_distance(positions[-1], scene.goal)),
-        "hit": bool(clearance is not None and clearance <= 0.0),
+        "hit": any(p["hit"] for p in per),
     }
 
 

@@ -128,3 +128,22 @@ def test_nearest_points_match_a_stable_sort_even_with_ties():
     d[:50, :8] = 0.01  # 8-way ties among the nearest (a point on a sphere's axis sees a whole ring)
     d[50:80, 3] = d[50:80, 7] = 0.0  # tie between the 3rd/4th smallest
     np.testing.assert_array_equal(_nearest_indices(d), np.argsort(d, axis=1, kind="stable")[:, :3])
+
+
+def test_a_point_cloud_contains_what_its_points_sample() -> None:
+    """The nearest-point distance never goes below zero, so ``contains`` says where a path went
+    through: inside the points' hull, or through a sampled sheet closer than the points' spacing."""
+    markers = reference_sphere_points(np.zeros(3), 0.06)
+    shell = PointCloud(markers[np.linalg.norm(markers, axis=1) > 0.05])  # the surface, without the centre
+    through = np.column_stack([np.linspace(-0.2, 0.2, 101), np.zeros(101), np.zeros(101)])
+    assert shell.signed_distance(through[50]) == pytest.approx(0.06)  # the centre: 6 cm from every marker
+    assert shell.contains(through)[50] and shell.contains(through).sum() < 101
+    assert not shell.contains(through + [0.0, 0.0, 0.07]).any()  # passes 1 cm above the shell
+    grid = np.linspace(-0.1, 0.1, 41)  # a flat 20 x 20 cm sheet of markers 5 mm apart, no volume
+    sheet = PointCloud(np.stack(np.meshgrid(grid, [0.0], grid), -1).reshape(-1, 3))
+    assert sheet.surface_gap() == pytest.approx(0.005)
+    across = np.column_stack([np.full(301, 0.0123), np.linspace(-0.3, 0.3, 301), np.full(301, 0.0377)])  # 2 mm steps
+    assert sheet.contains(across).any() and not sheet.contains(across + [0.0, 0.0, 0.2]).any()
+    assert not PointCloud(np.zeros((1, 3))).contains(np.array([1e-3, 0, 0]))
+    ref = np.min(np.linalg.norm(across[:, None] - sheet.cloud, axis=-1), axis=-1)
+    np.testing.assert_allclose(sheet.signed_distance(across), ref, rtol=0, atol=1e-15)

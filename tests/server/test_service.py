@@ -733,6 +733,33 @@ def test_degenerate_obstacles(srv: RunningServer) -> None:
         assert r.status_code == 200, r.text
         m = r.json()["scenes"][0]["coupled"]["metrics"]
         assert m["obstacles"][0]["min_normalized_distance"] is None and m["min_clearance"] > 0
+        # equal points whose mean rounds off by ~1e-17 m: still no radius (d_n was 7e13)
+        same = [[-0.7343, 2.1533, 0.9655]] * 3
+        r = c.post(f"{API}/plan", json={"start": [-0.725, 2.0015, 0.9435], "goal": [-0.0622, 2.0383, 0.9402],
+                                        "obstacles": [{"kind": "points", "points": same}]})
+        assert r.json()["scenes"][0]["coupled"]["metrics"]["obstacles"][0]["min_normalized_distance"] is None
+
+
+def test_a_path_through_a_point_cloud_is_a_hit(srv: RunningServer) -> None:
+    """A cloud has no inside for its nearest-point distance: the uncoupled path through a sphere sampled
+    by 34 markers passes centimetres from every marker, yet it goes through the object they sample."""
+    from reactive_dmp.obstacles import reference_sphere_points
+
+    start, goal = np.array([-0.725, 2.0015, 0.9435]), np.array([-0.0622, 2.0383, 0.9402])
+    centre = 0.5 * (start + goal)
+    cloud = reference_sphere_points(centre, 0.06)
+    cloud = cloud[np.linalg.norm(cloud - centre, axis=1) > 0.05]  # 34 markers on the surface
+    with srv.client() as c:
+        r = c.post(f"{API}/plan", json={"start": start.tolist(), "goal": goal.tolist(),
+                                        "obstacles": [{"kind": "points", "points": cloud.tolist()}]})
+        assert r.status_code == 200, r.text
+        m = r.json()["scenes"][0]["uncoupled"]["metrics"]
+        assert m["min_clearance"] > 0.01, m  # nearest-marker distance alone says "clear"
+        assert m["obstacles"][0]["hit"] and m["hit"], m
+        beside = cloud + np.array([0.0, 0.0, 0.2])  # 20 cm above the path: no hit
+        r = c.post(f"{API}/plan", json={"start": start.tolist(), "goal": goal.tolist(),
+                                        "obstacles": [{"kind": "points", "points": beside.tolist()}]})
+        assert not r.json()["scenes"][0]["uncoupled"]["metrics"]["hit"]
 
 
 def test_a_job_cancelled_while_the_dispatcher_starts_it_is_not_started(tmp_path: Path,
