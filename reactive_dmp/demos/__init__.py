@@ -5,7 +5,9 @@ Everything here is in SI units (s, m, m/s, m/s^2) and the world frame.
 
 * :class:`Demonstration`, :class:`Dataset` (``types``)
 * :func:`load_demonstration`, :func:`save_demonstration`, :func:`load_dataset`, :func:`save_dataset`,
-  :func:`read_reference_folder`, :func:`write_reference_folder` (``io``)
+  :func:`read_reference_folder`, :func:`write_reference_folder`, :func:`read_dataset_folder` (either
+  layout, :func:`dataset_layout`) (``io``)
+* :func:`select_training_demos`: the baseline and single-obstacle demos a training run uses (``training_set``)
 * :func:`validate_demonstration`, :func:`check_against_baseline`, :class:`DemonstrationError` (``validate``)
 * :func:`preprocess`, :func:`preprocess_arrays` (``preprocess``)
 * :func:`generate_dataset`, :func:`generate_setting`, :func:`generate_baseline`,
@@ -13,8 +15,10 @@ Everything here is in SI units (s, m, m/s, m/s^2) and the world frame.
 """
 
 from .io import (
+    dataset_layout,
     load_dataset,
     load_demonstration,
+    read_dataset_folder,
     read_reference_file,
     read_reference_folder,
     save_dataset,
@@ -32,6 +36,7 @@ from .synthetic import (
     generate_dataset,
     generate_setting,
 )
+from .training_set import TrainingDemos, select_training_demos
 from .types import Dataset, Demonstration, DemonstrationError
 from .validate import check_against_baseline, validate_demonstration
 
@@ -43,7 +48,9 @@ __all__ = [
     "Demonstration",
     "DemonstrationError",
     "DemonstratorConfig",
+    "TrainingDemos",
     "check_against_baseline",
+    "dataset_layout",
     "demos_generate_main",
     "generate_baseline",
     "generate_dataset",
@@ -52,10 +59,12 @@ __all__ = [
     "load_demonstration",
     "preprocess",
     "preprocess_arrays",
+    "read_dataset_folder",
     "read_reference_file",
     "read_reference_folder",
     "save_dataset",
     "save_demonstration",
+    "select_training_demos",
     "validate_demonstration",
     "write_reference_folder",
 ]

@@ -47,8 +47,10 @@ __all__ = [
     "REFERENCE_COLUMNS",
     "demonstration_from_json",
     "demonstration_to_json",
+    "dataset_layout",
     "load_dataset",
     "load_demonstration",
+    "read_dataset_folder",
     "read_csv",
     "read_json",
     "read_npz",
@@ -673,3 +675,39 @@ def load_dataset(directory: str | Path, *, validate: bool = True) -> Dataset:
         demo.source = str(entry.get("source", demo.source))
         demos.append(demo)
     return Dataset(demos, dict(manifest.get("meta") or {}))
+
+
+DatasetLayout = Literal["dataset", "reference"]
+_DATASET_FOLDER = "a dataset folder (manifest.json and demos/, as `reactive-dmp demos generate` writes)"
+_REFERENCE_FOLDER = "a reference-layout folder (baseline/ and numbered settings 1/, 2/, ... with endeff_trajs/*.txt)"
+_EXPECTED_FOLDER = f"{_DATASET_FOLDER} or {_REFERENCE_FOLDER}"
+
+
+def dataset_layout(directory: str | Path) -> DatasetLayout:
+    """Which layout a folder of demonstrations is in: ``"dataset"`` (``manifest.json``, :func:`load_dataset`;
+    it wins when both are present) or ``"reference"`` (:func:`read_reference_folder`).
+
+    Raises:
+        DemonstrationError: naming the path and what was expected, for anything else.
+    """
+    directory = Path(directory)
+    if not directory.exists():
+        raise DemonstrationError(f"does not exist; expected {_EXPECTED_FOLDER}", name=str(directory))
+    if not directory.is_dir():
+        raise DemonstrationError(f"is not a folder; expected {_EXPECTED_FOLDER}", name=str(directory))
+    if (directory / MANIFEST_FILE).is_file():
+        return "dataset"
+    settings = [directory / "baseline", *(p for p in directory.iterdir() if p.is_dir() and p.name.isdigit())]
+    if any((p / "endeff_trajs").is_dir() for p in settings):
+        return "reference"
+    hint = (f" (its reference/ subfolder is one: pass {directory / 'reference'})"
+            if (directory / "reference").is_dir() else "")
+    raise DemonstrationError(f"is neither {_DATASET_FOLDER} nor {_REFERENCE_FOLDER}{hint}", name=str(directory))
+
+
+def read_dataset_folder(directory: str | Path, *, validate: bool = True) -> tuple[Dataset, DatasetLayout]:
+    """Read a folder in either layout (:func:`dataset_layout`): the dataset and the layout found."""
+    layout = dataset_layout(directory)
+    if layout == "dataset":
+        return load_dataset(directory, validate=validate), layout
+    return read_reference_folder(directory, validate=validate), layout

@@ -8,7 +8,7 @@ import json
 import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 
@@ -20,13 +20,13 @@ from reactive_dmp.demos.io import (
     read_npz,
     write_npz,
 )
+from reactive_dmp.demos.training_set import SHAPES, TrainingDemos, obstacle_shapes, select_training_demos
 from reactive_dmp.demos.types import Demonstration, DemonstrationError
 from reactive_dmp.obstacles import Obstacle, obstacle_from_dict
 
 from ..storage import DemoRecord, NewDemo, Storage
 from .errors import NotFound, PayloadTooLarge
 
-SHAPES = ("none", "sphere", "cube", "box", "cylinder", "points", "mixed")
 #: Uncompressed total of one NPZ upload (its arrays), bytes: a demonstration of 100,000 samples with
 #: positions, velocities and accelerations is 7 MB; anything far larger is an archive bomb.
 MAX_NPZ_UNCOMPRESSED = 32 * 1024 * 1024
@@ -242,11 +242,6 @@ class DemonstrationService:
             raise NotFound(f"demonstration {demo_id} does not exist")
 
 
-def obstacle_shapes(shapes: Sequence[str] | None) -> list[str]:
-    """The obstacle shapes a training job's ``shapes`` filter means (None: every one; never "none")."""
-    return [s for s in (shapes or SHAPES) if s != "none"]
-
-
 def count_multi_obstacle_demos(storage: Storage, *, shapes: Sequence[str] | None = None,
                                settings: Sequence[str] | None = None) -> int:
     """Stored demonstrations that match the filter but have several obstacles (left out by
@@ -255,35 +250,28 @@ def count_multi_obstacle_demos(storage: Storage, *, shapes: Sequence[str] | None
     return storage.count_demos(**kw) - storage.count_demos(**kw, n_obstacles=1)
 
 
-class StoredDemos(NamedTuple):
-    """What a training job reads from the database (:func:`load_stored_demos`)."""
-
-    baseline: list[Demonstration]
-    demos: list[Demonstration]
-    n_multi_obstacle: int  # matched the filter but have several obstacles, so are left out of ``demos``
+#: What a training job reads from the database (:func:`load_stored_demos`): the library's selection.
+StoredDemos = TrainingDemos
 
 
 def load_stored_demos(storage: Storage, *, shapes: Sequence[str] | None = None,
                       settings: Sequence[str] | None = None) -> StoredDemos:
     """Baseline demos and obstacle demos (filtered by shape/setting) from the database.
 
-    Only demonstrations with exactly one obstacle are obstacle demos here: the coupling term is
-    learned per obstacle (its targets are one obstacle's term), so a demonstration among several
-    obstacles has no target to learn from. It stays stored and listed, and is counted in
-    ``n_multi_obstacle``; the demos and that count come from one query, so an upload in between
-    cannot make them disagree.
+    Which of them a job trains on is the library's rule (:func:`reactive_dmp.demos.training_set.
+    select_training_demos`, as ``reactive-dmp train`` applies it): only demonstrations with exactly
+    one obstacle are obstacle demos, and one among several obstacles stays stored and listed but is
+    counted in ``n_multi_obstacle``. The obstacle demos and that count come from one query, so an
+    upload in between cannot make them disagree.
     """
-    baseline = []
-    for rec, blob in storage.demo_blobs(shape="none"):
-        d = read_npz(blob, name=rec.name, validate=False)
-        d.setting, d.source = rec.setting, rec.source
-        baseline.append(d)
-    demos, n_multi = [], 0
-    for rec, blob in storage.demo_blobs(shape=obstacle_shapes(shapes), setting=list(settings) if settings else None):
-        if len(rec.obstacles) != 1:
-            n_multi += 1
-            continue
-        d = read_npz(blob, name=rec.name, validate=False)
-        d.setting, d.source = rec.setting, rec.source
-        demos.append(d)
-    return StoredDemos(baseline, demos, n_multi)
+    def read(rows: list[tuple[DemoRecord, bytes]]) -> list[Demonstration]:
+        out = []
+        for rec, blob in rows:
+            d = read_npz(blob, name=rec.name, validate=False)
+            d.setting, d.source = rec.setting, rec.source
+            out.append(d)
+        return out
+
+    baseline = read(storage.demo_blobs(shape="none"))
+    matching = read(storage.demo_blobs(shape=obstacle_shapes(shapes), setting=list(settings) if settings else None))
+    return select_training_demos([*baseline, *matching], shapes=shapes, settings=settings)

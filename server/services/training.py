@@ -22,9 +22,10 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from reactive_dmp.artifacts import ModelArtifact
+from reactive_dmp.demos.training_set import obstacle_shapes
 
 from ..storage import FINAL_STATUSES, JobRecord, Storage
-from .demonstrations import count_multi_obstacle_demos, obstacle_shapes
+from .demonstrations import count_multi_obstacle_demos
 from .errors import Conflict, NotFound
 from .models import ModelRegistry, unseen_summary
 
