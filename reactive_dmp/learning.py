@@ -873,7 +873,8 @@ def closed_loop_check(primitive: Primitive, demos: Sequence[Demonstration], mode
     ``clearance_margin`` or when the paper's normalised virtual-sphere distance d_n is <= 0, or when
     an unroll ends farther than ``goal_tolerance`` (m) from the goal.
 
-    Returns ``passed``, ``n_failed``, ``shortfall`` (m, summed over the settings: how far each is
+    Returns ``passed``, ``n_failed``, ``failed_settings`` (their names, in the demos' order),
+    ``shortfall`` (m, summed over the settings: how far each is
     from passing, as surface clearance below the margin + virtual-sphere depth (-d_n r) + distance
     to the goal beyond the tolerance), ``clearance_min`` (m), ``d_n_min``, ``goal_max`` (m) and
     ``per_setting`` (setting -> the same numbers).
@@ -898,8 +899,8 @@ def closed_loop_check(primitive: Primitive, demos: Sequence[Demonstration], mode
         shortfall = max(0.0, clearance_margin - clear) + max(0.0, -dn) * r + max(0.0, goal - goal_tolerance)
         per[key] = {"clearance": float(clear), "d_n": float(dn), "goal": goal, "shortfall": float(shortfall),
                     "failed": bool(clear <= clearance_margin or dn <= 0.0 or goal > goal_tolerance)}
-    n_failed = sum(v["failed"] for v in per.values())
-    return {"passed": n_failed == 0, "n_failed": int(n_failed),
+    failed = [key for key, v in per.items() if v["failed"]]
+    return {"passed": not failed, "n_failed": len(failed), "failed_settings": failed,
             "shortfall": float(sum(v["shortfall"] for v in per.values())),
             "clearance_min": float(min(v["clearance"] for v in per.values())),
             "d_n_min": float(min(v["d_n"] for v in per.values())),
