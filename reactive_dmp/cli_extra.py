@@ -1,4 +1,4 @@
-"""Subcommands that belong to other parts of the project (demos, experiments, simulation, benchmarks).
+"""Subcommands that belong to other parts of the project (demos, training, experiments, simulation, benchmarks).
 
 Each imports its implementation only when run, so ``reactive-dmp --help`` stays fast.
 """
@@ -65,6 +65,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     gen.add_argument("--baseline", type=int, default=21, help="baseline (obstacle-free) demonstrations")
     gen.add_argument("--shapes", nargs="+", default=["sphere", "cube", "cylinder"])
     gen.set_defaults(func=_demos_generate)
+    from . import cli_train
+
+    cli_train.register_cli(sub)
     comp = sub.add_parser("compile", help="compile the numba kernels into their cache now (else on first use)")
     comp.set_defaults(func=_compile)
     _optional("reactive_dmp.experiments.cli", sub)
