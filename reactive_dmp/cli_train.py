@@ -59,6 +59,11 @@ def cmd_train(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.is_dir():  # before the training, not after it
         raise IsADirectoryError(errno.EISDIR, "is a directory, not a file to write", str(out))
+    for parent in out.absolute().parents:  # the first that exists must be a folder (it is created below it)
+        if parent.exists():
+            if not parent.is_dir():
+                raise NotADirectoryError(errno.ENOTDIR, "is not a folder to write the model into", str(parent))
+            break
     primitive = None
     if args.primitive:
         try:

@@ -868,6 +868,9 @@ def train_from_demonstrations(
 
 #: Per-demo notes a training warning lists by name before it only counts the rest.
 _NAMED_IN_WARNING = 5
+#: m; a baseline reach this far from the primitive's start or goal (their mean) is another movement:
+#: people repeat one reach to within 1-3 cm (the synthetic demonstrator: 3 mm per axis)
+BASELINE_SPREAD_M = 0.05
 
 
 def training_warnings(primitive: Primitive, baseline_demos: Sequence[Demonstration],
@@ -877,21 +880,23 @@ def training_warnings(primitive: Primitive, baseline_demos: Sequence[Demonstrati
     """What a user must know about a model that trained without error (the artifact keeps them under
     ``training["warnings"]``; a REST job shows them in its ``info``).
 
-    - Demonstrations that start or end more than ``tol`` m from the baseline primitive's start or goal
-      (:func:`reactive_dmp.demos.check_against_baseline`): the coupling term is learned relative to the
-      baseline's start and goal, so a baseline among other tasks' reaches, or avoidance demos of
-      another task, teach it the wrong movement.
+    - Avoidance demonstrations that start or end more than ``tol`` m from the baseline primitive's
+      start or goal (:func:`reactive_dmp.demos.check_against_baseline`), and baseline ones more than
+      :data:`BASELINE_SPREAD_M`: the coupling term is learned relative to the baseline's start and
+      goal, so a baseline mixed from several tasks' reaches, or avoidance demos of another task,
+      teach it the wrong movement.
     - The closed-loop check on the training settings (``check``, :func:`closed_loop_check`) failed:
       the model does not clear, or does not reach the goal on, obstacles it was shown.
     """
     out: list[str] = []
-    for what, group in (("baseline", baseline_demos), ("avoidance", demos)):
+    # The primitive is the baseline reaches' mean: two tasks 15 cm apart leave each reach 7.5 cm from it
+    for what, group, limit in (("baseline", baseline_demos, BASELINE_SPREAD_M), ("avoidance", demos, tol)):
         far = [(d, m) for d in group
-               if (m := check_against_baseline(d, primitive.start, primitive.goal, tol=tol))]
+               if (m := check_against_baseline(d, primitive.start, primitive.goal, tol=limit))]
         if far:
             named = "; ".join(m[0] for _, m in far[:_NAMED_IN_WARNING])
             more = f"; and {len(far) - _NAMED_IN_WARNING} more" if len(far) > _NAMED_IN_WARNING else ""
-            out.append(f"{len(far)} of {len(group)} {what} demonstrations start or end more than {tol * 100:g} cm "
+            out.append(f"{len(far)} of {len(group)} {what} demonstrations start or end more than {limit * 100:g} cm "
                        f"from the baseline primitive's start {np.round(primitive.start, 4).tolist()} / goal "
                        f"{np.round(primitive.goal, 4).tolist()}, so they show another movement than the one "
                        f"the model plans: {named}{more}")

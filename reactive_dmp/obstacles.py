@@ -21,6 +21,8 @@ from .frames import as_point, matrix_to_quat_wxyz, quat_wxyz_to_matrix
 _IDENTITY_WXYZ = (1.0, 0.0, 0.0, 0.0)
 #: m; a sparse cloud's spacing says nothing of its surface, so a path is "through" it only this close
 MAX_SURFACE_GAP_M = 0.01
+_SAME_MARKER_M = 1e-3  # m; closer points are one marker seen twice (frames of a static object stacked)
+_GAP_NEIGHBOURS = 16  # neighbours searched for a distinct one (a marker repeated in up to 16 frames)
 
 
 def _hull_facets(points: NDArray[np.float64]) -> NDArray[np.float64] | None:
@@ -306,12 +308,16 @@ class PointCloud(Obstacle):
         return near.reshape(q.shape[:-1])
 
     def surface_gap(self) -> float:
-        """The median distance from a point to its nearest neighbour, at most 1 cm (0 for one point):
-        how close a path may pass a point before it counts as going through the sampled surface."""
-        if self.cloud.shape[0] < 2:
+        """The median distance from a point to its nearest distinct neighbour (farther than 1 mm: the
+        same marker in another capture frame is no neighbour), at most 1 cm; 0 for a single point. How
+        close a path may pass a point before it counts as going through the sampled surface."""
+        n = self.cloud.shape[0]
+        if n < 2:
             return 0.0
-        d, _ = self._tree().query(self.cloud, k=2)
-        return float(min(np.median(d[:, 1]), MAX_SURFACE_GAP_M))
+        d, _ = self._tree().query(self.cloud, k=min(n, _GAP_NEIGHBOURS + 1))
+        d = np.where(d[:, 1:] > _SAME_MARKER_M, d[:, 1:], np.inf).min(axis=1)
+        d = d[np.isfinite(d)]
+        return float(min(np.median(d), MAX_SURFACE_GAP_M)) if d.size else 0.0
 
     def moved(self, position: ArrayLike | None = None, wxyz: ArrayLike | None = None) -> Obstacle:
         c = self.cloud.mean(axis=0)

@@ -6,8 +6,8 @@ the file, the field and the reason; it returns a list of warnings for suspicious
 
 Thresholds (SI units, world frame): fewer than 20 samples, speed above 3 m/s or acceleration above
 50 m/s^2 (both after light smoothing, so marker noise at a high capture rate is not taken for
-motion), path shorter than 5 cm, coordinates above 10 m (millimetres), or a movement that never
-reaches 1 cm/s (time stamps in milliseconds or nanoseconds) are refused.
+motion), path shorter than 5 cm, coordinates above 10 m (millimetres), or a demo over a minute long
+that never reaches 1 cm/s (time stamps in milliseconds or nanoseconds) are refused.
 """
 
 from __future__ import annotations
@@ -39,9 +39,11 @@ MAX_SPEED = 3.0  # m/s
 MAX_ACCELERATION = 50.0  # m/s^2, after light smoothing
 MIN_PATH_LENGTH = 0.05  # m
 MAX_ABS_POSITION_M = 10.0  # m; larger coordinates are taken as millimetres
-#: m/s; a hand movement of at least MIN_PATH_LENGTH that never gets this fast has its time stamps in
-#: another unit than seconds (a 0.5 m reach stamped in ms peaks at under 1 mm/s)
+#: m/s; a demo longer than a minute whose hand never gets this fast has its time stamps in another
+#: unit than seconds (a 0.5 m, 1.5 s reach stamped in ms peaks at 0.6 mm/s over "1500 s"); a slow,
+#: careful 10 cm reach over 20 s is a demonstration
 MIN_PEAK_SPEED = 0.01
+_MIN_UNIT_SUSPECT_S = 60.0
 #: m; a single reach longer than this is not an arm's: the positions are in cm or mm
 _MAX_PLAUSIBLE_PATH_M = 3.0
 #: m; a demo's start or goal farther than this from the baseline's is flagged (the issue's 10 cm)
@@ -149,7 +151,7 @@ def validate_arrays(t: ArrayLike, positions: ArrayLike, *, name: str | None = No
         raise DemonstrationError(
             f"path length {length * 100:.3g} cm is shorter than {min_path_length * 100:g} cm (path too short)",
             name=name, field="positions")
-    if peak < MIN_PEAK_SPEED:
+    if peak < MIN_PEAK_SPEED and tt[-1] - tt[0] > _MIN_UNIT_SUSPECT_S:
         raise DemonstrationError(
             f"the movement never reaches {MIN_PEAK_SPEED * 100:g} cm/s (peak {peak:.3g} m/s over "
             f"{tt[-1] - tt[0]:.4g} s): time stamps look like milliseconds or another unit than seconds; "

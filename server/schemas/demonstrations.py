@@ -20,6 +20,8 @@ class DemonstrationCreate(BaseModel):
     velocities: list[Vec3] | None = None
     accelerations: list[Vec3] | None = None
     obstacles: list[ObstacleSpec] = Field(default_factory=list)
+    obstacle_points: list[Vec3] | None = Field(default=None, description="(P, 3) one more obstacle as raw points, "
+                                               "m (as in a JSON demo file)")
     setting: str = "baseline"
     shape: str | None = Field(default=None, description="optional check: must match the obstacles' shape")
     source: str = "upload"

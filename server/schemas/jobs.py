@@ -22,8 +22,9 @@ class JobCreate(BaseModel):
                                       "training.skipped_multi_obstacle_demos")
     settings: list[str] | None = Field(default=None, description="settings to train on (default all)")
     baseline_settings: list[str] | None = Field(
-        default=None, description="settings of the obstacle-free demonstrations the baseline primitive is fitted "
-                                  "on (default all; select one task's where the store holds several)")
+        default=None, min_length=1,
+        description="settings of the obstacle-free demonstrations the baseline primitive is fitted on (default all; "
+                    "select one task's where the store holds several)")
     algorithm: Literal["nn", "nn-adam", "rai2014"] = "nn"
     seed: int = Field(default=0, ge=0, le=2**31 - 1)
     activate: Literal["never", "always", "if_better"] = "never"

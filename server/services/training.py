@@ -146,10 +146,13 @@ class TrainingService:
             raise ValueError(f"no stored single-obstacle avoidance demonstrations match shapes={params.shapes} "
                              f"settings={params.settings}{several}")
         n_base = self.storage.count_demos(shape="none", setting=params.baseline_settings)
+        if params.baseline_settings is not None and n_base == 0:
+            # else 'auto' would quietly take the active model's primitive for a misspelt setting
+            stored = sorted({r.setting for r in self.storage.list_demos(shape="none", limit=None)})
+            raise ValueError(f"baseline_settings {params.baseline_settings} match no stored obstacle-free "
+                             f"demonstration (their settings: {stored})")
         if params.primitive == "fit" and n_base == 0:
-            which = "" if params.baseline_settings is None else f" with settings {params.baseline_settings}"
-            raise ValueError(f"primitive 'fit' needs stored baseline (obstacle-free) demonstrations{which}; "
-                             "none are stored")
+            raise ValueError("primitive 'fit' needs stored baseline (obstacle-free) demonstrations; none are stored")
         if params.primitive == "active" and self.registry.active() is None:
             raise Conflict("primitive 'active' needs an active model")
         if params.primitive == "auto" and n_base == 0 and self.registry.active() is None:

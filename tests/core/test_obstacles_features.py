@@ -144,6 +144,8 @@ def test_a_point_cloud_contains_what_its_points_sample() -> None:
     assert sheet.surface_gap() == pytest.approx(0.005)
     across = np.column_stack([np.full(301, 0.0123), np.linspace(-0.3, 0.3, 301), np.full(301, 0.0377)])  # 2 mm steps
     assert sheet.contains(across).any() and not sheet.contains(across + [0.0, 0.0, 0.2]).any()
+    frames = PointCloud(np.vstack([sheet.cloud, sheet.cloud, sheet.cloud + [2e-4, 0.0, 1e-4]]))  # 3 frames stacked
+    assert frames.surface_gap() == pytest.approx(0.005, rel=0.05) and frames.contains(across).any()
     assert not PointCloud(np.zeros((1, 3))).contains(np.array([1e-3, 0, 0]))
     ref = np.min(np.linalg.norm(across[:, None] - sheet.cloud, axis=-1), axis=-1)
     np.testing.assert_allclose(sheet.signed_distance(across), ref, rtol=0, atol=1e-15)

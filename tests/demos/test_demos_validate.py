@@ -113,6 +113,11 @@ def test_a_still_noisy_hand_is_not_a_path() -> None:
         validate_demonstration(Demonstration(t, p))
 
 
+def test_a_slow_careful_reach_is_a_demonstration() -> None:
+    t, p = _good(n=2001, length=0.1, T=20.0)  # 10 cm over 20 s: peak 9 mm/s
+    assert validate_demonstration(Demonstration(t, p)) == []
+
+
 @pytest.mark.parametrize(("scale", "offset"), [(1e3, 0.0), (1e9, 1.7e18)])  # ms; epoch ns
 def test_time_stamps_in_another_unit_are_refused(scale: float, offset: float) -> None:
     t, p = _good()

@@ -126,6 +126,8 @@ def test_bad_paths_exit_2_naming_the_path(generated: Path, tmp_path: Path, capsy
     assert rc == 2 and f"error: --primitive {tmp_path / 'none.json'}: " in err, err
     rc, _, err = train(capsys, generated, tmp_path / "empty")  # --out a folder: refused before training
     assert rc == 2 and err.startswith(f"error: {tmp_path / 'empty'}: is a directory"), err
+    rc, _, err = train(capsys, generated, tmp_path / "file.txt" / "sub" / "m.json")  # below a file: also before
+    assert rc == 2 and err.startswith(f"error: {tmp_path / 'file.txt'}: is not a folder to write"), err
     assert not (tmp_path / "m.json").exists()
 
 

@@ -33,7 +33,11 @@ def test_demos_of_another_movement_are_named():
     # a baseline of another task (50 cm higher) mixed into the baseline: its mean is nobody's reach
     other_task = _shifted(base[0], [0.0, 0.0, 0.5])
     warnings = train_from_demonstrations([*base, other_task], demos, seed=0, select="first", **KW).training["warnings"]
-    assert any(w.startswith("4 of 4 baseline demonstrations start or end more than 10 cm") for w in warnings), warnings
+    assert any(w.startswith("4 of 4 baseline demonstrations start or end more than 5 cm") for w in warnings), warnings
+    # two tasks only 15 cm apart: each reach 7.5 cm from their mean, under the 10 cm for avoidance demos
+    close = [*base[:2], *(_shifted(d, [0.0, 0.0, 0.15]) for d in base[:2])]
+    warnings = train_from_demonstrations(close, demos, seed=0, select="first", **KW).training["warnings"]
+    assert any(w.startswith("4 of 4 baseline demonstrations start or end more than 5 cm") for w in warnings), warnings
 
 
 def test_a_failed_closed_loop_check_is_a_warning():

@@ -186,15 +186,24 @@ def test_a_job_selects_its_baseline_and_warns_about_demos_of_another_task(server
         mixed = wait_job(c, c.post(f"{API}/jobs", json=job).json()["id"])[-1]
         assert mixed["status"] == "succeeded", mixed
         warned = mixed["info"]["warnings"]
-        assert any(w.startswith("6 of 6 baseline demonstrations start or end more than 10 cm") for w in warned), warned
+        assert any(w.startswith("6 of 6 baseline demonstrations start or end more than 5 cm") for w in warned), warned
         assert any(w.startswith("3 of 3 avoidance demonstrations") for w in warned), warned
         chosen = wait_job(c, c.post(f"{API}/jobs", json={**job, "baseline_settings": ["baseline"]}).json()["id"])[-1]
         assert chosen["status"] == "succeeded", chosen
         assert not any("from the baseline primitive's start" in w for w in chosen["info"]["warnings"]), chosen["info"]
         card = c.get(f"{API}/models/{chosen['model_id']}").json()["card"]
         assert card["training"]["data"]["n_baseline_demos"] == len(baseline), card["training"]["data"]
-        r = c.post(f"{API}/jobs", json={**job, "baseline_settings": ["nope"], "primitive": "fit"})
-        assert r.status_code == 422 and "settings ['nope']" in r.json()["detail"], r.text
+        for primitive in ("fit", "auto"):  # auto would have taken the active model's primitive
+            r = c.post(f"{API}/jobs", json={**job, "baseline_settings": ["nope"], "primitive": primitive})
+            assert r.status_code == 422, r.text
+            assert "['nope'] match no stored obstacle-free" in r.json()["detail"], r.text
+            assert "'baseline', 'high-baseline'" in r.json()["detail"], r.text
+        assert c.post(f"{API}/jobs", json={**job, "baseline_settings": []}).status_code == 422
+        # a JSON body may carry a raw-points obstacle as a JSON demo file may
+        body = {"t": demos[0].t.tolist(), "positions": demos[0].positions.tolist(), "setting": "cloud",
+                "obstacle_points": demos[0].obstacles[0].points().tolist()}
+        r = c.post(f"{API}/demonstrations/json", json=body)
+        assert r.status_code == 201 and r.json()["created"][0]["shape"] == "points", r.text
 
 
 def test_malformed_upload_stores_nothing(srv: RunningServer, synthetic) -> None:  # noqa: ANN001
