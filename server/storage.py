@@ -295,9 +295,14 @@ class Storage:
         rows = self._query("SELECT * FROM models WHERE active = 1 ORDER BY id DESC LIMIT 1")
         return _model(rows[0]) if rows else None
 
-    def set_active_model(self, model_id: int) -> None:
+    def set_active_model(self, model_id: int) -> bool:
+        """Flag ``model_id`` as the one active model; False (and nothing changed) if it has no row: an
+        unconditional ``SET active = (id = ?)`` for a deleted id clears every flag."""
         with self.transaction() as c:
+            if c.execute("SELECT 1 FROM models WHERE id = ?", (model_id,)).fetchone() is None:
+                return False
             c.execute("UPDATE models SET active = (id = ?)", (model_id,))
+            return True
 
     def update_model_card(self, model_id: int, card: dict[str, Any]) -> None:
         with self.transaction() as c:

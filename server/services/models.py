@@ -165,17 +165,20 @@ class ModelRegistry:
         """Write the artifact atomically under ``artifacts/``, then commit its row (and maybe activate it)."""
         path = self.artifacts_dir / f"{uuid.uuid4().hex}.json"
         artifact.save(path)
-        try:
-            model_id = self.storage.insert_model(name=artifact.name, kind=artifact.kind, card=artifact.card(),
-                                                 artifact_path=str(path), sha256=_sha256_file(path), origin=origin,
-                                                 activate=activate)
-        except BaseException:
-            path.unlink(missing_ok=True)
-            raise
+        sha256 = _sha256_file(path)
+        # Under the lock activate() and delete() take: the active flag committed here and the model in
+        # memory change together, with no other activation in between (which left them disagreeing).
         with self._lock:
+            try:
+                model_id = self.storage.insert_model(name=artifact.name, kind=artifact.kind, card=artifact.card(),
+                                                     artifact_path=str(path), sha256=sha256, origin=origin,
+                                                     activate=activate)
+            except BaseException:
+                path.unlink(missing_ok=True)
+                raise
             self._cache[model_id] = artifact
-        if activate:
-            self._swap(ActiveModel(model_id, artifact))
+            if activate:
+                self._swap(ActiveModel(model_id, artifact))
         return self.record(model_id)
 
     def register_file(self, path: str | Path, *, origin: str, activate: bool = False) -> ModelRecord:
@@ -208,9 +211,12 @@ class ModelRegistry:
         return self._active
 
     def activate(self, model_id: int) -> ActiveModel:
-        art = self.artifact(model_id)
+        # Serialised with delete() and register() by the registry lock; the row is checked in the same
+        # transaction that moves the flag, as the artifact cache may still hold a model deleted meanwhile.
         with self._lock:
-            self.storage.set_active_model(model_id)
+            art = self.artifact(model_id)
+            if not self.storage.set_active_model(model_id):
+                raise NotFound(f"model {model_id} does not exist")
             active = ActiveModel(model_id, art)
             self._swap(active)
         return active
@@ -239,12 +245,10 @@ class ModelRegistry:
         return self.record(model_id)
 
     def delete(self, model_id: int) -> None:
-        rec = self.record(model_id)
-        if rec.active:
-            raise Conflict(f"model {model_id} is the active model; activate another one before deleting it")
-        if not self.storage.delete_model(model_id):
-            raise Conflict(f"model {model_id} is the active model; activate another one before deleting it")
-        with self._lock:
+        with self._lock:  # not between an activation's check of the row and its swap
+            rec = self.record(model_id)
+            if rec.active or not self.storage.delete_model(model_id):
+                raise Conflict(f"model {model_id} is the active model; activate another one before deleting it")
             self._cache.pop(model_id, None)
         try:
             path = Path(rec.artifact_path)

@@ -1,0 +1,112 @@
+"""Durability: the active model in memory and in the database agree through races of activate, delete
+and register."""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from .conftest import TOKEN
+
+
+@pytest.fixture
+def services(tmp_path: Path, authors_artifact_path: Path) -> Iterator[Any]:
+    """The service in-process on a fresh data directory (no loop, no planning workers)."""
+    from server.services import build_services
+    from server.settings import Settings
+
+    svc = build_services(Settings(data_dir=tmp_path / "data", default_model_path=authors_artifact_path, token=TOKEN,
+                                  sim_enabled=False, plan_workers=0))
+    svc.start()
+    try:
+        yield svc
+    finally:
+        svc.close()
+
+
+def active_rows(services: Any) -> list[int]:
+    return [r.id for r in services.storage.list_models() if r.active]
+
+
+def in_thread_meanwhile(fn: Callable[[], Any], results: list[Any]) -> threading.Thread:
+    """Run ``fn`` in a thread and give it a second: enough to finish unless it waits for a lock."""
+
+    def run() -> None:
+        try:
+            results.append(fn())
+        except Exception as exc:
+            results.append(exc)
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    thread.join(1.0)
+    return thread
+
+
+def test_activate_racing_a_delete_leaves_one_active_model_that_exists(services: Any) -> None:
+    """An activation that has the artifact in hand while the model is deleted: before, the delete ran in
+    between and the activation's ``SET active = (id = ?)`` then cleared every flag (memory: the deleted
+    model, database: none). Now delete waits for the activation and is refused (the model is active)."""
+    from server.services.errors import Conflict, NotFound
+
+    reg = services.models
+    first = reg.active().id
+    copy = reg.register(reg.artifact(first), origin="test:copy").id
+    original = reg.artifact
+    deleted: list[Any] = []
+    threads: list[threading.Thread] = []
+
+    def artifact_then_delete(model_id: int):  # noqa: ANN202 - the delete lands inside the activation
+        art = original(model_id)
+        if not threads:
+            threads.append(in_thread_meanwhile(lambda: reg.delete(model_id), deleted))
+        return art
+
+    reg.artifact = artifact_then_delete
+    try:
+        reg.activate(copy)
+    finally:
+        reg.artifact = original
+    threads[0].join(10)
+    assert isinstance(deleted[0], Conflict), deleted  # activated first, so the delete is refused
+    assert reg.active().id == copy and active_rows(services) == [copy]
+
+    # a model deleted while its artifact is still cached: activating it is a 404 that changes nothing
+    reg.activate(first)
+    reg.artifact(copy)
+    assert services.storage.delete_model(copy)  # the row goes, the cache entry stays
+    with pytest.raises(NotFound, match=f"model {copy} does not exist"):
+        reg.activate(copy)
+    assert reg.active().id == first and active_rows(services) == [first]
+
+
+def test_register_with_activate_racing_an_activation_agrees_with_the_database(services: Any) -> None:
+    """An import with activate=true commits the new model's flag; before, the swap in memory came later
+    and outside the registry lock, so an activation of another model in between left the database
+    saying one model and memory (the plans, the loop) another."""
+    reg = services.models
+    first = reg.active().id
+    art = reg.artifact(first)
+    storage = services.storage
+    original = storage.insert_model
+    activated: list[Any] = []
+    threads: list[threading.Thread] = []
+
+    def insert_then_activate_other(**kw: Any) -> int:
+        model_id = original(**kw)
+        threads.append(in_thread_meanwhile(lambda: reg.activate(first), activated))
+        return model_id
+
+    storage.insert_model = insert_then_activate_other
+    try:
+        new = reg.register(art, origin="test:import", activate=True).id
+    finally:
+        storage.insert_model = original
+    threads[0].join(10)
+    assert not isinstance(activated[0], Exception), activated
+    assert new != first
+    assert active_rows(services) == [reg.active().id] == [first]  # the activation came last, in both
