@@ -273,7 +273,11 @@ class Storage:
     # --- models -----------------------------------------------------------------------------------
 
     def insert_model(self, *, name: str, kind: str, card: dict[str, Any], artifact_path: str, sha256: str,
-                     origin: str, activate: bool = False) -> int:
+                     origin: str, activate: bool = False,
+                     job_update: tuple[int, dict[str, Any]] | None = None) -> int:
+        """Insert a model row (flagged active if ``activate``). ``job_update``: ``(job_id, fields)`` of
+        the job that made it, written in the same transaction with ``model_id`` set, so a crash cannot
+        leave a registered model beside a job that reads unfinished."""
         with self.transaction() as c:
             cur = c.execute(
                 "INSERT INTO models (name, kind, card, artifact_path, sha256, origin, active, created_at)"
@@ -282,6 +286,9 @@ class Storage:
             model_id = int(cur.lastrowid or 0)
             if activate:
                 c.execute("UPDATE models SET active = (id = ?)", (model_id,))
+            if job_update is not None:
+                job_id, fields = job_update
+                self._set_job(c, job_id, {**fields, "model_id": model_id})
         return model_id
 
     def list_models(self) -> list[ModelRecord]:
@@ -345,6 +352,11 @@ class Storage:
         """Update job columns; dict/list values are stored as JSON."""
         if not fields:
             return
+        with self.transaction() as c:
+            self._set_job(c, job_id, fields)
+
+    @staticmethod
+    def _set_job(c: sqlite3.Connection, job_id: int, fields: dict[str, Any]) -> None:
         cols, args = [], []
         for key, value in fields.items():
             if key not in ("status", "progress", "info", "loss_curve", "model_id", "activated", "error",
@@ -352,8 +364,7 @@ class Storage:
                 raise KeyError(key)
             cols.append(f"{key} = ?")
             args.append(json.dumps(value) if isinstance(value, dict | list) else value)
-        with self.transaction() as c:
-            c.execute(f"UPDATE jobs SET {', '.join(cols)} WHERE id = ?", (*args, job_id))
+        c.execute(f"UPDATE jobs SET {', '.join(cols)} WHERE id = ?", (*args, job_id))
 
     def fail_unfinished_jobs(self, reason: str) -> int:
         """Mark queued/running jobs failed (used at start-up: their worker died with the old server)."""

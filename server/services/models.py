@@ -161,8 +161,10 @@ class ModelRegistry:
 
     # --- registering -------------------------------------------------------------------------------
 
-    def register(self, artifact: ModelArtifact, *, origin: str, activate: bool = False) -> ModelRecord:
-        """Write the artifact atomically under ``artifacts/``, then commit its row (and maybe activate it)."""
+    def register(self, artifact: ModelArtifact, *, origin: str, activate: bool = False,
+                 job_update: tuple[int, dict[str, Any]] | None = None) -> ModelRecord:
+        """Write the artifact atomically under ``artifacts/``, then commit its row (and maybe activate it;
+        ``job_update``: the job that made it, finished in the same transaction, see ``insert_model``)."""
         path = self.artifacts_dir / f"{uuid.uuid4().hex}.json"
         artifact.save(path)
         sha256 = _sha256_file(path)
@@ -172,7 +174,7 @@ class ModelRegistry:
             try:
                 model_id = self.storage.insert_model(name=artifact.name, kind=artifact.kind, card=artifact.card(),
                                                      artifact_path=str(path), sha256=sha256, origin=origin,
-                                                     activate=activate)
+                                                     activate=activate, job_update=job_update)
             except BaseException:
                 path.unlink(missing_ok=True)
                 raise

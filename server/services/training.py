@@ -343,10 +343,14 @@ class TrainingService:
                         + ("no active model" if incumbent_summary is None else
                            f"{incumbent_summary.get('hits')} hits, min "
                            f"{incumbent_summary.get('obstacle_distance_min', float('nan')):.3f}") + ")")
-        rec = self.registry.register(artifact, origin=f"job:{run.job_id}", activate=activate)
-        self.storage.update_job(run.job_id, status="succeeded", progress=1.0, model_id=rec.id, activated=activate,
-                                info={"stage": "done", "activation": decision, "unseen": unseen},
-                                loss_curve=run.loss, finished_at=time.time())
+        # The job's row is finished in the model's transaction: a kill -9 between two commits left a
+        # registered (and maybe active) model beside a job marked interrupted at the next start. Any
+        # error text a job kept from before (another service marking it interrupted) goes.
+        finished = {"status": "succeeded", "progress": 1.0, "activated": activate, "error": None,
+                    "info": {"stage": "done", "activation": decision, "unseen": unseen},
+                    "loss_curve": run.loss, "finished_at": time.time()}
+        self.registry.register(artifact, origin=f"job:{run.job_id}", activate=activate,
+                               job_update=(run.job_id, finished))
         self._notify(run.job_id)
 
     def _incumbent_summary(self, model_id: int) -> dict[str, Any]:

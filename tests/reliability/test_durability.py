@@ -4,13 +4,14 @@ and register."""
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
 
-from .conftest import TOKEN
+from .conftest import TOKEN, npz_bytes
 
 
 @pytest.fixture
@@ -110,3 +111,38 @@ def test_register_with_activate_racing_an_activation_agrees_with_the_database(se
     assert not isinstance(activated[0], Exception), activated
     assert new != first
     assert active_rows(services) == [reg.active().id] == [first]  # the activation came last, in both
+
+
+def test_a_finished_job_and_its_model_are_committed_together(services: Any, tiny_demos) -> None:  # noqa: ANN001
+    """The job's model row and its 'succeeded' row are one transaction: before, a kill -9 between the two
+    commits left the model registered (and, with activate 'always', active) while the next start read
+    the job as interrupted. Here the separate job write fails as the crash would have cut it off. A
+    succeeded job also drops an error text it was given while it ran (another service on the same data
+    marking it interrupted, before the data-dir lock)."""
+    from server.services import UploadedFile
+    from server.services.training import JobParams
+
+    baseline, demos = tiny_demos
+    services.demonstrations.upload([UploadedFile(f"d{k}.npz", npz_bytes(d)) for k, d in enumerate(baseline + demos)])
+    storage, training = services.storage, services.training
+    original = storage.update_job
+
+    def no_separate_success_write(job_id: int, **fields: Any) -> None:
+        if fields.get("status") == "succeeded":
+            raise RuntimeError("the process died here")
+        original(job_id, **fields)
+
+    storage.update_job = no_separate_success_write
+    try:
+        job = training.submit(JobParams(shapes=["sphere"], max_epochs=3, restarts=1, candidates=1,
+                                        closed_loop_rounds=0, activate="always"))
+        while training.get(job.id).status == "queued":
+            time.sleep(0.05)
+        original(job.id, error="interrupted: the server stopped while the job was queued or running")
+        final = training.wait(job.id, timeout=180)
+    finally:
+        storage.update_job = original
+    made = [r for r in storage.list_models() if r.origin == f"job:{job.id}"]
+    assert len(made) == 1
+    assert (final.status, final.model_id, final.activated, final.error) == ("succeeded", made[0].id, True, None), final
+    assert services.models.active().id == made[0].id and active_rows(services) == [made[0].id]
