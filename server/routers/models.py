@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Annotated
 
 from fastapi import APIRouter, File, Form, UploadFile, status
-from fastapi.responses import FileResponse
+from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
 
 from ..deps import MAX_SQL_INT, RequireToken, ResourceId, ServicesDep
@@ -36,10 +36,11 @@ def get_card(model_id: ResourceId, services: ServicesDep) -> ModelCard:
     return ModelCard(**public(rec).model_dump(), card=rec.card)
 
 
-@router.get("/{model_id}/artifact", summary="Download the model artifact (JSON)")
-def download(model_id: ResourceId, services: ServicesDep) -> FileResponse:
-    rec = services.models.record(model_id)
-    return FileResponse(rec.artifact_path, media_type="application/json", filename=f"model-{rec.id}.json")
+@router.get("/{model_id}/artifact", summary="Download the model artifact (JSON)",
+            responses={409: {"description": "the artifact file is missing or changed since it was registered"}})
+def download(model_id: ResourceId, services: ServicesDep) -> Response:
+    return Response(services.models.artifact_bytes(model_id), media_type="application/json",
+                    headers={"Content-Disposition": f'attachment; filename="model-{model_id}.json"'})
 
 
 @router.post("/{model_id}/activate", response_model=ModelPublic, dependencies=[RequireToken])

@@ -107,18 +107,27 @@ class ModelRegistry:
     # --- start-up ----------------------------------------------------------------------------------
 
     def sweep_orphans(self) -> list[str]:
-        """Remove what a crash can leave in ``artifacts/``: temporary files of an interrupted atomic
-        write, and artifact files whose database row was never committed (a ``kill -9`` between the
-        file and the row). Called at start-up, before anything registers; returns the removed names."""
+        """Remove the temporary files of an interrupted atomic write (``.<name>.<random>.tmp``, never
+        visible under a model's name) from ``artifacts/``; called at start-up, before anything registers.
+        Artifact files no model row references (a ``kill -9`` between the file and its row, a file copied
+        in by hand, or the artifacts of another database on this data directory) are kept and logged:
+        an orphan costs disk space only, a wrong delete costs a model. Returns the removed names."""
         referenced = {Path(r.artifact_path).name for r in self.storage.list_models()}
-        removed = []
-        for path in self.artifacts_dir.iterdir():
-            orphan = path.suffix == ".json" and path.name not in referenced
-            if path.is_file() and (path.name.endswith(".tmp") or orphan):
+        removed, kept = [], []
+        for path in sorted(self.artifacts_dir.iterdir()):
+            if not path.is_file():
+                continue
+            if path.name.startswith(".") and path.name.endswith(".tmp"):
                 path.unlink(missing_ok=True)
                 removed.append(path.name)
+            elif path.name not in referenced:
+                kept.append(path.name)
         if removed:
-            log.warning("removed %d leftover file(s) from %s: %s", len(removed), self.artifacts_dir, removed)
+            log.warning("removed %d unfinished temporary file(s) from %s: %s", len(removed), self.artifacts_dir,
+                        removed)
+        if kept:
+            log.warning("kept %d file(s) in %s that no model of database %s references: %s", len(kept),
+                        self.artifacts_dir, self.storage.path, kept)
         return removed
 
     # --- loading -----------------------------------------------------------------------------------
@@ -130,7 +139,7 @@ class ModelRegistry:
             return None
         try:
             active = ActiveModel(rec.id, self.artifact(rec.id))
-        except (ValueError, NotFound) as exc:
+        except (ValueError, NotFound, Conflict) as exc:
             log.error("active model %s cannot be loaded: %s", rec.id, exc)
             active = None
         self._swap(active)
@@ -141,11 +150,29 @@ class ModelRegistry:
         with self._lock:
             if model_id in self._cache:
                 return self._cache[model_id]
-        rec = self.record(model_id)
-        art = ModelArtifact.load(rec.artifact_path)
+        art = ModelArtifact.loads(self.artifact_bytes(model_id))
         with self._lock:
             self._cache[model_id] = art
         return art
+
+    def artifact_file(self, rec: ModelRecord) -> Path:
+        """Where a model's artifact file is. Rows store its name relative to ``artifacts/``; an older row's
+        absolute path is used while its file is there, else the same name in this ``artifacts/`` (a
+        moved or restored data directory)."""
+        path = Path(rec.artifact_path)
+        if path.is_absolute():
+            return path if path.is_file() else self.artifacts_dir / path.name
+        return self.artifacts_dir / path
+
+    def artifact_bytes(self, model_id: int) -> bytes:
+        """The artifact file of a registered model as stored; Conflict (409) naming it when it is gone."""
+        rec = self.record(model_id)
+        path = self.artifact_file(rec)
+        try:
+            return path.read_bytes()
+        except OSError as exc:
+            raise Conflict(f"model {model_id}: its artifact file {path.name} cannot be read from "
+                           f"{self.artifacts_dir} ({exc.strerror or exc})") from exc
 
     def record(self, model_id: int) -> ModelRecord:
         rec = self.storage.get_model(model_id)
@@ -173,7 +200,7 @@ class ModelRegistry:
         with self._lock:
             try:
                 model_id = self.storage.insert_model(name=artifact.name, kind=artifact.kind, card=artifact.card(),
-                                                     artifact_path=str(path), sha256=sha256, origin=origin,
+                                                     artifact_path=path.name, sha256=sha256, origin=origin,
                                                      activate=activate, job_update=job_update)
             except BaseException:
                 path.unlink(missing_ok=True)
@@ -253,14 +280,11 @@ class ModelRegistry:
                 raise Conflict(f"model {model_id} is the active model; activate another one before deleting it")
             self._cache.pop(model_id, None)
         try:
-            path = Path(rec.artifact_path)
+            path = self.artifact_file(rec)
             if path.parent.resolve() == self.artifacts_dir.resolve():
                 path.unlink(missing_ok=True)
         except OSError as exc:
             log.warning("could not remove artifact of model %s: %s", model_id, exc)
-
-    def artifact_path(self, model_id: int) -> Path:
-        return Path(self.record(model_id).artifact_path)
 
 
 def better_than(candidate: dict[str, Any] | None, incumbent: dict[str, Any] | None) -> bool:

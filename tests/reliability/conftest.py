@@ -75,18 +75,18 @@ def integrity(data_dir: Path) -> list[str]:
         actives = conn.execute("SELECT COUNT(*) FROM models WHERE active = 1").fetchone()[0]
     finally:
         conn.close()
-    referenced = set()
+    art_dir = data_dir / "artifacts"
     for model_id, path, sha in rows:
-        p = Path(path)
-        referenced.add(p.name)
+        p = Path(path)  # relative to artifacts/; an old absolute path still counts where its file is
+        p = art_dir / p.name if not p.is_absolute() or not p.is_file() else p
         if not p.is_file():
             problems.append(f"model {model_id}: artifact {p} missing")
         elif hashlib.sha256(p.read_bytes()).hexdigest() != sha:
             problems.append(f"model {model_id}: artifact checksum mismatch")
-    art_dir = data_dir / "artifacts"
+    # (files no row references are kept on purpose: a crash between a file and its row leaves one)
     for p in art_dir.iterdir() if art_dir.is_dir() else []:
-        if p.name not in referenced:
-            problems.append(f"unreferenced file in artifacts/: {p.name}")
+        if p.name.endswith(".tmp"):
+            problems.append(f"unfinished temporary file in artifacts/: {p.name}")
     if actives > 1:
         problems.append(f"{actives} active models")
     if unfinished:

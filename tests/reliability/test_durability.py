@@ -11,7 +11,7 @@ from typing import Any
 
 import pytest
 
-from .conftest import TOKEN, npz_bytes
+from .conftest import API, TOKEN, npz_bytes
 
 
 @pytest.fixture
@@ -146,3 +146,81 @@ def test_a_finished_job_and_its_model_are_committed_together(services: Any, tiny
     assert len(made) == 1
     assert (final.status, final.model_id, final.activated, final.error) == ("succeeded", made[0].id, True, None), final
     assert services.models.active().id == made[0].id and active_rows(services) == [made[0].id]
+
+
+def start_services(data_dir: Path, default_model: Path, **settings: Any) -> Any:
+    from server.services import build_services
+    from server.settings import Settings
+
+    svc = build_services(Settings(data_dir=data_dir, default_model_path=default_model, token=TOKEN, sim_enabled=False,
+                                  plan_workers=0, **settings))
+    svc.start()
+    return svc
+
+
+def test_a_start_on_another_database_keeps_the_artifacts_it_does_not_know(tmp_path: Path,
+                                                                          authors_artifact_path: Path) -> None:
+    """One start with RDMP_DATABASE_URL at another database on the same data directory deleted every
+    artifact of the real database (the sweep removed each *.json its own database did not reference).
+    Now only the service's own unfinished temporary files are removed; the rest is kept and logged."""
+    data = tmp_path / "data"
+    svc = start_services(data, authors_artifact_path)
+    svc.close()
+    artifacts = data / "artifacts"
+    (artifacts / "copied-by-hand.json").write_text("{}")
+    (artifacts / ".abc.json.x1y2.tmp").write_text('{"half": ')
+    before = sorted(p.name for p in artifacts.iterdir() if not p.name.endswith(".tmp"))
+    svc = start_services(data, authors_artifact_path, database_url=f"sqlite:///{tmp_path / 'scratch.sqlite3'}")
+    svc.close()
+    after = sorted(p.name for p in artifacts.iterdir())
+    assert set(before) <= set(after) and not [n for n in after if n.endswith(".tmp")], (before, after)
+    svc = start_services(data, authors_artifact_path)
+    try:
+        assert svc.models.active() is not None and svc.models.active().artifact.name == "authors-cyl-multi"
+    finally:
+        svc.close()
+
+
+def test_a_moved_data_directory_keeps_its_models(tmp_path: Path, authors_artifact_path: Path) -> None:
+    """Rows stored absolute artifact paths: after ``mv data moved`` no model could be loaded and
+    downloading one was a 500. New rows store the name relative to ``artifacts/``; an old absolute row
+    is read from the same name in the current ``artifacts/`` when its path is gone; a missing file is a
+    409 naming it."""
+    import shutil
+
+    old, new = tmp_path / "old", tmp_path / "moved"
+    svc = start_services(old, authors_artifact_path)
+    try:
+        first = svc.models.active().id
+        copy = svc.models.register(svc.models.artifact(first), origin="test:copy").id
+        assert not Path(svc.models.record(copy).artifact_path).is_absolute()
+        # a row as older versions wrote it: the absolute path of its file
+        absolute = str(old / "artifacts" / svc.models.record(first).artifact_path)
+        with svc.storage.transaction() as c:
+            c.execute("UPDATE models SET artifact_path = ? WHERE id = ?", (absolute, first))
+    finally:
+        svc.close()
+    shutil.move(old, new)
+    svc = start_services(new, authors_artifact_path)
+    try:
+        assert svc.models.active() is not None and svc.models.active().id == first
+        svc.models.activate(copy)
+        assert svc.models.artifact_bytes(first) == (new / "artifacts" / Path(absolute).name).read_bytes()
+        (new / "artifacts" / Path(absolute).name).unlink()
+        from server.services.errors import Conflict
+
+        with pytest.raises(Conflict, match=f"model {first}: its artifact file {Path(absolute).name} cannot be read"):
+            svc.models.artifact_bytes(first)
+    finally:
+        svc.close()
+
+
+def test_downloading_a_missing_artifact_is_a_409_with_a_message(server_factory, authors_artifact_path) -> None:  # noqa: ANN001
+    srv = server_factory(default_model=authors_artifact_path, sim_enabled=False, plan_workers=0)
+    with srv.client() as c:
+        model_id = c.get(f"{API}/models").json()["active_id"]
+        assert c.get(f"{API}/models/{model_id}/artifact").status_code == 200
+        for path in (srv.data_dir / "artifacts").glob("*.json"):
+            path.unlink()
+        r = c.get(f"{API}/models/{model_id}/artifact")
+        assert r.status_code == 409 and "artifact file" in r.json()["detail"], r.text

@@ -4,6 +4,7 @@ every model row has its artifact (and only those files exist), and nothing half-
 
 from __future__ import annotations
 
+import hashlib
 import os
 import signal
 import sqlite3
@@ -98,7 +99,7 @@ def test_kill9_of_the_service_mid_upload_and_mid_training(tmp_path: Path, author
         time.sleep(0.1)
     assert not [p for p in children if alive(p)], "orphaned worker processes"
 
-    # leftovers of a crash between an artifact's file and its row (what kill -9 can leave)
+    # what kill -9 can leave: a half-written temporary file, an artifact file whose row never came
     (data / "artifacts" / ".0123.json.abc.tmp").write_text('{"half": ')
     (data / "artifacts" / "deadbeef.json").write_text("{}")
     problems = integrity(data)
@@ -106,9 +107,12 @@ def test_kill9_of_the_service_mid_upload_and_mid_training(tmp_path: Path, author
 
     svc = ServiceProcess(data, authors_artifact_path)
     try:
-        assert integrity(data) == []  # swept, the job marked failed, integrity ok
+        assert integrity(data) == []  # the temporary file swept, the job marked failed, integrity ok
         after = data_state(data)
-        assert after.counts == before.counts and after.artifacts == before.artifacts
+        # the unreferenced artifact is kept (and logged): it might be another database's model
+        assert after.counts == before.counts
+        assert after.artifacts == {**before.artifacts, "deadbeef.json": hashlib.sha256(b"{}").hexdigest()}
+        assert "deadbeef.json" in svc.log() and "kept 1 file(s)" in svc.log()
         with svc.client(headers=svc.auth) as c:
             dead = c.get(f"{API}/jobs/{job['id']}").json()
             assert dead["status"] == "failed" and "interrupted" in dead["error"], dead
