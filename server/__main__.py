@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import fcntl
 import os
 import sys
 from pathlib import Path
@@ -26,6 +27,27 @@ def data_dir_problem(path: Path) -> str | None:
     return None
 
 
+LOCK_FILE = "service.lock"
+
+
+def hold_data_dir(path: Path) -> str | None:
+    """Take the data directory for this process, or say which service has it. An exclusive
+    ``fcntl.flock`` on ``<data_dir>/service.lock``, held (the descriptor left open) until the process
+    ends, however it ends: the OS releases it after a ``kill -9`` too, so no stale lock is left. A
+    second service on the same data would mark the first one's running job interrupted at its start
+    and then write the same database."""
+    fd = os.open(path / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+        os.close(fd)
+        return f"data dir {str(path)!r} is in use by another service (pid {holder})"
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m server", description=__doc__)
     parser.add_argument("--host", help="bind address (default RDMP_HOST or 127.0.0.1)")
@@ -43,7 +65,7 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"refusing to start: {exc}", file=sys.stderr)
         return 2
-    problem = data_dir_problem(settings.data_dir)
+    problem = data_dir_problem(settings.data_dir) or hold_data_dir(settings.data_dir)
     if problem is not None:
         print(f"refusing to start: {problem}", file=sys.stderr)
         return 2

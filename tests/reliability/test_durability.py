@@ -3,6 +3,7 @@ and register."""
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -11,7 +12,7 @@ from typing import Any
 
 import pytest
 
-from .conftest import API, TOKEN, npz_bytes
+from .conftest import API, TOKEN, ServiceProcess, npz_bytes
 
 
 @pytest.fixture
@@ -224,3 +225,28 @@ def test_downloading_a_missing_artifact_is_a_409_with_a_message(server_factory, 
             path.unlink()
         r = c.get(f"{API}/models/{model_id}/artifact")
         assert r.status_code == 409 and "artifact file" in r.json()["detail"], r.text
+
+
+def test_a_second_service_on_the_same_data_directory_is_refused(tmp_path: Path, authors_artifact_path: Path) -> None:
+    """Nothing stopped a second ``python -m server`` on the same data: at its start it marked the first
+    one's running job failed, then both wrote the database. Now the data directory's lock refuses it
+    (exit code 2, naming the holder); the OS drops the lock with its holder, kill -9 included."""
+    import subprocess
+    import sys
+
+    data = tmp_path / "data"
+    first = ServiceProcess(data, authors_artifact_path)
+    root = Path(__file__).resolve().parents[2]
+    try:
+        r = subprocess.run([sys.executable, "-m", "server", "--port", "0", "--data-dir", str(data)], cwd=root,
+                           env={**os.environ, "PYTHONPATH": str(root), "RDMP_TOKEN": TOKEN}, capture_output=True,
+                           text=True, timeout=60)
+        assert r.returncode == 2, r.stderr
+        assert f"refusing to start: data dir {str(data)!r} is in use by another service (pid {first.proc.pid})" \
+            in r.stderr, r.stderr
+        assert "Traceback" not in r.stderr
+        first.kill9()
+    finally:
+        first.stop()
+    second = ServiceProcess(data, authors_artifact_path)  # starts: the lock went with the killed process
+    second.stop()
