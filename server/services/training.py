@@ -35,6 +35,7 @@ ACTIVATE_POLICIES = ("never", "always", "if_better")
 PRIMITIVE_SOURCES = ("auto", "fit", "active")
 CANCEL_GRACE_S = 5.0
 MAX_LOSS_CURVE = 5000
+INTERRUPTED = "interrupted: the server stopped while the job was queued or running"
 
 
 @dataclass
@@ -103,7 +104,7 @@ class TrainingService:
     # --- life cycle --------------------------------------------------------------------------------
 
     def start(self) -> None:
-        n = self.storage.fail_unfinished_jobs("interrupted: the server stopped while the job was queued or running")
+        n = self.storage.fail_unfinished_jobs(INTERRUPTED)
         if n:
             log.warning("marked %d unfinished training job(s) failed after a restart", n)
         self._dispatcher = threading.Thread(target=self._dispatch_loop, name="rdmp-training-dispatch", daemon=True)
@@ -266,17 +267,18 @@ class TrainingService:
                             time.monotonic() - run.cancel_requested_at > CANCEL_GRACE_S:
                         run.process.terminate()
                         run.process.join(2.0)
-                        self._finish(run.job_id, "cancelled", error="cancelled (worker terminated)")
+                        self._stopped(run, "cancelled (worker terminated)")
                         final = True
                     elif not run.process.is_alive():
                         # the worker may have put its last message just before exiting
                         try:
                             msg = run.queue.get(timeout=0.5)
                         except queue_mod.Empty:
-                            code = run.process.exitcode
-                            status = "cancelled" if run.cancel.is_set() else "failed"
-                            self._finish(run.job_id, status, error=f"training worker exited with code {code} "
-                                                                   "before finishing")
+                            message = f"training worker exited with code {run.process.exitcode} before finishing"
+                            if run.cancel.is_set():
+                                self._stopped(run, message)
+                            else:
+                                self._finish(run.job_id, "failed", error=message)
                             final = True
                             continue
                     else:
@@ -318,7 +320,7 @@ class TrainingService:
             self._complete(run, msg[1], msg[2])
             return True
         if kind == "cancelled":
-            self._finish(run.job_id, "cancelled", error=str(msg[1]))
+            self._stopped(run, str(msg[1]))
             return True
         if kind == "error":
             log.warning("training job %s failed: %s", run.job_id, msg[1])
@@ -363,6 +365,14 @@ class TrainingService:
         if unseen_summary(self.registry.record(model_id).card) != summary:
             self.registry.update_metrics(model_id, {"unseen": summary})
         return summary
+
+    def _stopped(self, run: _Running, message: str) -> None:
+        """A worker that stopped on its cancel event: cancelled if a user asked, else it was the
+        server's shutdown (close()), which interrupts a job as a kill -9 would and is reported so."""
+        if run.cancel_requested_at is None and self._closed:
+            self._finish(run.job_id, "failed", error=INTERRUPTED)
+        else:
+            self._finish(run.job_id, "cancelled", error=message)
 
     def _finish(self, job_id: int, status: str, *, error: str | None = None) -> None:
         self.storage.update_job(job_id, status=status, error=error, finished_at=time.time())

@@ -12,7 +12,7 @@ from typing import Any
 
 import pytest
 
-from .conftest import API, TOKEN, ServiceProcess, npz_bytes
+from .conftest import API, TOKEN, ServiceProcess, npz_bytes, upload_files
 
 
 @pytest.fixture
@@ -250,3 +250,24 @@ def test_a_second_service_on_the_same_data_directory_is_refused(tmp_path: Path, 
         first.stop()
     second = ServiceProcess(data, authors_artifact_path)  # starts: the lock went with the killed process
     second.stop()
+
+
+def test_a_clean_stop_during_training_reports_the_job_interrupted_not_cancelled(server_factory, authors_artifact_path,
+                                                                               tiny_demos) -> None:  # noqa: ANN001
+    """SIGTERM (a clean shutdown) during training marked the job 'cancelled' ('training cancelled before
+    restart 0'), as if a user had cancelled it; now it is failed as interrupted, as after a kill -9."""
+    srv = server_factory(default_model=authors_artifact_path, sim_enabled=False, plan_workers=0)
+    baseline, demos = tiny_demos
+    with srv.client(headers=srv.auth) as c:
+        assert c.post(f"{API}/demonstrations", files=upload_files(baseline + demos)).status_code == 201
+        job = c.post(f"{API}/jobs", json={"shapes": ["sphere"], "max_epochs": 5000, "restarts": 5}).json()
+        deadline = time.monotonic() + 60
+        while c.get(f"{API}/jobs/{job['id']}").json()["info"].get("stage") != "training":
+            assert time.monotonic() < deadline, "the job never started training"
+            time.sleep(0.05)
+    srv.stop()  # the lifespan's shutdown, as SIGTERM/SIGINT give
+    again = server_factory(data_dir=srv.data_dir, default_model=authors_artifact_path, sim_enabled=False,
+                           plan_workers=0)
+    with again.client() as c:
+        stopped = c.get(f"{API}/jobs/{job['id']}").json()
+    assert stopped["status"] == "failed" and stopped["error"].startswith("interrupted: the server stopped"), stopped
