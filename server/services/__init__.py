@@ -47,7 +47,9 @@ class Services:
         """Register the shipped default model on first start, load the active model, start background work."""
         self.models.sweep_orphans()  # leftovers of a crash: never visible, never mistaken for models
         self._register_default_model()
-        self.models.load_active_from_db()
+        problem = self.models.load_active_from_db()
+        if problem is not None:
+            self.startup_notes.append(problem)
         self.training.start()
         if self.simulation is not None:
             if self.settings.switch_interval_s is not None:

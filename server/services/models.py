@@ -23,7 +23,7 @@ from reactive_dmp.artifacts import ModelArtifact
 from reactive_dmp.coupling import NeuralCoupling, authors_network_from_texts, is_authors_network_file
 
 from ..storage import ModelRecord, Storage
-from .errors import Conflict, NotFound, PayloadTooLarge
+from .errors import Conflict, NotFound, PayloadTooLarge, ServiceError
 
 log = logging.getLogger(__name__)
 
@@ -132,18 +132,18 @@ class ModelRegistry:
 
     # --- loading -----------------------------------------------------------------------------------
 
-    def load_active_from_db(self) -> ActiveModel | None:
+    def load_active_from_db(self) -> str | None:
+        """Load the model the database flags active; returns why it could not be (for /healthz), else None."""
         rec = self.storage.active_model()
-        if rec is None:
-            self._swap(None)
-            return None
         try:
-            active = ActiveModel(rec.id, self.artifact(rec.id))
-        except (ValueError, NotFound, Conflict) as exc:
-            log.error("active model %s cannot be loaded: %s", rec.id, exc)
-            active = None
-        self._swap(active)
-        return active
+            self._swap(None if rec is None else ActiveModel(rec.id, self.artifact(rec.id)))
+        except (ValueError, ServiceError) as exc:
+            assert rec is not None
+            problem = f"active model {rec.id} ({rec.name}) could not be loaded: {exc}"
+            log.error("%s", problem)
+            self._swap(None)
+            return problem
+        return None
 
     def artifact(self, model_id: int) -> ModelArtifact:
         """The loaded artifact of a registered model (cached; artifacts are immutable once registered)."""
@@ -165,14 +165,21 @@ class ModelRegistry:
         return self.artifacts_dir / path
 
     def artifact_bytes(self, model_id: int) -> bytes:
-        """The artifact file of a registered model as stored; Conflict (409) naming it when it is gone."""
+        """The artifact file of a registered model, checked against its registered sha256: Conflict (409)
+        naming it when it cannot be read, ValueError (422) when its contents changed."""
         rec = self.record(model_id)
         path = self.artifact_file(rec)
         try:
-            return path.read_bytes()
+            data = path.read_bytes()
         except OSError as exc:
             raise Conflict(f"model {model_id}: its artifact file {path.name} cannot be read from "
                            f"{self.artifacts_dir} ({exc.strerror or exc})") from exc
+        # a file replaced or damaged on disk must not be used (or served) under the registered model's name
+        sha256 = hashlib.sha256(data).hexdigest()
+        if sha256 != rec.sha256:
+            raise ValueError(f"model {model_id}: its artifact file {path.name} has changed since it was registered "
+                             f"(sha256 {sha256[:12]}..., registered {rec.sha256[:12]}...); refusing to load it")
+        return data
 
     def record(self, model_id: int) -> ModelRecord:
         rec = self.storage.get_model(model_id)

@@ -1,9 +1,14 @@
 """Durability: the active model in memory and in the database agree through races of activate, delete
-and register."""
+and register; a finished job and its model commit together; the start-up sweep deletes only the
+service's own temporary files; a moved data directory keeps its models; one service per data
+directory; a clean stop reports a running job interrupted; changed or damaged artifacts are refused
+and said so; a damaged database or a blank token at start."""
 
 from __future__ import annotations
 
+import json
 import os
+import sqlite3
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -13,6 +18,8 @@ from typing import Any
 import pytest
 
 from .conftest import API, TOKEN, ServiceProcess, npz_bytes, upload_files
+
+S, G = [-0.725, 2.0015, 0.9435], [-0.0622, 2.0383, 0.9402]
 
 
 @pytest.fixture
@@ -271,3 +278,60 @@ def test_a_clean_stop_during_training_reports_the_job_interrupted_not_cancelled(
     with again.client() as c:
         stopped = c.get(f"{API}/jobs/{job['id']}").json()
     assert stopped["status"] == "failed" and stopped["error"].startswith("interrupted: the server stopped"), stopped
+
+
+def _two_models_then(server_factory, authors_artifact_path, damage: Callable[[Path], None]) -> Any:  # noqa: ANN001
+    """A data directory with model 1 (active) and an inactive copy, model 2; ``damage(file of model 1)``
+    while stopped; returns the service started again on it."""
+    first = server_factory(default_model=authors_artifact_path, sim_enabled=False, plan_workers=0)
+    with first.client(headers=first.auth) as c:
+        art = c.get(f"{API}/models/1/artifact").content
+        r = c.post(f"{API}/models/import", files=[("files", ("m.json", art, "application/json"))])
+        assert r.status_code == 201 and r.json()["id"] == 2, r.text
+    first.stop()
+    conn = sqlite3.connect(first.data_dir / "rdmp.sqlite3")
+    try:
+        (name,) = conn.execute("SELECT artifact_path FROM models WHERE id = 1").fetchone()
+    finally:
+        conn.close()
+    damage(first.data_dir / "artifacts" / name)
+    return server_factory(data_dir=first.data_dir, default_model=authors_artifact_path, sim_enabled=False,
+                          plan_workers=0)
+
+
+def test_a_changed_artifact_is_refused_by_its_sha256(server_factory, authors_artifact_path) -> None:  # noqa: ANN001
+    """The stored sha256 was never checked: a replaced artifact file was used under the old model's name.
+    Now loading checks it: at start the model is not loaded (/healthz says why), activating or planning
+    with it is a 422 naming the change, downloading it too; the other models work."""
+    def replace_by_another_model(path: Path) -> None:
+        art = json.loads(path.read_text())
+        path.write_text(json.dumps({**art, "name": "SOMETHING-ELSE"}))
+
+    srv = _two_models_then(server_factory, authors_artifact_path, replace_by_another_model)
+    with srv.client(headers=srv.auth) as c:
+        health = c.get("/healthz")
+        assert health.status_code == 503 and health.json()["model"] is None
+        assert any("active model 1" in n and "has changed since it was registered" in n
+                   for n in health.json()["notes"]), health.json()
+        for r in (c.post(f"{API}/models/1/activate"), c.get(f"{API}/models/1/artifact"),
+                  c.post(f"{API}/plan", json={"start": S, "goal": G, "model_id": 1})):
+            assert r.status_code == 422 and "has changed since it was registered" in r.json()["detail"], r.text
+        assert c.post(f"{API}/models/2/activate").status_code == 200
+        assert c.get("/healthz").json()["model"]["id"] == 2
+
+
+def test_an_unloadable_active_model_is_named_in_healthz_and_not_listed_active(server_factory,
+                                                                             authors_artifact_path) -> None:  # noqa: ANN001
+    """A truncated artifact of the active model at start was reported only in the log: /healthz notes
+    were empty and GET /models said active_id None while the row said active."""
+    def truncate(path: Path) -> None:
+        raw = path.read_bytes()
+        path.write_bytes(raw[: len(raw) // 2])
+
+    srv = _two_models_then(server_factory, authors_artifact_path, truncate)
+    with srv.client() as c:
+        notes = c.get("/healthz").json()["notes"]
+        assert any(n.startswith("active model 1 (authors-cyl-multi) could not be loaded") for n in notes), notes
+        listing = c.get(f"{API}/models").json()
+        assert listing["active_id"] is None and [m["active"] for m in listing["items"]] == [False, False]
+        assert c.get(f"{API}/models/1").json()["active"] is False
