@@ -12,6 +12,7 @@ import uvicorn
 
 from .app import create_app
 from .settings import Settings
+from .storage import database_problem
 
 
 def data_dir_problem(path: Path) -> str | None:
@@ -65,7 +66,8 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"refusing to start: {exc}", file=sys.stderr)
         return 2
-    problem = data_dir_problem(settings.data_dir) or hold_data_dir(settings.data_dir)
+    problem = (data_dir_problem(settings.data_dir) or hold_data_dir(settings.data_dir)
+               or database_problem(settings.database_path))
     if problem is not None:
         print(f"refusing to start: {problem}", file=sys.stderr)
         return 2

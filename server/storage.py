@@ -150,6 +150,23 @@ def _job(row: sqlite3.Row) -> JobRecord:
                      created_at=row["created_at"], started_at=row["started_at"], finished_at=row["finished_at"])
 
 
+def database_problem(path: Path) -> str | None:
+    """Why ``path`` cannot be opened as the service's database (not SQLite, damaged), or None (also when
+    there is no file yet). ``PRAGMA quick_check`` reads every page: a truncated file is found here, at
+    start, and not by the first request that reaches a missing page."""
+    if not path.exists():
+        return None
+    try:
+        conn = sqlite3.connect(path, timeout=30)
+        try:
+            result = str(conn.execute("PRAGMA quick_check").fetchone()[0])
+        finally:
+            conn.close()
+    except sqlite3.Error as exc:
+        result = str(exc)
+    return None if result == "ok" else f"database {path} is not a usable SQLite database ({result})"
+
+
 class Storage:
     """Thread-safe access to the service's SQLite database."""
 

@@ -9,6 +9,8 @@ from __future__ import annotations
 import json
 import os
 import sqlite3
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -238,16 +240,10 @@ def test_a_second_service_on_the_same_data_directory_is_refused(tmp_path: Path, 
     """Nothing stopped a second ``python -m server`` on the same data: at its start it marked the first
     one's running job failed, then both wrote the database. Now the data directory's lock refuses it
     (exit code 2, naming the holder); the OS drops the lock with its holder, kill -9 included."""
-    import subprocess
-    import sys
-
     data = tmp_path / "data"
     first = ServiceProcess(data, authors_artifact_path)
-    root = Path(__file__).resolve().parents[2]
     try:
-        r = subprocess.run([sys.executable, "-m", "server", "--port", "0", "--data-dir", str(data)], cwd=root,
-                           env={**os.environ, "PYTHONPATH": str(root), "RDMP_TOKEN": TOKEN}, capture_output=True,
-                           text=True, timeout=60)
+        r = refusal(data)
         assert r.returncode == 2, r.stderr
         assert f"refusing to start: data dir {str(data)!r} is in use by another service (pid {first.proc.pid})" \
             in r.stderr, r.stderr
@@ -335,3 +331,29 @@ def test_an_unloadable_active_model_is_named_in_healthz_and_not_listed_active(se
         listing = c.get(f"{API}/models").json()
         assert listing["active_id"] is None and [m["active"] for m in listing["items"]] == [False, False]
         assert c.get(f"{API}/models/1").json()["active"] is False
+
+
+def refusal(data: Path, **env: str) -> subprocess.CompletedProcess:
+    """``python -m server`` on ``data``, expected to refuse to start (a server that starts times out)."""
+    root = Path(__file__).resolve().parents[2]
+    return subprocess.run([sys.executable, "-m", "server", "--port", "0", "--data-dir", str(data)], cwd=root,
+                          env={**os.environ, "PYTHONPATH": str(root), "RDMP_TOKEN": TOKEN, **env},
+                          capture_output=True, text=True, timeout=60)
+
+
+def test_a_damaged_database_file_is_refused_at_start(tmp_path: Path, authors_artifact_path: Path) -> None:
+    """A garbage or truncated database file gave a raw lifespan traceback after 'API on http://...'."""
+    garbage = tmp_path / "garbage"
+    garbage.mkdir()
+    (garbage / "rdmp.sqlite3").write_bytes(b"this is not a database" * 100)
+    truncated = tmp_path / "truncated"
+    svc = start_services(truncated, authors_artifact_path)
+    svc.close()
+    db = truncated / "rdmp.sqlite3"
+    raw = db.read_bytes()
+    db.write_bytes(raw[: len(raw) // 2])
+    for data in (garbage, truncated):
+        r = refusal(data)
+        assert r.returncode == 2, (data, r.stdout, r.stderr)
+        assert f"refusing to start: database {data / 'rdmp.sqlite3'} is not a usable SQLite database (" in r.stderr
+        assert "Traceback" not in r.stderr and "API on" not in r.stdout
