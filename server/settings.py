@@ -1,9 +1,10 @@
 """Service settings: one ``Settings`` object read from ``RDMP_*`` environment variables.
 
 Unsafe defaults are refused outside development: in ``production`` an explicit token is required
-(``RDMP_TOKEN``), which also rules out a ``0.0.0.0`` bind without a token. In development a missing
-token is generated at first start, stored in ``<data_dir>/token`` with 0600 permissions and printed
-once to stdout (never logged afterwards).
+(``RDMP_TOKEN``), which also rules out a ``0.0.0.0`` bind without a token. An empty or blank
+``RDMP_TOKEN`` counts as not set. In development a missing token is generated at first start,
+stored in ``<data_dir>/token`` with 0600 permissions and printed once to stdout (never logged
+afterwards).
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import sys
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, SecretStr, model_validator
+from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
@@ -60,6 +61,17 @@ class Settings(BaseSettings):
         description="wait this long before running a batch; 0 = run at once (requests arriving while a "
                     "batch runs still join the next one)")
     training_max_epochs: int | None = Field(default=None, gt=0, description="cap on a job's epochs, None = library")
+
+    @field_validator("token", mode="before")
+    @classmethod
+    def _blank_token_is_unset(cls, value: object) -> object:
+        # RDMP_TOKEN= (empty or blank, as an unfilled template leaves it) would be a token no request can
+        # send: every write refused. It means "not set": the token file is used, or one is generated.
+        if isinstance(value, str) and not value.strip():
+            return None
+        if isinstance(value, SecretStr) and not value.get_secret_value().strip():
+            return None
+        return value
 
     @model_validator(mode="after")
     def _refuse_unsafe(self) -> Settings:

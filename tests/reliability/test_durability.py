@@ -357,3 +357,17 @@ def test_a_damaged_database_file_is_refused_at_start(tmp_path: Path, authors_art
         assert r.returncode == 2, (data, r.stdout, r.stderr)
         assert f"refusing to start: database {data / 'rdmp.sqlite3'} is not a usable SQLite database (" in r.stderr
         assert "Traceback" not in r.stderr and "API on" not in r.stdout
+
+
+@pytest.mark.parametrize("blank", ["", "   "])
+def test_a_blank_token_counts_as_not_set(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, blank: str) -> None:
+    """RDMP_TOKEN='' (or blank) started a service no write could ever reach; now the token file is
+    used (or generated), and production still refuses to start without a real token."""
+    from server.settings import Settings
+
+    (tmp_path / "token").write_text("from-the-file-0123456789\n")
+    monkeypatch.setenv("RDMP_TOKEN", blank)
+    assert Settings(data_dir=tmp_path).token is None
+    assert Settings(data_dir=tmp_path).resolve_token() == "from-the-file-0123456789"
+    with pytest.raises(ValueError, match="RDMP_TOKEN must be set explicitly"):
+        Settings(data_dir=tmp_path, environment="production")
