@@ -135,15 +135,15 @@ class ModelRegistry:
     def load_active_from_db(self) -> str | None:
         """Load the model the database flags active; returns why it could not be (for /healthz), else None."""
         rec = self.storage.active_model()
-        try:
-            self._swap(None if rec is None else ActiveModel(rec.id, self.artifact(rec.id)))
-        except (ValueError, ServiceError) as exc:
-            assert rec is not None
-            problem = f"active model {rec.id} ({rec.name}) could not be loaded: {exc}"
-            log.error("%s", problem)
-            self._swap(None)
-            return problem
-        return None
+        active, problem = None, None
+        if rec is not None:
+            try:
+                active = ActiveModel(rec.id, self.artifact(rec.id))
+            except (ValueError, ServiceError) as exc:
+                problem = f"active model {rec.id} ({rec.name}) could not be loaded: {exc}"
+                log.error("%s", problem)
+        self._swap(active)
+        return problem
 
     def artifact(self, model_id: int) -> ModelArtifact:
         """The loaded artifact of a registered model (cached; artifacts are immutable once registered)."""

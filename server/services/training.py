@@ -267,7 +267,7 @@ class TrainingService:
                             time.monotonic() - run.cancel_requested_at > CANCEL_GRACE_S:
                         run.process.terminate()
                         run.process.join(2.0)
-                        self._stopped(run, "cancelled (worker terminated)")
+                        self._finish(run.job_id, "cancelled", error="cancelled (worker terminated)")
                         final = True
                     elif not run.process.is_alive():
                         # the worker may have put its last message just before exiting
