@@ -4,7 +4,7 @@ One connection, opened with ``check_same_thread=False`` and guarded by a lock, i
 training worker process can read while the server writes. Demonstrations are stored as NPZ blobs
 (with their sha256) in the database itself, so a batch upload is one transaction: all or nothing.
 Model artifacts live on disk under ``<data_dir>/artifacts`` (written atomically by the caller); a
-model row is committed only after its file exists.
+model row, which names its file relative to that folder, is committed only after the file exists.
 """
 
 from __future__ import annotations
