@@ -4,7 +4,7 @@ One connection, opened with ``check_same_thread=False`` and guarded by a lock, i
 training worker process can read while the server writes. Demonstrations are stored as NPZ blobs
 (with their sha256) in the database itself, so a batch upload is one transaction: all or nothing.
 Model artifacts live on disk under ``<data_dir>/artifacts`` (written atomically by the caller); a
-model row is committed only after its file exists.
+model row, which names its file relative to that folder, is committed only after the file exists.
 """
 
 from __future__ import annotations
@@ -150,6 +150,23 @@ def _job(row: sqlite3.Row) -> JobRecord:
                      created_at=row["created_at"], started_at=row["started_at"], finished_at=row["finished_at"])
 
 
+def database_problem(path: Path) -> str | None:
+    """Why ``path`` cannot be opened as the service's database (not SQLite, damaged), or None (also when
+    there is no file yet). ``PRAGMA quick_check`` reads every page: a truncated file is found here, at
+    start, and not by the first request that reaches a missing page."""
+    if not path.exists():
+        return None
+    try:
+        conn = sqlite3.connect(path, timeout=30)
+        try:
+            result = str(conn.execute("PRAGMA quick_check").fetchone()[0])
+        finally:
+            conn.close()
+    except sqlite3.Error as exc:
+        result = str(exc)
+    return None if result == "ok" else f"database {path} is not a usable SQLite database ({result})"
+
+
 class Storage:
     """Thread-safe access to the service's SQLite database."""
 
@@ -273,7 +290,11 @@ class Storage:
     # --- models -----------------------------------------------------------------------------------
 
     def insert_model(self, *, name: str, kind: str, card: dict[str, Any], artifact_path: str, sha256: str,
-                     origin: str, activate: bool = False) -> int:
+                     origin: str, activate: bool = False,
+                     job_update: tuple[int, dict[str, Any]] | None = None) -> int:
+        """Insert a model row (flagged active if ``activate``). ``job_update``: ``(job_id, fields)`` of
+        the job that made it, written in the same transaction with ``model_id`` set, so a crash cannot
+        leave a registered model beside a job that reads unfinished."""
         with self.transaction() as c:
             cur = c.execute(
                 "INSERT INTO models (name, kind, card, artifact_path, sha256, origin, active, created_at)"
@@ -282,6 +303,9 @@ class Storage:
             model_id = int(cur.lastrowid or 0)
             if activate:
                 c.execute("UPDATE models SET active = (id = ?)", (model_id,))
+            if job_update is not None:
+                job_id, fields = job_update
+                self._set_job(c, job_id, {**fields, "model_id": model_id})
         return model_id
 
     def list_models(self) -> list[ModelRecord]:
@@ -295,9 +319,14 @@ class Storage:
         rows = self._query("SELECT * FROM models WHERE active = 1 ORDER BY id DESC LIMIT 1")
         return _model(rows[0]) if rows else None
 
-    def set_active_model(self, model_id: int) -> None:
+    def set_active_model(self, model_id: int) -> bool:
+        """Flag ``model_id`` as the one active model; False (and nothing changed) if it has no row: an
+        unconditional ``SET active = (id = ?)`` for a deleted id clears every flag."""
         with self.transaction() as c:
+            if c.execute("SELECT 1 FROM models WHERE id = ?", (model_id,)).fetchone() is None:
+                return False
             c.execute("UPDATE models SET active = (id = ?)", (model_id,))
+            return True
 
     def update_model_card(self, model_id: int, card: dict[str, Any]) -> None:
         with self.transaction() as c:
@@ -340,6 +369,11 @@ class Storage:
         """Update job columns; dict/list values are stored as JSON."""
         if not fields:
             return
+        with self.transaction() as c:
+            self._set_job(c, job_id, fields)
+
+    @staticmethod
+    def _set_job(c: sqlite3.Connection, job_id: int, fields: dict[str, Any]) -> None:
         cols, args = [], []
         for key, value in fields.items():
             if key not in ("status", "progress", "info", "loss_curve", "model_id", "activated", "error",
@@ -347,8 +381,7 @@ class Storage:
                 raise KeyError(key)
             cols.append(f"{key} = ?")
             args.append(json.dumps(value) if isinstance(value, dict | list) else value)
-        with self.transaction() as c:
-            c.execute(f"UPDATE jobs SET {', '.join(cols)} WHERE id = ?", (*args, job_id))
+        c.execute(f"UPDATE jobs SET {', '.join(cols)} WHERE id = ?", (*args, job_id))
 
     def fail_unfinished_jobs(self, reason: str) -> int:
         """Mark queued/running jobs failed (used at start-up: their worker died with the old server)."""

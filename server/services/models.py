@@ -23,7 +23,7 @@ from reactive_dmp.artifacts import ModelArtifact
 from reactive_dmp.coupling import NeuralCoupling, authors_network_from_texts, is_authors_network_file
 
 from ..storage import ModelRecord, Storage
-from .errors import Conflict, NotFound, PayloadTooLarge
+from .errors import Conflict, NotFound, PayloadTooLarge, ServiceError
 
 log = logging.getLogger(__name__)
 
@@ -107,45 +107,79 @@ class ModelRegistry:
     # --- start-up ----------------------------------------------------------------------------------
 
     def sweep_orphans(self) -> list[str]:
-        """Remove what a crash can leave in ``artifacts/``: temporary files of an interrupted atomic
-        write, and artifact files whose database row was never committed (a ``kill -9`` between the
-        file and the row). Called at start-up, before anything registers; returns the removed names."""
+        """Remove the temporary files of an interrupted atomic write (``.<name>.<random>.tmp``, never
+        visible under a model's name) from ``artifacts/``; called at start-up, before anything registers.
+        Artifact files no model row references (a ``kill -9`` between the file and its row, a file copied
+        in by hand, or the artifacts of another database on this data directory) are kept and logged:
+        an orphan costs disk space only, a wrong delete costs a model. Returns the removed names."""
         referenced = {Path(r.artifact_path).name for r in self.storage.list_models()}
-        removed = []
-        for path in self.artifacts_dir.iterdir():
-            orphan = path.suffix == ".json" and path.name not in referenced
-            if path.is_file() and (path.name.endswith(".tmp") or orphan):
+        removed, kept = [], []
+        for path in sorted(self.artifacts_dir.iterdir()):
+            if not path.is_file():
+                continue
+            if path.name.startswith(".") and path.name.endswith(".tmp"):
                 path.unlink(missing_ok=True)
                 removed.append(path.name)
+            elif path.name not in referenced:
+                kept.append(path.name)
         if removed:
-            log.warning("removed %d leftover file(s) from %s: %s", len(removed), self.artifacts_dir, removed)
+            log.warning("removed %d unfinished temporary file(s) from %s: %s", len(removed), self.artifacts_dir,
+                        removed)
+        if kept:
+            log.warning("kept %d file(s) in %s that no model of database %s references: %s", len(kept),
+                        self.artifacts_dir, self.storage.path, kept)
         return removed
 
     # --- loading -----------------------------------------------------------------------------------
 
-    def load_active_from_db(self) -> ActiveModel | None:
+    def load_active_from_db(self) -> str | None:
+        """Load the model the database flags active; returns why it could not be (for /healthz), else None."""
         rec = self.storage.active_model()
-        if rec is None:
-            self._swap(None)
-            return None
-        try:
-            active = ActiveModel(rec.id, self.artifact(rec.id))
-        except (ValueError, NotFound) as exc:
-            log.error("active model %s cannot be loaded: %s", rec.id, exc)
-            active = None
+        active, problem = None, None
+        if rec is not None:
+            try:
+                active = ActiveModel(rec.id, self.artifact(rec.id))
+            except (ValueError, ServiceError) as exc:
+                problem = f"active model {rec.id} ({rec.name}) could not be loaded: {exc}"
+                log.error("%s", problem)
         self._swap(active)
-        return active
+        return problem
 
     def artifact(self, model_id: int) -> ModelArtifact:
         """The loaded artifact of a registered model (cached; artifacts are immutable once registered)."""
         with self._lock:
             if model_id in self._cache:
                 return self._cache[model_id]
-        rec = self.record(model_id)
-        art = ModelArtifact.load(rec.artifact_path)
+        art = ModelArtifact.loads(self.artifact_bytes(model_id))
         with self._lock:
             self._cache[model_id] = art
         return art
+
+    def artifact_file(self, rec: ModelRecord) -> Path:
+        """Where a model's artifact file is. Rows store its name relative to ``artifacts/``; an older row's
+        absolute path is used while its file is there, else the same name in this ``artifacts/`` (a
+        moved or restored data directory)."""
+        path = Path(rec.artifact_path)
+        if path.is_absolute():
+            return path if path.is_file() else self.artifacts_dir / path.name
+        return self.artifacts_dir / path
+
+    def artifact_bytes(self, model_id: int) -> bytes:
+        """The artifact file of a registered model, checked against its registered sha256: Conflict (409)
+        naming it when it cannot be read, ValueError (422) when its contents changed."""
+        rec = self.record(model_id)
+        path = self.artifact_file(rec)
+        try:
+            data = path.read_bytes()
+        except OSError as exc:
+            raise Conflict(f"model {model_id}: its artifact file {path.name} cannot be read from "
+                           f"{self.artifacts_dir} ({exc.strerror or exc})") from exc
+        # a file replaced or damaged on disk must not be used (or served) under the registered model's name
+        sha256 = hashlib.sha256(data).hexdigest()
+        if sha256 != rec.sha256:
+            raise ValueError(f"model {model_id}: its artifact file {path.name} has changed since it was registered "
+                             f"(sha256 {sha256[:12]}..., registered {rec.sha256[:12]}...); refusing to load it")
+        return data
 
     def record(self, model_id: int) -> ModelRecord:
         rec = self.storage.get_model(model_id)
@@ -161,21 +195,26 @@ class ModelRegistry:
 
     # --- registering -------------------------------------------------------------------------------
 
-    def register(self, artifact: ModelArtifact, *, origin: str, activate: bool = False) -> ModelRecord:
-        """Write the artifact atomically under ``artifacts/``, then commit its row (and maybe activate it)."""
+    def register(self, artifact: ModelArtifact, *, origin: str, activate: bool = False,
+                 job_update: tuple[int, dict[str, Any]] | None = None) -> ModelRecord:
+        """Write the artifact atomically under ``artifacts/``, then commit its row (and maybe activate it;
+        ``job_update``: the job that made it, finished in the same transaction, see ``insert_model``)."""
         path = self.artifacts_dir / f"{uuid.uuid4().hex}.json"
         artifact.save(path)
-        try:
-            model_id = self.storage.insert_model(name=artifact.name, kind=artifact.kind, card=artifact.card(),
-                                                 artifact_path=str(path), sha256=_sha256_file(path), origin=origin,
-                                                 activate=activate)
-        except BaseException:
-            path.unlink(missing_ok=True)
-            raise
+        sha256 = _sha256_file(path)
+        # Under the lock activate() and delete() take: the active flag committed here and the model in
+        # memory change together, with no other activation in between (which left them disagreeing).
         with self._lock:
+            try:
+                model_id = self.storage.insert_model(name=artifact.name, kind=artifact.kind, card=artifact.card(),
+                                                     artifact_path=path.name, sha256=sha256, origin=origin,
+                                                     activate=activate, job_update=job_update)
+            except BaseException:
+                path.unlink(missing_ok=True)
+                raise
             self._cache[model_id] = artifact
-        if activate:
-            self._swap(ActiveModel(model_id, artifact))
+            if activate:
+                self._swap(ActiveModel(model_id, artifact))
         return self.record(model_id)
 
     def register_file(self, path: str | Path, *, origin: str, activate: bool = False) -> ModelRecord:
@@ -208,9 +247,12 @@ class ModelRegistry:
         return self._active
 
     def activate(self, model_id: int) -> ActiveModel:
-        art = self.artifact(model_id)
+        # Serialised with delete() and register() by the registry lock; the row is checked in the same
+        # transaction that moves the flag, as the artifact cache may still hold a model deleted meanwhile.
         with self._lock:
-            self.storage.set_active_model(model_id)
+            art = self.artifact(model_id)
+            if not self.storage.set_active_model(model_id):
+                raise NotFound(f"model {model_id} does not exist")
             active = ActiveModel(model_id, art)
             self._swap(active)
         return active
@@ -239,22 +281,17 @@ class ModelRegistry:
         return self.record(model_id)
 
     def delete(self, model_id: int) -> None:
-        rec = self.record(model_id)
-        if rec.active:
-            raise Conflict(f"model {model_id} is the active model; activate another one before deleting it")
-        if not self.storage.delete_model(model_id):
-            raise Conflict(f"model {model_id} is the active model; activate another one before deleting it")
-        with self._lock:
+        with self._lock:  # not between an activation's check of the row and its swap
+            rec = self.record(model_id)
+            if rec.active or not self.storage.delete_model(model_id):
+                raise Conflict(f"model {model_id} is the active model; activate another one before deleting it")
             self._cache.pop(model_id, None)
         try:
-            path = Path(rec.artifact_path)
+            path = self.artifact_file(rec)
             if path.parent.resolve() == self.artifacts_dir.resolve():
                 path.unlink(missing_ok=True)
         except OSError as exc:
             log.warning("could not remove artifact of model %s: %s", model_id, exc)
-
-    def artifact_path(self, model_id: int) -> Path:
-        return Path(self.record(model_id).artifact_path)
 
 
 def better_than(candidate: dict[str, Any] | None, incumbent: dict[str, Any] | None) -> bool:

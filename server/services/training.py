@@ -36,6 +36,7 @@ ACTIVATE_POLICIES = ("never", "always", "if_better")
 PRIMITIVE_SOURCES = ("auto", "fit", "active")
 CANCEL_GRACE_S = 5.0
 MAX_LOSS_CURVE = 5000
+INTERRUPTED = "interrupted: the server stopped while the job was queued or running"
 
 
 @dataclass
@@ -105,7 +106,7 @@ class TrainingService:
     # --- life cycle --------------------------------------------------------------------------------
 
     def start(self) -> None:
-        n = self.storage.fail_unfinished_jobs("interrupted: the server stopped while the job was queued or running")
+        n = self.storage.fail_unfinished_jobs(INTERRUPTED)
         if n:
             log.warning("marked %d unfinished training job(s) failed after a restart", n)
         self._dispatcher = threading.Thread(target=self._dispatch_loop, name="rdmp-training-dispatch", daemon=True)
@@ -280,10 +281,11 @@ class TrainingService:
                         try:
                             msg = run.queue.get(timeout=0.5)
                         except queue_mod.Empty:
-                            code = run.process.exitcode
-                            status = "cancelled" if run.cancel.is_set() else "failed"
-                            self._finish(run.job_id, status, error=f"training worker exited with code {code} "
-                                                                   "before finishing")
+                            message = f"training worker exited with code {run.process.exitcode} before finishing"
+                            if run.cancel.is_set():
+                                self._stopped(run, message)
+                            else:
+                                self._finish(run.job_id, "failed", error=message)
                             final = True
                             continue
                     else:
@@ -325,7 +327,7 @@ class TrainingService:
             self._complete(run, msg[1], msg[2])
             return True
         if kind == "cancelled":
-            self._finish(run.job_id, "cancelled", error=str(msg[1]))
+            self._stopped(run, str(msg[1]))
             return True
         if kind == "error":
             log.warning("training job %s failed: %s", run.job_id, msg[1])
@@ -350,11 +352,15 @@ class TrainingService:
                         + ("no active model" if incumbent_summary is None else
                            f"{incumbent_summary.get('hits')} hits, min "
                            f"{incumbent_summary.get('obstacle_distance_min', float('nan')):.3f}") + ")")
-        rec = self.registry.register(artifact, origin=f"job:{run.job_id}", activate=activate)
-        self.storage.update_job(run.job_id, status="succeeded", progress=1.0, model_id=rec.id, activated=activate,
-                                info={"stage": "done", "activation": decision, "unseen": unseen,
-                                      "warnings": list(artifact.training.get("warnings", []))},
-                                loss_curve=run.loss, finished_at=time.time())
+        # The job's row is finished in the model's transaction: a kill -9 between two commits left a
+        # registered (and maybe active) model beside a job marked interrupted at the next start. Any
+        # error text a job kept from before (another service marking it interrupted) goes.
+        finished = {"status": "succeeded", "progress": 1.0, "activated": activate, "error": None,
+                    "info": {"stage": "done", "activation": decision, "unseen": unseen,
+                             "warnings": list(artifact.training.get("warnings", []))},
+                    "loss_curve": run.loss, "finished_at": time.time()}
+        self.registry.register(artifact, origin=f"job:{run.job_id}", activate=activate,
+                               job_update=(run.job_id, finished))
         self._notify(run.job_id)
 
     def _incumbent_summary(self, model_id: int) -> dict[str, Any]:
@@ -367,6 +373,14 @@ class TrainingService:
         if unseen_summary(self.registry.record(model_id).card) != summary:
             self.registry.update_metrics(model_id, {"unseen": summary})
         return summary
+
+    def _stopped(self, run: _Running, message: str) -> None:
+        """A worker that stopped on its cancel event: cancelled if a user asked, else it was the
+        server's shutdown (close()), which interrupts a job as a kill -9 would and is reported so."""
+        if run.cancel_requested_at is None and self._closed:
+            self._finish(run.job_id, "failed", error=INTERRUPTED)
+        else:
+            self._finish(run.job_id, "cancelled", error=message)
 
     def _finish(self, job_id: int, status: str, *, error: str | None = None) -> None:
         self.storage.update_job(job_id, status=status, error=error, finished_at=time.time())
