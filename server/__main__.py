@@ -31,22 +31,36 @@ def data_dir_problem(path: Path) -> str | None:
 LOCK_FILE = "service.lock"
 
 
-def hold_data_dir(path: Path) -> str | None:
-    """Take the data directory for this process, or say which service has it. An exclusive
-    ``fcntl.flock`` on ``<data_dir>/service.lock``, held (the descriptor left open) until the process
-    ends, however it ends: the OS releases it after a ``kill -9`` too, so no stale lock is left. A
-    second service on the same data would mark the first one's running job interrupted at its start
-    and then write the same database."""
-    fd = os.open(path / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
-        os.close(fd)
-        return f"data dir {str(path)!r} is in use by another service (pid {holder})"
-    os.ftruncate(fd, 0)
-    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+def hold_data_dir(path: Path, database: Path | None = None) -> str | None:
+    """Take the data directory (and a database outside it) for this process, or say which service has
+    it. An exclusive ``fcntl.flock`` on ``<data_dir>/service.lock`` (and ``<database>.lock``), held (the
+    descriptor left open) until the process ends, however it ends: the OS releases it after a
+    ``kill -9`` too, so no stale lock is left. A second service on the same data (or two data
+    directories sharing one ``RDMP_DATABASE_URL``) would mark the first one's running job interrupted
+    at its start and then write the same database."""
+    locks = [(path / LOCK_FILE, f"data dir {str(path)!r}")]
+    if database is not None and database.resolve().parent != path.resolve():
+        locks.append((database.with_name(database.name + ".lock"), f"database {str(database)!r}"))
+    for lock_path, what in locks:
+        fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+            os.close(fd)
+            return f"{what} is in use by another service (pid {holder})"
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
     return None
+
+
+def settings_problem(exc: ValueError) -> str:
+    """A settings error without the values given: pydantic's text repeats its input, the token included."""
+    errors = getattr(exc, "errors", None)
+    if callable(errors):
+        return "; ".join(f"{'.'.join(map(str, e.get('loc', ()))) or 'settings'}: {e.get('msg')}"
+                         for e in errors(include_input=False))
+    return str(exc)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -64,9 +78,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         settings = Settings(**overrides)
     except ValueError as exc:
-        print(f"refusing to start: {exc}", file=sys.stderr)
+        print(f"refusing to start: {settings_problem(exc)}", file=sys.stderr)
         return 2
-    problem = (data_dir_problem(settings.data_dir) or hold_data_dir(settings.data_dir)
+    problem = (data_dir_problem(settings.data_dir) or hold_data_dir(settings.data_dir, settings.database_path)
                or database_problem(settings.database_path))
     if problem is not None:
         print(f"refusing to start: {problem}", file=sys.stderr)

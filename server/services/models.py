@@ -284,6 +284,9 @@ class ModelRegistry:
         with self._lock:  # not between an activation's check of the row and its swap
             rec = self.record(model_id)
             if rec.active or not self.storage.delete_model(model_id):
+                if self._active is None or self._active.id != model_id:  # listed inactive: say why it is kept
+                    raise Conflict(f"model {model_id} is flagged active in the database but could not be loaded "
+                                   "(see /healthz); activate another model before deleting it")
                 raise Conflict(f"model {model_id} is the active model; activate another one before deleting it")
             self._cache.pop(model_id, None)
         try:

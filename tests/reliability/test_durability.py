@@ -331,6 +331,9 @@ def test_an_unloadable_active_model_is_named_in_healthz_and_not_listed_active(se
         listing = c.get(f"{API}/models").json()
         assert listing["active_id"] is None and [m["active"] for m in listing["items"]] == [False, False]
         assert c.get(f"{API}/models/1").json()["active"] is False
+    with srv.client(headers=srv.auth) as c:  # kept, and the refusal says why, though it is listed inactive
+        r = c.delete(f"{API}/models/1")
+        assert r.status_code == 409 and "flagged active in the database but could not be loaded" in r.text, r.text
 
 
 def refusal(data: Path, **env: str) -> subprocess.CompletedProcess:
@@ -371,3 +374,23 @@ def test_a_blank_token_counts_as_not_set(tmp_path: Path, monkeypatch: pytest.Mon
     assert Settings(data_dir=tmp_path).resolve_token() == "from-the-file-0123456789"
     with pytest.raises(ValueError, match="RDMP_TOKEN must be set explicitly"):
         Settings(data_dir=tmp_path, environment="production")
+
+
+def test_two_data_directories_sharing_one_database_are_refused(tmp_path: Path, authors_artifact_path: Path) -> None:
+    """The data directory's lock did not cover a database outside it: a second service with another data
+    directory and the same RDMP_DATABASE_URL started and marked the first one's running job failed."""
+    db = tmp_path / "shared.sqlite3"
+    url = {"RDMP_DATABASE_URL": f"sqlite:///{db}"}
+    first = ServiceProcess(tmp_path / "a", authors_artifact_path, **url)
+    try:
+        r = refusal(tmp_path / "b", **url)
+        assert r.returncode == 2, r.stderr
+        assert f"database {str(db)!r} is in use by another service (pid {first.proc.pid})" in r.stderr, r.stderr
+    finally:
+        first.stop()
+
+
+def test_a_refused_setting_does_not_echo_the_token(tmp_path: Path) -> None:
+    r = refusal(tmp_path / "d", RDMP_ENVIRONMENT="production", RDMP_TOKEN="mysecret-short")
+    assert r.returncode == 2 and "at least 16 characters" in r.stderr, r.stderr
+    assert "mysecret-short" not in r.stderr + r.stdout
