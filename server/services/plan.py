@@ -157,7 +157,9 @@ def _metrics(positions: NDArray[np.float64], scene: Scene, gate: Any = None) -> 
         clear = float(np.min(obs.signed_distance(positions)))
         entry: dict[str, Any] = {"min_normalized_distance": dn if np.isfinite(dn) else None,
                                  "min_clearance": clear if np.isfinite(clear) else None,
-                                 "hit": bool(np.any(obs.contains(positions)))}
+                                 # a shape's hit is its clearance's sign; a cloud's needs its own test
+                                 "hit": bool(clear <= 0.0 or (obs.kind == "points"
+                                                              and np.any(obs.contains(positions))))}
         if gate is not None:
             post, box, rotation = gate
             relative = (pts.mean(axis=0) - positions) @ rotation  # centroid - p, local frame
