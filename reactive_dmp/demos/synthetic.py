@@ -89,6 +89,8 @@ SHAPES = ("sphere", "cube", "cylinder")
 _SHAPE_CODE = {"sphere": 1, "cube": 2, "cylinder": 3}
 _N_TEMPLATES = 40
 DETOUR_PROFILES = ("via", "submovement")
+#: m beyond 0.11 m from the obstacle's edge to the start (goal) of the near_start (near_goal) settings
+NEAR_END_GAPS = (0.0, 0.02, 0.03, 0.05)
 _FILTER_END_PULL_M = 0.0065  # m; measured: filtfilt of the trimmed reach moves its ends this far inwards
 
 
@@ -128,6 +130,13 @@ class DemonstratorConfig:
             sphere model ends every training-setting unroll within 1.3-1.8 cm of the goal (``"via"``:
             2.0-2.4 cm), but 24 unseen hits over the 12 models against 10, most of them the cylinder
             model's (10,1,1,0). So ``"via"`` stays the default.
+        near_end_gaps: the four ``near_start`` and four ``near_goal`` settings put the obstacle's
+            edge 0.11 m plus these (m) from the start or the goal (:func:`setting_templates`).
+            Measured with the seed study (``--demonstrator 'near_end_gaps=[-0.03,-0.01,0.01,0.03]'``,
+            3 cm closer, training seeds 0-3): 7 unseen hits over the 12 models against 10, but a hit
+            on the cube model's own training settings (seed 0) and the worst training-setting goal
+            distance farther (medians 2.7 / 3.1 / 3.2 cm against 2.1 / 2.7 / 3.5 cm).
+            ``reports/synthetic-40x15-seed0/seed_study_near_ends.md``. The default stays.
     """
 
     start: tuple[float, float, float] = tuple(AUTHORS_START.tolist())  # type: ignore[assignment]
@@ -151,6 +160,7 @@ class DemonstratorConfig:
     trim_threshold: float = TRIM_THRESHOLD_M
     trim_window: int = 1
     detour_profile: str = "via"
+    near_end_gaps: tuple[float, float, float, float] = NEAR_END_GAPS
 
     def __post_init__(self) -> None:
         """Refuse a configuration the demonstrator cannot honour, naming the field, instead of
@@ -200,6 +210,7 @@ class DemonstratorConfig:
             raise bad("trim_window", "must be an integer >= 1")
         if self.detour_profile not in DETOUR_PROFILES:
             raise bad("detour_profile", f"must be one of {DETOUR_PROFILES}")
+        finite("near_end_gaps", 4, "gaps (m)")
 
     @property
     def frame(self) -> LocalFrame:
@@ -236,11 +247,13 @@ def _half_extents(shape: str) -> tuple[float, float]:
     raise ValueError(f"shape must be one of {SHAPES}, got {shape!r}")
 
 
-def setting_templates(shape: str, length: float | None = None) -> list[SettingTemplate]:
+def setting_templates(shape: str, length: float | None = None,
+                      near_end_gaps: tuple[float, ...] | None = None) -> list[SettingTemplate]:
     """The 40 deterministic obstacle placements for ``shape``, categories interleaved.
 
     Categories (counts): on_path (8), beside (8), above (6), below (6), near_start (4),
-    near_goal (4), far (4). ``length`` is the start-goal distance (m; default: the authors').
+    near_goal (4), far (4). ``length`` is the start-goal distance (m; default: the authors');
+    ``near_end_gaps`` the near_start / near_goal gaps (default :data:`NEAR_END_GAPS`).
     """
     L = DemonstratorConfig().length if length is None else float(length)
     hw, hz = _half_extents(shape)
@@ -257,7 +270,7 @@ def setting_templates(shape: str, length: float | None = None) -> list[SettingTe
     above = [SettingTemplate("above", f * L, 0.0, hz + g) for f, g in zip(xs, gaps, strict=True)]
     below = [SettingTemplate("below", f * L, 0.0, -(hz + g)) for f, g in zip(xs[::-1], gaps, strict=True)]
     offsets = ((0.0, 0.0), (0.02, 0.0), (0.0, -0.02), (-0.02, 0.01))
-    dists = (0.0, 0.02, 0.03, 0.05)
+    dists = tuple(NEAR_END_GAPS if near_end_gaps is None else near_end_gaps)
     near_start = [SettingTemplate("near_start", hw + 0.11 + d, y, z) for d, (y, z) in zip(dists, offsets,
                                                                                            strict=True)]
     near_goal = [SettingTemplate("near_goal", L - (hw + 0.11 + d), -y, z) for d, (y, z) in zip(dists, offsets,
@@ -505,7 +518,7 @@ def _demo_rng(seed: int, shape_code: int, index: int, k: int) -> np.random.Gener
 
 def _setting_obstacle(shape: str, index: int, seed: int, cfg: DemonstratorConfig
                       ) -> tuple[Obstacle, SettingTemplate, float]:
-    template = setting_templates(shape, cfg.length)[index % _N_TEMPLATES]
+    template = setting_templates(shape, cfg.length, tuple(cfg.near_end_gaps))[index % _N_TEMPLATES]
     rng = _setting_rng(seed, shape, index)
     jitter = rng.uniform(-template.jitter, template.jitter, 3) * (1 + index // _N_TEMPLATES)
     yaw = float(rng.uniform(0.0, 0.5 * np.pi)) if shape == "cube" else 0.0

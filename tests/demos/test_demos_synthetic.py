@@ -17,7 +17,7 @@ from reactive_dmp.demos import (
     read_reference_folder,
     validate_demonstration,
 )
-from reactive_dmp.demos.synthetic import SHAPES, setting_number, setting_templates
+from reactive_dmp.demos.synthetic import SHAPES, DemonstratorConfig, setting_number, setting_templates
 from reactive_dmp.metrics import normalized_distance, virtual_sphere
 
 
@@ -217,3 +217,20 @@ def test_submovement_detours_begin_and_end_on_the_drawn_start_and_goal() -> None
         via = generate_setting(shape, index, seed=0, n_demos=2, config=via_cfg)
         via_worst = max(via_worst, *(float(np.linalg.norm(d.positions[-1] - via_cfg.goal)) for d in via))
     assert via_worst > 0.015
+
+
+def test_near_end_gaps_move_the_near_start_and_goal_settings_only() -> None:
+    from reactive_dmp.demos.synthetic import NEAR_END_GAPS
+
+    default = setting_templates("cube")
+    assert setting_templates("cube", near_end_gaps=NEAR_END_GAPS) == default
+    closer = setting_templates("cube", near_end_gaps=(-0.03, -0.01, 0.01, 0.03))
+    for d, c in zip(default, closer, strict=True):
+        if d.category == "near_start":
+            assert c.x < d.x
+        elif d.category == "near_goal":
+            assert c.x > d.x
+        else:
+            assert c == d
+    with pytest.raises(ValueError, match="near_end_gaps"):
+        DemonstratorConfig(near_end_gaps=(0.0, 0.02))
