@@ -105,9 +105,11 @@ class Obstacle(ABC):
         """(3,) the obstacle's centre, world frame, m."""
         return self.points().mean(axis=0)
 
-    def contains(self, query: ArrayLike) -> NDArray[np.bool_]:
-        """Whether query points (..., 3) are in the obstacle or on its surface (a hit)."""
-        return self.signed_distance(query) <= 0.0
+    def contains(self, query: ArrayLike, distance: ArrayLike | None = None) -> NDArray[np.bool_]:
+        """Whether query points (..., 3) are in the obstacle or on its surface (a hit); ``distance``: their
+        :meth:`signed_distance`, where the caller has it already."""
+        d = self.signed_distance(query) if distance is None else np.asarray(distance, dtype=float)
+        return d <= 0.0
 
     @abstractmethod
     def moved(self, position: ArrayLike | None = None, wxyz: ArrayLike | None = None) -> Obstacle:
@@ -289,23 +291,27 @@ class PointCloud(Obstacle):
             object.__setattr__(self, "_kdtree", tree)  # frozen: a cache, not part of the value
         return tree
 
-    def contains(self, query: ArrayLike) -> NDArray[np.bool_]:
+    def contains(self, query: ArrayLike, distance: ArrayLike | None = None) -> NDArray[np.bool_]:
         """Points have no inside, so the distance to the nearest one never says that a path went
         through the object they sample. A query point is in the cloud where it lies inside the points'
         convex hull (markers on a convex object's surface) or closer to a point than the points' own
         spacing (:meth:`surface_gap`: through a sampled wall or sheet, whose hull has no volume)."""
         q = np.asarray(query, dtype=float)
         flat = q.reshape(-1, 3)
-        near = self.signed_distance(flat) <= self.surface_gap()
-        if "_hull" not in self.__dict__:
-            object.__setattr__(self, "_hull", _hull_facets(self.cloud))
-        facets = self.__dict__["_hull"]
+        d = self.signed_distance(flat) if distance is None else np.asarray(distance, dtype=float).reshape(-1)
+        near = d <= self.surface_gap()
+        facets = self._facets()
         if facets is not None:
             c = self.cloud.mean(axis=0)
             reach = float(np.max(np.linalg.norm(self.cloud - c, axis=1)))
             maybe = np.flatnonzero(~near & (np.linalg.norm(flat - c, axis=1) <= reach))  # the rest lie outside
             near[maybe] = _inside_facets(flat[maybe], facets)
         return near.reshape(q.shape[:-1])
+
+    def _facets(self) -> NDArray[np.float64] | None:
+        if "_hull" not in self.__dict__:
+            object.__setattr__(self, "_hull", _hull_facets(self.cloud))  # frozen: a cache, as _tree's
+        return self.__dict__["_hull"]
 
     def surface_gap(self) -> float:
         """The median distance from a point to its nearest distinct neighbour (farther than 1 mm: the

@@ -197,8 +197,9 @@ def validate_demonstration(demo: Demonstration, *, name: str | None = None,
         if float(np.max(np.abs(pts))) > MAX_ABS_POSITION_M:
             raise DemonstrationError("obstacle coordinates exceed 10 m: units look like millimetres",
                                      name=label, field=f"obstacles[{i}]")
-        if np.any(obs.contains(demo.positions)):
-            clearance = float(np.min(obs.signed_distance(demo.positions)))
+        distance = obs.signed_distance(demo.positions)
+        if np.any(obs.contains(demo.positions, distance)):
+            clearance = float(np.min(distance))
             how = (f"signed distance {clearance * 100:.2g} cm" if clearance <= 0 else
                    "inside its points' convex hull or through their sampled surface")
             warnings.append(f"{label or 'demo'}: obstacles[{i}]: the path enters the obstacle ({how})")

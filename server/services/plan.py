@@ -92,14 +92,19 @@ class _Item:
 MIN_DURATION_S = 0.05
 
 
-def limited_obstacle(spec: Any) -> Obstacle:
-    """An obstacle from its dict (:func:`obstacle_from_dict`) within :data:`MAX_OBSTACLE_POINTS`; ValueError
-    otherwise. The planner and the simulation both take obstacles through it."""
-    obstacle = obstacle_from_dict(spec)
+def within_point_limit(obstacle: Obstacle) -> Obstacle:
+    """``obstacle`` if it has at most :data:`MAX_OBSTACLE_POINTS` points, else ValueError: what the planner,
+    the simulation and stored demonstrations (which must replay here) all take."""
     n = obstacle.points().shape[0]
     if n > MAX_OBSTACLE_POINTS:
         raise ValueError(f"at most {MAX_OBSTACLE_POINTS} points, got {n}")
     return obstacle
+
+
+def limited_obstacle(spec: Any) -> Obstacle:
+    """An obstacle from its dict (:func:`obstacle_from_dict`) within :data:`MAX_OBSTACLE_POINTS`; ValueError
+    otherwise. The planner and the simulation both take obstacles through it."""
+    return within_point_limit(obstacle_from_dict(spec))
 
 
 def parse_scene(data: dict[str, Any], primitive_duration: float, label: str = "scene",
@@ -154,12 +159,11 @@ def _metrics(positions: NDArray[np.float64], scene: Scene, gate: Any = None) -> 
             dn = float(np.min(normalized_distance(positions, c, r)))
         except ValueError:
             dn = float("nan")
-        clear = float(np.min(obs.signed_distance(positions)))
+        distance = obs.signed_distance(positions)
+        clear = float(np.min(distance))
         entry: dict[str, Any] = {"min_normalized_distance": dn if np.isfinite(dn) else None,
                                  "min_clearance": clear if np.isfinite(clear) else None,
-                                 # a shape's hit is its clearance's sign; a cloud's needs its own test
-                                 "hit": bool(clear <= 0.0 or (obs.kind == "points"
-                                                              and np.any(obs.contains(positions))))}
+                                 "hit": bool(np.any(obs.contains(positions, distance)))}
         if gate is not None:
             post, box, rotation = gate
             relative = (pts.mean(axis=0) - positions) @ rotation  # centroid - p, local frame
