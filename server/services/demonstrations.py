@@ -26,7 +26,7 @@ from reactive_dmp.obstacles import Obstacle, obstacle_from_dict
 
 from ..storage import DemoRecord, NewDemo, Storage
 from .errors import NotFound, PayloadTooLarge
-from .plan import MAX_OBSTACLE_POINTS, MAX_OBSTACLES
+from .plan import MAX_OBSTACLES, within_point_limit
 
 #: Uncompressed total of one NPZ upload (its arrays), bytes: a demonstration of 100,000 samples with
 #: positions, velocities and accelerations is 7 MB; anything far larger is an archive bomb.
@@ -196,10 +196,10 @@ class DemonstrationService:
                 raise DemonstrationError(f"at most {MAX_OBSTACLES} obstacles, got {len(d.obstacles)}", name=d.name,
                                          field="obstacles")
             for i, ob in enumerate(d.obstacles):
-                n = ob.points().shape[0]
-                if n > MAX_OBSTACLE_POINTS:
-                    raise DemonstrationError(f"at most {MAX_OBSTACLE_POINTS} points, got {n}", name=d.name,
-                                             field=f"obstacles[{i}]")
+                try:
+                    within_point_limit(ob)
+                except ValueError as exc:
+                    raise DemonstrationError(str(exc), name=d.name, field=f"obstacles[{i}]") from None
             buf = io.BytesIO()
             write_npz(d, buf)
             data = buf.getvalue()
