@@ -6,14 +6,49 @@ Each imports its implementation only when run, so ``reactive-dmp --help`` stays 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib
+import sys
+
+
+def _demonstrator_config(items: list[str]):  # noqa: ANN202 - DemonstratorConfig, imported late
+    """The DemonstratorConfig of ``--set OPTION=VALUE`` items; SystemExit(2) naming a bad one."""
+    from .demos.synthetic import DemonstratorConfig
+    from .jsonio import parse_assignments
+
+    known = [f.name for f in dataclasses.fields(DemonstratorConfig)]
+    try:
+        options = parse_assignments(items)
+        unknown = sorted(set(options) - set(known))
+        if unknown:
+            raise ValueError(f"no demonstrator option {', '.join(map(repr, unknown))}; the options are "
+                             + ", ".join(known))
+        return DemonstratorConfig(**options)
+    except ValueError as e:
+        print(f"reactive-dmp demos: --set: {e}", file=sys.stderr)
+    raise SystemExit(2)
 
 
 def _demos_generate(args: argparse.Namespace) -> int:
     from .demos import demos_generate_main
 
+    config = _demonstrator_config(args.set)
     demos_generate_main(args.out, seed=args.seed, n_settings=args.settings, n_demos=args.demos,
-                        n_baseline=args.baseline, shapes=tuple(args.shapes))
+                        n_baseline=args.baseline, shapes=tuple(args.shapes), config=config)
+    return 0
+
+
+def _demos_directions(args: argparse.Namespace) -> int:
+    from .demos.synthetic import direction_map_text
+
+    config = _demonstrator_config(args.set)
+    if not (args.step > 0 and args.half_width >= 0 and args.half_width / args.step <= 40):
+        print("reactive-dmp demos directions: --step must be > 0 and --half-width at most 40 steps",
+              file=sys.stderr)
+        return 2
+    for shape in args.shapes:
+        print(direction_map_text(shape, half_width=args.half_width, step=args.step, x_fraction=args.x,
+                                 config=config))
     return 0
 
 
@@ -64,7 +99,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     gen.add_argument("--demos", type=int, default=15, help="demonstrations per setting")
     gen.add_argument("--baseline", type=int, default=21, help="baseline (obstacle-free) demonstrations")
     gen.add_argument("--shapes", nargs="+", default=["sphere", "cube", "cylinder"])
+    gen.add_argument("--set", action="append", default=[], metavar="OPTION=VALUE",
+                     help="a demonstrator option (DemonstratorConfig), e.g. sideways_cost=0.3 (repeatable)")
     gen.set_defaults(func=_demos_generate)
+    dirs = demos_sub.add_parser("directions", help="print the side the demonstrator passes an obstacle on, "
+                                                   "over a grid of positions around the path")
+    dirs.add_argument("--shapes", nargs="+", default=["sphere", "cube", "cylinder"])
+    dirs.add_argument("--x", type=float, default=0.5, help="where along the reach (0 start, 1 goal)")
+    dirs.add_argument("--half-width", type=float, default=0.06, help="grid half-width (m)")
+    dirs.add_argument("--step", type=float, default=0.015, help="grid spacing (m)")
+    dirs.add_argument("--set", action="append", default=[], metavar="OPTION=VALUE",
+                      help="a demonstrator option (DemonstratorConfig), e.g. sideways_cost=0.3 (repeatable)")
+    dirs.set_defaults(func=_demos_directions)
     from . import cli_train
 
     cli_train.register_cli(sub)

@@ -38,3 +38,21 @@ def _max_depth(raw: str | bytes | bytearray) -> int:
     step[(codes == ord("[")) | (codes == ord("{"))] = 1
     step[(codes == ord("]")) | (codes == ord("}"))] = -1
     return int(np.cumsum(step).max(initial=0))
+
+
+def parse_assignments(items: list[str]) -> dict[str, Any]:
+    """Command-line ``OPTION=VALUE`` items as a dict; each value is read as JSON where it parses
+    (``2``, ``true``, ``[0.1, 0.2]``) and kept as the plain string otherwise (``submovement``).
+
+    Raises ValueError naming the item that has no ``=`` or no option name.
+    """
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"takes OPTION=VALUE, got {item!r}")
+        try:
+            out[key.strip()] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key.strip()] = value
+    return out

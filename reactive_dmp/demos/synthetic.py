@@ -36,8 +36,9 @@ All positions are in the world frame of the authors' Vicon setup, m; times in s.
 from __future__ import annotations
 
 import errno
+import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -67,6 +68,8 @@ __all__ = [
     "DemonstratorConfig",
     "SettingTemplate",
     "demos_generate_main",
+    "detour_direction_map",
+    "direction_map_text",
     "generate_baseline",
     "generate_dataset",
     "generate_setting",
@@ -492,6 +495,47 @@ def _choose_direction(keep_out: _KeepOut, cfg: DemonstratorConfig, sigma0: float
     return float(best), costs
 
 
+def detour_direction_map(shape: str, ys: ArrayLike, zs: ArrayLike, *, x_fraction: float = 0.5,
+                         config: DemonstratorConfig | None = None) -> NDArray[np.float64]:
+    """The detour direction the demonstrator takes for ``shape`` placed at each local (y, z) offset.
+
+    The obstacle (no jitter, no yaw) sits ``x_fraction`` of the way from the start to the goal and
+    ``ys[j]``, ``zs[i]`` (m) beside and above the start-goal line. Returns (len(zs), len(ys)) angles in
+    degrees from local up (over, 0) towards local +y (90; under is 180), NaN where no detour is needed.
+    Where neighbouring cells take opposite directions (90 next to 270, 0 next to 180), a network fit to
+    these demonstrations must turn through a weak push: obstacles there are the likeliest to be hit.
+    """
+    cfg = config or DemonstratorConfig()
+    shape = _canonical(shape)
+    y_arr, z_arr = np.atleast_1d(np.asarray(ys, dtype=float)), np.atleast_1d(np.asarray(zs, dtype=float))
+    sigma0 = float(np.clip(x_fraction, 0.0, 1.0))
+    out = np.full((len(z_arr), len(y_arr)), np.nan)
+    for i, z in enumerate(z_arr):
+        for j, y in enumerate(y_arr):
+            local = np.array([sigma0 * cfg.length, y, z])
+            keep_out = _KeepOut.for_setting(make_obstacle(shape, cfg.frame.points_to_world(local)), cfg)
+            angle, costs = _choose_direction(keep_out, cfg, sigma0)
+            if any(c > 0 for c in costs.values()):
+                out[i, j] = angle
+    return out
+
+
+def direction_map_text(shape: str, *, half_width: float = 0.06, step: float = 0.015, x_fraction: float = 0.5,
+                       config: DemonstratorConfig | None = None) -> str:
+    """:func:`detour_direction_map` on a square grid (y left to right, z top to bottom, in cm) as text:
+    each cell the direction in degrees, ``.`` where the demonstrator makes no detour."""
+    n = int(np.floor(half_width / step + 1e-9))
+    offsets = np.arange(-n, n + 1) * step
+    angles = detour_direction_map(shape, offsets, offsets[::-1], x_fraction=x_fraction, config=config)
+    lines = [f"{shape} at {x_fraction:g} of the reach: detour direction (deg from over towards local +y; "
+             "180 = under), obstacle centre offset in cm",
+             "  z \\ y " + "".join(f"{100 * y:>6.1f}" for y in offsets)]
+    for z, row in zip(offsets[::-1], angles, strict=True):
+        cells = "".join(f"{'.' if np.isnan(a) else int(a):>6}" for a in row)
+        lines.append(f"{100 * z:>8.1f}" + cells)
+    return "\n".join(lines)
+
+
 def _sample_demo(reach: _Reach, h: float, cfg: DemonstratorConfig) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Raw capture: still, reach, still at capture_hz with marker noise. Returns t (N,), positions (N, 3)."""
     d = reach.draw
@@ -611,18 +655,35 @@ def generate_dataset(seed: int = 0, shapes: tuple[str, ...] = SHAPES, n_settings
             "n_settings": int(n_settings), "n_demos": int(n_demos), "n_baseline": int(n_baseline),
             "start": list(cfg.start), "goal": list(cfg.goal), "duration_s": cfg.duration,
             "rate_hz": cfg.rate_hz, "capture_hz": cfg.capture_hz}
+    changed = _changed_options(cfg)
+    if changed:  # so the manifest says how a non-default dataset was made
+        meta["demonstrator_options"] = changed
     return Dataset(demos, meta)
+
+
+def _changed_options(cfg: DemonstratorConfig) -> dict[str, Any]:
+    """The fields of ``cfg`` that differ from the default configuration, JSON-ready."""
+    default = DemonstratorConfig()
+    out: dict[str, Any] = {}
+    for f in fields(cfg):
+        value, base = getattr(cfg, f.name), getattr(default, f.name)
+        if np.asarray(value).shape != np.asarray(base).shape or not np.array_equal(np.asarray(value), np.asarray(base)):
+            out[f.name] = np.asarray(value).tolist() if isinstance(value, tuple | list | np.ndarray) else value
+    return out
 
 
 def demos_generate_main(out_dir: str | Path, seed: int = 0, *, shapes: tuple[str, ...] = SHAPES,
                         n_settings: int = 40, n_demos: int = 15, n_baseline: int = 21,
-                        reference_layout: bool = True, npz: bool = True, quiet: bool = False) -> Dataset:
+                        reference_layout: bool = True, npz: bool = True, quiet: bool = False,
+                        config: DemonstratorConfig | None = None) -> Dataset:
     """Generate the dataset and write it to ``out_dir``; prints a short summary unless ``quiet``.
 
     Writes ``out_dir/manifest.json`` + ``out_dir/demos/*.npz`` (the project's format, read back by
     :func:`reactive_dmp.demos.io.load_dataset`) and ``out_dir/reference/`` in the authors' layout
     (``baseline/`` and numbered setting folders with ``endeff_trajs/<k>.txt``,
     ``obs_markers_global_coord.txt`` and ``obstacle.json``, plus ``baseline_mean_*.txt``).
+    ``config``: the demonstrator's options (default :class:`DemonstratorConfig`); the manifest's meta
+    lists those that differ from the default under ``demonstrator_options``.
     """
     from .io import save_dataset, write_reference_folder
 
@@ -630,7 +691,7 @@ def demos_generate_main(out_dir: str | Path, seed: int = 0, *, shapes: tuple[str
     if out.exists() and not out.is_dir():  # before the generation, not after it
         raise NotADirectoryError(errno.ENOTDIR, "exists and is not a directory", str(out))
     t0 = time.perf_counter()
-    ds = generate_dataset(seed, shapes, n_settings, n_demos, n_baseline)
+    ds = generate_dataset(seed, shapes, n_settings, n_demos, n_baseline, config=config)
     t_gen = time.perf_counter() - t0
     out.mkdir(parents=True, exist_ok=True)
     if npz:
@@ -648,6 +709,8 @@ def demos_generate_main(out_dir: str | Path, seed: int = 0, *, shapes: tuple[str
         obs = ds.with_obstacles()
         print(f"synthetic demonstrations, seed {seed}: {len(ds)} demos in {len(ds.settings())} settings "
               f"({t_gen:.1f} s), written to {out}")
+        if ds.meta.get("demonstrator_options"):
+            print(f"  demonstrator options: {json.dumps(ds.meta['demonstrator_options'], sort_keys=True)}")
         if base:
             print(f"  baseline: {len(base)} demos, mean duration {np.mean([d.duration for d in base]):.3f} s, "
                   f"mean start {np.round(np.mean([d.start for d in base], axis=0), 4).tolist()}, "

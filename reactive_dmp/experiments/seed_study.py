@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from ..demos.synthetic import DemonstratorConfig, generate_dataset
+from ..jsonio import parse_assignments
 from ..learning import baseline_primitive
 from ..planning import PlanCheck
 from .paper import ExperimentConfig, Progress, multi_setting
@@ -129,16 +130,10 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--seeds must be comma-separated integers, got {args.seeds!r}")
 
     def parse(items: list[str], flag: str) -> dict[str, Any]:
-        out: dict[str, Any] = {}
-        for item in items:
-            key, sep, value = item.partition("=")
-            if not sep or not key.strip():
-                ap.error(f"{flag} takes OPTION=VALUE, got {item!r}")
-            try:
-                out[key.strip()] = json.loads(value)
-            except json.JSONDecodeError:
-                out[key.strip()] = value
-        return out
+        try:
+            return parse_assignments(items)
+        except ValueError as e:
+            ap.error(f"{flag} {e}")
 
     options = parse(args.set, "--set")
     demonstrator = parse(args.demonstrator, "--demonstrator")

@@ -234,3 +234,58 @@ def test_near_end_gaps_move_the_near_start_and_goal_settings_only() -> None:
             assert c == d
     with pytest.raises(ValueError, match="near_end_gaps"):
         DemonstratorConfig(near_end_gaps=(0.0, 0.02))
+
+
+def test_direction_map_gives_the_side_each_setting_takes() -> None:
+    from reactive_dmp.demos.synthetic import DemonstratorConfig, detour_direction_map
+
+    cfg = DemonstratorConfig()
+    # the map at a generated setting's own obstacle position is the direction its demos took
+    for shape, index in (("sphere", 0), ("sphere", 1), ("sphere", 2), ("cylinder", 15)):
+        d = generate_setting(shape, index, seed=0, n_demos=1)[0]
+        x, y, z = cfg.frame.points_to_local(d.obstacles[0].center[None])[0]
+        angles = detour_direction_map(shape, [y], [z], x_fraction=x / cfg.length)
+        assert angles.shape == (1, 1)
+        assert angles[0, 0] == d.meta["detour_direction_deg"], (shape, index)
+    # on the path: over; beside it: the far side; far above it: no detour (NaN)
+    row = detour_direction_map("sphere", [-0.06, 0.0, 0.06], [0.0], x_fraction=0.45)[0]
+    assert row[1] == 0.0
+    assert np.sin(np.deg2rad(row[0])) > 0 > np.sin(np.deg2rad(row[2]))
+    assert np.isnan(detour_direction_map("sphere", [0.0], [0.45])[0, 0])
+    # the preference moves the choice: with ducking free, a sphere 5 cm above the path is passed under
+    assert detour_direction_map("sphere", [0.0], [0.05], config=DemonstratorConfig(under_cost=0.0))[0, 0] == 180.0
+
+
+def test_demos_cli_takes_demonstrator_options_and_prints_the_direction_map(tmp_path, capsys) -> None:  # noqa: ANN001
+    import json
+
+    from reactive_dmp.cli import main
+
+    out = tmp_path / "ds"
+    small = ["--settings", "1", "--demos", "1", "--baseline", "2", "--shapes", "sphere"]
+    assert main(["demos", "generate", "--out", str(out), *small, "--set", "sideways_cost=0.3",
+                 "--set", "detour_profile=submovement"]) == 0
+    meta = json.loads((out / "manifest.json").read_text())["meta"]
+    assert meta["demonstrator_options"] == {"sideways_cost": 0.3, "detour_profile": "submovement"}
+    demo = json.loads((out / "manifest.json").read_text())["demos"][-1]
+    assert demo["meta"]["detour_profile"] == "submovement"
+    capsys.readouterr()
+
+    assert main(["demos", "directions", "--shapes", "sphere", "--half-width", "0.03", "--step", "0.03"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("sphere at 0.5 of the reach")
+    assert lines[1].split()[-3:] == ["-3.0", "0.0", "3.0"]
+    centre_row = next(line for line in lines[2:] if line.split()[0] == "0.0")
+    assert centre_row.split()[2] == "0"  # on the path: over
+
+    for bad, why in ((["--set", "bogus=1"], "no demonstrator option 'bogus'"),
+                     (["--set", "under_cost=-1"], "under_cost = -1"),
+                     (["--set", "plain"], "takes OPTION=VALUE")):
+        with pytest.raises(SystemExit) as exc:
+            main(["demos", "directions", "--shapes", "sphere", *bad])
+        assert exc.value.code == 2
+        assert why in capsys.readouterr().err
+    assert not (tmp_path / "never").exists()
+    with pytest.raises(SystemExit):
+        main(["demos", "generate", "--out", str(tmp_path / "never"), *small, "--set", "bogus=1"])
+    assert not (tmp_path / "never").exists()
