@@ -9,6 +9,11 @@ WORKDIR /app
 RUN pip install "torch==2.13.0" --index-url https://download.pytorch.org/whl/cpu
 COPY . /app
 RUN pip install /app
+# The service runs as an unprivileged user. It owns /data (a named volume starts with this ownership;
+# a bind-mounted host folder must be writable by uid 10001) and /app, so that the compile below, run
+# as that user, can write numba's cache beside the sources it reads again at every start.
+RUN useradd --create-home --uid 10001 rdmp && mkdir -p /data && chown -R rdmp:rdmp /app /data
+USER rdmp
 # Compile the numba kernels into the image (else the first start compiles them, 20-30 s). Run from
 # /app as the CMD runs: `python -m` puts the working directory first on sys.path, so the container
 # imports /app's sources, and numba keys its cache by the source file (the console script would

@@ -81,3 +81,17 @@ def test_image_compiles_the_sources_it_runs_and_leaves_the_developers_files_out(
     ignored = {ln.strip() for ln in (ROOT / ".dockerignore").read_text().splitlines()
                if ln.strip() and not ln.startswith("#")}
     assert {".venv", "data", ".git"} <= ignored, ignored  # data/ holds the API token and database
+
+
+def test_the_service_runs_as_an_unprivileged_user_who_owns_its_data() -> None:
+    ins = _instructions(DOCKERFILE.read_text())
+    words = [word for word, _ in ins]
+    users = [rest for word, rest in ins if word == "USER"]
+    assert users and users[-1] not in ("root", "0"), users
+    user_i = len(words) - 1 - words[::-1].index("USER")
+    runs = [(i, rest) for i, (word, rest) in enumerate(ins) if word == "RUN"]
+    install_i = max(i for i, r in runs if "pip install" in r)
+    compile_i = next(i for i, r in runs if r.endswith(" compile"))
+    assert install_i < user_i < compile_i < words.index("CMD"), "install as root, compile and run as the user"
+    setup = next(r for i, r in runs if i < user_i and "useradd" in r)
+    assert re.search(rf"chown -R {users[-1]}(:{users[-1]})? /app /data", setup), setup
