@@ -53,6 +53,58 @@ def _inside_facets(query: NDArray[np.float64], facets: NDArray[np.float64], chun
     return inside
 
 
+#: most voxels the enclosed-volume grid of a point cloud may take (64^3). A closed scan of the 4,096
+#: points an upload may hold needs about 30 a side (its spacing grows with its size); a cloud that
+#: needs more (thin lines or clusters far apart) encloses nothing, and its convex hull is used.
+MAX_VOLUME_VOXELS = 64**3
+
+
+@dataclass(frozen=True)
+class _EnclosedVolume:
+    """What a dense, closed scan encloses, on a voxel grid whose voxel (i, j, k) has its low corner at
+    ``origin + (i, j, k) * size``: ``core`` lies wholly inside, ``band`` is the shell the points mark,
+    which straddles their surface. Unlike the convex hull it keeps a concave object's notches out."""
+
+    origin: NDArray[np.float64]
+    size: float
+    core: NDArray[np.bool_]
+    band: NDArray[np.bool_]
+
+    def lookup(self, query: NDArray[np.float64]) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+        """(in the core, in the band) for each (Q, 3) query point."""
+        idx = np.floor((query - self.origin) / self.size).astype(np.int64)
+        ok = np.all((idx >= 0) & (idx < np.array(self.core.shape)), axis=1)
+        core, band = np.zeros(len(query), dtype=bool), np.zeros(len(query), dtype=bool)
+        cells = tuple(idx[ok].T)
+        core[ok], band[ok] = self.core[cells], self.band[cells]
+        return core, band
+
+
+def _enclosed_volume(points: NDArray[np.float64], spacing: float) -> _EnclosedVolume | None:
+    """The volume a cloud's points close off, or None where they close off none: an open sheet, or
+    markers too sparse for their spacing to bridge (a few markers on a convex object: the hull's case).
+
+    Voxels twice the spacing are marked where a point falls and grown by one voxel, so neighbouring
+    points make a shell without holes (the band, about three spacings either side of the surface);
+    what that shell encloses (``binary_fill_holes``) is the core.
+    """
+    if spacing <= 0:
+        return None
+    from scipy.ndimage import binary_dilation, binary_fill_holes
+
+    size = 2.0 * spacing
+    origin = points.min(axis=0) - 2 * size
+    idx = np.floor((points - origin) / size).astype(np.int64)
+    shape = idx.max(axis=0) + 3
+    if np.prod(shape.astype(float)) > MAX_VOLUME_VOXELS:
+        return None
+    band = np.zeros(tuple(shape), dtype=bool)
+    band[tuple(idx.T)] = True
+    band = binary_dilation(band, structure=np.ones((3, 3, 3), dtype=bool))
+    core = binary_fill_holes(band) & ~band
+    return _EnclosedVolume(origin, size, core, band) if core.any() else None
+
+
 def _positive(value: float, name: str) -> float:
     value = float(value)
     if not np.isfinite(value) or value <= 0:
@@ -293,13 +345,26 @@ class PointCloud(Obstacle):
 
     def contains(self, query: ArrayLike, distance: ArrayLike | None = None) -> NDArray[np.bool_]:
         """Points have no inside, so the distance to the nearest one never says that a path went
-        through the object they sample. A query point is in the cloud where it lies inside the points'
-        convex hull (markers on a convex object's surface) or closer to a point than the points' own
-        spacing (:meth:`surface_gap`: through a sampled wall or sheet, whose hull has no volume)."""
+        through the object they sample. A query point is in the cloud where it is closer to a point
+        than the points' own spacing (:meth:`surface_gap`: through a sampled wall or sheet), or inside
+        what they enclose: for a dense scan that closes off a volume, that volume on a voxel grid, so a
+        concave object's notches stay outside beyond about three spacings from its walls; otherwise the
+        points' convex hull (a few markers on a convex object's surface)."""
         q = np.asarray(query, dtype=float)
         flat = q.reshape(-1, 3)
         d = self.signed_distance(flat) if distance is None else np.asarray(distance, dtype=float).reshape(-1)
         near = d <= self.surface_gap()
+        volume = self._volume()
+        if volume is not None:
+            core, band = volume.lookup(flat)
+            near |= core
+            # which side of the surface a point in the band lies the voxels cannot tell; the hull can,
+            # but for a notch's walls only, where it errs towards a hit
+            maybe = np.flatnonzero(~near & band)
+            facets = self._facets()
+            if facets is not None and maybe.size:
+                near[maybe] = _inside_facets(flat[maybe], facets)
+            return near.reshape(q.shape[:-1])
         facets = self._facets()
         if facets is not None:
             c = self.cloud.mean(axis=0)
@@ -313,17 +378,26 @@ class PointCloud(Obstacle):
             object.__setattr__(self, "_hull", _hull_facets(self.cloud))  # frozen: a cache, as _tree's
         return self.__dict__["_hull"]
 
-    def surface_gap(self) -> float:
+    def _volume(self) -> _EnclosedVolume | None:
+        if "_enclosed" not in self.__dict__:  # frozen: a cache, as _tree's
+            object.__setattr__(self, "_enclosed", _enclosed_volume(self.cloud, self.spacing()))
+        return self.__dict__["_enclosed"]
+
+    def spacing(self) -> float:
         """The median distance from a point to its nearest distinct neighbour (farther than 1 mm: the
-        same marker in another capture frame is no neighbour), at most 1 cm; 0 for a single point. How
-        close a path may pass a point before it counts as going through the sampled surface."""
+        same marker in another capture frame is no neighbour); 0 for a single point."""
         n = self.cloud.shape[0]
         if n < 2:
             return 0.0
         d, _ = self._tree().query(self.cloud, k=min(n, _GAP_NEIGHBOURS + 1))
         d = np.where(d[:, 1:] > _SAME_MARKER_M, d[:, 1:], np.inf).min(axis=1)
         d = d[np.isfinite(d)]
-        return float(min(np.median(d), MAX_SURFACE_GAP_M)) if d.size else 0.0
+        return float(np.median(d)) if d.size else 0.0
+
+    def surface_gap(self) -> float:
+        """:meth:`spacing`, at most 1 cm: how close a path may pass a point before it counts as going
+        through the sampled surface."""
+        return min(self.spacing(), MAX_SURFACE_GAP_M)
 
     def moved(self, position: ArrayLike | None = None, wxyz: ArrayLike | None = None) -> Obstacle:
         c = self.cloud.mean(axis=0)

@@ -201,7 +201,7 @@ def validate_demonstration(demo: Demonstration, *, name: str | None = None,
         if np.any(obs.contains(demo.positions, distance)):
             clearance = float(np.min(distance))
             how = (f"signed distance {clearance * 100:.2g} cm" if clearance <= 0 else
-                   "inside its points' convex hull or through their sampled surface")
+                   "inside what its points enclose or through their sampled surface")
             warnings.append(f"{label or 'demo'}: obstacles[{i}]: the path enters the obstacle ({how})")
     return warnings
 

@@ -93,10 +93,11 @@ class ObstacleMetrics(BaseModel):
     min_normalized_distance: float | None
     min_clearance: float | None = Field(description="smallest true signed distance to the obstacle's surface, m "
                                         "(a point cloud's: to its nearest point)")
-    hit: bool = Field(description="the path enters the obstacle. A point cloud is taken as one convex object: "
-                                  "entered inside its points' convex hull (so also in the free space of a concave "
-                                  "scan or between several scanned objects: send those as separate clouds) or "
-                                  "through its sampled surface (closer to a point than their spacing, at most 1 cm)")
+    hit: bool = Field(description="the path enters the obstacle. A point cloud is entered inside what its points "
+                                  "enclose (a dense closed scan: that volume on a voxel grid, notches left out "
+                                  "beyond about three point spacings from their walls; sparse markers or an open "
+                                  "scan: their convex hull, so send several objects as separate clouds) or through "
+                                  "its sampled surface (closer to a point than their spacing, at most 1 cm)")
     far_gated: bool | None = Field(default=None, description="coupled plan of a model with a training range, "
                                    "far_gate on: true if the obstacle lay beyond that range at every step, so the "
                                    "plan did not react to it (not the paper's)")

@@ -149,3 +149,45 @@ def test_a_point_cloud_contains_what_its_points_sample() -> None:
     assert not PointCloud(np.zeros((1, 3))).contains(np.array([1e-3, 0, 0]))
     ref = np.min(np.linalg.norm(across[:, None] - sheet.cloud, axis=-1), axis=-1)
     np.testing.assert_allclose(sheet.signed_distance(across), ref, rtol=0, atol=1e-15)
+
+
+def _box_surface(lo, hi, step: float) -> np.ndarray:  # noqa: ANN001
+    axes = [np.arange(lo[k], hi[k] + 1e-9, step) for k in range(3)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    return grid[np.any(np.isclose(grid, lo) | np.isclose(grid, hi), axis=1)]
+
+
+def test_a_closed_scan_of_a_concave_object_keeps_its_notch_out() -> None:
+    """A dense scan that closes off a volume is inside where it encloses, not where its convex hull
+    reaches: a path through the notch of an L-shaped block is no hit, one through its arm is."""
+    from reactive_dmp.obstacles import _inside_facets
+
+    lo, arm_x, arm_y = np.zeros(3), np.array([0.3, 0.1, 0.1]), np.array([0.1, 0.3, 0.1])
+
+    def strictly_inside(p, hi):  # noqa: ANN001, ANN202
+        return np.all((p > lo + 1e-9) & (p < hi - 1e-9), axis=1)
+
+    a, b = _box_surface(lo, arm_x, 0.01), _box_surface(lo, arm_y, 0.01)
+    scan = PointCloud(np.unique(np.round(np.vstack([a[~strictly_inside(a, arm_y)], b[~strictly_inside(b, arm_x)]]),
+                                         9), axis=0))  # the L's outer surface, 1 cm apart
+    notch = np.array([[0.2, 0.2, 0.05]])
+    assert _inside_facets(notch, scan._facets())[0]  # the hull would call it a hit
+    assert not scan.contains(notch)[0]
+    line = np.linspace(-0.1, 0.4, 251)
+    through_notch = np.column_stack([np.full(251, 0.2), np.full(251, 0.2), line])  # down into the notch
+    through_arm = np.column_stack([line, np.full(251, 0.05), np.full(251, 0.05)])
+    assert not scan.contains(through_notch).any()
+    inside = scan.contains(through_arm)
+    assert inside.any() and not inside[(line < -0.02) | (line > 0.32)].any()
+    assert np.all(inside[(line > 0.005) & (line < 0.295)])  # all the way through the arm, not just its walls
+    shallow = np.array([[0.2, 0.05, 0.1 - d] for d in (0.005, 0.015, 0.025, 0.035)])  # just under its top face
+    assert scan.contains(shallow).all()
+    # a dense scan of a sphere: inside within, clear 1.5 cm outside
+    u = np.random.default_rng(0).normal(size=(2000, 3))
+    ball = PointCloud(0.1 * u / np.linalg.norm(u, axis=1)[:, None])
+    np.testing.assert_array_equal(ball.contains(np.array([[0.0, 0, 0], [0.09, 0, 0], [0.115, 0, 0]])),
+                                  [True, True, False])
+    # a bin (a box without its lid) closes off nothing: its hull stands for it, as for sparse markers
+    bin_pts = _box_surface(lo, np.array([0.2, 0.2, 0.2]), 0.01)
+    open_bin = PointCloud(bin_pts[bin_pts[:, 2] < 0.2 - 1e-9])
+    assert open_bin._volume() is None and open_bin.contains(np.array([[0.1, 0.1, 0.15]]))[0]

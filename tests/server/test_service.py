@@ -755,10 +755,15 @@ def test_a_path_through_a_point_cloud_is_a_hit(srv: RunningServer) -> None:
     from reactive_dmp.obstacles import reference_sphere_points
 
     start, goal = np.array([-0.725, 2.0015, 0.9435]), np.array([-0.0622, 2.0383, 0.9402])
-    centre = 0.5 * (start + goal)
-    cloud = reference_sphere_points(centre, 0.06)
-    cloud = cloud[np.linalg.norm(cloud - centre, axis=1) > 0.05]  # 34 markers on the surface
     with srv.client() as c:
+        # centred on the uncoupled path of whichever model earlier tests left active, so the path
+        # passes through the middle of the sphere, between its markers
+        r = c.post(f"{API}/plan", json={"start": start.tolist(), "goal": goal.tolist(), "obstacles": []})
+        assert r.status_code == 200, r.text
+        path = np.asarray(r.json()["scenes"][0]["uncoupled"]["positions"])
+        centre = path[len(path) // 2]
+        cloud = reference_sphere_points(centre, 0.06)
+        cloud = cloud[np.linalg.norm(cloud - centre, axis=1) > 0.05]  # 34 markers on the surface
         r = c.post(f"{API}/plan", json={"start": start.tolist(), "goal": goal.tolist(),
                                         "obstacles": [{"kind": "points", "points": cloud.tolist()}]})
         assert r.status_code == 200, r.text
