@@ -78,8 +78,11 @@ class PlanRequest(BaseModel):
     def _one_form(self) -> PlanRequest:
         if self.scenes is None and (self.start is None or self.goal is None):
             raise ValueError("give either start and goal (one scene) or scenes (a batch)")
-        if self.scenes is not None and (self.start is not None or self.goal is not None):
-            raise ValueError("give either start and goal or scenes, not both")
+        if self.scenes is not None:
+            single = [name for name in ("start", "goal", "obstacles", "duration") if name in self.model_fields_set]
+            if single:  # each scene carries its own; a top-level one would be dropped without a word
+                raise ValueError(f"give either one scene (start, goal, obstacles, duration) or scenes, not both: "
+                                 f"with scenes, put {', '.join(single)} in each scene")
         return self
 
     def scene_dicts(self) -> list[dict[str, Any]]:

@@ -133,6 +133,11 @@ def test_upload_train_activate_plan(srv: RunningServer, synthetic) -> None:  # n
         r = c.post(f"{API}/plan", json=batch)
         assert r.status_code == 200 and len(r.json()["scenes"]) == 2
         assert len(r.json()["scenes"][0]["t"]) < len(s["t"])
+        # a top-level obstacle or duration beside scenes would be dropped: refused, naming them
+        for extra in ({"obstacles": scene["obstacles"]}, {"duration": 3.0}, {"obstacles": [], "duration": 2.0}):
+            r = c.post(f"{API}/plan", json={**batch, **extra})
+            assert r.status_code == 422, r.text
+            assert f"put {', '.join(extra)} in each scene" in r.text, r.text
 
 
 def test_demonstrations_among_several_obstacles_are_kept_but_not_trained_on(server_factory, authors_artifact_path,
