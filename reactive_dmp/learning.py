@@ -1005,16 +1005,41 @@ def probe_check(primitive: Primitive, demos: Sequence[Demonstration], model: Any
     return {"hits": int((d_n <= 0.0).sum()), "n": int(n), "d_n_min": float(d_n.min()), "per_setting": per}
 
 
+#: an unseen-benchmark plan that ends farther from the goal than this share of the start-goal distance
+#: has not reached it (the shipped model's worst is 6 %, the paper's 18 %)
+GOAL_MISS_SHARE = 0.3
+
+
 def evaluate_unseen(artifact: ModelArtifact) -> dict[str, Any]:
-    """The 63-sphere unseen-settings benchmark (REFERENCE §8) for an artifact: the summary dict."""
+    """The 63-sphere unseen-settings benchmark (REFERENCE §8) for an artifact: the summary dict, with
+    ``reach_m``, the primitive's start-goal distance."""
     from .experiments.unseen import run_unseen
 
-    return run_unseen(artifact.primitive, artifact.coupling_model(), post=artifact.post_processing).summary()
+    prim = artifact.primitive
+    summary = run_unseen(prim, artifact.coupling_model(), post=artifact.post_processing).summary()
+    return {**summary, "reach_m": float(np.linalg.norm(np.asarray(prim.goal) - np.asarray(prim.start)))}
+
+
+def misses_goal(summary: dict[str, Any]) -> str | None:
+    """Why an unseen-benchmark summary's plans do not reach the goal (non-finite, or a plan ending
+    more than :data:`GOAL_MISS_SHARE` of ``reach_m`` from it), or None where they do."""
+    worst = float(summary.get("goal_distance_max", float("nan")))
+    if not np.isfinite(worst) or not np.isfinite(float(summary.get("obstacle_distance_min", float("nan")))):
+        return "its plans are not finite"
+    reach = summary.get("reach_m")
+    if reach is not None and worst > GOAL_MISS_SHARE * float(reach):
+        return (f"a plan ends {worst:.3g} m from the goal, more than {GOAL_MISS_SHARE:.0%} of the "
+                f"{float(reach):.3g} m reach")
+    return None
 
 
 def beats(candidate: dict[str, Any], incumbent: dict[str, Any] | None) -> bool:
-    """Whether one unseen-benchmark summary beats another: fewer hits, then a larger closest approach."""
-    if incumbent is None:
+    """Whether one unseen-benchmark summary beats another: a model whose plans miss the goal
+    (:func:`misses_goal`) never beats one whose plans reach it (steering far from everything clears
+    every sphere); then fewer hits, then a larger closest approach."""
+    if misses_goal(candidate) is not None:
+        return False
+    if incumbent is None or misses_goal(incumbent) is not None:
         return True
     if candidate["hits"] != incumbent["hits"]:
         return candidate["hits"] < incumbent["hits"]

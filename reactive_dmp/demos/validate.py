@@ -49,6 +49,12 @@ _MAX_PLAUSIBLE_PATH_M = 3.0
 #: m; a demo's start or goal farther than this from the baseline's is flagged (the issue's 10 cm)
 BASELINE_TOLERANCE_M = 0.1
 _SMOOTH_WINDOW_S = 0.05  # s, Savitzky-Golay window for the speed and acceleration checks
+#: how far the time integral of given velocities (accelerations) may stray from the positions
+#: (velocities): this plus a quarter of the path length (peak speed). Filtered or sensor rates drift a
+#: little; rates in another unit, frame or order do not match at all, and would be trained on as given.
+_RATE_DRIFT_M = 0.05
+_RATE_DRIFT_M_S = 0.25
+_RATE_DRIFT_SHARE = 0.25
 
 
 def _first_bad(mask: NDArray[np.bool_]) -> int:
@@ -173,8 +179,9 @@ def validate_demonstration(demo: Demonstration, *, name: str | None = None,
     Refused: NaN/Inf (t, positions, velocities, accelerations, obstacle points), non-increasing time,
     fewer than ``min_samples`` samples, speed above ``max_speed`` m/s, lightly smoothed acceleration
     above ``max_acceleration`` m/s^2, path shorter than ``min_path_length`` m, coordinates that look
-    like millimetres, an obstacle without points. Warned: irregular sampling, a path that enters an
-    obstacle.
+    like millimetres, an obstacle without points, velocities (accelerations) whose time integral
+    strays from the positions (velocities) by more than a filter's drift. Warned: irregular sampling,
+    a path that enters an obstacle.
     """
     label = name or demo.name or None
     warnings = validate_arrays(demo.t, demo.positions, name=label, min_samples=min_samples,
@@ -185,6 +192,7 @@ def validate_demonstration(demo: Demonstration, *, name: str | None = None,
         if arr is not None and not np.all(np.isfinite(arr)):
             raise DemonstrationError(f"contains NaN or Inf at sample {_first_bad(~np.isfinite(arr))}",
                                      name=label, field=field_name)
+    _check_rates(demo, label)
     for i, obs in enumerate(demo.obstacles):
         try:
             pts = obs.points()
@@ -204,6 +212,48 @@ def validate_demonstration(demo: Demonstration, *, name: str | None = None,
                    "inside what its points enclose or through their sampled surface")
             warnings.append(f"{label or 'demo'}: obstacles[{i}]: the path enters the obstacle ({how})")
     return warnings
+
+
+def _check_rates(demo: Demonstration, label: str | None) -> None:
+    """Refuse velocities whose time integral strays from the positions, or accelerations whose
+    integral strays from the velocities (given, else the positions' derivative), beyond drift."""
+    t, p = np.asarray(demo.t, dtype=float), np.asarray(demo.positions, dtype=float)
+    v = None if demo.velocities is None else np.asarray(demo.velocities, dtype=float)
+    a = None if demo.accelerations is None else np.asarray(demo.accelerations, dtype=float)
+    if v is not None and v.shape == p.shape:
+        length = float(np.sum(np.linalg.norm(np.diff(p, axis=0), axis=1)))
+        stray = _integral_stray(t, v, p)
+        allowed = _RATE_DRIFT_M + _RATE_DRIFT_SHARE * length
+        if stray > allowed:
+            raise DemonstrationError(
+                f"disagree with the positions: their time integral strays {stray:.3g} m from the path (more "
+                f"than {_RATE_DRIFT_M * 100:g} cm + {_RATE_DRIFT_SHARE:.0%} of its {length:.3g} m length); give "
+                "them in m/s, in the positions' frame, or leave them out to have them computed",
+                name=label, field="velocities")
+    if a is not None and a.shape == p.shape:
+        rate = v if v is not None and v.shape == p.shape else np.gradient(p, t, axis=0)
+        peak = float(np.max(np.linalg.norm(rate, axis=1)))
+        stray = _integral_stray(t, a, rate)
+        allowed = _RATE_DRIFT_M_S + _RATE_DRIFT_SHARE * peak
+        if stray > allowed:
+            raise DemonstrationError(
+                f"disagree with the velocities: their time integral strays {stray:.3g} m/s from them (more "
+                f"than {_RATE_DRIFT_M_S:g} m/s + {_RATE_DRIFT_SHARE:.0%} of the {peak:.3g} m/s peak speed); give "
+                "them in m/s^2, in the positions' frame, or leave them out to have them computed",
+                name=label, field="accelerations")
+
+
+def _integral_stray(t: NDArray[np.float64], rate: NDArray[np.float64], values: NDArray[np.float64]) -> float:
+    """The farthest the running time integral of ``rate`` (N, 3) gets from ``values - values[0]``,
+    after a moving average over the smoothing window: differentiated marker noise integrates back to
+    noise of the same size, not to drift."""
+    steps = 0.5 * (rate[1:] + rate[:-1]) * np.diff(t)[:, None]
+    integral = np.vstack([np.zeros((1, rate.shape[1])), np.cumsum(steps, axis=0)])
+    residual = integral - (values - values[0])
+    width = int(np.clip(round(_SMOOTH_WINDOW_S / float(np.median(np.diff(t)))), 1, len(t)))
+    kernel = np.ones(width) / width
+    smooth = np.column_stack([np.convolve(residual[:, k], kernel, mode="valid") for k in range(residual.shape[1])])
+    return float(np.max(np.linalg.norm(smooth, axis=1)))
 
 
 def check_against_baseline(demo: Demonstration, start: ArrayLike, goal: ArrayLike, *,

@@ -297,19 +297,6 @@ class ModelRegistry:
             log.warning("could not remove artifact of model %s: %s", model_id, exc)
 
 
-def better_than(candidate: dict[str, Any] | None, incumbent: dict[str, Any] | None) -> bool:
-    """Whether an unseen-benchmark summary beats another: fewer hits, then larger min distance."""
-    if not candidate:
-        return False
-    if not incumbent:
-        return True
-    ch, ih = int(candidate.get("hits", 1 << 30)), int(incumbent.get("hits", 1 << 30))
-    if ch != ih:
-        return ch < ih
-    return float(candidate.get("obstacle_distance_min", float("-inf"))) > float(
-        incumbent.get("obstacle_distance_min", float("-inf")))
-
-
 def unseen_summary(card: dict[str, Any]) -> dict[str, Any] | None:
     """The 63-sphere benchmark summary stored on a card, if any."""
     metrics = card.get("metrics") or {}
@@ -317,4 +304,4 @@ def unseen_summary(card: dict[str, Any]) -> dict[str, Any] | None:
     return found if isinstance(found, dict) else None
 
 
-__all__: Sequence[str] = ("ActiveModel", "ModelRegistry", "better_than", "network_from_files", "read_network_zip")
+__all__: Sequence[str] = ("ActiveModel", "ModelRegistry", "network_from_files", "read_network_zip")

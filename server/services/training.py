@@ -344,10 +344,12 @@ class TrainingService:
         if policy == "if_better":
             incumbent = self.registry.active()
             incumbent_summary = None if incumbent is None else self._incumbent_summary(incumbent.id)
-            from reactive_dmp.learning import beats
+            from reactive_dmp.learning import beats, misses_goal
 
             activate = beats(unseen, incumbent_summary)
-            decision = (f"{'activated' if activate else 'not activated'} (policy 'if_better': {unseen.get('hits')} "
+            miss = misses_goal(unseen)
+            decision = ("not activated (policy 'if_better': " + miss + ")" if miss else
+                        f"{'activated' if activate else 'not activated'} (policy 'if_better': {unseen.get('hits')} "
                         f"hits, min {unseen.get('obstacle_distance_min', float('nan')):.3f} vs "
                         + ("no active model" if incumbent_summary is None else
                            f"{incumbent_summary.get('hits')} hits, min "

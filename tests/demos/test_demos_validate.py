@@ -218,3 +218,20 @@ def test_a_path_through_the_obstacle_is_warned() -> None:
     d = Demonstration(t, p, obstacles=[Sphere(position=p[100], radius=0.05)], name="hit")
     warnings = validate_demonstration(d)
     assert any("enters the obstacle" in w for w in warnings)
+
+
+def test_velocities_or_accelerations_that_disagree_with_the_positions_are_refused() -> None:
+    """Given rates are trained on as given (the C_t targets use them), so rates in another unit or
+    frame are refused, naming the field; rates from another filter, with their small drift, are not."""
+    t, p = _good()
+    v, a = np.gradient(p, t, axis=0), np.gradient(np.gradient(p, t, axis=0), t, axis=0)
+    assert validate_demonstration(Demonstration(t, p, v, a)) == []
+    lagged = np.vstack([v[:3], v[:-3]])  # another filter: 3 samples late
+    assert validate_demonstration(Demonstration(t, p, lagged, a)) == []
+    cases = ((v * 1000, a, "velocities: disagree with the positions"),  # mm/s
+             (v[:, [1, 0, 2]], a, "velocities: disagree with the positions"),  # another frame
+             (v, a * 1e6, "accelerations: disagree with the velocities"),
+             (v, np.zeros_like(a) + [0.0, 0.0, -9.81], "accelerations: disagree"))  # gravity included
+    for vel, acc, why in cases:
+        with pytest.raises(DemonstrationError, match=why):
+            validate_demonstration(Demonstration(t, p, vel, acc))
