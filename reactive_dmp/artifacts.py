@@ -23,6 +23,10 @@ from .postprocess import PostProcessing
 
 ARTIFACT_FORMAT = "reactive_dmp.model/1"
 MAX_ARTIFACT_BYTES = 20 * 1024 * 1024
+#: longest model name (an upload form and a job take names of at most this many characters too)
+MAX_NAME_CHARS = 100
+_ARTIFACT_KEYS = frozenset({"format", "name", "kind", "coupling", "primitive", "post_processing", "features",
+                            "training", "metrics", "created_at"})
 FEATURE_SPEC = {"names": list(FEATURE_NAMES), "frame": "local", "velocity_scale": f"T / {REFERENCE_DURATION}",
                 "nearest_points": 3}
 
@@ -119,6 +123,17 @@ class ModelArtifact:
                 raise ValueError(f"model artifact lacks field {key!r}")
         if not isinstance(data["name"], str) or not data["name"].strip():
             raise ValueError("model artifact field 'name' must be a non-empty string")
+        if len(data["name"]) > MAX_NAME_CHARS:
+            raise ValueError(f"model artifact field 'name' is longer than {MAX_NAME_CHARS} characters")
+        unknown = sorted(set(data) - _ARTIFACT_KEYS)
+        if unknown:  # a newer format's field would be dropped without a word
+            raise ValueError(f"model artifact has unknown field(s) {', '.join(map(repr, unknown))}; the fields are "
+                             + ", ".join(sorted(_ARTIFACT_KEYS)))
+        if "features" in data and data["features"] != FEATURE_SPEC:
+            # the coupling model is evaluated on the paper's 17 features, whatever the file says
+            raise ValueError(f"model artifact field 'features' describes other inputs than the ones this version "
+                             f"computes ({FEATURE_SPEC['nearest_points']} nearest points, {len(FEATURE_NAMES)} "
+                             "features in the order of reactive_dmp.features.FEATURE_NAMES)")
         for key in ("post_processing", "training", "metrics"):
             if not isinstance(data.get(key, {}), dict):
                 raise ValueError(f"model artifact field {key!r} must be a JSON object")
@@ -134,6 +149,12 @@ class ModelArtifact:
                   training=dict(data.get("training", {})), metrics=dict(data.get("metrics", {})),
                   created_at=float(created))
         art.coupling_model()  # validates the parameters now, not at first use
+        from .planning import check_primitive
+
+        try:
+            check_primitive(art.primitive)
+        except ValueError as exc:
+            raise ValueError(f"model artifact field 'primitive': {exc}") from exc
         return art
 
     def save(self, path: str | Path) -> None:

@@ -52,6 +52,11 @@ class DMPConfig:
     scale_amplitude: bool = False
 
     def __post_init__(self) -> None:
+        for name in ("alpha_z", "beta_z", "alpha_g", "alpha_v", "beta_v", "alpha_s"):
+            value = getattr(self, name)
+            # a negative or zero gain makes the spring push away from the goal, or never pull
+            if isinstance(value, bool) or not isinstance(value, int | float) or not (np.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a positive finite number, got {value!r}")
         if self.canonical_order not in (1, 2):
             raise ValueError(f"canonical_order must be 1 or 2, got {self.canonical_order}")
         if self.n_basis < 2:

@@ -109,6 +109,25 @@ def coupled_term(model: CouplingModel, post: PostProcessing, p: NDArray, v: NDAr
 Backend = Literal["auto", "numpy", "compiled"]
 
 
+#: an uncoupled unroll of a primitive from its start must end nearer its goal than this share of the
+#: start-goal distance (the authors' ends 0.4 % away); farther, its weights or constants are broken
+PRIMITIVE_GOAL_SHARE = 0.3
+
+
+def check_primitive(primitive: Primitive) -> None:
+    """Refuse a primitive whose own uncoupled unroll (start to goal, its duration) is not finite or
+    ends farther than :data:`PRIMITIVE_GOAL_SHARE` of the start-goal distance from the goal: finite but
+    huge weights overflow, and every plan with it would be NaN or land elsewhere. ValueError if so."""
+    with np.errstate(all="ignore"):
+        path = rollout(primitive, backend="numpy").positions[0]
+        miss = float(np.linalg.norm(path[-1] - primitive.goal))
+    if not (np.all(np.isfinite(path)) and np.isfinite(miss)):
+        raise ValueError("its uncoupled unroll from start to goal is not finite (weights too large?)")
+    if miss > PRIMITIVE_GOAL_SHARE * primitive.amplitude:
+        raise ValueError(f"its uncoupled unroll from start to goal ends {miss:.3g} m from the goal, more than "
+                         f"{PRIMITIVE_GOAL_SHARE:.0%} of the {primitive.amplitude:.3g} m reach")
+
+
 def rollout(
     primitive: Primitive,
     starts: ArrayLike | None = None,

@@ -8,6 +8,8 @@ from fastapi import APIRouter, File, Form, UploadFile, status
 from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
 
+from reactive_dmp.artifacts import MAX_NAME_CHARS
+
 from ..deps import MAX_SQL_INT, RequireToken, ResourceId, ServicesDep
 from ..schemas.models import ModelCard, ModelList, ModelPublic
 from ..services import PayloadTooLarge, Services
@@ -69,7 +71,7 @@ def delete(model_id: ResourceId, services: ServicesDep) -> None:
 async def import_model(
     services: ServicesDep,
     files: Annotated[list[UploadFile], File()],
-    name: Annotated[str | None, Form(max_length=100)] = None,
+    name: Annotated[str | None, Form(max_length=MAX_NAME_CHARS)] = None,
     primitive_from: Annotated[int | None, Form(ge=0, le=MAX_SQL_INT,
                                                description="model whose primitive an authors' network uses "
                                                            "(default the active model)")] = None,

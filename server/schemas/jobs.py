@@ -6,6 +6,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, Field
 
+from reactive_dmp.artifacts import MAX_NAME_CHARS
+
 from .common import Page
 
 
@@ -28,7 +30,7 @@ class JobCreate(BaseModel):
     algorithm: Literal["nn", "nn-adam", "rai2014"] = "nn"
     seed: int = Field(default=0, ge=0, le=2**31 - 1)
     activate: Literal["never", "always", "if_better"] = "never"
-    name: str | None = Field(default=None, max_length=100)
+    name: str | None = Field(default=None, max_length=MAX_NAME_CHARS)
     max_epochs: int | None = Field(default=None, ge=1, le=10000)
     restarts: int | None = Field(default=None, ge=1, le=20)
     select: Literal["first", "closed_loop"] | None = Field(

@@ -198,7 +198,14 @@ class ModelRegistry:
     def register(self, artifact: ModelArtifact, *, origin: str, activate: bool = False,
                  job_update: tuple[int, dict[str, Any]] | None = None) -> ModelRecord:
         """Write the artifact atomically under ``artifacts/``, then commit its row (and maybe activate it;
-        ``job_update``: the job that made it, finished in the same transaction, see ``insert_model``)."""
+        ``job_update``: the job that made it, finished in the same transaction, see ``insert_model``).
+        ValueError, with nothing written, for a model the planner could not use."""
+        from .plan import check_plannable  # plan imports this module
+
+        try:
+            check_plannable(artifact.primitive)
+        except ValueError as exc:
+            raise ValueError(f"model {artifact.name!r}: {exc}") from exc
         path = self.artifacts_dir / f"{uuid.uuid4().hex}.json"
         artifact.save(path)
         sha256 = _sha256_file(path)

@@ -92,6 +92,18 @@ class _Item:
 MIN_DURATION_S = 0.05
 
 
+def check_plannable(primitive: Any) -> None:
+    """ValueError unless a plan can use ``primitive``'s own duration (a plan with no duration given
+    takes it): within [max(MIN_DURATION_S, its stability bound), MAX_DURATION_S] s and MAX_STEPS steps."""
+    shortest = max(MIN_DURATION_S, min_duration(primitive.config))
+    if not shortest <= primitive.duration <= MAX_DURATION_S:
+        raise ValueError(f"its primitive's duration of {primitive.duration:g} s lies outside the "
+                         f"[{shortest:.4g}, {MAX_DURATION_S:g}] s a plan accepts")
+    if n_steps(primitive.duration, primitive.config.dt) > MAX_STEPS:
+        raise ValueError(f"its primitive's {primitive.duration:g} s at its dt of {primitive.config.dt:g} s take more "
+                         f"than the {MAX_STEPS} steps a plan may")
+
+
 def within_point_limit(obstacle: Obstacle) -> Obstacle:
     """``obstacle`` if it has at most :data:`MAX_OBSTACLE_POINTS` points, else ValueError: what the planner,
     the simulation and stored demonstrations (which must replay here) all take."""

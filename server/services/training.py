@@ -361,8 +361,12 @@ class TrainingService:
                     "info": {"stage": "done", "activation": decision, "unseen": unseen,
                              "warnings": list(artifact.training.get("warnings", []))},
                     "loss_curve": run.loss, "finished_at": time.time()}
-        self.registry.register(artifact, origin=f"job:{run.job_id}", activate=activate,
-                               job_update=(run.job_id, finished))
+        try:
+            self.registry.register(artifact, origin=f"job:{run.job_id}", activate=activate,
+                                   job_update=(run.job_id, finished))
+        except ValueError as exc:  # a model the planner could not use (its primitive's duration, say)
+            self._finish(run.job_id, "failed", error=f"the trained model was not registered: {exc}")
+            return
         self._notify(run.job_id)
 
     def _incumbent_summary(self, model_id: int) -> dict[str, Any]:

@@ -152,3 +152,29 @@ def test_local_frame_generalises_spatially(authors_primitive, authors_network, r
         gap = np.linalg.norm(world.positions[0] - _rotate_about_vertical(base.positions[0], start, angle), axis=1)
         assert gap.max() > 0.05  # without the local frame the plan does not turn with the scene
     assert np.abs(base.coupling).max() > 1.0  # the obstacle really coupled
+
+
+def test_a_model_artifact_is_refused_where_its_plans_would_be_wrong(authors_network, authors_primitive) -> None:
+    """An imported artifact is checked before it is registered: a primitive whose own unroll overflows
+    or runs away, a negative gain, fields this version would drop, other features, an endless name."""
+    from reactive_dmp.artifacts import MAX_NAME_CHARS, ModelArtifact
+
+    good = ModelArtifact.from_model("authors", authors_network, authors_primitive).to_json_dict()
+    assert ModelArtifact.from_json_dict(json.loads(json.dumps(good))).name == "authors"
+
+    def refused(change, why: str) -> None:  # noqa: ANN001
+        data = json.loads(json.dumps(good))
+        change(data)
+        with pytest.raises(ValueError, match=why):
+            ModelArtifact.from_json_dict(data)
+
+    refused(lambda d: d["primitive"].update(weights=(np.array(d["primitive"]["weights"]) * 1e306).tolist()),
+            r"'primitive': its uncoupled unroll from start to goal is not finite")
+    refused(lambda d: d["primitive"].update(weights=(np.array(d["primitive"]["weights"]) * 50).tolist()),
+            r"'primitive': its uncoupled unroll from start to goal ends .* m from the goal, more than 30%")
+    refused(lambda d: d["primitive"]["config"].update(alpha_z=-25.0), "alpha_z must be a positive finite number")
+    refused(lambda d: d["primitive"]["config"].update(beta_z=0), "beta_z must be a positive finite number")
+    refused(lambda d: d.update(comment="hi"), r"unknown field\(s\) 'comment'")
+    refused(lambda d: d["features"].update(nearest_points=0), "'features' describes other inputs")
+    refused(lambda d: d["features"]["names"].reverse(), "'features' describes other inputs")
+    refused(lambda d: d.update(name="x" * (MAX_NAME_CHARS + 1)), f"longer than {MAX_NAME_CHARS} characters")

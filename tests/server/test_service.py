@@ -385,6 +385,18 @@ def test_import_authors_network_and_delete_rules(srv: RunningServer) -> None:
         r = c.post(f"{API}/models/import", files=[("files", ("m.json", art, "application/json"))],
                    data={"name": "round-trip"})
         assert r.status_code == 201 and r.json()["name"] == "round-trip"
+        # artifacts the planner could not use are refused, and nothing is registered
+        count = len(c.get(f"{API}/models").json()["items"])
+        doc = json.loads(art)
+        slow = {**doc, "primitive": {**doc["primitive"], "duration": 1000.0}}
+        wild = {**doc, "primitive": {**doc["primitive"], "weights": (np.asarray(doc["primitive"]["weights"]) *
+                                                                     1e306).tolist()}}
+        for bad, why in ((slow, "duration of 1000 s lies outside the [0.05, 20] s a plan accepts"),
+                         (wild, "uncoupled unroll from start to goal is not finite")):
+            blob = json.dumps(bad).encode()
+            r = c.post(f"{API}/models/import", files=[("files", ("m.json", blob, "application/json"))])
+            assert r.status_code == 422 and why in r.json()["detail"], r.text
+        assert len(c.get(f"{API}/models").json()["items"]) == count
 
         active = c.get(f"{API}/models").json()["active_id"]
         r = c.delete(f"{API}/models/{active}")
