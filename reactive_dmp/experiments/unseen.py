@@ -1,6 +1,7 @@
 """The unseen-settings experiment (paper Table III; REFERENCE §8).
 
-63 spheres of radius 5 cm on a world-axis grid around the primitive's straight path; each is
+63 spheres of radius 5 cm on a grid around the primitive's straight path (world axes, as the
+reference, for a reach along a world axis; else the reach's own frame); each is
 unrolled with the primitive's own start, goal and duration, and scored by the normalised distance to
 the true sphere and the final distance to the goal.
 """
@@ -37,31 +38,44 @@ PAPER_TABLE_III = {
 }
 
 
+#: deg; a reach this close to a world axis gets the reference's world-axis grid (the authors' is 3.2 deg
+#: off world x), any other the same grid in its own start-goal frame
+AXIS_ALIGNED_DEG = 10.0
+
+
 def unseen_sphere_centers(start: NDArray[np.float64], goal: NDArray[np.float64]) -> NDArray[np.float64]:
     """(63, 3) sphere centres, world frame, in the reference order ``iy + 3*ix + 21*iz``.
 
-    REFERENCE §8 lays the grid along world x, the axis the authors' reach runs along. For a movement
-    along another axis that grid would collapse onto the midpoint, so "x" here is the world axis
-    along which start and goal differ most, and "y", "z" are the other two in order; for the
-    authors' primitive this is the reference grid itself.
+    REFERENCE §8 lays the grid along world x, the axis the authors' reach runs along: 7 steps from the
+    start to the goal with both ends pushed out by one step, and the start-goal midpoint +-2.5 cm in
+    world y and z. For a reach within :data:`AXIS_ALIGNED_DEG` of a world axis, "x" is that axis and
+    "y", "z" the other two in order (for the authors' primitive: the reference grid itself). A reach
+    oblique to every axis gets the same grid in its local frame (x from start to goal, y and z across
+    it): on a world-axis grid most of its spheres would lie off the path.
     """
     start, goal = np.asarray(start, dtype=float), np.asarray(goal, dtype=float)
-    along = int(np.argmax(np.abs(goal - start)))
+    reach = goal - start
+    along = int(np.argmax(np.abs(reach)))
     lateral = [k for k in range(3) if k != along]
-    xs = np.linspace(start[along], goal[along], N_ALONG)
+    off_axis = np.degrees(np.arccos(min(1.0, abs(reach[along]) / float(np.linalg.norm(reach)))))
+    if off_axis <= AXIS_ALIGNED_DEG:
+        lo, hi, mid = start[along], goal[along], 0.5 * (start + goal)
+        y0, z0 = mid[lateral[0]], mid[lateral[1]]
+    else:
+        lo, hi, y0, z0 = 0.0, float(np.linalg.norm(reach)), 0.0, 0.0
+    xs = np.linspace(lo, hi, N_ALONG)
     spacing = xs[1] - xs[0]
     xs[0] -= spacing
     xs[-1] += spacing
-    mid = 0.5 * (start + goal)
-    ys = mid[lateral[0]] + np.asarray(LATERAL_OFFSETS)
-    zs = mid[lateral[1]] + np.asarray(LATERAL_OFFSETS)
-    centers = np.empty((3 * N_ALONG * 3, 3))
-    i = 0
-    for iz in range(3):
-        for ix in range(N_ALONG):
-            for iy in range(3):
-                centers[i, along], centers[i, lateral[0]], centers[i, lateral[1]] = xs[ix], ys[iy], zs[iz]
-                i += 1
+    ys = y0 + np.asarray(LATERAL_OFFSETS)
+    zs = z0 + np.asarray(LATERAL_OFFSETS)
+    grid = np.array([(xs[ix], ys[iy], zs[iz]) for iz in range(3) for ix in range(N_ALONG) for iy in range(3)])
+    if off_axis > AXIS_ALIGNED_DEG:
+        from ..frames import LocalFrame
+
+        return LocalFrame.from_start_goal(start, goal, "reference").points_to_world(grid)
+    centers = np.empty_like(grid)
+    centers[:, along], centers[:, lateral[0]], centers[:, lateral[1]] = grid[:, 0], grid[:, 1], grid[:, 2]
     return centers
 
 

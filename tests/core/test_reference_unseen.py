@@ -36,6 +36,21 @@ def test_sphere_grid_order(authors_primitive):
     assert len(xs) == 7 and xs.min() < authors_primitive.start[0] and xs.max() > authors_primitive.goal[0]
 
 
+@pytest.mark.parametrize("goal", [(0.4, 0.4, 0.2), (0.3, 0.5, 0.0), (-0.2, 0.1, -0.45)])
+def test_sphere_grid_lies_along_a_reach_oblique_to_every_world_axis(goal):
+    """A world-axis grid would put most spheres of a diagonal reach off its path (17 of 63 within 5 cm
+    of it for (0.4, 0.4, 0.2)): an oblique reach gets the grid in its own frame."""
+    start, goal = np.array([0.0, 0.0, 0.0]), np.asarray(goal, dtype=float)
+    c = unseen_sphere_centers(start, goal)
+    u = (goal - start) / np.linalg.norm(goal - start)
+    along, rel = (c - start) @ u, c - start
+    across = np.linalg.norm(rel - np.outer(along, u), axis=1)
+    assert across.max() == pytest.approx(np.hypot(0.025, 0.025)) and np.sum(across < 1e-12) == 7
+    step = np.linalg.norm(goal - start) / 6
+    np.testing.assert_allclose(np.unique(np.round(along, 9)), np.array([-1, 1, 2, 3, 4, 5, 7]) * step, atol=1e-9)
+    assert np.allclose(c[1] - c[0], c[4] - c[3])  # the reference order: y fastest, then x, then z
+
+
 @pytest.mark.parametrize("axis", [1, 2])
 def test_sphere_grid_follows_a_movement_along_another_world_axis(axis):
     # the reference lays the grid along world x; a reach along y or z gets the same grid along its axis
