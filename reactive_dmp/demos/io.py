@@ -219,9 +219,13 @@ def read_reference_file(path: str | Path, *, obstacle_points_path: str | Path | 
     return demo
 
 
-def _read_setting_obstacles(setting_dir: Path) -> list[Obstacle]:
+def _says_obstacle_free(setting_dir: Path) -> bool:
     exists_file = setting_dir / "does_obs_exist.txt"
-    if exists_file.is_file() and exists_file.read_text().strip() in ("0", "0.0"):
+    return exists_file.is_file() and exists_file.read_text().strip() in ("0", "0.0")
+
+
+def _read_setting_obstacles(setting_dir: Path) -> list[Obstacle]:
+    if _says_obstacle_free(setting_dir):
         return []
     js = setting_dir / OBSTACLE_JSON_FILE
     if js.is_file():
@@ -263,8 +267,15 @@ def read_reference_folder(root: str | Path, *, source: str = "reference", valida
         traj_dir = folder / "endeff_trajs"
         if not traj_dir.is_dir():
             continue
+        files = sorted(traj_dir.glob("*.txt"), key=_natural_key)
         obstacles = [] if folder.name == "baseline" else _read_setting_obstacles(folder)
-        for f in sorted(traj_dir.glob("*.txt"), key=_natural_key):
+        if files and not obstacles and folder.name != "baseline" and not _says_obstacle_free(folder):
+            # a missing or misnamed obstacle file would make the setting's detours baseline reaches
+            raise DemonstrationError(
+                f"holds trajectories but no obstacle description ({OBSTACLE_JSON_FILE}, {OBSTACLE_MARKERS_FILE}, "
+                "or obs_sph_center_coord.txt with obs_sph_radius.txt); a setting without an obstacle says 0 in "
+                "does_obs_exist.txt", name=str(folder))
+        for f in files:
             demo = read_reference_trajectory(f, obstacles=obstacles, setting=folder.name, source=source,
                                              validate=validate)
             demo.name = f"{folder.name}_{f.stem}"
@@ -275,51 +286,62 @@ def read_reference_folder(root: str | Path, *, source: str = "reference", valida
 
 
 def write_reference_trajectory(demo: Demonstration, path: str | Path, *, fmt: str = _TEXT_FORMAT) -> None:
-    """Write one demo as a 10-column reference text file (``fmt`` sets the printed precision)."""
+    """Write one demo as a 10-column reference text file (``fmt`` sets the printed precision of the
+    positions and rates; time is written to full precision, so epoch stamps stay increasing)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    np.savetxt(path, _table(demo), fmt=fmt, delimiter=" ")
+    np.savetxt(path, _table(demo), fmt=["%.17g"] + [fmt] * 9, delimiter=" ")
 
 
 def write_reference_folder(dataset: Dataset, root: str | Path, *, fmt: str = _TEXT_FORMAT) -> dict[str, str]:
     """Write a dataset in the reference layout.
 
-    Obstacle-free demos go to ``baseline/endeff_trajs/<k>.txt``; every other setting, in order of first
-    appearance, to a numbered folder (its own name when it is a positive integer, else the next free
-    number) with ``obs_markers_global_coord.txt`` (the obstacle's points), ``obstacle.json`` (its
-    geometry), ``does_obs_exist.txt`` and ``is_obs_static.txt``.
+    Obstacle-free demos go to ``baseline/endeff_trajs/<k>.txt``; the demos of every other setting, in
+    order of first appearance, to a numbered folder (the setting's own name when it is a positive
+    integer, else the next free number; so also avoidance demos whose setting is called "baseline")
+    with ``obs_markers_global_coord.txt`` (the obstacle's points), ``obstacle.json`` (its geometry),
+    ``does_obs_exist.txt`` and ``is_obs_static.txt``. A folder holds one obstacle description, so a
+    setting whose demos have different obstacles is refused (ValueError) before anything is written.
 
     Returns:
-        setting name -> folder name.
+        setting name -> folder name ("baseline" -> "baseline" for the obstacle-free demos; avoidance
+        demos of a setting called "baseline" are listed under "baseline (with obstacles)").
     """
     root = Path(root)
-    root.mkdir(parents=True, exist_ok=True)
-    groups: dict[str, list[Demonstration]] = {}
+    groups: dict[tuple[bool, str], list[Demonstration]] = {}
     for d in dataset.demos:
-        groups.setdefault("baseline" if not d.obstacles else d.setting, []).append(d)
-    used = {int(s) for s in groups if s.isdigit() and int(s) > 0}
-    folders: dict[str, str] = {}
+        group = groups.setdefault((bool(d.obstacles), d.setting if d.obstacles else "baseline"), [])
+        if group and [o.to_dict() for o in group[0].obstacles] != [o.to_dict() for o in d.obstacles]:
+            raise ValueError(f"setting {d.setting!r} holds demonstrations among different obstacles "
+                             f"({group[0].name!r}, {d.name!r}); the reference layout keeps one obstacle "
+                             "description per setting folder")
+        group.append(d)
+    numbered = {s for has_obs, s in groups if has_obs and s.isdigit() and int(s) > 0}
+    used = {int(s) for s in numbered}
+    folders: dict[tuple[bool, str], str] = {}
     counter = 1
-    for setting in groups:
-        if setting == "baseline" or (setting.isdigit() and int(setting) > 0):
-            folders[setting] = setting
+    for key in groups:
+        has_obs, setting = key
+        if not has_obs or setting in numbered:
+            folders[key] = setting
             continue
         while counter in used:
             counter += 1
         used.add(counter)
-        folders[setting] = str(counter)
-    for setting, demos in groups.items():
-        folder = root / folders[setting]
+        folders[key] = str(counter)
+    root.mkdir(parents=True, exist_ok=True)
+    for key, demos in groups.items():
+        folder = root / folders[key]
         (folder / "endeff_trajs").mkdir(parents=True, exist_ok=True)
         for k, d in enumerate(demos, start=1):
             write_reference_trajectory(d, folder / "endeff_trajs" / f"{k}.txt", fmt=fmt)
-        has_obs = bool(demos[0].obstacles)
+        has_obs = key[0]
         (folder / "does_obs_exist.txt").write_text("1\n" if has_obs else "0\n")
         (folder / "is_obs_static.txt").write_text("1\n")
         if has_obs:
             np.savetxt(folder / OBSTACLE_MARKERS_FILE, demos[0].obstacle_points, fmt=fmt, delimiter=" ")
             (folder / OBSTACLE_JSON_FILE).write_text(json.dumps([o.to_dict() for o in demos[0].obstacles]))
-    return folders
+    return {(f"{s} (with obstacles)" if has_obs and s == "baseline" else s): f for (has_obs, s), f in folders.items()}
 
 
 # --- CSV ------------------------------------------------------------------------------------------------

@@ -210,3 +210,41 @@ def test_npz_with_a_non_array_member_is_refused():
         z.writestr("notes.txt", b"not an array")
     with pytest.raises(ValueError, match="not a .npy array member"):
         load_demonstration(buf.getvalue(), format="npz", name="x.npz")
+
+
+def test_reference_folder_keeps_each_settings_obstacle_and_its_time_stamps(tmp_path) -> None:
+    import copy
+
+    from reactive_dmp.demos import DemonstrationError
+
+    base = generate_baseline(seed=0, n_demos=2)
+    avoid = generate_setting("sphere", 0, seed=0, n_demos=2)
+    # avoidance demos read from files without a setting are labelled "baseline": they get a numbered
+    # folder with their obstacle, not the baseline one
+    unlabelled = copy.deepcopy(avoid)
+    for d in unlabelled:
+        d.setting = "baseline"
+    folders = write_reference_folder(Dataset(base + unlabelled), tmp_path / "a")
+    assert folders == {"baseline": "baseline", "baseline (with obstacles)": "1"}
+    back = read_reference_folder(tmp_path / "a")
+    assert [d.shape for d in back] == ["none", "none", "sphere", "sphere"]
+    # two obstacles under one setting: refused before anything is written
+    moved = copy.deepcopy(avoid[1])
+    moved.obstacles = [o.moved(position=o.center + [0.2, 0.0, 0.0]) for o in moved.obstacles]
+    with pytest.raises(ValueError, match="holds demonstrations among different obstacles"):
+        write_reference_folder(Dataset([avoid[0], moved]), tmp_path / "b")
+    assert not (tmp_path / "b").exists()
+    # epoch time stamps survive the text layout
+    stamped = copy.deepcopy(base[0])
+    stamped.t = stamped.t + 1.7e9
+    write_reference_folder(Dataset([stamped]), tmp_path / "c")
+    again = read_reference_folder(tmp_path / "c")[0]
+    np.testing.assert_allclose(again.t - 1.7e9, base[0].t, atol=1e-6)
+    # a numbered folder whose obstacle file is missing is refused, not read as baseline reaches
+    setting_dir = tmp_path / "a" / "1"
+    (setting_dir / "obstacle.json").unlink()
+    (setting_dir / "obs_markers_global_coord.txt").rename(setting_dir / "obs_markers_global_coords.txt")  # a typo
+    with pytest.raises(DemonstrationError, match="holds trajectories but no obstacle description"):
+        read_reference_folder(tmp_path / "a")
+    (tmp_path / "a" / "1" / "does_obs_exist.txt").write_text("0\n")  # said to be obstacle-free: read as such
+    assert [d.shape for d in read_reference_folder(tmp_path / "a")] == ["none"] * 4
