@@ -109,6 +109,10 @@ def coupled_term(model: CouplingModel, post: PostProcessing, p: NDArray, v: NDAr
 Backend = Literal["auto", "numpy", "compiled"]
 
 
+#: samples (scenes x steps) one rollout may hold: its position, velocity, acceleration and coupling
+#: arrays then take up to about 1 GB (an hour at 300 Hz for one scene)
+MAX_ROLLOUT_SAMPLES = 10_000_000
+
 #: an uncoupled unroll of a primitive from its start must end nearer its goal than this share of the
 #: start-goal distance (the authors' ends 0.4 % away); farther, its weights or constants are broken
 PRIMITIVE_GOAL_SHARE = 0.3
@@ -182,6 +186,10 @@ def rollout(
         amplitude = np.linalg.norm(goals_a - starts_a, axis=1) / primitive.amplitude
     steps = np.array([n_steps(T, dt) for T in dur], dtype=np.int64)
     n_max = int(steps.max())
+    if n_max * s_count > MAX_ROLLOUT_SAMPLES:  # else a MemoryError, or minutes of swapping, for one call
+        raise ValueError(f"{s_count} scene(s) of up to {float(dur.max()):g} s at dt = {dt:g} s take {n_max * s_count} "
+                         f"samples; a rollout holds at most {MAX_ROLLOUT_SAMPLES} (split the batch, shorten T or "
+                         "coarsen dt)")
     model = model or NoCoupling()
     post = post or PostProcessing()
     if _use_compiled(model, backend):
@@ -253,6 +261,7 @@ def checked_rollout(primitive: Primitive, starts: ArrayLike | None = None, goals
     """
     check = check or PlanCheck()
     model = model or NoCoupling()
+    obstacle_points = list(obstacle_points)  # read twice below: an iterator would be empty the second time
     first = rollout(primitive, starts, goals, durations=durations, obstacle_points=obstacle_points,
                     model=scaled_coupling(model, check.gains[0]), post=post, dt=dt, frame_rule=frame_rule,
                     backend=backend)

@@ -146,3 +146,22 @@ def test_without_coupling_the_check_only_measures(authors_primitive, spheres, mo
     assert len(calls) == 1  # no gain can change an uncoupled unroll
     assert not out.passed[0] and out.gains[0] == 1.0  # the straight path runs through the sphere
     assert out.min_distance[0] < 0
+
+
+def test_obstacles_given_as_an_iterator_are_checked_like_a_list(authors_primitive, authors_network, spheres):
+    """rollout reads obstacle_points once; the check reads them again for the clearance, and a
+    generator read twice is empty the second time, which passed every plan unchecked."""
+    as_list = checked_rollout(authors_primitive, obstacle_points=[spheres[25]], model=authors_network)
+    as_iter = checked_rollout(authors_primitive, obstacle_points=iter([spheres[25]]), model=authors_network)
+    assert np.isfinite(as_list.min_distance).all()
+    np.testing.assert_array_equal(as_iter.min_distance, as_list.min_distance)
+    np.testing.assert_array_equal(as_iter.rollout.positions, as_list.rollout.positions)
+
+
+def test_a_rollout_too_long_to_hold_is_refused_before_it_allocates(authors_primitive):
+    from reactive_dmp.planning import MAX_ROLLOUT_SAMPLES
+
+    with pytest.raises(ValueError, match=f"a rollout holds at most {MAX_ROLLOUT_SAMPLES}"):
+        rollout(authors_primitive, durations=1e6)
+    with pytest.raises(ValueError, match="split the batch"):
+        rollout(authors_primitive, starts=np.broadcast_to(authors_primitive.start, (30_000, 3)))
