@@ -107,7 +107,9 @@ def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(RequestValidationError)
     async def _validation(_: Request, exc: RequestValidationError) -> JSONResponse:
         errors = [{"loc": list(e.get("loc", ())), "msg": e.get("msg"), "type": e.get("type")} for e in exc.errors()]
-        return JSONResponse({"detail": validation_message(errors), "errors": errors}, status_code=422)
+        # a body that is not JSON at all is malformed (400, as documented), not JSON of the wrong shape
+        code = 400 if any(e["type"] == "json_invalid" for e in errors) else 422
+        return JSONResponse({"detail": validation_message(errors), "errors": errors}, status_code=code)
 
     @app.exception_handler(ServiceError)
     async def _service(_: Request, exc: ServiceError) -> JSONResponse:

@@ -18,11 +18,13 @@ class JobCreate(BaseModel):
     model_config = {"extra": "forbid", "json_schema_extra": {"examples": [
         {"shapes": ["sphere"], "algorithm": "nn", "seed": 0, "activate": "if_better", "max_epochs": 50}]}}
 
-    shapes: list[str] | None = Field(default=None, description="obstacle shapes to train on (default all); "
-                                      "only demonstrations with one obstacle each are used (the coupling term "
-                                      "is learned per obstacle), the model card counts the others as "
-                                      "training.skipped_multi_obstacle_demos")
-    settings: list[str] | None = Field(default=None, description="settings to train on (default all)")
+    # an empty list selects nothing, and read as "all" it would train on what was not asked for: refused
+    shapes: list[str] | None = Field(default=None, min_length=1,
+                                     description="obstacle shapes to train on (default all); only "
+                                                 "demonstrations with one obstacle each are used (the coupling "
+                                                 "term is learned per obstacle), the model card counts the others "
+                                                 "as training.skipped_multi_obstacle_demos")
+    settings: list[str] | None = Field(default=None, min_length=1, description="settings to train on (default all)")
     baseline_settings: list[str] | None = Field(
         default=None, min_length=1,
         description="settings of the obstacle-free demonstrations the baseline primitive is fitted on (default all; "

@@ -112,9 +112,12 @@ def parse_obstacles(raw: str | list[Any] | None, label: str = "obstacles") -> li
 
 
 def _check_label(value: str | None, field: str) -> str | None:
+    """``value`` if it is a label the store takes: 1 to 100 characters, no white space at its ends
+    (refused, not stripped: a JSON body and a form field with the same label must store the same)."""
     if value is None:
         return None
-    value = value.strip()
+    if value != value.strip():
+        raise DemonstrationError("must not start or end with white space", field=field)
     if not value or len(value) > 100:
         raise DemonstrationError("must be 1 to 100 characters", field=field)
     return value
@@ -187,8 +190,10 @@ class DemonstrationService:
         for d in demos:
             # every way in (files, JSON, the scene) ends here: labels as the multipart form limits them
             for field in ("setting", "source"):
-                if _check_label(getattr(d, field), field) != getattr(d, field):
-                    raise DemonstrationError("must not start or end with white space", name=d.name, field=field)
+                try:
+                    _check_label(getattr(d, field), field)
+                except DemonstrationError as exc:
+                    raise DemonstrationError(exc.reason, name=d.name, field=field) from None
             if len(d.name or "") > 200:
                 raise DemonstrationError("must be at most 200 characters", name=d.name[:40] + "...", field="name")
             # /plan and the simulation take no more; a stored scene must be one they can replay

@@ -203,7 +203,9 @@ def test_a_job_selects_its_baseline_and_warns_about_demos_of_another_task(server
             assert r.status_code == 422, r.text
             assert "['nope'] match no stored obstacle-free" in r.json()["detail"], r.text
             assert "'baseline', 'high-baseline'" in r.json()["detail"], r.text
-        assert c.post(f"{API}/jobs", json={**job, "baseline_settings": []}).status_code == 422
+        for empty in ("baseline_settings", "shapes", "settings"):  # selects nothing: not read as "all"
+            r = c.post(f"{API}/jobs", json={**job, empty: []})
+            assert r.status_code == 422 and empty in r.text and "at least 1 item" in r.text, r.text
         # a JSON body may carry a raw-points obstacle as a JSON demo file may
         body = {"t": demos[0].t.tolist(), "positions": demos[0].positions.tolist(), "setting": "cloud",
                 "obstacle_points": demos[0].obstacles[0].points().tolist()}
@@ -265,7 +267,7 @@ def test_limits_and_validation_messages(server_factory, authors_artifact_path) -
         r = c.post(f"{API}/plan", json={"start": [0, 0, 0], "goal": [1, 0, 0], "model_id": 999})
         assert r.status_code == 404
         r = c.post(f"{API}/plan", content=b"{not json", headers={"Content-Type": "application/json"})
-        assert 400 <= r.status_code < 500
+        assert r.status_code == 400 and "JSON" in r.json()["detail"], r.text  # malformed, as documented
         r = c.post(f"{API}/jobs", json={"algorithm": "svm"})
         assert r.status_code == 422 and "algorithm" in r.json()["detail"]
         r = c.post(f"{API}/jobs", json={"shapes": ["cube"]})
@@ -290,6 +292,10 @@ def test_hostile_files_are_refused_with_their_reason_and_change_nothing(srv: Run
         r = c.post(f"{API}/demonstrations", files=[("files", ("g.csv", csv_bytes(baseline[0]), "text/csv"))],
                    data={"obstacles": deep})
         assert r.status_code == 422 and "obstacles" in r.json()["detail"], r.text
+        # a padded label is refused as in a JSON body, not stored stripped
+        r = c.post(f"{API}/demonstrations", files=[("files", ("g.csv", csv_bytes(baseline[0]), "text/csv"))],
+                   data={"setting": " padded "})
+        assert r.status_code == 422 and "setting" in r.text and "white space" in r.text, r.text
         arrays = dict(np.load(io.BytesIO(npz_bytes(baseline[0])), allow_pickle=False))
         for meta in ("[1, 2]", "null", deep, "[" * 900 + "]" * 900):  # 900: parsed, but not servable back
             buf = io.BytesIO()
