@@ -443,14 +443,19 @@ def obstacle_from_dict(data: dict[str, Any]) -> Obstacle:
         return PointCloud(np.asarray(data["points"], dtype=float))
     if "position" not in data:
         raise ValueError(f"obstacle of kind {kind!r} needs 'position'")
+    # no default size: a forgotten radius would plan around a 5 cm sphere the caller never described
+    needed = {"sphere": ("radius",), "box": ("size",), "cube": ("size",), "cylinder": ("radius", "height")}[kind]
+    missing = [name for name in needed if data.get(name) is None]
+    if missing:
+        raise ValueError(f"obstacle of kind {kind!r} needs {' and '.join(map(repr, missing))}")
     pose = {"position": np.asarray(data["position"], dtype=float),
             "wxyz": np.asarray(data.get("wxyz", _IDENTITY_WXYZ), dtype=float)}
     try:
         if kind == "sphere":
-            return Sphere(**pose, radius=float(data.get("radius", 0.05)))
+            return Sphere(**pose, radius=float(data["radius"]))
         if kind in ("box", "cube"):
-            return Box(**pose, size=np.asarray(data.get("size", [0.1, 0.1, 0.1]), dtype=float))
-        return Cylinder(**pose, radius=float(data.get("radius", 0.025)), height=float(data.get("height", 0.19)))
+            return Box(**pose, size=np.asarray(data["size"], dtype=float))
+        return Cylinder(**pose, radius=float(data["radius"]), height=float(data["height"]))
     except (TypeError, ValueError) as exc:
         raise ValueError(f"obstacle of kind {kind!r}: {exc}") from exc
 

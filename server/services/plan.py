@@ -235,7 +235,7 @@ class PlanService:
         self._queue: list[_Item] = []
         self._cv = threading.Condition()
         self._closed = False
-        self._cache: OrderedDict[tuple[Any, ...], _Unroll] = OrderedDict()
+        self._cache: OrderedDict[tuple[Any, ...], tuple[Any, _Unroll]] = OrderedDict()
         self._cache_lock = threading.Lock()
         self._thread = threading.Thread(target=self._batch_loop, name="rdmp-plan-batcher", daemon=True)
         self._thread.start()
@@ -373,16 +373,17 @@ class PlanService:
         key = (id(art.primitive), scene.start.tobytes(), scene.goal.tobytes(), scene.duration)
         with self._cache_lock:
             hit = self._cache.get(key)
-            if hit is not None:
+            # the entry holds its primitive, so no other primitive can take that id while it is cached
+            if hit is not None and hit[0] is art.primitive:
                 self._cache.move_to_end(key)
                 self.stats["cache_hits"] += 1
-                return hit
+                return hit[1]
         fut = self._submit(model_id, art, PostProcessing(), False, Scene(scene.start, scene.goal, [], scene.duration))
 
         def remember(f: Future) -> None:
             if f.exception() is None:
                 with self._cache_lock:
-                    self._cache[key] = f.result()
+                    self._cache[key] = (art.primitive, f.result())
                     while len(self._cache) > _CACHE_SIZE:
                         self._cache.popitem(last=False)
 

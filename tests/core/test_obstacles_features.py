@@ -60,7 +60,11 @@ def test_obstacle_dict_round_trip_and_moves():
         ({"kind": "sphere", "position": [0, 0, 0], "radius": -1}, "radius"),
         ({"kind": "box", "position": [0, 0, 0], "size": [0.1, 0.1]}, "size"),
         ({"kind": "points", "points": []}, "shape|no points"),
-        ({"kind": "sphere", "position": [0, np.nan, 0]}, "finite"),
+        ({"kind": "sphere", "position": [0, np.nan, 0], "radius": 0.05}, "finite"),
+        ({"kind": "sphere", "position": [0, 0, 0]}, "needs 'radius'"),  # no silent 5 cm default
+        ({"kind": "sphere", "position": [0, 0, 0], "radius": None}, "needs 'radius'"),
+        ({"kind": "cube", "position": [0, 0, 0]}, "needs 'size'"),
+        ({"kind": "cylinder", "position": [0, 0, 0], "radius": 0.02}, "needs 'height'"),
     ],
 )
 def test_bad_obstacles_are_refused(data, message):
