@@ -672,7 +672,10 @@ def save_dataset(dataset: Dataset, directory: str | Path) -> Path:
 
 
 def load_dataset(directory: str | Path, *, validate: bool = True) -> Dataset:
-    """Read a dataset written by :func:`save_dataset` (NPZ files are loaded with ``allow_pickle=False``)."""
+    """Read a dataset written by :func:`save_dataset` (NPZ files are loaded with ``allow_pickle=False``),
+    or a manifest written by hand: its entries may also name CSV, JSON or reference text files (any
+    format :func:`load_demonstration` reads), each with its ``obstacles`` (``to_dict`` form; none for
+    a baseline reach), ``setting`` and ``source``."""
     directory = Path(directory)
     manifest_path = directory / MANIFEST_FILE
     if not manifest_path.is_file():
@@ -692,7 +695,18 @@ def load_dataset(directory: str | Path, *, validate: bool = True) -> Dataset:
         if directory.resolve() not in path.parents:
             raise DemonstrationError("points outside the dataset folder", name=str(manifest_path),
                                      field=f"demos[{i}].file")
-        demo = read_npz(path, validate=validate)
+        if path.suffix.lower() == ".npz":
+            demo = read_npz(path, validate=validate)
+        else:  # a hand-written manifest over CSV, JSON or reference text files: the entry gives the obstacles
+            obstacles = None
+            if entry.get("obstacles") is not None:
+                try:
+                    obstacles = [obstacle_from_dict(o) for o in entry["obstacles"]]
+                except (TypeError, ValueError) as exc:
+                    raise DemonstrationError(str(exc), name=str(manifest_path), field=f"demos[{i}].obstacles") from exc
+            if not path.is_file():
+                raise DemonstrationError("does not exist", name=str(path))
+            demo = load_demonstration(path, obstacles=obstacles, validate=validate)
         demo.setting = str(entry.get("setting", demo.setting))
         demo.source = str(entry.get("source", demo.source))
         demos.append(demo)

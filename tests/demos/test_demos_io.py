@@ -248,3 +248,33 @@ def test_reference_folder_keeps_each_settings_obstacle_and_its_time_stamps(tmp_p
         read_reference_folder(tmp_path / "a")
     (tmp_path / "a" / "1" / "does_obs_exist.txt").write_text("0\n")  # said to be obstacle-free: read as such
     assert [d.shape for d in read_reference_folder(tmp_path / "a")] == ["none"] * 4
+
+
+def test_a_hand_written_manifest_over_csv_and_json_files_is_a_dataset(tmp_path) -> None:
+    """`reactive-dmp train DIR` reads a manifest: one written by hand may list CSV, JSON or text files
+    with their obstacles, not only the NPZ files `demos generate` writes."""
+    from reactive_dmp.demos import DemonstrationError, read_dataset_folder
+
+    base = generate_baseline(seed=0, n_demos=2)
+    avoid = generate_setting("sphere", 0, seed=0, n_demos=2)
+    (tmp_path / "files").mkdir()
+    entries = []
+    for d in base + avoid[:1]:
+        rows = ["t,x,y,z"] + [",".join(repr(float(v)) for v in (t, *p)) for t, p in zip(d.t, d.positions, strict=True)]
+        (tmp_path / "files" / f"{d.name}.csv").write_text("\n".join(rows))
+        entry = {"file": f"files/{d.name}.csv", "setting": d.setting}
+        if d.obstacles:
+            entry["obstacles"] = [o.to_dict() for o in d.obstacles]
+        entries.append(entry)
+    (tmp_path / "files" / "j.json").write_text(json.dumps(demonstration_to_json(avoid[1])))
+    entries.append({"file": "files/j.json", "setting": avoid[1].setting})
+    (tmp_path / "manifest.json").write_text(json.dumps({"demos": entries}))
+    ds, layout = read_dataset_folder(tmp_path)
+    assert layout == "dataset" and [d.shape for d in ds] == ["none", "none", "sphere", "sphere"]
+    assert [d.setting for d in ds] == ["baseline", "baseline", avoid[0].setting, avoid[1].setting]
+    assert ds.demos[2].obstacles[0].to_dict() == avoid[0].obstacles[0].to_dict()
+    np.testing.assert_allclose(ds.demos[2].positions, avoid[0].positions)
+    entries[2]["obstacles"] = [{"kind": "sphere", "position": [0, 0, 0]}]  # no radius
+    (tmp_path / "manifest.json").write_text(json.dumps({"demos": entries}))
+    with pytest.raises(DemonstrationError, match=r"demos\[2\]\.obstacles.*needs 'radius'"):
+        read_dataset_folder(tmp_path)
