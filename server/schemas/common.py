@@ -4,10 +4,12 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, StrictFloat, StrictInt
 
-Vec3 = Annotated[list[float], Field(min_length=3, max_length=3, description="x, y, z (world frame, m)")]
-Quat = Annotated[list[float], Field(min_length=4, max_length=4, description="w, x, y, z (rotation to world)")]
+# Strict numbers: JSON numbers only, not "0.1" or true (which lax parsing took as 1.0)
+Number = StrictFloat | StrictInt
+Vec3 = Annotated[list[Number], Field(min_length=3, max_length=3, description="x, y, z (world frame, m)")]
+Quat = Annotated[list[Number], Field(min_length=4, max_length=4, description="w, x, y, z (rotation to world)")]
 
 
 class Message(BaseModel):

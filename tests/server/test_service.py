@@ -264,6 +264,12 @@ def test_limits_and_validation_messages(server_factory, authors_artifact_path) -
         assert r.status_code == 422 and "radius" in r.json()["detail"]
         r = c.post(f"{API}/plan", json={"start": [0, 0, 0], "goal": [0, 0, 0]})
         assert r.status_code == 422 and "apart" in r.json()["detail"]
+        for start in (["0.1", 0, 0], [True, 0, 0]):  # numbers only: no strings or booleans taken as numbers
+            r = c.post(f"{API}/plan", json={"start": start, "goal": [1, 0, 0]})
+            assert r.status_code == 422 and "start" in r.json()["detail"], r.text
+        r = c.post(f"{API}/plan", json={"start": [0, 0, 0], "goal": [1, 0, 0],
+                                        "obstacles": [{"kind": "sphere", "position": [1e4, 0, 0], "radius": 0.1}]})
+        assert r.status_code == 422 and "obstacles[0]" in r.json()["detail"] and "100 m" in r.json()["detail"]
         r = c.post(f"{API}/plan", json={"start": [0, 0, 0], "goal": [1, 0, 0], "model_id": 999})
         assert r.status_code == 404
         r = c.post(f"{API}/plan", content=b"{not json", headers={"Content-Type": "application/json"})
