@@ -349,13 +349,20 @@ def write_reference_folder(dataset: Dataset, root: str | Path, *, fmt: str = _TE
 
 def read_csv(src: Source, *, name: str | None = None, obstacles: list[Obstacle] | None = None,
              setting: str = "baseline", source: str = "upload", validate: bool = True) -> Demonstration:
-    """A CSV demo with a header: ``t,x,y,z`` required, ``xd,yd,zd`` / ``xdd,ydd,zdd`` optional (SI, world)."""
+    """A CSV demo with a header: ``t,x,y,z`` required, ``xd,yd,zd`` / ``xdd,ydd,zdd`` optional (SI, world).
+    Separated by commas, or by semicolons or tabs where the header has no comma; quoted column names
+    and a separator ending every line (spreadsheet exports) are taken."""
     data, label = _read_source(src, name)
     lines = [(i, ln) for i, ln in enumerate(_decode(data, label).splitlines(), start=1)
              if ln.strip() and not ln.lstrip().startswith("#")]
     if not lines:
         raise DemonstrationError("is empty", name=label)
-    header = [_CSV_ALIASES.get(h.strip().lower(), h.strip().lower()) for h in lines[0][1].split(",")]
+    first = lines[0][1]
+    # spreadsheet exports: semicolon or tab separated, quoted names, a separator ending every line
+    sep = "," if "," in first else ";" if ";" in first else "\t" if "\t" in first else ","
+    names = [h.strip().strip('"').strip("'").strip().lower() for h in first.split(sep)]
+    trailing = len(names) > 1 and names[-1] == ""
+    header = [_CSV_ALIASES.get(h, h) for h in (names[:-1] if trailing else names)]
     if all(_is_number(h) for h in header):
         raise DemonstrationError("CSV header is missing: the first line must name the columns (t,x,y,z,...)",
                                  name=label, field="header")
@@ -377,7 +384,9 @@ def read_csv(src: Source, *, name: str | None = None, obstacles: list[Obstacle] 
                                      field="header")
     rows: list[list[float]] = []
     for lineno, line in lines[1:]:
-        fields = line.split(",")
+        fields = line.split(sep)
+        if trailing and len(fields) == len(header) + 1 and not fields[-1].strip():
+            fields = fields[:-1]
         if len(fields) != len(header):
             raise DemonstrationError(f"line {lineno} has {len(fields)} columns, expected {len(header)} "
                                      f"({','.join(header)})", name=label, field="columns")

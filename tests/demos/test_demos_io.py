@@ -104,6 +104,18 @@ def test_csv_with_only_positions_gets_derivatives(tmp_path, demo) -> None:
     assert np.allclose(d.velocities, np.gradient(demo.positions, demo.t, axis=0))
 
 
+@pytest.mark.parametrize("style", ["quoted", "trailing", "semicolon", "tab"])
+def test_csv_from_a_spreadsheet_is_read(demo, style: str) -> None:
+    table = np.column_stack([demo.t, demo.positions])
+    sep = {"semicolon": ";", "tab": "\t"}.get(style, ",")
+    head = sep.join(f'"{c}"' if style == "quoted" else c for c in ("t", "x", "y", "z"))
+    end = sep if style == "trailing" else ""
+    lines = [head + end] + [sep.join(repr(float(v)) for v in row) + end for row in table]
+    d = load_demonstration("\n".join(lines).encode(), name="sheet.csv")
+    np.testing.assert_array_equal(d.positions, demo.positions)
+    np.testing.assert_array_equal(d.t, demo.t)
+
+
 def test_dataset_round_trip(tmp_path) -> None:
     demos = generate_baseline(seed=0, n_demos=2) + generate_setting("sphere", 1, seed=0, n_demos=2)
     ds = Dataset(demos, {"seed": 0})
