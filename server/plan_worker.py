@@ -29,6 +29,17 @@ def warm_up() -> bool:
     return True
 
 
+def service_primitive(art: Any) -> Any:
+    """The primitive the service plans and moves with: the artifact's, with the paper's amplitude term
+    (eq. 2-3: the forcing term scaled by the reach's length over the demonstrations') switched on. At
+    the primitive's own start and goal nothing changes; a reach of another length keeps the shape of the
+    demonstrations instead of overshooting a short one (a 0.3 m reach with the authors' primitive: 4.2 cm
+    past the goal and 1.9 cm from it at T without the term, 0.05 cm with it). The library's rollout keeps
+    the reference formulation (REFERENCE §1, amplitude 1) unless a primitive's config asks for the term."""
+    prim = art.primitive
+    return prim if prim.config.scale_amplitude else prim.with_config(scale_amplitude=True)
+
+
 def rollout_arrays(art: Any, coupled: bool, post: Any, starts: Any, goals: Any, durations: Any,
                    obstacle_points: list[Any], check: Any = None) -> dict[str, Any]:
     """Unroll S scenes with the artifact's primitive (and model when ``coupled``): one batched
@@ -42,13 +53,13 @@ def rollout_arrays(art: Any, coupled: bool, post: Any, starts: Any, goals: Any, 
     model = art.coupling_model() if coupled else NoCoupling()
     extra: dict[str, Any] = {}
     if check is not None and coupled:
-        checked = checked_rollout(art.primitive, starts, goals, durations=durations, obstacle_points=obstacle_points,
-                                  model=model, post=post, check=check)
+        checked = checked_rollout(service_primitive(art), starts, goals, durations=durations,
+                                  obstacle_points=obstacle_points, model=model, post=post, check=check)
         r = checked.rollout
         extra = {"gains": checked.gains, "passed": checked.passed}
     else:
-        r = rollout(art.primitive, starts, goals, durations=durations, obstacle_points=obstacle_points, model=model,
-                    post=post)
+        r = rollout(service_primitive(art), starts, goals, durations=durations, obstacle_points=obstacle_points,
+                    model=model, post=post)
     return {"positions": r.positions, "velocities": r.velocities, "coupling": r.coupling, "n_steps": r.n_steps,
             "rotations": r.rotations, "origins": r.origins, **extra}
 

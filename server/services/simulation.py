@@ -24,6 +24,7 @@ from reactive_dmp.coupling import NoCoupling
 from reactive_dmp.postprocess import PostProcessing
 from reactive_dmp.robot import RobotModel
 
+from ..plan_worker import service_primitive
 from .errors import Conflict, NotFound
 from .models import ActiveModel, ModelRegistry
 from .plan import MAX_OBSTACLES, limited_obstacle
@@ -118,8 +119,8 @@ class SimulationService:
             if self._robot is None:
                 self._robot = RobotModel.wam()
             art = active.artifact
-            loop = ControlLoop(self._robot, art.primitive, model=art.coupling_model(), post=art.post_processing,
-                               tracker=self.tracker,
+            loop = ControlLoop(self._robot, service_primitive(art), model=art.coupling_model(),
+                               post=art.post_processing, tracker=self.tracker,
                                config=LoopConfig(rate_hz=self.rate_hz, realtime_priority=self.realtime_priority),
                                start=self._start_point, goal=self._goal_point, duration=self._duration)
         except ValueError as exc:

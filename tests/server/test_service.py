@@ -908,3 +908,33 @@ def test_deleting_a_model_unlinks_the_jobs_that_made_it(tmp_path: Path) -> None:
         assert [storage.get_job(j).model_id for j in jobs] == [None, keep]
     finally:
         storage.close()
+
+
+def test_the_service_keeps_the_demonstrated_shape_on_a_shorter_reach(tmp_path: Path,
+                                                                     authors_artifact_path: Path) -> None:
+    """The service plans with the paper's amplitude term: at the primitive's own start and goal its
+    plans are the library's reference rollout, and a reach of under half the length keeps the
+    demonstrated shape, ending at the goal instead of overshooting it (the reference: 4 cm past it)."""
+    from reactive_dmp.artifacts import ModelArtifact
+    from reactive_dmp.planning import rollout
+    from server.services import build_services
+    from server.settings import Settings
+
+    prim = ModelArtifact.load(authors_artifact_path).primitive
+    services = build_services(Settings(data_dir=tmp_path, default_model_path=authors_artifact_path, token=TOKEN,
+                                       sim_enabled=False, plan_workers=0))
+    services.start()
+    try:
+        own = services.plan.plan([{"start": prim.start.tolist(), "goal": prim.goal.tolist()}], arrays=True)
+        reference = rollout(prim).positions[0]
+        np.testing.assert_allclose(own["scenes"][0]["uncoupled"]["positions"], reference, atol=2e-6)
+        u = (prim.goal - prim.start) / np.linalg.norm(prim.goal - prim.start)
+        goal = prim.start + 0.3 * u
+        short = services.plan.plan([{"start": prim.start.tolist(), "goal": goal.tolist()}], arrays=True)
+        path = np.asarray(short["scenes"][0]["uncoupled"]["positions"])
+        assert np.linalg.norm(path[-1] - goal) < 0.005
+        assert ((path - prim.start) @ u).max() < 0.3 + 0.005  # no overshoot past the goal
+        plain = rollout(prim, starts=prim.start, goals=goal).positions[0]
+        assert ((plain - prim.start) @ u).max() > 0.3 + 0.03  # what the reference formulation does
+    finally:
+        services.close()
