@@ -83,6 +83,8 @@ __all__ = [
 # Object sizes after the authors' objects (vicon_objects/*.txt, marker coordinates in mm): the sphere's
 # markers fit a sphere of radius 61 mm; the cube is about 0.1 m; the cylinder's marker ring has a radius
 # of about 25 mm and its augmented markers span 0.19 m in height (it stands vertically).
+#: m; the shortest reach the 40 setting templates fit (measured: 0.35 m makes all 120, 0.3 m fails 6)
+MIN_SETTING_REACH_M = 0.35
 SPHERE_RADIUS = 0.061
 CUBE_EDGE = 0.1
 CYLINDER_RADIUS = 0.025
@@ -608,6 +610,10 @@ def generate_setting(shape: str, index: int, seed: int = 0, n_demos: int = 15, *
     """
     cfg = config or DemonstratorConfig()
     shape = _canonical(shape)
+    if cfg.length < MIN_SETTING_REACH_M:
+        raise ValueError(f"the setting templates need a reach of at least {MIN_SETTING_REACH_M:g} m, this one is "
+                         f"{cfg.length:.3g} m: obstacles of the authors' sizes leave no room to pass them between "
+                         "its start and goal (obstacle-free baseline reaches of any length are made)")
     name = str(setting_number(shape, index)) if setting is None else str(setting)
     obstacle, template, sigma0 = _setting_obstacle(shape, index, seed, cfg)
     keep_out = _KeepOut.for_setting(obstacle, cfg)

@@ -289,3 +289,17 @@ def test_demos_cli_takes_demonstrator_options_and_prints_the_direction_map(tmp_p
     with pytest.raises(SystemExit):
         main(["demos", "generate", "--out", str(tmp_path / "never"), *small, "--set", "bogus=1"])
     assert not (tmp_path / "never").exists()
+
+
+def test_settings_for_a_reach_too_short_for_the_templates_are_refused_with_the_reason() -> None:
+    from reactive_dmp.demos.synthetic import MIN_SETTING_REACH_M
+
+    u = (AUTHORS_GOAL - AUTHORS_START) / np.linalg.norm(AUTHORS_GOAL - AUTHORS_START)
+    short = DemonstratorConfig(goal=tuple((AUTHORS_START + 0.2 * u).tolist()))
+    with pytest.raises(ValueError, match=f"need a reach of at least {MIN_SETTING_REACH_M:g} m, this one is 0.2 m"):
+        generate_setting("sphere", 0, n_demos=1, config=short)
+    assert len(generate_baseline(n_demos=2, config=short)) == 2  # baseline reaches of any length
+    just = DemonstratorConfig(goal=tuple((AUTHORS_START + MIN_SETTING_REACH_M * u).tolist()), duration=0.9)
+    for shape in SHAPES:  # the shortest accepted reach makes the settings nearest its ends
+        for index in (0, 4, 5):
+            assert generate_setting(shape, index, n_demos=1, config=just)
