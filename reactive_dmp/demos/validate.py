@@ -7,7 +7,10 @@ the file, the field and the reason; it returns a list of warnings for suspicious
 Thresholds (SI units, world frame): fewer than 20 samples, speed above 3 m/s or acceleration above
 50 m/s^2 (both after light smoothing, so marker noise at a high capture rate is not taken for
 motion), path shorter than 5 cm, coordinates above 10 m (millimetres), or a demo over a minute long
-that never reaches 1 cm/s (time stamps in milliseconds or nanoseconds) are refused.
+that never reaches 1 cm/s (time stamps in milliseconds or nanoseconds) are refused, and so are
+given velocities (accelerations) whose time integral strays from the positions (velocities) by
+more than 5 cm + 25 % of the path length (0.05 m/s + 25 % of the peak speed): another unit, another
+frame, gravity left in.
 """
 
 from __future__ import annotations
@@ -53,7 +56,7 @@ _SMOOTH_WINDOW_S = 0.05  # s, Savitzky-Golay window for the speed and accelerati
 #: (velocities): this plus a quarter of the path length (peak speed). Filtered or sensor rates drift a
 #: little; rates in another unit, frame or order do not match at all, and would be trained on as given.
 _RATE_DRIFT_M = 0.05
-_RATE_DRIFT_M_S = 0.25
+_RATE_DRIFT_M_S = 0.05
 _RATE_DRIFT_SHARE = 0.25
 
 
@@ -216,12 +219,21 @@ def validate_demonstration(demo: Demonstration, *, name: str | None = None,
 
 def _check_rates(demo: Demonstration, label: str | None) -> None:
     """Refuse velocities whose time integral strays from the positions, or accelerations whose
-    integral strays from the velocities (given, else the positions' derivative), beyond drift."""
+    integral strays from the velocities (given, else the lightly smoothed derivative of the
+    positions), beyond drift. The allowances scale with the lightly smoothed path (its length, its
+    peak speed), which marker noise does not inflate."""
     t, p = np.asarray(demo.t, dtype=float), np.asarray(demo.positions, dtype=float)
     v = None if demo.velocities is None else np.asarray(demo.velocities, dtype=float)
     a = None if demo.accelerations is None else np.asarray(demo.accelerations, dtype=float)
-    if v is not None and v.shape == p.shape:
-        length = float(np.sum(np.linalg.norm(np.diff(p, axis=0), axis=1)))
+    v_ok, a_ok = v is not None and v.shape == p.shape, a is not None and a.shape == p.shape
+    if not (v_ok or a_ok) or len(t) < 5:
+        return
+    grid_step = float(np.median(np.diff(t)))
+    grid = t[0] + grid_step * np.arange(int(np.floor((t[-1] - t[0]) / grid_step + 1e-9)) + 1)
+    smooth_v = smoothed_velocity(t, p)
+    speed = np.linalg.norm(smooth_v, axis=1)
+    if v_ok:
+        length = float(np.sum(speed) * grid_step)
         stray = _integral_stray(t, v, p)
         allowed = _RATE_DRIFT_M + _RATE_DRIFT_SHARE * length
         if stray > allowed:
@@ -230,9 +242,9 @@ def _check_rates(demo: Demonstration, label: str | None) -> None:
                 f"than {_RATE_DRIFT_M * 100:g} cm + {_RATE_DRIFT_SHARE:.0%} of its {length:.3g} m length); give "
                 "them in m/s, in the positions' frame, or leave them out to have them computed",
                 name=label, field="velocities")
-    if a is not None and a.shape == p.shape:
-        rate = v if v is not None and v.shape == p.shape else np.gradient(p, t, axis=0)
-        peak = float(np.max(np.linalg.norm(rate, axis=1)))
+    if a_ok:
+        rate = v if v_ok else np.column_stack([np.interp(t, grid, smooth_v[:, k]) for k in range(3)])
+        peak = float(np.max(speed))
         stray = _integral_stray(t, a, rate)
         allowed = _RATE_DRIFT_M_S + _RATE_DRIFT_SHARE * peak
         if stray > allowed:
@@ -244,16 +256,17 @@ def _check_rates(demo: Demonstration, label: str | None) -> None:
 
 
 def _integral_stray(t: NDArray[np.float64], rate: NDArray[np.float64], values: NDArray[np.float64]) -> float:
-    """The farthest the running time integral of ``rate`` (N, 3) gets from ``values - values[0]``,
-    after a moving average over the smoothing window: differentiated marker noise integrates back to
-    noise of the same size, not to drift."""
+    """The farthest the running time integral of ``rate`` (N, 3) gets from ``values`` up to a
+    constant, after a moving average over the smoothing window: differentiated marker noise
+    integrates back to noise of the same size, not to drift, and the constant is taken from the
+    averaged start rather than from the first sample alone (a noisy first velocity is no drift)."""
     steps = 0.5 * (rate[1:] + rate[:-1]) * np.diff(t)[:, None]
     integral = np.vstack([np.zeros((1, rate.shape[1])), np.cumsum(steps, axis=0)])
-    residual = integral - (values - values[0])
+    residual = integral - values
     width = int(np.clip(round(_SMOOTH_WINDOW_S / float(np.median(np.diff(t)))), 1, len(t)))
     kernel = np.ones(width) / width
     smooth = np.column_stack([np.convolve(residual[:, k], kernel, mode="valid") for k in range(residual.shape[1])])
-    return float(np.max(np.linalg.norm(smooth, axis=1)))
+    return float(np.max(np.linalg.norm(smooth - smooth[0], axis=1)))
 
 
 def check_against_baseline(demo: Demonstration, start: ArrayLike, goal: ArrayLike, *,

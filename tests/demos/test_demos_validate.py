@@ -235,3 +235,28 @@ def test_velocities_or_accelerations_that_disagree_with_the_positions_are_refuse
     for vel, acc, why in cases:
         with pytest.raises(DemonstrationError, match=why):
             validate_demonstration(Demonstration(t, p, vel, acc))
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_noisy_capture_with_its_own_rates_is_accepted_and_wrong_rates_on_a_slow_reach_are_not(seed: int) -> None:
+    """Marker noise at 1 kHz makes the first finite-difference velocity metres per second off; the
+    rate check compares shapes, not that one sample, and scales with the smoothed path, which the
+    noise does not inflate."""
+    from scipy.signal import savgol_filter
+
+    t, p = _good(n=1501, T=1.5)
+    noisy = p + np.random.default_rng(seed).normal(0, 0.0005, p.shape)
+    sg_v = savgol_filter(noisy, 51, 3, deriv=1, delta=t[1], axis=0)
+    sg_a = savgol_filter(noisy, 51, 3, deriv=2, delta=t[1], axis=0)
+    for vel, acc in ((None, sg_a), (sg_v, np.gradient(np.gradient(noisy, t, axis=0), t, axis=0)),
+                     (np.gradient(noisy, t, axis=0), sg_a), (sg_v, sg_a)):
+        assert validate_demonstration(Demonstration(t, noisy, vel, acc)) == []
+    slow_t, slow_p = _good(n=1501, length=0.3, T=5.0)  # peak 0.11 m/s: wrong accelerations are small too
+    v = np.gradient(slow_p, slow_t, axis=0)
+    a = np.gradient(v, slow_t, axis=0)
+    for wrong in (np.zeros_like(a), -a, a / 9.81):
+        with pytest.raises(DemonstrationError, match="accelerations: disagree"):
+            validate_demonstration(Demonstration(slow_t, slow_p, v, wrong))
+    noisy_slow = slow_p + np.random.default_rng(seed).normal(0, 0.0005, slow_p.shape)
+    with pytest.raises(DemonstrationError, match="velocities: disagree"):  # the noise does not widen the allowance
+        validate_demonstration(Demonstration(slow_t, noisy_slow, np.zeros_like(v), None))
