@@ -4,10 +4,18 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from pydantic import BaseModel, Field, StrictFloat, StrictInt
+from pydantic import AfterValidator, BaseModel, Field, StrictFloat, StrictInt
 
-# Strict numbers: JSON numbers only, not "0.1" or true (which lax parsing took as 1.0)
-Number = StrictFloat | StrictInt
+
+def _as_float(value: float | int) -> float:
+    try:
+        return float(value)
+    except OverflowError:  # a JSON integer of hundreds of digits
+        raise ValueError("number too large") from None
+
+
+# Strict numbers: JSON numbers only, not "0.1" or true (which lax parsing took as 1.0), as floats
+Number = Annotated[StrictFloat | StrictInt, AfterValidator(_as_float)]
 Vec3 = Annotated[list[Number], Field(min_length=3, max_length=3, description="x, y, z (world frame, m)")]
 Quat = Annotated[list[Number], Field(min_length=4, max_length=4, description="w, x, y, z (rotation to world)")]
 
@@ -25,9 +33,9 @@ class ObstacleSpec(BaseModel):
     kind: str = Field(description="sphere | box | cube | cylinder | points")
     position: Vec3 | None = None
     wxyz: Quat | None = None
-    radius: float | None = None
+    radius: Number | None = None
     size: Vec3 | None = None
-    height: float | None = None
+    height: Number | None = None
     points: list[Vec3] | None = None
 
     def to_library(self) -> dict[str, Any]:

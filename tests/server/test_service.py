@@ -264,9 +264,16 @@ def test_limits_and_validation_messages(server_factory, authors_artifact_path) -
         assert r.status_code == 422 and "radius" in r.json()["detail"]
         r = c.post(f"{API}/plan", json={"start": [0, 0, 0], "goal": [0, 0, 0]})
         assert r.status_code == 422 and "apart" in r.json()["detail"]
-        for start in (["0.1", 0, 0], [True, 0, 0]):  # numbers only: no strings or booleans taken as numbers
+        for start in (["0.1", 0, 0], [True, 0, 0], [10**400, 0, 0]):  # numbers only, and not too large
             r = c.post(f"{API}/plan", json={"start": start, "goal": [1, 0, 0]})
             assert r.status_code == 422 and "start" in r.json()["detail"], r.text
+        for radius in ("0.05", True):
+            sphere = {"kind": "sphere", "position": [0.5, 0, 0], "radius": radius}
+            r = c.post(f"{API}/plan", json={"start": [0, 0, 0], "goal": [1, 0, 0], "obstacles": [sphere]})
+            assert r.status_code == 422 and "radius" in r.json()["detail"], r.text
+        r = c.post(f"{API}/plan", content=b'{"start": [0, 0, 0], "goal": [1, 0, 0], "duration": 1' + b"0" * 400 + b"}",
+                   headers={"Content-Type": "application/json"})
+        assert r.status_code == 422 and "duration" in r.json()["detail"], r.text
         r = c.post(f"{API}/plan", json={"start": [0, 0, 0], "goal": [1, 0, 0],
                                         "obstacles": [{"kind": "sphere", "position": [1e4, 0, 0], "radius": 0.1}]})
         assert r.status_code == 422 and "obstacles[0]" in r.json()["detail"] and "100 m" in r.json()["detail"]
