@@ -79,7 +79,9 @@ class PlanRequest(BaseModel):
         if self.scenes is None and (self.start is None or self.goal is None):
             raise ValueError("give either start and goal (one scene) or scenes (a batch)")
         if self.scenes is not None:
-            single = [name for name in ("start", "goal", "obstacles", "duration") if name in self.model_fields_set]
+            # an explicit null or empty list says nothing, and a client that sends every field may send them
+            single = [name for name in ("start", "goal", "obstacles", "duration")
+                      if getattr(self, name) not in (None, [])]
             if single:  # each scene carries its own; a top-level one would be dropped without a word
                 raise ValueError(f"give either one scene (start, goal, obstacles, duration) or scenes, not both: "
                                  f"with scenes, put {', '.join(single)} in each scene")

@@ -137,7 +137,9 @@ def test_upload_train_activate_plan(srv: RunningServer, synthetic) -> None:  # n
         for extra in ({"obstacles": scene["obstacles"]}, {"duration": 3.0}, {"obstacles": [], "duration": 2.0}):
             r = c.post(f"{API}/plan", json={**batch, **extra})
             assert r.status_code == 422, r.text
-            assert f"put {', '.join(extra)} in each scene" in r.text, r.text
+            assert f"put {', '.join(k for k, v in extra.items() if v != [])} in each scene" in r.text, r.text
+        r = c.post(f"{API}/plan", json={**batch, "start": None, "obstacles": [], "duration": None})
+        assert r.status_code == 200, r.text  # explicit nulls and empty lists drop nothing
 
 
 def test_demonstrations_among_several_obstacles_are_kept_but_not_trained_on(server_factory, authors_artifact_path,
