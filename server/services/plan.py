@@ -92,6 +92,23 @@ class _Item:
 MIN_DURATION_S = 0.05
 
 
+def _within_rollout_limit(group: list[_Item]) -> list[list[_Item]]:
+    """``group`` cut into consecutive batches a single rollout can hold (scenes x longest scene's steps
+    at most MAX_ROLLOUT_SAMPLES): requests that are each valid must not fail for being batched."""
+    from reactive_dmp.planning import MAX_ROLLOUT_SAMPLES
+
+    batches: list[list[_Item]] = [[]]
+    longest = 0
+    for it in group:
+        steps = n_steps(it.scene.duration, it.artifact.primitive.config.dt)
+        if batches[-1] and (len(batches[-1]) + 1) * max(longest, steps) > MAX_ROLLOUT_SAMPLES:
+            batches.append([])
+            longest = 0
+        batches[-1].append(it)
+        longest = max(longest, steps)
+    return batches
+
+
 def check_plannable(primitive: Any) -> None:
     """ValueError unless a plan can use ``primitive``'s own duration (a plan with no duration given
     takes it): within [max(MIN_DURATION_S, its stability bound), MAX_DURATION_S] s and MAX_STEPS steps."""
@@ -425,7 +442,8 @@ class PlanService:
             groups: dict[tuple[Any, ...], list[_Item]] = {}
             for it in items:
                 groups.setdefault(it.key, []).append(it)
-            for k, group in enumerate(groups.values()):
+            batches = [chunk for group in groups.values() for chunk in _within_rollout_limit(group)]
+            for k, group in enumerate(batches):
                 if k > 0:
                     self._slots.acquire()
                 self._run_group(group)
