@@ -20,6 +20,7 @@ is the start.
 from __future__ import annotations
 
 import functools
+import numbers
 import threading
 import warnings
 from collections import OrderedDict
@@ -55,7 +56,7 @@ class DMPConfig:
         for name in ("alpha_z", "beta_z", "alpha_g", "alpha_v", "beta_v", "alpha_s"):
             value = getattr(self, name)
             # a negative or zero gain makes the spring push away from the goal, or never pull
-            if isinstance(value, bool) or not isinstance(value, int | float) or not (np.isfinite(value) and value > 0):
+            if isinstance(value, bool) or not isinstance(value, numbers.Real) or not (np.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a positive finite number, got {value!r}")
         if self.canonical_order not in (1, 2):
             raise ValueError(f"canonical_order must be 1 or 2, got {self.canonical_order}")

@@ -73,7 +73,16 @@ def baseline_primitive(baseline_demos: Sequence[Demonstration], *, config: DMPCo
     for d in baseline_demos:
         if d.obstacles:
             raise ValueError(f"baseline demonstration {d.name or d.setting!r} has obstacles")
-    return fit_primitive([as_trajectory(d) for d in baseline_demos], config=config, frame_rule=frame_rule)
+    prim = fit_primitive([as_trajectory(d) for d in baseline_demos], config=config, frame_rule=frame_rule)
+    from .planning import check_primitive
+
+    try:  # here, not when its artifact is imported: a model that training writes must load
+        check_primitive(prim)
+    except ValueError as exc:
+        raise ValueError(f"the primitive fitted from {len(baseline_demos)} baseline demonstration(s) is unusable: "
+                         f"{exc}; raw captures need the reference preprocessing first (trim, resample, low-pass: "
+                         "reactive_dmp.demos.preprocess)") from exc
+    return prim
 
 
 @dataclass
@@ -1005,11 +1014,6 @@ def probe_check(primitive: Primitive, demos: Sequence[Demonstration], model: Any
     return {"hits": int((d_n <= 0.0).sum()), "n": int(n), "d_n_min": float(d_n.min()), "per_setting": per}
 
 
-#: an unseen-benchmark plan that ends farther from the goal than this share of the start-goal distance
-#: has not reached it (the shipped model's worst is 6 %, the paper's 18 %)
-GOAL_MISS_SHARE = 0.3
-
-
 def evaluate_unseen(artifact: ModelArtifact) -> dict[str, Any]:
     """The 63-sphere unseen-settings benchmark (REFERENCE §8) for an artifact: the summary dict, with
     ``reach_m``, the primitive's start-goal distance."""
@@ -1022,12 +1026,15 @@ def evaluate_unseen(artifact: ModelArtifact) -> dict[str, Any]:
 
 def misses_goal(summary: dict[str, Any]) -> str | None:
     """Why an unseen-benchmark summary's plans do not reach the goal (non-finite, or a plan ending
-    more than :data:`GOAL_MISS_SHARE` of ``reach_m`` from it), or None where they do."""
+    farther than :func:`reactive_dmp.planning.goal_miss_allowed` of ``reach_m`` from it), or None
+    where they do."""
+    from .planning import GOAL_MISS_SHARE, goal_miss_allowed
+
     worst = float(summary.get("goal_distance_max", float("nan")))
     if not np.isfinite(worst) or not np.isfinite(float(summary.get("obstacle_distance_min", float("nan")))):
         return "its plans are not finite"
     reach = summary.get("reach_m")
-    if reach is not None and worst > GOAL_MISS_SHARE * float(reach):
+    if reach is not None and worst > goal_miss_allowed(float(reach)):
         return (f"a plan ends {worst:.3g} m from the goal, more than {GOAL_MISS_SHARE:.0%} of the "
                 f"{float(reach):.3g} m reach")
     return None

@@ -113,23 +113,38 @@ Backend = Literal["auto", "numpy", "compiled"]
 #: arrays then take up to about 1 GB (an hour at 300 Hz for one scene)
 MAX_ROLLOUT_SAMPLES = 10_000_000
 
-#: an uncoupled unroll of a primitive from its start must end nearer its goal than this share of the
-#: start-goal distance (the authors' ends 0.4 % away); farther, its weights or constants are broken
-PRIMITIVE_GOAL_SHARE = 0.3
+#: a plan has reached its goal where it ends within this share of the start-goal distance of it, or
+#: within GOAL_MISS_FLOOR_M (a lift-and-place whose goal is millimetres from its start); the authors'
+#: primitive ends 0.2 % away, the shipped model's worst unseen plan 6 %, the paper's 18 %
+GOAL_MISS_SHARE = 0.3
+GOAL_MISS_FLOOR_M = 0.02
+#: steps a primitive's check may unroll (five and a half minutes at 300 Hz)
+MAX_CHECK_STEPS = 100_000
+
+
+def goal_miss_allowed(reach: float) -> float:
+    """How far (m) from its goal a plan over a start-goal distance ``reach`` (m) may end."""
+    return max(GOAL_MISS_SHARE * float(reach), GOAL_MISS_FLOOR_M)
 
 
 def check_primitive(primitive: Primitive) -> None:
     """Refuse a primitive whose own uncoupled unroll (start to goal, its duration) is not finite or
-    ends farther than :data:`PRIMITIVE_GOAL_SHARE` of the start-goal distance from the goal: finite but
-    huge weights overflow, and every plan with it would be NaN or land elsewhere. ValueError if so."""
+    ends farther from the goal than :func:`goal_miss_allowed`: finite but huge weights overflow, and
+    every plan with it would be NaN or land elsewhere. ValueError if so, or if its duration takes
+    more than :data:`MAX_CHECK_STEPS` steps to check."""
+    steps = n_steps(primitive.duration, primitive.config.dt)
+    if steps > MAX_CHECK_STEPS:
+        raise ValueError(f"its duration of {primitive.duration:g} s at dt = {primitive.config.dt:g} s takes {steps} "
+                         f"steps to unroll, more than the {MAX_CHECK_STEPS} a primitive may")
     with np.errstate(all="ignore"):
         path = rollout(primitive, backend="numpy").positions[0]
         miss = float(np.linalg.norm(path[-1] - primitive.goal))
     if not (np.all(np.isfinite(path)) and np.isfinite(miss)):
         raise ValueError("its uncoupled unroll from start to goal is not finite (weights too large?)")
-    if miss > PRIMITIVE_GOAL_SHARE * primitive.amplitude:
+    if miss > goal_miss_allowed(primitive.amplitude):
         raise ValueError(f"its uncoupled unroll from start to goal ends {miss:.3g} m from the goal, more than "
-                         f"{PRIMITIVE_GOAL_SHARE:.0%} of the {primitive.amplitude:.3g} m reach")
+                         f"{GOAL_MISS_SHARE:.0%} of the {primitive.amplitude:.3g} m reach (and than "
+                         f"{GOAL_MISS_FLOOR_M * 100:g} cm)")
 
 
 def rollout(
