@@ -9,16 +9,21 @@ WORKDIR /app
 RUN pip install "torch==2.13.0" --index-url https://download.pytorch.org/whl/cpu
 COPY . /app
 RUN pip install /app
-# The service runs as an unprivileged user. It owns /data (a named volume starts with this ownership;
-# a bind-mounted host folder must be writable by uid 10001) and /app, so that the compile below, run
-# as that user, can write numba's cache beside the sources it reads again at every start.
-RUN useradd --create-home --uid 10001 rdmp && mkdir -p /data && chown -R rdmp:rdmp /app /data
+# The service runs as the unprivileged user rdmp. The sources stay root's; numba's cache goes to a
+# folder of its own that rdmp owns, so the compile below, run as rdmp, writes what every start reads.
+ENV NUMBA_CACHE_DIR=/app/.numba-cache
+RUN useradd --create-home --uid 10001 rdmp && mkdir -p /data "$NUMBA_CACHE_DIR" \
+    && chown rdmp:rdmp /data "$NUMBA_CACHE_DIR" && chmod 0755 /app/docker/entrypoint.sh
 USER rdmp
 # Compile the numba kernels into the image (else the first start compiles them, 20-30 s). Run from
 # /app as the CMD runs: `python -m` puts the working directory first on sys.path, so the container
 # imports /app's sources, and numba keys its cache by the source file (the console script would
 # compile the site-packages copy, which the server never imports).
 RUN python -m reactive_dmp.cli compile
+# Back to root for the entry point only: it gives /data to rdmp (a volume an older, root-run image
+# made holds root's files) and runs the command as rdmp (docker/entrypoint.sh).
+USER root
+ENTRYPOINT ["/app/docker/entrypoint.sh"]
 VOLUME /data
 EXPOSE 8000 8080
 HEALTHCHECK --interval=30s --timeout=5s --start-period=60s --retries=3 \

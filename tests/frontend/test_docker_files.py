@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import os
 import re
 import shlex
+import shutil
 from pathlib import Path
 
+import pytest
 import yaml
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -83,15 +86,43 @@ def test_image_compiles_the_sources_it_runs_and_leaves_the_developers_files_out(
     assert {".venv", "data", ".git"} <= ignored, ignored  # data/ holds the API token and database
 
 
-def test_the_service_runs_as_an_unprivileged_user_who_owns_its_data() -> None:
+def test_the_image_compiles_as_the_service_user_and_the_entry_point_drops_to_it() -> None:
     ins = _instructions(DOCKERFILE.read_text())
     words = [word for word, _ in ins]
-    users = [rest for word, rest in ins if word == "USER"]
-    assert users and users[-1] not in ("root", "0"), users
-    user_i = len(words) - 1 - words[::-1].index("USER")
+    users = [(i, rest) for i, (word, rest) in enumerate(ins) if word == "USER"]
     runs = [(i, rest) for i, (word, rest) in enumerate(ins) if word == "RUN"]
     install_i = max(i for i, r in runs if "pip install" in r)
     compile_i = next(i for i, r in runs if r.endswith(" compile"))
-    assert install_i < user_i < compile_i < words.index("CMD"), "install as root, compile and run as the user"
-    setup = next(r for i, r in runs if i < user_i and "useradd" in r)
-    assert re.search(rf"chown -R {users[-1]}(:{users[-1]})? /app /data", setup), setup
+    setup = next(r for i, r in runs if "useradd" in r)
+    assert "--uid 10001 rdmp" in setup and re.search(r"chown rdmp:rdmp /data \S*NUMBA_CACHE_DIR", setup), setup
+    assert any(word == "ENV" and "NUMBA_CACHE_DIR=" in rest for word, rest in ins)  # not beside root's sources
+    # installed as root, compiled as rdmp (its cache is what each start reads), started by the entry point
+    assert install_i < next(i for i, u in users if u == "rdmp") < compile_i
+    assert users[-1][1] == "root" and words.index("ENTRYPOINT") > users[-1][0]
+    assert next(rest for word, rest in ins if word == "ENTRYPOINT") == '["/app/docker/entrypoint.sh"]'
+    assert (ROOT / "docker" / "entrypoint.sh").stat().st_mode & 0o111
+
+
+@pytest.mark.skipif(os.geteuid() != 0 or shutil.which("setpriv") is None, reason="needs root and setpriv")
+def test_the_entry_point_hands_the_data_to_the_service_user_and_runs_the_command_as_it() -> None:
+    """A volume an older image (run as root) wrote holds root's token and database: the entry point
+    gives them to the service user, then runs the command as that user (here ``nobody``)."""
+    import pwd
+    import subprocess
+    import tempfile
+
+    top = Path(tempfile.mkdtemp(dir="/tmp"))  # pytest's tmp_path sits below a folder only root may enter
+    try:
+        top.chmod(0o755)
+        data = top / "data"
+        data.mkdir()
+        (data / "token").write_text("secret")
+        (data / "token").chmod(0o600)
+        nobody = pwd.getpwnam("nobody")
+        env = {**os.environ, "RDMP_RUN_AS": "nobody", "RDMP_DATA_DIR": str(data)}
+        out = subprocess.run([str(ROOT / "docker" / "entrypoint.sh"), "sh", "-c", f"id -u; cat {data / 'token'}"],
+                             env=env, capture_output=True, text=True, timeout=30)
+        assert out.returncode == 0 and out.stdout.split() == [str(nobody.pw_uid), "secret"], out
+        assert (data / "token").stat().st_uid == nobody.pw_uid and data.stat().st_uid == nobody.pw_uid
+    finally:
+        shutil.rmtree(top)
