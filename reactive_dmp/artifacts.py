@@ -172,12 +172,15 @@ class ModelArtifact:
         return cls.from_json_dict(data)
 
     @classmethod
-    def loads(cls, raw: bytes | str) -> ModelArtifact:
-        """From the bytes of an uploaded artifact."""
+    def loads(cls, raw: bytes | str, *, name: str | None = None) -> ModelArtifact:
+        """From the bytes of an uploaded artifact; ``name`` replaces the file's before it is checked
+        (so an import can rename a model whose stored name is too long)."""
         if len(raw) > MAX_ARTIFACT_BYTES:
             raise ValueError(f"model artifact is larger than {MAX_ARTIFACT_BYTES} bytes")
         try:
             data = jsonio.loads(raw)
         except (UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise ValueError(f"model artifact is not valid JSON: {exc}") from exc
+        if name and isinstance(data, dict):
+            data["name"] = name
         return cls.from_json_dict(data)

@@ -18,6 +18,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from .artifacts import MAX_NAME_CHARS
+
 ALGORITHMS = ("nn", "nn-adam", "rai2014")
 
 
@@ -90,7 +92,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         match = f" match {' '.join(given)}" if given else ""
         raise ValueError(f"{args.dataset}: no single-obstacle avoidance demonstrations{match}{several}{have}")
     baseline = [] if primitive is not None else chosen.baseline  # with --primitive none is used
-    name = args.name or f"{Path(args.dataset).resolve().name}-{args.algorithm}-seed{args.seed}"
+    suffix = f"-{args.algorithm}-seed{args.seed}"  # the folder's name shortened so the whole fits an artifact
+    name = args.name or Path(args.dataset).resolve().name[:MAX_NAME_CHARS - len(suffix)] + suffix
     artifact = train_from_demonstrations(baseline, chosen.demos, algorithm=args.algorithm, seed=args.seed,
                                          name=name, progress=not args.no_progress, primitive=primitive,
                                          **train_options(args))
@@ -149,6 +152,12 @@ def summary(artifact: Any, *, layout: str, n_baseline: int, n_demos: int, n_skip
     return "\n".join(lines)
 
 
+def _model_name(value: str) -> str:
+    if not value.strip() or len(value) > MAX_NAME_CHARS:
+        raise argparse.ArgumentTypeError(f"must be 1 to {MAX_NAME_CHARS} characters, got {len(value)}")
+    return value
+
+
 def register_cli(sub: argparse._SubParsersAction) -> None:
     tr = sub.add_parser("train", help="train a coupling model on your own demonstrations",
                         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -176,6 +185,7 @@ def register_cli(sub: argparse._SubParsersAction) -> None:
                          "(default: the library's, 3)")
     tr.add_argument("--no-fade-aware", action="store_true",
                     help="train on the paper's targets, not on ones compensated for the post-processing's fade")
-    tr.add_argument("--name", help="the model's name (default DATASETNAME-ALGORITHM-seedN)")
+    tr.add_argument("--name", type=_model_name,
+                    help=f"the model's name, at most {MAX_NAME_CHARS} characters (default DATASETNAME-ALGORITHM-seedN)")
     tr.add_argument("--no-progress", action="store_true", help="no progress bar")
     tr.set_defaults(func=cmd_train)

@@ -228,9 +228,7 @@ class ModelRegistry:
         return self.register(ModelArtifact.load(path), origin=origin, activate=activate)
 
     def import_artifact_bytes(self, data: bytes, *, name: str | None = None, activate: bool = False) -> ModelRecord:
-        art = ModelArtifact.loads(data)
-        if name:
-            art.name = name
+        art = ModelArtifact.loads(data, name=name)
         return self.register(art, origin="import:artifact", activate=activate)
 
     def import_authors_network(self, files: dict[str, bytes], *, name: str | None = None,

@@ -213,3 +213,29 @@ def test_help_names_the_library_defaults(capsys: pytest.CaptureFixture[str]) -> 
     for key in ("candidates", "closed_loop_rounds"):
         assert f"(default: the library's, {defaults[key].default})" in text, key
     assert defaults["fade_aware"].default is True and "--no-fade-aware" in text
+
+
+def test_train_names_fit_an_artifact(tmp_path) -> None:  # noqa: ANN001
+    """The default name of a model trained from a folder with a long name is cut to what an artifact
+    takes, and a --name that an artifact would refuse is refused before training."""
+    import json
+
+    import pytest
+
+    from reactive_dmp.artifacts import MAX_NAME_CHARS, ModelArtifact
+    from reactive_dmp.cli import main
+    from reactive_dmp.demos.synthetic import demos_generate_main
+
+    folder = tmp_path / ("d" * 120)
+    demos_generate_main(folder, n_settings=1, n_demos=2, n_baseline=3, shapes=("sphere",), quiet=True,
+                        reference_layout=False)
+    with pytest.raises(SystemExit):
+        main(["train", str(folder), "--out", str(tmp_path / "m.json"), "--name", "x" * (MAX_NAME_CHARS + 1)])
+    assert not (tmp_path / "m.json").exists()
+    assert main(["train", str(folder), "--out", str(tmp_path / "m.json"), "--max-epochs", "3", "--candidates", "1",
+                 "--closed-loop-rounds", "0", "--no-progress"]) == 0
+    name = ModelArtifact.load(tmp_path / "m.json").name
+    assert len(name) <= MAX_NAME_CHARS and name.endswith("-nn-seed0") and name.startswith("ddd")
+    long = json.loads((tmp_path / "m.json").read_text())
+    long["name"] = "y" * 300
+    assert ModelArtifact.loads(json.dumps(long), name="renamed").name == "renamed"  # an import may rename it
