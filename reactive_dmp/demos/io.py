@@ -384,8 +384,10 @@ def read_csv(src: Source, *, name: str | None = None, obstacles: list[Obstacle] 
                                      field="header")
     rows: list[list[float]] = []
     for lineno, line in lines[1:]:
-        fields = line.split(sep)
-        if trailing and len(fields) == len(header) + 1 and not fields[-1].strip():
+        fields = [f.strip().strip('"') for f in line.split(sep)]
+        if not any(fields):  # a spreadsheet's empty rows: separators only
+            continue
+        if trailing and len(fields) == len(header) + 1 and not fields[-1]:
             fields = fields[:-1]
         if len(fields) != len(header):
             raise DemonstrationError(f"line {lineno} has {len(fields)} columns, expected {len(header)} "
@@ -393,7 +395,10 @@ def read_csv(src: Source, *, name: str | None = None, obstacles: list[Obstacle] 
         try:
             rows.append([float(f) for f in fields])
         except ValueError as exc:
-            raise DemonstrationError(f"line {lineno} is not numeric ({exc})", name=label, field="values") from exc
+            hint = ("; decimal commas? export numbers with a decimal point" if sep != "," and
+                    any(re.fullmatch(r"[-+]?\d+,\d*", f) for f in fields) else "")
+            raise DemonstrationError(f"line {lineno} is not numeric ({exc}){hint}", name=label,
+                                     field="values") from exc
     table = np.asarray(rows, dtype=float).reshape(-1, len(header))
     col = {h: table[:, i] for i, h in enumerate(header)}
     vel = np.column_stack([col[c] for c in ("xd", "yd", "zd")]) if "xd" in col else None
@@ -713,6 +718,10 @@ def load_dataset(directory: str | Path, *, validate: bool = True) -> Dataset:
                     obstacles = [obstacle_from_dict(o) for o in entry["obstacles"]]
                 except (TypeError, ValueError) as exc:
                     raise DemonstrationError(str(exc), name=str(manifest_path), field=f"demos[{i}].obstacles") from exc
+                if obstacles and not entry.get("setting"):  # else labelled "baseline", as an obstacle-free reach
+                    raise DemonstrationError("has obstacles but no 'setting' (the settings group a task's "
+                                             "demonstrations among one obstacle)", name=str(manifest_path),
+                                             field=f"demos[{i}].setting")
             if not path.is_file():
                 raise DemonstrationError("does not exist", name=str(path))
             demo = load_demonstration(path, obstacles=obstacles, validate=validate)

@@ -114,6 +114,17 @@ def test_csv_from_a_spreadsheet_is_read(demo, style: str) -> None:
     d = load_demonstration("\n".join(lines).encode(), name="sheet.csv")
     np.testing.assert_array_equal(d.positions, demo.positions)
     np.testing.assert_array_equal(d.t, demo.t)
+    # quoted values and rows of separators only, as spreadsheets export them
+    quoted = [lines[0]] + [sep.join(f'"{v}"' for v in ln.split(sep)) for ln in lines[1:]] + [sep * 3, sep * 3]
+    again = load_demonstration("\n".join(quoted).encode(), name="sheet.csv")
+    np.testing.assert_array_equal(again.positions, demo.positions)
+
+
+def test_csv_with_decimal_commas_is_refused_with_the_hint(demo) -> None:
+    table = np.column_stack([demo.t, demo.positions])
+    lines = ["t;x;y;z"] + [";".join(f"{v:.6f}".replace(".", ",") for v in row) for row in table]
+    with pytest.raises(DemonstrationError, match="decimal commas\\? export numbers with a decimal point"):
+        load_demonstration("\n".join(lines).encode(), name="comma.csv")
 
 
 def test_dataset_round_trip(tmp_path) -> None:
@@ -286,6 +297,11 @@ def test_a_hand_written_manifest_over_csv_and_json_files_is_a_dataset(tmp_path) 
     assert [d.setting for d in ds] == ["baseline", "baseline", avoid[0].setting, avoid[1].setting]
     assert ds.demos[2].obstacles[0].to_dict() == avoid[0].obstacles[0].to_dict()
     np.testing.assert_allclose(ds.demos[2].positions, avoid[0].positions)
+    no_setting = [dict(e) for e in entries]
+    del no_setting[2]["setting"]
+    (tmp_path / "manifest.json").write_text(json.dumps({"demos": no_setting}))
+    with pytest.raises(DemonstrationError, match=r"demos\[2\]\.setting: has obstacles but no 'setting'"):
+        read_dataset_folder(tmp_path)
     entries[2]["obstacles"] = [{"kind": "sphere", "position": [0, 0, 0]}]  # no radius
     (tmp_path / "manifest.json").write_text(json.dumps({"demos": entries}))
     with pytest.raises(DemonstrationError, match=r"demos\[2\]\.obstacles.*needs 'radius'"):
