@@ -386,13 +386,17 @@ class PointCloud(Obstacle):
     def spacing(self) -> float:
         """The median distance from a point to its nearest distinct neighbour (farther than 1 mm: the
         same marker in another capture frame is no neighbour); 0 for a single point."""
+        if "_spacing" in self.__dict__:  # frozen: a cache, as _tree's
+            return self.__dict__["_spacing"]
         n = self.cloud.shape[0]
-        if n < 2:
-            return 0.0
-        d, _ = self._tree().query(self.cloud, k=min(n, _GAP_NEIGHBOURS + 1))
-        d = np.where(d[:, 1:] > _SAME_MARKER_M, d[:, 1:], np.inf).min(axis=1)
-        d = d[np.isfinite(d)]
-        return float(np.median(d)) if d.size else 0.0
+        spacing = 0.0
+        if n >= 2:
+            d, _ = self._tree().query(self.cloud, k=min(n, _GAP_NEIGHBOURS + 1))
+            d = np.where(d[:, 1:] > _SAME_MARKER_M, d[:, 1:], np.inf).min(axis=1)
+            d = d[np.isfinite(d)]
+            spacing = float(np.median(d)) if d.size else 0.0
+        object.__setattr__(self, "_spacing", spacing)
+        return spacing
 
     def surface_gap(self) -> float:
         """:meth:`spacing`, at most 1 cm: how close a path may pass a point before it counts as going
