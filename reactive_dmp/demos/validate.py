@@ -232,27 +232,25 @@ def _check_rates(demo: Demonstration, label: str | None) -> None:
     grid = t[0] + grid_step * np.arange(int(np.floor((t[-1] - t[0]) / grid_step + 1e-9)) + 1)
     smooth_v = smoothed_velocity(t, p)
     speed = np.linalg.norm(smooth_v, axis=1)
+    checks = []  # (field, rate, what it integrates to, allowed stray, how the allowance reads, units)
     if v_ok:
         length = float(np.sum(speed) * grid_step)
-        stray = _integral_stray(t, v, p)
-        allowed = _RATE_DRIFT_M + _RATE_DRIFT_SHARE * length
-        if stray > allowed:
-            raise DemonstrationError(
-                f"disagree with the positions: their time integral strays {stray:.3g} m from the path (more "
-                f"than {_RATE_DRIFT_M * 100:g} cm + {_RATE_DRIFT_SHARE:.0%} of its {length:.3g} m length); give "
-                "them in m/s, in the positions' frame, or leave them out to have them computed",
-                name=label, field="velocities")
+        checks.append(("velocities", v, p, _RATE_DRIFT_M + _RATE_DRIFT_SHARE * length, "positions",
+                       f"{_RATE_DRIFT_M * 100:g} cm + {_RATE_DRIFT_SHARE:.0%} of the path's {length:.3g} m length",
+                       "m", "m/s"))
     if a_ok:
-        rate = v if v_ok else np.column_stack([np.interp(t, grid, smooth_v[:, k]) for k in range(3)])
         peak = float(np.max(speed))
-        stray = _integral_stray(t, a, rate)
-        allowed = _RATE_DRIFT_M_S + _RATE_DRIFT_SHARE * peak
+        rate = v if v_ok else np.column_stack([np.interp(t, grid, smooth_v[:, k]) for k in range(3)])
+        checks.append(("accelerations", a, rate, _RATE_DRIFT_M_S + _RATE_DRIFT_SHARE * peak, "velocities",
+                       f"{_RATE_DRIFT_M_S:g} m/s + {_RATE_DRIFT_SHARE:.0%} of the {peak:.3g} m/s peak speed",
+                       "m/s", "m/s^2"))
+    for field_name, given, target, allowed, against, allowance, unit, rate_unit in checks:
+        stray = _integral_stray(t, given, target)
         if stray > allowed:
             raise DemonstrationError(
-                f"disagree with the velocities: their time integral strays {stray:.3g} m/s from them (more "
-                f"than {_RATE_DRIFT_M_S:g} m/s + {_RATE_DRIFT_SHARE:.0%} of the {peak:.3g} m/s peak speed); give "
-                "them in m/s^2, in the positions' frame, or leave them out to have them computed",
-                name=label, field="accelerations")
+                f"disagree with the {against}: their time integral strays {stray:.3g} {unit} from them (more than "
+                f"{allowance}); give them in {rate_unit}, in the positions' frame, or leave them out to have them "
+                "computed", name=label, field=field_name)
 
 
 def _integral_stray(t: NDArray[np.float64], rate: NDArray[np.float64], values: NDArray[np.float64]) -> float:
