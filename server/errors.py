@@ -103,12 +103,36 @@ def document_errors(app: FastAPI) -> None:
     app.openapi = openapi  # type: ignore[method-assign]
 
 
+def _needs_token(route: Any) -> bool:
+    """Whether a matched route depends, at any depth, on the token check."""
+    from .security import check_bearer
+
+    pending = [getattr(route, "dependant", None)]
+    while pending:
+        dep = pending.pop()
+        if dep is None:
+            continue
+        if getattr(dep, "call", None) is check_bearer:
+            return True
+        pending.extend(dep.dependencies)
+    return False
+
+
 def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(RequestValidationError)
-    async def _validation(_: Request, exc: RequestValidationError) -> JSONResponse:
+    async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
         errors = [{"loc": list(e.get("loc", ())), "msg": e.get("msg"), "type": e.get("type")} for e in exc.errors()]
         # a body that is not JSON at all is malformed (400, as documented), not JSON of the wrong shape
         code = 400 if any(e["type"] == "json_invalid" for e in errors) else 422
+        if code == 400 and _needs_token(request.scope.get("route")):
+            # FastAPI reads the body before it runs the token dependency: without a valid token the
+            # answer is the 401/403 it would have been, and the body's error stays unsaid
+            from .security import check_bearer
+
+            try:
+                check_bearer(request)
+            except HTTPException as denied:
+                return JSONResponse({"detail": denied.detail}, status_code=denied.status_code, headers=denied.headers)
         return JSONResponse({"detail": validation_message(errors), "errors": errors}, status_code=code)
 
     @app.exception_handler(ServiceError)

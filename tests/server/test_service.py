@@ -72,6 +72,16 @@ def test_mutations_need_the_token(srv: RunningServer) -> None:
         for r in (c.post(f"{API}/sim/pause"), c.post(f"{API}/models/1/activate")):
             assert r.status_code == 401
             assert TOKEN not in r.text
+        # a body that is not JSON: still 401/403 without a valid token (FastAPI reads bodies first)
+        broken = {"content": b"{not json", "headers": {"Content-Type": "application/json"}}
+        r = c.post(f"{API}/jobs", **broken)
+        assert r.status_code == 401 and "Bearer" in r.json()["detail"], r.text
+        wrong = {**broken["headers"], "Authorization": "Bearer no"}
+        r = c.post(f"{API}/jobs", content=broken["content"], headers=wrong)
+        assert r.status_code == 403, r.text
+        r = c.post(f"{API}/jobs", content=broken["content"], headers={**broken["headers"], **srv.auth})
+        assert r.status_code == 400 and "JSON" in r.json()["detail"], r.text
+        assert c.post(f"{API}/plan", **broken).status_code == 400  # public: the body's error
 
 
 def test_upload_train_activate_plan(srv: RunningServer, synthetic) -> None:  # noqa: ANN001
