@@ -118,11 +118,29 @@ def test_the_entry_point_hands_the_data_to_the_service_user_and_runs_the_command
         data.mkdir()
         (data / "token").write_text("secret")
         (data / "token").chmod(0o600)
+        outside = top / "outside"  # a link in a mounted folder must not hand its target over
+        outside.write_text("root's")
+        (data / "link").symlink_to(outside)
         nobody = pwd.getpwnam("nobody")
+        entry = str(ROOT / "docker" / "entrypoint.sh")
         env = {**os.environ, "RDMP_RUN_AS": "nobody", "RDMP_DATA_DIR": str(data)}
-        out = subprocess.run([str(ROOT / "docker" / "entrypoint.sh"), "sh", "-c", f"id -u; cat {data / 'token'}"],
+        out = subprocess.run([entry, "sh", "-c", f"id -u; cat {data / 'token'}"],
                              env=env, capture_output=True, text=True, timeout=30)
         assert out.returncode == 0 and out.stdout.split() == [str(nobody.pw_uid), "secret"], out
         assert (data / "token").stat().st_uid == nobody.pw_uid and data.stat().st_uid == nobody.pw_uid
+        assert outside.stat().st_uid == 0 and (data / "link").lstat().st_uid == nobody.pw_uid
+        # a chown that fails (a read-only or root-squashed mount) warns and starts anyway
+        shim = top / "bin"
+        shim.mkdir()
+        (shim / "chown").write_text("#!/bin/sh\nexit 1\n")
+        (shim / "chown").chmod(0o755)
+        (data / "new").write_text("x")
+        out = subprocess.run([entry, "sh", "-c", "echo started"], env={**env, "PATH": f"{shim}:{env['PATH']}"},
+                             capture_output=True, text=True, timeout=30)
+        assert out.returncode == 0 and out.stdout.strip() == "started" and "starting anyway" in out.stderr, out
+        # without the setuid capability (--cap-drop ALL) it says how to run instead of failing obscurely
+        out = subprocess.run(["setpriv", "--bounding-set=-all", entry, "echo", "started"], env=env,
+                             capture_output=True, text=True, timeout=30)
+        assert out.returncode == 1 and "started" not in out.stdout and "docker run --user" in out.stderr, out
     finally:
         shutil.rmtree(top)
