@@ -58,6 +58,7 @@ class DMPConfig:
             # a negative or zero gain makes the spring push away from the goal, or never pull
             if isinstance(value, bool) or not isinstance(value, numbers.Real) or not (np.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+            object.__setattr__(self, name, float(value))  # frozen; a numpy float32 would not save as JSON
         if self.canonical_order not in (1, 2):
             raise ValueError(f"canonical_order must be 1 or 2, got {self.canonical_order}")
         if self.n_basis < 2:

@@ -718,13 +718,14 @@ def load_dataset(directory: str | Path, *, validate: bool = True) -> Dataset:
                     obstacles = [obstacle_from_dict(o) for o in entry["obstacles"]]
                 except (TypeError, ValueError) as exc:
                     raise DemonstrationError(str(exc), name=str(manifest_path), field=f"demos[{i}].obstacles") from exc
-                if obstacles and not entry.get("setting"):  # else labelled "baseline", as an obstacle-free reach
-                    raise DemonstrationError("has obstacles but no 'setting' (the settings group a task's "
-                                             "demonstrations among one obstacle)", name=str(manifest_path),
-                                             field=f"demos[{i}].setting")
             if not path.is_file():
                 raise DemonstrationError("does not exist", name=str(path))
             demo = load_demonstration(path, obstacles=obstacles, validate=validate)
+            if demo.obstacles and demo.setting == "baseline" and not entry.get("setting"):
+                # the formats' default label: the avoidance demo would be taken for a baseline reach
+                raise DemonstrationError("has obstacles but no setting (neither in the entry nor in its file); "
+                                         "the settings group a task's demonstrations among one obstacle",
+                                         name=str(manifest_path), field=f"demos[{i}].setting")
         demo.setting = str(entry.get("setting", demo.setting))
         demo.source = str(entry.get("source", demo.source))
         demos.append(demo)

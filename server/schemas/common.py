@@ -4,18 +4,11 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from pydantic import AfterValidator, BaseModel, Field, StrictFloat, StrictInt
+from pydantic import BaseModel, Field
 
-
-def _as_float(value: float | int) -> float:
-    try:
-        return float(value)
-    except OverflowError:  # a JSON integer of hundreds of digits
-        raise ValueError("number too large") from None
-
-
-# Strict numbers: JSON numbers only, not "0.1" or true (which lax parsing took as 1.0), as floats
-Number = Annotated[StrictFloat | StrictInt, AfterValidator(_as_float)]
+#: A JSON number only: not "0.1" or true (which lax parsing took as numbers), nor one too large for a
+#: float; an integer is taken as a float
+Number = Annotated[float, Field(strict=True, allow_inf_nan=False)]
 Vec3 = Annotated[list[Number], Field(min_length=3, max_length=3, description="x, y, z (world frame, m)")]
 Quat = Annotated[list[Number], Field(min_length=4, max_length=4, description="w, x, y, z (rotation to world)")]
 

@@ -6,7 +6,7 @@ from typing import Any
 
 from pydantic import BaseModel, Field, model_validator
 
-from .common import ObstacleSpec, Vec3
+from .common import Number, ObstacleSpec, Vec3
 
 
 class SceneSpec(BaseModel):
@@ -15,7 +15,7 @@ class SceneSpec(BaseModel):
     start: Vec3
     goal: Vec3
     obstacles: list[ObstacleSpec] = Field(default_factory=list)
-    duration: float | None = Field(default=None, gt=0, description="movement duration T, s (default the primitive's)")
+    duration: Number | None = Field(default=None, gt=0, description="movement duration T, s (default the primitive's)")
 
     def to_library(self) -> dict[str, Any]:
         return {"start": self.start, "goal": self.goal, "duration": self.duration,
@@ -29,10 +29,10 @@ class PostProcessingSpec(BaseModel):
     fade_past_obstacle: bool | None = None
     drop_beyond_goal: bool | None = None
     finite_only: bool | None = None
-    fade_gain: float | None = Field(default=None, ge=0)
+    fade_gain: Number | None = Field(default=None, ge=0)
     far_gate: bool | None = Field(default=None, description="no coupling for an obstacle farther away than "
                                   "the network's training range (not the paper's)")
-    far_gate_margin: float | None = Field(default=None, gt=0, le=10, description="m over which far_gate fades")
+    far_gate_margin: Number | None = Field(default=None, gt=0, le=10, description="m over which far_gate fades")
 
 
 class PlanCheckSpec(BaseModel):
@@ -42,8 +42,8 @@ class PlanCheckSpec(BaseModel):
 
     model_config = {"extra": "forbid"}
 
-    margin: float = Field(default=0.3, ge=-1.0, le=10.0, description="d_n a plan must keep from every obstacle")
-    gains: list[float] = Field(default_factory=lambda: [1.0, 1.25, 1.5, 2.0, 3.0], min_length=1, max_length=8,
+    margin: Number = Field(default=0.3, ge=-1.0, le=10.0, description="d_n a plan must keep from every obstacle")
+    gains: list[Number] = Field(default_factory=lambda: [1.0, 1.25, 1.5, 2.0, 3.0], min_length=1, max_length=8,
                                description="coupling gains tried in this order (the first is the plan as is)")
 
     @model_validator(mode="after")
@@ -63,7 +63,7 @@ class PlanRequest(BaseModel):
     start: Vec3 | None = None
     goal: Vec3 | None = None
     obstacles: list[ObstacleSpec] = Field(default_factory=list)
-    duration: float | None = Field(default=None, gt=0)
+    duration: Number | None = Field(default=None, gt=0)
     scenes: list[SceneSpec] | None = None
     model_id: int | None = Field(default=None, ge=0, le=2**63 - 1,
                                  description="model to plan with (default the active one)")

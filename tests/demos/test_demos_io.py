@@ -300,8 +300,13 @@ def test_a_hand_written_manifest_over_csv_and_json_files_is_a_dataset(tmp_path) 
     no_setting = [dict(e) for e in entries]
     del no_setting[2]["setting"]
     (tmp_path / "manifest.json").write_text(json.dumps({"demos": no_setting}))
-    with pytest.raises(DemonstrationError, match=r"demos\[2\]\.setting: has obstacles but no 'setting'"):
+    with pytest.raises(DemonstrationError, match=r"demos\[2\]\.setting: has obstacles but no setting"):
         read_dataset_folder(tmp_path)
+    json_only = [dict(entries[3])]
+    del json_only[0]["setting"]  # a JSON file carries its own setting and obstacles: no entry needs them
+    (tmp_path / "manifest.json").write_text(json.dumps({"demos": json_only}))
+    (demo_back,), _ = read_dataset_folder(tmp_path, validate=True)
+    assert demo_back.setting == avoid[1].setting and demo_back.shape == "sphere"
     entries[2]["obstacles"] = [{"kind": "sphere", "position": [0, 0, 0]}]  # no radius
     (tmp_path / "manifest.json").write_text(json.dumps({"demos": entries}))
     with pytest.raises(DemonstrationError, match=r"demos\[2\]\.obstacles.*needs 'radius'"):

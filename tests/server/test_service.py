@@ -286,6 +286,10 @@ def test_limits_and_validation_messages(server_factory, authors_artifact_path) -
         r = c.post(f"{API}/plan", content=b'{"start": [0, 0, 0], "goal": [1, 0, 0], "duration": 1' + b"0" * 400 + b"}",
                    headers={"Content-Type": "application/json"})
         assert r.status_code == 422 and "duration" in r.json()["detail"], r.text
+        for extra in ({"duration": True}, {"duration": "2"}, {"post_processing": {"fade_gain": "1"}},
+                      {"plan_check": {"gains": [1, True]}}):
+            r = c.post(f"{API}/plan", json={"start": [0, 0, 0], "goal": [1, 0, 0], **extra})
+            assert r.status_code == 422 and next(iter(extra)) in r.json()["detail"], (extra, r.text)
         r = c.post(f"{API}/plan", json={"start": [0, 0, 0], "goal": [1, 0, 0],
                                         "obstacles": [{"kind": "sphere", "position": [1e4, 0, 0], "radius": 0.1}]})
         assert r.status_code == 422 and "obstacles[0]" in r.json()["detail"] and "100 m" in r.json()["detail"]
