@@ -134,8 +134,9 @@ def check_primitive(primitive: Primitive) -> None:
     more than :data:`MAX_CHECK_STEPS` steps to check."""
     steps = n_steps(primitive.duration, primitive.config.dt)
     if steps > MAX_CHECK_STEPS:
-        raise ValueError(f"its duration of {primitive.duration:g} s at dt = {primitive.config.dt:g} s takes {steps} "
-                         f"steps to unroll, more than the {MAX_CHECK_STEPS} a primitive may")
+        longest = (MAX_CHECK_STEPS - 1) * primitive.config.dt
+        raise ValueError(f"its duration of {primitive.duration:g} s is longer than the {longest:.4g} s a primitive may "
+                         f"last at its dt of {primitive.config.dt:.4g} s ({MAX_CHECK_STEPS} steps)")
     with np.errstate(all="ignore"):
         path = rollout(primitive, backend="numpy").positions[0]
         miss = float(np.linalg.norm(path[-1] - primitive.goal))

@@ -426,7 +426,7 @@ def test_import_authors_network_and_delete_rules(srv: RunningServer) -> None:
         slow = {**doc, "primitive": {**doc["primitive"], "duration": 1000.0}}
         wild = {**doc, "primitive": {**doc["primitive"], "weights": (np.asarray(doc["primitive"]["weights"]) *
                                                                      1e306).tolist()}}
-        for bad, why in ((slow, "duration of 1000 s at dt = 0.00333333 s takes 300001 steps"),
+        for bad, why in ((slow, "duration of 1000 s is longer than the 333.3 s a primitive may last"),
                          (wild, "uncoupled unroll from start to goal is not finite")):
             blob = json.dumps(bad).encode()
             r = c.post(f"{API}/models/import", files=[("files", ("m.json", blob, "application/json"))])
