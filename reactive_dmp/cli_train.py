@@ -73,6 +73,10 @@ def cmd_train(args: argparse.Namespace) -> int:
         except ValueError as exc:
             raise ValueError(f"--primitive {args.primitive}: {exc}") from exc
     dataset, layout = read_dataset_folder(args.dataset)
+    if args.preprocess:  # raw captures: the reference preprocessing first (trim, resample, low-pass)
+        from .demos import Dataset, preprocess
+
+        dataset = Dataset([preprocess(d) for d in dataset.demos], dataset.meta)
     chosen = select_training_demos(dataset, shapes=args.shapes, settings=args.settings,
                                    baseline_settings=args.baseline_settings)
     if primitive is None and not chosen.baseline:
@@ -187,5 +191,8 @@ def register_cli(sub: argparse._SubParsersAction) -> None:
                     help="train on the paper's targets, not on ones compensated for the post-processing's fade")
     tr.add_argument("--name", type=_model_name,
                     help=f"the model's name, at most {MAX_NAME_CHARS} characters (default DATASETNAME-ALGORITHM-seedN)")
+    tr.add_argument("--preprocess", action="store_true",
+                    help="apply the reference preprocessing to every demonstration first (trim the still ends, "
+                         "resample to 300 Hz, zero-phase low-pass): for raw captures")
     tr.add_argument("--no-progress", action="store_true", help="no progress bar")
     tr.set_defaults(func=cmd_train)

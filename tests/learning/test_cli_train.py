@@ -239,3 +239,35 @@ def test_train_names_fit_an_artifact(tmp_path) -> None:  # noqa: ANN001
     long = json.loads((tmp_path / "m.json").read_text())
     long["name"] = "y" * 300
     assert ModelArtifact.loads(json.dumps(long), name="renamed").name == "renamed"  # an import may rename it
+
+
+def test_train_preprocesses_raw_captures_when_asked(tmp_path, capsys) -> None:  # noqa: ANN001
+    """Raw 1 kHz captures (marker noise, no filtering) fit a primitive that ends far from its goal:
+    train refuses them and names --preprocess, which trains on them after the reference preprocessing."""
+    import json
+
+    import numpy as np
+
+    from reactive_dmp.artifacts import ModelArtifact
+    from reactive_dmp.cli import main
+    from reactive_dmp.demos.synthetic import generate_baseline, generate_setting
+
+    entries = []
+    for i, d in enumerate(generate_baseline(n_demos=3) + generate_setting("sphere", 0, n_demos=2)):
+        t = np.arange(0.0, d.t[-1], 0.001)
+        p = np.column_stack([np.interp(t, d.t, d.positions[:, k]) for k in range(3)])
+        p += np.random.default_rng(i).normal(0, 0.0003, p.shape)
+        rows = ["t,x,y,z"] + [",".join(repr(float(v)) for v in (a, *xyz)) for a, xyz in zip(t, p, strict=True)]
+        (tmp_path / f"{i}.csv").write_text("\n".join(rows))
+        entry = {"file": f"{i}.csv", "setting": d.setting}
+        if d.obstacles:
+            entry["obstacles"] = [o.to_dict() for o in d.obstacles]
+        entries.append(entry)
+    (tmp_path / "manifest.json").write_text(json.dumps({"demos": entries}))
+    quick = ["--max-epochs", "3", "--candidates", "1", "--closed-loop-rounds", "0", "--no-progress"]
+    assert main(["train", str(tmp_path), "--out", str(tmp_path / "raw.json"), *quick]) != 0
+    assert "reactive-dmp train --preprocess" in capsys.readouterr().err
+    assert not (tmp_path / "raw.json").exists()
+    assert main(["train", str(tmp_path), "--out", str(tmp_path / "m.json"), "--preprocess", *quick]) == 0
+    art = ModelArtifact.load(tmp_path / "m.json")
+    assert art.primitive.amplitude > 0.6
