@@ -81,7 +81,8 @@ def baseline_primitive(baseline_demos: Sequence[Demonstration], *, config: DMPCo
     except ValueError as exc:
         raise ValueError(f"the primitive fitted from {len(baseline_demos)} baseline demonstration(s) is unusable: "
                          f"{exc}; raw captures need the reference preprocessing first (trim, resample, low-pass: "
-                         "reactive-dmp train --preprocess, or reactive_dmp.demos.preprocess)") from exc
+                         "reactive-dmp train --preprocess, a job's \"preprocess\": true, or "
+                         "reactive_dmp.demos.preprocess)") from exc
     return prim
 
 

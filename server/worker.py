@@ -79,6 +79,10 @@ def _train(db_path: str, job_id: int, params: dict[str, Any], queue: Any, cancel
                                                        baseline_settings=params.get("baseline_settings"))
     finally:
         storage.close()
+    if params.get("preprocess"):  # raw captures: the reference preprocessing first, as train --preprocess
+        from reactive_dmp.demos import preprocess
+
+        baseline, demos = [preprocess(d) for d in baseline], [preprocess(d) for d in demos]
     primitive = Primitive.from_json_dict(primitive_json) if primitive_json is not None else None
     if primitive is None and not baseline:
         raise ValueError("no baseline (obstacle-free) demonstrations are stored and no primitive was given")

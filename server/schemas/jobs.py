@@ -46,6 +46,10 @@ class JobCreate(BaseModel):
     fade_aware: bool | None = Field(
         default=None, description="fit the network so that its output after the post-processing's fade equals "
                                   "the demonstrated coupling (default: the library's, on); false = the paper's targets")
+    preprocess: bool = Field(
+        default=False, description="apply the reference preprocessing (trim the still ends, resample to 300 Hz, "
+                                   "zero-phase low-pass) to the stored demonstrations before training: for raw "
+                                   "captures, as `reactive-dmp train --preprocess`")
     primitive: Literal["auto", "fit", "active"] = Field(
         default="auto", description="fit the baseline from stored baseline demos, take the active model's, "
                                     "or auto (fit when baseline demos exist)")

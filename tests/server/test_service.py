@@ -961,3 +961,30 @@ def test_the_service_keeps_the_demonstrated_shape_on_a_shorter_reach(tmp_path: P
         assert ((plain - prim.start) @ u).max() > 0.3 + 0.03  # what the reference formulation does
     finally:
         services.close()
+
+
+def test_a_job_preprocesses_raw_captures_when_asked(server_factory, authors_artifact_path, synthetic) -> None:  # noqa: ANN001
+    """Raw 1 kHz captures are stored as given; a job fits an unusable primitive from them and says so,
+    naming "preprocess", and with "preprocess": true trains on them after the reference preprocessing."""
+    baseline, demos = synthetic
+
+    def raw_csv(d, i: int) -> bytes:  # noqa: ANN001
+        t = np.arange(0.0, d.t[-1], 0.001)
+        p = np.column_stack([np.interp(t, d.t, d.positions[:, k]) for k in range(3)])
+        p += np.random.default_rng(i).normal(0, 0.0003, p.shape)
+        return ("t,x,y,z\n" + "\n".join(",".join(repr(float(v)) for v in (a, *xyz))
+                                        for a, xyz in zip(t, p, strict=True))).encode()
+
+    srv = server_factory(default_model=authors_artifact_path, sim_enabled=False)
+    job = {"max_epochs": 3, "restarts": 1, "candidates": 1, "closed_loop_rounds": 0, "primitive": "fit"}
+    with srv.client(headers=srv.auth) as c:
+        files = [("files", (f"b{i}.csv", raw_csv(d, i), "text/csv")) for i, d in enumerate(baseline)]
+        assert c.post(f"{API}/demonstrations", files=files).status_code == 201
+        for i, d in enumerate(demos):
+            r = c.post(f"{API}/demonstrations", files=[("files", (f"a{i}.csv", raw_csv(d, 100 + i), "text/csv"))],
+                       data={"setting": d.setting, "obstacles": json.dumps([o.to_dict() for o in d.obstacles])})
+            assert r.status_code == 201, r.text
+        failed = wait_job(c, c.post(f"{API}/jobs", json=job).json()["id"])[-1]
+        assert failed["status"] == "failed" and '"preprocess": true' in failed["error"], failed
+        done = wait_job(c, c.post(f"{API}/jobs", json={**job, "preprocess": True}).json()["id"])[-1]
+        assert done["status"] == "succeeded", done
