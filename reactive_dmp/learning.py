@@ -1022,23 +1022,20 @@ def evaluate_unseen(artifact: ModelArtifact) -> dict[str, Any]:
 
     prim = artifact.primitive
     summary = run_unseen(prim, artifact.coupling_model(), post=artifact.post_processing).summary()
-    return {**summary, "reach_m": float(np.linalg.norm(np.asarray(prim.goal) - np.asarray(prim.start)))}
+    return {**summary, "reach_m": prim.amplitude}
 
 
 def misses_goal(summary: dict[str, Any]) -> str | None:
     """Why an unseen-benchmark summary's plans do not reach the goal (non-finite, or a plan ending
     farther than :func:`reactive_dmp.planning.goal_miss_allowed` of ``reach_m`` from it), or None
     where they do."""
-    from .planning import GOAL_MISS_FLOOR_M, GOAL_MISS_SHARE, goal_miss_allowed
+    from .planning import goal_miss_reason
 
     worst = float(summary.get("goal_distance_max", float("nan")))
     if not np.isfinite(worst) or not np.isfinite(float(summary.get("obstacle_distance_min", float("nan")))):
         return "its plans are not finite"
     reach = summary.get("reach_m")
-    if reach is not None and worst > goal_miss_allowed(float(reach)):
-        return (f"a plan ends {worst:.3g} m from the goal, more than {GOAL_MISS_SHARE:.0%} of the "
-                f"{float(reach):.3g} m reach (and than {GOAL_MISS_FLOOR_M * 100:g} cm)")
-    return None
+    return None if reach is None else goal_miss_reason("a plan", worst, float(reach))
 
 
 def beats(candidate: dict[str, Any], incumbent: dict[str, Any] | None) -> bool:

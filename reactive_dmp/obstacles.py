@@ -356,20 +356,17 @@ class PointCloud(Obstacle):
         near = d <= self.surface_gap()
         volume = self._volume()
         if volume is not None:
-            core, band = volume.lookup(flat)
+            core, undecided = volume.lookup(flat)
             near |= core
             # which side of the surface a point in the band lies the voxels cannot tell; the hull can,
             # but for a notch's walls only, where it errs towards a hit
-            maybe = np.flatnonzero(~near & band)
-            facets = self._facets()
-            if facets is not None and maybe.size:
-                near[maybe] = _inside_facets(flat[maybe], facets)
-            return near.reshape(q.shape[:-1])
-        facets = self._facets()
-        if facets is not None:
+        else:
             c = self.cloud.mean(axis=0)
             reach = float(np.max(np.linalg.norm(self.cloud - c, axis=1)))
-            maybe = np.flatnonzero(~near & (np.linalg.norm(flat - c, axis=1) <= reach))  # the rest lie outside
+            undecided = np.linalg.norm(flat - c, axis=1) <= reach  # the rest lie outside the hull
+        maybe = np.flatnonzero(~near & undecided)
+        facets = self._facets() if maybe.size else None
+        if facets is not None:
             near[maybe] = _inside_facets(flat[maybe], facets)
         return near.reshape(q.shape[:-1])
 

@@ -127,6 +127,15 @@ def goal_miss_allowed(reach: float) -> float:
     return max(GOAL_MISS_SHARE * float(reach), GOAL_MISS_FLOOR_M)
 
 
+def goal_miss_reason(what: str, miss: float, reach: float) -> str | None:
+    """Why ``what`` (a plan, an unroll), ending ``miss`` m from its goal over a ``reach`` m start-goal
+    distance, has not reached it (:func:`goal_miss_allowed`), or None where it has."""
+    if miss <= goal_miss_allowed(reach):
+        return None
+    return (f"{what} ends {miss:.3g} m from the goal, more than {GOAL_MISS_SHARE:.0%} of the {reach:.3g} m "
+            f"reach (and than {GOAL_MISS_FLOOR_M * 100:g} cm)")
+
+
 def check_primitive(primitive: Primitive) -> None:
     """Refuse a primitive whose own uncoupled unroll (start to goal, its duration) is not finite or
     ends farther from the goal than :func:`goal_miss_allowed`: finite but huge weights overflow, and
@@ -142,10 +151,9 @@ def check_primitive(primitive: Primitive) -> None:
         miss = float(np.linalg.norm(path[-1] - primitive.goal))
     if not (np.all(np.isfinite(path)) and np.isfinite(miss)):
         raise ValueError("its uncoupled unroll from start to goal is not finite (weights too large?)")
-    if miss > goal_miss_allowed(primitive.amplitude):
-        raise ValueError(f"its uncoupled unroll from start to goal ends {miss:.3g} m from the goal, more than "
-                         f"{GOAL_MISS_SHARE:.0%} of the {primitive.amplitude:.3g} m reach (and than "
-                         f"{GOAL_MISS_FLOOR_M * 100:g} cm)")
+    reason = goal_miss_reason("its uncoupled unroll from start to goal", miss, primitive.amplitude)
+    if reason is not None:
+        raise ValueError(reason)
 
 
 def rollout(

@@ -64,6 +64,12 @@ def _first_bad(mask: NDArray[np.bool_]) -> int:
     return int(np.flatnonzero(mask.reshape(mask.shape[0], -1).any(axis=1))[0])
 
 
+def _uniform_grid(t: NDArray[np.float64]) -> tuple[NDArray[np.float64], float]:
+    """The uniform time grid at the median step from ``t[0]`` to ``t[-1]``, and that step (s)."""
+    dt = float(np.median(np.diff(t)))
+    return t[0] + dt * np.arange(int(np.floor((t[-1] - t[0]) / dt + 1e-9)) + 1), dt
+
+
 def _smoothed_derivative(t: ArrayLike, positions: ArrayLike, order: int) -> NDArray[np.float64]:
     """The ``order``-th derivative (N', 3) after light smoothing, on a uniform grid at the median step.
 
@@ -72,9 +78,8 @@ def _smoothed_derivative(t: ArrayLike, positions: ArrayLike, order: int) -> NDAr
     """
     tt = np.asarray(t, dtype=float)
     p = np.asarray(positions, dtype=float)
-    dt = float(np.median(np.diff(tt)))
-    n = int(np.floor((tt[-1] - tt[0]) / dt + 1e-9)) + 1
-    grid = tt[0] + dt * np.arange(n)
+    grid, dt = _uniform_grid(tt)
+    n = len(grid)
     uniform = np.column_stack([np.interp(grid, tt, p[:, k]) for k in range(3)])
     window = max(5, int(round(_SMOOTH_WINDOW_S / dt)) | 1)
     if window > n:
@@ -228,8 +233,7 @@ def _check_rates(demo: Demonstration, label: str | None) -> None:
     v_ok, a_ok = v is not None and v.shape == p.shape, a is not None and a.shape == p.shape
     if not (v_ok or a_ok) or len(t) < 5:
         return
-    grid_step = float(np.median(np.diff(t)))
-    grid = t[0] + grid_step * np.arange(int(np.floor((t[-1] - t[0]) / grid_step + 1e-9)) + 1)
+    grid, grid_step = _uniform_grid(t)  # the grid smoothed_velocity samples on
     smooth_v = smoothed_velocity(t, p)
     speed = np.linalg.norm(smooth_v, axis=1)
     checks = []  # (field, rate, what it integrates to, allowed stray, how the allowance reads, units)
