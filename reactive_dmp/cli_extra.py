@@ -6,7 +6,6 @@ Each imports its implementation only when run, so ``reactive-dmp --help`` stays 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import importlib
 import sys
 
@@ -16,14 +15,8 @@ def _demonstrator_config(items: list[str]):  # noqa: ANN202 - DemonstratorConfig
     from .demos.synthetic import DemonstratorConfig
     from .jsonio import parse_assignments
 
-    known = [f.name for f in dataclasses.fields(DemonstratorConfig)]
     try:
-        options = parse_assignments(items)
-        unknown = sorted(set(options) - set(known))
-        if unknown:
-            raise ValueError(f"no demonstrator option {', '.join(map(repr, unknown))}; the options are "
-                             + ", ".join(known))
-        return DemonstratorConfig(**options)
+        return DemonstratorConfig.from_options(parse_assignments(items))
     except ValueError as e:
         print(f"reactive-dmp demos: --set: {e}", file=sys.stderr)
     raise SystemExit(2)

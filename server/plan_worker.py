@@ -7,10 +7,13 @@ last few models. Only the standard library is imported at import time.
 
 from __future__ import annotations
 
+import threading
 from collections import OrderedDict
 from typing import Any
 
 _ARTIFACTS: OrderedDict[Any, Any] = OrderedDict()
+_SCALED: OrderedDict[int, tuple[Any, Any]] = OrderedDict()
+_SCALED_LOCK = threading.Lock()
 _MAX_CACHED = 8
 
 
@@ -37,7 +40,18 @@ def service_primitive(art: Any) -> Any:
     past the goal and 1.9 cm from it at T without the term, 0.05 cm with it). The library's rollout keeps
     the reference formulation (REFERENCE §1, amplitude 1) unless a primitive's config asks for the term."""
     prim = art.primitive
-    return prim if prim.config.scale_amplitude else prim.with_config(scale_amplitude=True)
+    if prim.config.scale_amplitude:
+        return prim
+    # made once per primitive, not per plan (0.17 ms each, on the planner's path); the entry holds its
+    # primitive, so no other can take that id while it is kept
+    with _SCALED_LOCK:  # the planner's thread and the simulation's both ask
+        found = _SCALED.get(id(prim))
+        if found is None or found[0] is not prim:
+            found = (prim, prim.with_config(scale_amplitude=True))
+            _SCALED[id(prim)] = found
+            while len(_SCALED) > _MAX_CACHED:
+                _SCALED.popitem(last=False)
+    return found[1]
 
 
 def rollout_arrays(art: Any, coupled: bool, post: Any, starts: Any, goals: Any, durations: Any,

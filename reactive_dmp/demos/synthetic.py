@@ -217,6 +217,27 @@ class DemonstratorConfig:
             raise bad("detour_profile", f"must be one of {DETOUR_PROFILES}")
         finite("near_end_gaps", 4, "gaps (m)")
 
+    @classmethod
+    def from_options(cls, options: dict[str, Any]) -> DemonstratorConfig:
+        """The configuration with ``options`` (field -> value) changed; ValueError naming an option
+        that is no field (with the fields) or a value the field refuses."""
+        known = [f.name for f in fields(cls)]
+        unknown = sorted(set(options) - set(known))
+        if unknown:
+            raise ValueError(f"no demonstrator option {', '.join(map(repr, unknown))}; the options are "
+                             + ", ".join(known))
+        return cls(**options)
+
+    def changed_options(self) -> dict[str, Any]:
+        """The fields that differ from the default configuration, JSON-ready."""
+        default = DemonstratorConfig()
+        out: dict[str, Any] = {}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if not np.array_equal(np.asarray(value), np.asarray(getattr(default, f.name))):
+                out[f.name] = np.asarray(value).tolist() if isinstance(value, tuple | list | np.ndarray) else value
+        return out
+
     @property
     def frame(self) -> LocalFrame:
         """The start-goal local frame (reference rule): x along the movement, z about world up."""
@@ -661,21 +682,10 @@ def generate_dataset(seed: int = 0, shapes: tuple[str, ...] = SHAPES, n_settings
             "n_settings": int(n_settings), "n_demos": int(n_demos), "n_baseline": int(n_baseline),
             "start": list(cfg.start), "goal": list(cfg.goal), "duration_s": cfg.duration,
             "rate_hz": cfg.rate_hz, "capture_hz": cfg.capture_hz}
-    changed = _changed_options(cfg)
+    changed = cfg.changed_options()
     if changed:  # so the manifest says how a non-default dataset was made
         meta["demonstrator_options"] = changed
     return Dataset(demos, meta)
-
-
-def _changed_options(cfg: DemonstratorConfig) -> dict[str, Any]:
-    """The fields of ``cfg`` that differ from the default configuration, JSON-ready."""
-    default = DemonstratorConfig()
-    out: dict[str, Any] = {}
-    for f in fields(cfg):
-        value, base = getattr(cfg, f.name), getattr(default, f.name)
-        if np.asarray(value).shape != np.asarray(base).shape or not np.array_equal(np.asarray(value), np.asarray(base)):
-            out[f.name] = np.asarray(value).tolist() if isinstance(value, tuple | list | np.ndarray) else value
-    return out
 
 
 def demos_generate_main(out_dir: str | Path, seed: int = 0, *, shapes: tuple[str, ...] = SHAPES,

@@ -138,8 +138,8 @@ def main(argv: list[str] | None = None) -> int:
     options = parse(args.set, "--set")
     demonstrator = parse(args.demonstrator, "--demonstrator")
     try:
-        DemonstratorConfig(**demonstrator)
-    except (TypeError, ValueError) as e:
+        DemonstratorConfig.from_options(demonstrator)
+    except ValueError as e:
         ap.error(f"--demonstrator: {e}")
     defaults = ExperimentConfig().multi_setting_options
     cfg = ExperimentConfig(seed=args.data_seed, shapes=tuple(args.shapes), n_settings=args.settings,

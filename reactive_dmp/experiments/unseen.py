@@ -57,8 +57,8 @@ def unseen_sphere_centers(start: NDArray[np.float64], goal: NDArray[np.float64])
     reach = goal - start
     along = int(np.argmax(np.abs(reach)))
     lateral = [k for k in range(3) if k != along]
-    off_axis = np.degrees(np.arccos(min(1.0, abs(reach[along]) / float(np.linalg.norm(reach)))))
-    if off_axis <= AXIS_ALIGNED_DEG:
+    aligned = np.degrees(np.arccos(min(1.0, abs(reach[along]) / float(np.linalg.norm(reach))))) <= AXIS_ALIGNED_DEG
+    if aligned:
         lo, hi, mid = start[along], goal[along], 0.5 * (start + goal)
         y0, z0 = mid[lateral[0]], mid[lateral[1]]
     else:
@@ -70,7 +70,7 @@ def unseen_sphere_centers(start: NDArray[np.float64], goal: NDArray[np.float64])
     ys = y0 + np.asarray(LATERAL_OFFSETS)
     zs = z0 + np.asarray(LATERAL_OFFSETS)
     grid = np.array([(xs[ix], ys[iy], zs[iz]) for iz in range(3) for ix in range(N_ALONG) for iy in range(3)])
-    if off_axis > AXIS_ALIGNED_DEG:
+    if not aligned:
         from ..frames import LocalFrame
 
         return LocalFrame.from_start_goal(start, goal, "reference").points_to_world(grid)
