@@ -73,10 +73,6 @@ def cmd_train(args: argparse.Namespace) -> int:
         except ValueError as exc:
             raise ValueError(f"--primitive {args.primitive}: {exc}") from exc
     dataset, layout = read_dataset_folder(args.dataset)
-    if args.preprocess:  # raw captures: the reference preprocessing first (trim, resample, low-pass)
-        from .demos import Dataset, preprocess
-
-        dataset = Dataset([preprocess(d) for d in dataset.demos], dataset.meta)
     chosen = select_training_demos(dataset, shapes=args.shapes, settings=args.settings,
                                    baseline_settings=args.baseline_settings)
     if primitive is None and not chosen.baseline:
@@ -96,9 +92,14 @@ def cmd_train(args: argparse.Namespace) -> int:
         match = f" match {' '.join(given)}" if given else ""
         raise ValueError(f"{args.dataset}: no single-obstacle avoidance demonstrations{match}{several}{have}")
     baseline = [] if primitive is not None else chosen.baseline  # with --primitive none is used
+    demos = chosen.demos
+    if args.preprocess:  # raw captures: the reference preprocessing first (trim, resample, low-pass), as a job's
+        from .demos import preprocess
+
+        baseline, demos = [preprocess(d) for d in baseline], [preprocess(d) for d in demos]
     suffix = f"-{args.algorithm}-seed{args.seed}"  # the folder's name shortened so the whole fits an artifact
     name = args.name or Path(args.dataset).resolve().name[:MAX_NAME_CHARS - len(suffix)] + suffix
-    artifact = train_from_demonstrations(baseline, chosen.demos, algorithm=args.algorithm, seed=args.seed,
+    artifact = train_from_demonstrations(baseline, demos, algorithm=args.algorithm, seed=args.seed,
                                          name=name, progress=not args.no_progress, primitive=primitive,
                                          **train_options(args))
     unseen = evaluate_unseen(artifact)
