@@ -27,6 +27,7 @@ one NPZ file per demo under ``demos/``.
 
 from __future__ import annotations
 
+import csv
 import io
 import json
 import re
@@ -360,7 +361,11 @@ def read_csv(src: Source, *, name: str | None = None, obstacles: list[Obstacle] 
     first = lines[0][1]
     # spreadsheet exports: semicolon or tab separated, quoted names, a separator ending every line
     sep = "," if "," in first else ";" if ";" in first else "\t" if "\t" in first else ","
-    names = [h.strip().strip('"').strip("'").strip().lower() for h in first.split(sep)]
+
+    def split(line: str) -> list[str]:  # the csv module, so a quoted field keeps a separator it holds
+        return [f.strip() for f in next(csv.reader([line], delimiter=sep, skipinitialspace=True))]
+
+    names = [h.strip("'").strip().lower() for h in split(first)]
     trailing = len(names) > 1 and names[-1] == ""
     header = [_CSV_ALIASES.get(h, h) for h in (names[:-1] if trailing else names)]
     if all(_is_number(h) for h in header):
@@ -384,7 +389,7 @@ def read_csv(src: Source, *, name: str | None = None, obstacles: list[Obstacle] 
                                      field="header")
     rows: list[list[float]] = []
     for lineno, line in lines[1:]:
-        fields = [f.strip().strip('"') for f in line.split(sep)]
+        fields = split(line)
         if not any(fields):  # a spreadsheet's empty rows: separators only
             continue
         if trailing and len(fields) == len(header) + 1 and not fields[-1]:
@@ -395,8 +400,8 @@ def read_csv(src: Source, *, name: str | None = None, obstacles: list[Obstacle] 
         try:
             rows.append([float(f) for f in fields])
         except ValueError as exc:
-            hint = ("; decimal commas? export numbers with a decimal point" if sep != "," and
-                    any(re.fullmatch(r"[-+]?\d+,\d*", f) for f in fields) else "")
+            hint = ("; decimal commas? export numbers with a decimal point"
+                    if any(re.fullmatch(r"[-+]?\d+,\d*", f) for f in fields) else "")
             raise DemonstrationError(f"line {lineno} is not numeric ({exc}){hint}", name=label,
                                      field="values") from exc
     table = np.asarray(rows, dtype=float).reshape(-1, len(header))

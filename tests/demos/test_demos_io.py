@@ -120,11 +120,26 @@ def test_csv_from_a_spreadsheet_is_read(demo, style: str) -> None:
     np.testing.assert_array_equal(again.positions, demo.positions)
 
 
-def test_csv_with_decimal_commas_is_refused_with_the_hint(demo) -> None:
+@pytest.mark.parametrize("sep", [";", ","])
+def test_csv_with_decimal_commas_is_refused_with_the_hint(demo, sep: str) -> None:
+    # with comma separators a spreadsheet quotes such values: "0,5","1,25"
     table = np.column_stack([demo.t, demo.positions])
-    lines = ["t;x;y;z"] + [";".join(f"{v:.6f}".replace(".", ",") for v in row) for row in table]
-    with pytest.raises(DemonstrationError, match="decimal commas\\? export numbers with a decimal point"):
+    quote = '"' if sep == "," else ""
+    lines = [sep.join("txyz")] + [sep.join(quote + f"{v:.6f}".replace(".", ",") + quote for v in row)
+                                  for row in table]
+    with pytest.raises(DemonstrationError, match="line 2 is not numeric .*decimal commas\\? export numbers with a "
+                                                 "decimal point"):
         load_demonstration("\n".join(lines).encode(), name="comma.csv")
+
+
+def test_csv_quoted_field_may_hold_the_separator(demo) -> None:
+    """A quoted field is one field even where it holds a separator (csv quoting), so a stray comma in
+    a quoted number is reported as that value, not as a column count."""
+    table = np.column_stack([demo.t, demo.positions])
+    lines = ["t,x,y,z"] + [",".join(f'"{float(v)!r}"' for v in row) for row in table]
+    lines[5] = lines[5].replace('"', '"1,', 1)
+    with pytest.raises(DemonstrationError, match="line 6 is not numeric"):
+        load_demonstration("\n".join(lines).encode(), name="q.csv")
 
 
 def test_dataset_round_trip(tmp_path) -> None:
