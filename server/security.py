@@ -57,9 +57,24 @@ class RedactTokens(logging.Filter):
             message = record.getMessage()
         except Exception:
             return True
-        cleaned = redact(message)
-        if cleaned != message:
-            record.msg, record.args = cleaned, ()
+        if redact(message) == message:
+            return True
+        # Redact the format and each argument in place: uvicorn's access formatter unpacks the five
+        # arguments of an access line (client, method, path, version, status), so emptying them lost
+        # the line to a logging error.
+        args = record.args
+        if isinstance(args, tuple):
+            record.args = tuple(redact(a) if isinstance(a, str) else a for a in args)
+        elif isinstance(args, dict):
+            record.args = {k: redact(v) if isinstance(v, str) else v for k, v in args.items()}
+        if isinstance(record.msg, str):
+            record.msg = redact(record.msg)
+        try:
+            still = redact(record.getMessage()) != record.getMessage()
+        except Exception:
+            still = True
+        if still:  # a token split across arguments, or inside a non-string one: the whole text
+            record.msg, record.args = redact(message), ()
         return True
 
 

@@ -786,6 +786,23 @@ def test_tokens_are_redacted_from_logs() -> None:
     assert TOKEN not in record.getMessage()
 
 
+def test_redacted_access_line_is_still_formatted() -> None:
+    """A REST call with ``?token=`` in its query: uvicorn's access formatter unpacks the line's five
+    arguments, so the redaction must keep them (emptying them had turned the line into a logging error)."""
+    import logging
+
+    from uvicorn.logging import AccessFormatter
+
+    from server.security import RedactTokens
+
+    record = logging.LogRecord("uvicorn.access", logging.INFO, __file__, 1, '%s - "%s %s HTTP/%s" %d',
+                               ("127.0.0.1:5555", "POST", f"/api/v1/sim/pause?token={TOKEN}", "1.1", 200), None)
+    assert RedactTokens().filter(record)
+    line = AccessFormatter(fmt="%(client_addr)s - %(request_line)s %(status_code)s", use_colors=False).format(record)
+    assert TOKEN not in line
+    assert line.startswith("127.0.0.1:5555 - POST /api/v1/sim/pause?token=*** HTTP/1.1 200"), line
+
+
 def test_degenerate_obstacles(srv: RunningServer) -> None:
     with srv.client() as c:
         # a point cloud of identical points has no virtual sphere: its normalised distance is null, not NaN
