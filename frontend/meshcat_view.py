@@ -1,6 +1,7 @@
 """A meshcat view of the same control loop (a lighter alternative to the viser scene).
 
-``meshcat.Visualizer()`` starts its own server process, which serves its page offline. The arm is
+The view starts its own meshcat server process (:mod:`frontend._meshcat_server`: meshcat's bridge with
+its page bound to the service's host, loopback by default), which serves its page offline. The arm is
 drawn from the URDF's visual shapes (boxes, cylinders, spheres), each placed every frame at its link's
 pose from pinocchio forward kinematics of the loop's joint angles; obstacles, the trail and the
 goal are drawn too. ``stop()`` ends the meshcat server process by its own PID.
@@ -12,8 +13,13 @@ from __future__ import annotations
 
 import io
 import logging
+import os
+import select
+import subprocess
+import sys
 import threading
 import time
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -31,6 +37,48 @@ log = logging.getLogger(__name__)
 UPDATE_HZ = 30.0
 
 
+#: seconds the meshcat server may take to print its URLs
+SERVER_START_TIMEOUT_S = 30.0
+
+
+def _start_server(host: str) -> tuple[subprocess.Popen[bytes], str, str]:
+    """Start :mod:`frontend._meshcat_server` on ``host``; returns the process, its ZeroMQ and web URLs."""
+    root = str(Path(__file__).resolve().parents[1])
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p)}
+    proc = subprocess.Popen([sys.executable, "-u", "-m", "frontend._meshcat_server", "--host", host],
+                            stdout=subprocess.PIPE, env=env, start_new_session=True)
+    assert proc.stdout is not None
+    urls: dict[str, str] = {}
+    deadline = time.monotonic() + SERVER_START_TIMEOUT_S
+    try:
+        while len(urls) < 2:
+            left = deadline - time.monotonic()
+            if left <= 0 or proc.poll() is not None:
+                raise RuntimeError(f"the meshcat server did not start on {host} "
+                                   f"({'it exited' if proc.poll() is not None else 'no URL in time'})")
+            if select.select([proc.stdout], [], [], min(left, 0.5))[0]:
+                key, _, value = proc.stdout.readline().decode("utf-8", "replace").strip().partition("=")
+                if key in ("zmq_url", "web_url"):
+                    urls[key] = value
+    except BaseException:
+        _end(proc)
+        raise
+    # keep reading what it prints, so a full pipe never blocks it
+    threading.Thread(target=lambda: proc.stdout.read() if proc.stdout else None, name="rdmp-meshcat-out",
+                     daemon=True).start()
+    return proc, urls["zmq_url"], urls["web_url"]
+
+
+def _end(proc: subprocess.Popen[bytes]) -> None:
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(5.0)
+        except Exception:  # noqa: BLE001 - last resort
+            proc.kill()
+            proc.wait(5.0)
+
+
 def _pose(position: Any, wxyz: Any) -> NDArray[np.float64]:
     m = np.eye(4)
     m[:3, :3] = quat_wxyz_to_matrix(np.asarray(wxyz, float))
@@ -41,13 +89,18 @@ def _pose(position: Any, wxyz: Any) -> NDArray[np.float64]:
 class MeshcatView:
     """Draws the loop's arm and obstacles in meshcat at ``UPDATE_HZ`` (start it with ``start_scene``)."""
 
-    def __init__(self, services: Services, *, update_hz: float = UPDATE_HZ) -> None:
+    def __init__(self, services: Services, *, update_hz: float = UPDATE_HZ, host: str = "127.0.0.1") -> None:
         import meshcat
 
         self.bridge = SimBridge(services)
         self.update_hz = float(update_hz)
-        self.vis = meshcat.Visualizer()
-        self.url: str = self.vis.url()
+        self.server_proc, zmq_url, web_url = _start_server(host)
+        try:
+            self.vis = meshcat.Visualizer(zmq_url=zmq_url)
+        except BaseException:
+            _end(self.server_proc)
+            raise
+        self.url: str = web_url
         self._stop = threading.Event()
         self._links = self._build_arm()
         self._obstacles: dict[str, tuple[Any, ...]] = {}
@@ -59,22 +112,14 @@ class MeshcatView:
         self._thread.start()
 
     @property
-    def server_pid(self) -> int | None:
-        proc = getattr(self.vis.window, "server_proc", None)
-        return None if proc is None else proc.pid
+    def server_pid(self) -> int:
+        return self.server_proc.pid
 
     def stop(self) -> None:
         """Stop updating and end the meshcat server process (by its PID)."""
         self._stop.set()
         self._thread.join(5.0)
-        proc = getattr(self.vis.window, "server_proc", None)
-        if proc is not None and proc.poll() is None:
-            proc.terminate()
-            try:
-                proc.wait(5.0)
-            except Exception:  # noqa: BLE001 - last resort
-                proc.kill()
-                proc.wait(5.0)
+        _end(self.server_proc)
 
     # --- drawing -----------------------------------------------------------------------------------
 

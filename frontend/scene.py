@@ -935,7 +935,7 @@ def start_scene(services: Services, settings: Settings | Any) -> SceneHandle:
     if viewer == "meshcat":
         from .meshcat_view import MeshcatView
 
-        view = MeshcatView(services)
+        view = MeshcatView(services, host=host)
         handle = SceneHandle(view.url, "meshcat", view)
     else:
         scene = ReactiveScene(services, host=host, port=port)

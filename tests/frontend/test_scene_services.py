@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import socket
 import time
+import urllib.request
 from collections.abc import Iterator
 from typing import Any
 
@@ -132,14 +133,35 @@ def test_meshcat_view_draws_and_ends_its_server(services: Any) -> None:
 
     view = MeshcatView(services)
     try:
-        assert view.url.startswith("http://")
-        pid = view.server_pid
-        assert pid is not None
+        assert view.url.startswith("http://127.0.0.1:")
+        assert view.server_pid > 0
         wait_until(lambda: view.frames > 3, timeout=20)
+        # the page is served on loopback only (meshcat's own server listens on every interface)
+        port = int(view.url.split(":")[2].split("/")[0])
+        assert _listening_addresses(port) == {"127.0.0.1"}
+        page = urllib.request.urlopen(view.url, timeout=10)
+        assert page.status == 200
     finally:
         view.stop()
-    proc = view.vis.window.server_proc
-    assert proc.poll() is not None, "the meshcat server process is still running"
+    assert view.server_proc.poll() is not None, "the meshcat server process is still running"
+
+
+def _listening_addresses(port: int) -> set[str]:
+    """The local addresses of the sockets listening on TCP ``port`` (Linux /proc/net)."""
+    found = set()
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        with open(table) as fh:
+            for line in fh.readlines()[1:]:
+                local, state = line.split()[1], line.split()[3]
+                addr, _, hexport = local.partition(":")
+                if state != "0A" or int(hexport, 16) != port:
+                    continue
+                if len(addr) == 8:
+                    found.add(socket.inet_ntop(socket.AF_INET, bytes.fromhex(addr)[::-1]))
+                else:  # IPv6: four little-endian 32-bit words
+                    raw = b"".join(bytes.fromhex(addr[i:i + 8])[::-1] for i in range(0, 32, 8))
+                    found.add(socket.inet_ntop(socket.AF_INET6, raw))
+    return found
 
 
 def test_viewer_choice(monkeypatch: pytest.MonkeyPatch) -> None:
