@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.signal import savgol_filter
 
-from .types import Demonstration, DemonstrationError
+from .types import Demonstration, DemonstrationError, finite_difference
 
 __all__ = [
     "BASELINE_TOLERANCE_M",
@@ -230,8 +230,15 @@ def _check_rates(demo: Demonstration, label: str | None) -> None:
     t, p = np.asarray(demo.t, dtype=float), np.asarray(demo.positions, dtype=float)
     v = None if demo.velocities is None else np.asarray(demo.velocities, dtype=float)
     a = None if demo.accelerations is None else np.asarray(demo.accelerations, dtype=float)
-    v_ok, a_ok = v is not None and v.shape == p.shape, a is not None and a.shape == p.shape
-    if not (v_ok or a_ok) or len(t) < 5:
+    if len(t) < 5:
+        return
+    # Rates that are the finite difference of what they integrate to (computed when a file gives none,
+    # or so written) agree with it by construction. Their integral need not add back up on uneven time
+    # stamps (dropped frames, jitter), so they are not compared: only rates from elsewhere are.
+    v_ok = v is not None and v.shape == p.shape and not _is_derivative(v, p, t)
+    a_ok = (a is not None and a.shape == p.shape and v is not None and v.shape == p.shape
+            and not _is_derivative(a, v, t))
+    if not (v_ok or a_ok):
         return
     grid, grid_step = _uniform_grid(t)  # the grid smoothed_velocity samples on
     smooth_v = smoothed_velocity(t, p)
@@ -255,6 +262,13 @@ def _check_rates(demo: Demonstration, label: str | None) -> None:
                 f"disagree with the {against}: their time integral strays {stray:.3g} {unit} from them (more than "
                 f"{allowance}); give them in {rate_unit}, in the positions' frame, or leave them out to have them "
                 "computed", name=label, field=field_name)
+
+
+def _is_derivative(rate: NDArray[np.float64], values: NDArray[np.float64], t: NDArray[np.float64]) -> bool:
+    """Whether ``rate`` is :func:`finite_difference` of ``values`` (to the precision a text file keeps)."""
+    expected = finite_difference(values, t)
+    scale = float(np.max(np.abs(expected), initial=0.0))
+    return bool(np.allclose(rate, expected, rtol=1e-6, atol=1e-9 * max(scale, 1.0)))
 
 
 def _integral_stray(t: NDArray[np.float64], rate: NDArray[np.float64], values: NDArray[np.float64]) -> float:

@@ -260,3 +260,28 @@ def test_noisy_capture_with_its_own_rates_is_accepted_and_wrong_rates_on_a_slow_
     noisy_slow = slow_p + np.random.default_rng(seed).normal(0, 0.0005, slow_p.shape)
     with pytest.raises(DemonstrationError, match="velocities: disagree"):  # the noise does not widen the allowance
         validate_demonstration(Demonstration(slow_t, noisy_slow, np.zeros_like(v), None))
+
+
+@pytest.mark.parametrize(("hz", "dropped", "jitter"), [(120, 3, 0.0), (300, 20, 0.0), (1000, 0, 0.01), (300, 0, 0.05)])
+def test_a_positions_only_capture_with_uneven_time_stamps_is_accepted(hz: int, dropped: int, jitter: float) -> None:
+    """Dropped frames and time-stamp jitter (a share of the sample period) with 0.5 mm marker noise.
+    The file gives no rates, so the computed ones are not compared with what they integrate to: on
+    uneven stamps the finite differences of noise need not add back up, and had been refused as
+    "accelerations disagree with the velocities"."""
+    rng = np.random.default_rng(hz + dropped)
+    n = int(2.2 * hz)
+    t = np.sort(np.arange(n) / hz + rng.normal(0.0, jitter / hz, n))
+    t -= t[0]
+    keep = np.ones(n, dtype=bool)
+    keep[rng.choice(np.arange(10, n - 10), dropped, replace=False)] = False
+    t = t[keep]
+    s = np.clip((t - 0.4) / 1.4, 0.0, 1.0)
+    p = [0.35, -0.3, 0.25] + np.outer(10 * s**3 - 15 * s**4 + 6 * s**5, [0.2, 0.5, 0.3])
+    p = p + rng.normal(0.0, 0.0005, p.shape)
+    for data, name in ((_csv(t, p), "capture.csv"), (_json(t, p), "capture.json")):
+        demo = load_demonstration(data, name=name)
+        assert demo.n_samples == t.size
+    # the same rates given next to the positions are theirs by construction, so they pass too
+    v = np.gradient(p, t, axis=0)
+    warnings = validate_demonstration(Demonstration(t, p, v, np.gradient(v, t, axis=0)))
+    assert all("sampling is irregular" in w for w in warnings), warnings  # accepted, with that advice
