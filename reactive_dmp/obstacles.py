@@ -116,6 +116,7 @@ def _quat(value: ArrayLike) -> NDArray[np.float64]:
     q = np.asarray(value, dtype=float)
     if q.shape != (4,) or not np.all(np.isfinite(q)) or np.linalg.norm(q) < 1e-9:
         raise ValueError(f"wxyz must be a finite non-zero quaternion of shape (4,), got {q.tolist()}")
+    q = q / np.max(np.abs(q))  # first to about 1: the norm of [1e200, 0, 0, 0] overflows to inf
     return q / np.linalg.norm(q)
 
 

@@ -30,6 +30,7 @@ serialises ticks with commands applied while no loop thread runs.
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 import threading
@@ -57,6 +58,8 @@ from ._fast import CapsuleKinematics, ball_params, clamp_command
 from .tracker import ObstacleEstimate, ObstacleTracker
 
 __all__ = ["ControlLoop", "LoopConfig", "LoopSnapshot", "LoopStatus", "MovementStats", "TickStats"]
+
+log = logging.getLogger(__name__)
 
 
 class LoopStatus(StrEnum):
@@ -746,7 +749,10 @@ class ControlLoop:
                 pass
             wake = clock() - release
             with self._tick_lock:
-                self._tick(release - origin, release + period, wake)
+                try:
+                    self._tick(release - origin, release + period, wake)
+                except Exception as exc:  # noqa: BLE001 - the loop thread must outlive any one tick
+                    self._tick_failed(exc)
             release += period
             late = clock() - release
             if late > 0:  # overran into the next release: skip the releases already past
@@ -757,6 +763,17 @@ class ControlLoop:
                     release += n * period
         with self._tick_lock:
             self._time = release - origin
+
+    def _tick_failed(self, exc: Exception) -> None:
+        """A tick raised where no fault path caught it: hold the arm where it is commanded (a safety
+        stop, ``reset`` to go on) and say why, once per distinct error; the thread lives on."""
+        reason = f"error in tick: {type(exc).__name__}: {exc}"
+        if self._reason != reason:
+            log.exception("control loop tick failed")
+        if self._status is not LoopStatus.SAFETY_STOP or self._reason != reason:
+            self._status, self._reason = LoopStatus.SAFETY_STOP, reason
+            self._qd_cmd = np.zeros_like(self._qd_cmd)
+            self._braking = False
 
     def _prewarm(self) -> None:
         """Run the tick's compiled calls once on the current state and throw the results away: after a
@@ -801,7 +818,12 @@ class ControlLoop:
         if self._braking:
             q_cand = self._brake_candidate()
         self._command(self._q_cmd if q_cand is None else q_cand)
-        self._measure(self._q)
+        try:
+            self._measure(self._q)
+        except Exception as exc:  # an obstacle no clearance can be measured against: stop, never die
+            self._ee_clear = self._arm_clear = math.nan
+            if self._status in _ACTIVE:
+                self._begin_brake(LoopStatus.SAFETY_STOP, f"error measuring clearance: {type(exc).__name__}: {exc}")
         missed = deadline is not None and time.perf_counter() > deadline
         self._publish(now, missed, time.perf_counter() - t0, deadline is not None, wake)
         for cmd in applied:

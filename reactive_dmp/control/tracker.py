@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 import threading
 from collections import deque
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -163,8 +163,14 @@ class ObstacleTracker:
             self._true[key] = obstacle
             self._version += 1
 
-    def move(self, key: str, position: ArrayLike | None = None, wxyz: ArrayLike | None = None) -> Obstacle:
+    def move(self, key: str, position: ArrayLike | None = None, wxyz: ArrayLike | None = None, *,
+             check: Callable[[Obstacle], Obstacle] | None = None) -> Obstacle:
         """Move the true obstacle ``key`` to a new pose (world frame; ``None`` keeps that part).
+
+        Args:
+            check: called with the moved obstacle before it replaces the current one (under the same
+                lock, so a concurrent move cannot slip between); whatever it raises leaves the obstacle
+                where it was.
 
         Returns:
             The moved obstacle. Raises KeyError for an unknown id.
@@ -173,6 +179,8 @@ class ObstacleTracker:
             if key not in self._true:
                 raise KeyError(f"no obstacle with id {key!r}")
             moved = self._true[key].moved(position, wxyz)
+            if check is not None:
+                moved = check(moved)
             self._true[key] = moved
             self._version += 1
             return moved

@@ -6,7 +6,7 @@ from typing import Any
 
 from pydantic import BaseModel, Field
 
-from .common import ObstacleSpec, Vec3
+from .common import Number, ObstacleSpec, Vec3
 from .plan import PostProcessingSpec
 
 
@@ -30,7 +30,7 @@ class SimObstacleUpdate(BaseModel):
 
     kind: str | None = None
     position: Vec3 | None = None
-    wxyz: list[float] | None = Field(default=None, min_length=4, max_length=4)
+    wxyz: list[Number] | None = Field(default=None, min_length=4, max_length=4)
 
 
 class SimState(BaseModel):

@@ -131,10 +131,15 @@ def within_point_limit(obstacle: Obstacle) -> Obstacle:
 
 
 def limited_obstacle(spec: Any) -> Obstacle:
-    """An obstacle from its dict (:func:`obstacle_from_dict`) within :data:`MAX_OBSTACLE_POINTS` and, as
-    start and goal, within :data:`MAX_COORDINATE_M` of the origin; ValueError otherwise. The planner
-    and the simulation both take obstacles through it."""
-    obstacle = within_point_limit(obstacle_from_dict(spec))
+    """An obstacle from its dict (:func:`obstacle_from_dict`) within :func:`obstacle_limits`; ValueError
+    otherwise. The planner and the simulation both take obstacles through it."""
+    return obstacle_limits(obstacle_from_dict(spec))
+
+
+def obstacle_limits(obstacle: Obstacle) -> Obstacle:
+    """``obstacle`` if it has at most :data:`MAX_OBSTACLE_POINTS` points and lies, as start and goal do,
+    within :data:`MAX_COORDINATE_M` of the origin; ValueError otherwise (also for a moved obstacle)."""
+    obstacle = within_point_limit(obstacle)
     reach = float(np.max(np.abs(obstacle.points())))
     if reach > MAX_COORDINATE_M:
         raise ValueError(f"must lie within {MAX_COORDINATE_M:g} m of the origin on every axis (world frame, m), "

@@ -27,7 +27,7 @@ from reactive_dmp.robot import RobotModel
 from ..plan_worker import service_primitive
 from .errors import Conflict, NotFound
 from .models import ActiveModel, ModelRegistry
-from .plan import MAX_OBSTACLES, limited_obstacle
+from .plan import MAX_OBSTACLES, limited_obstacle, obstacle_limits
 
 #: Obstacle ids appear in URL paths (PUT/DELETE /sim/obstacles/{id}): letters, digits, '.', '_', '-'.
 #: A leading letter or digit: "." and ".." would be resolved away as path segments by clients.
@@ -245,7 +245,7 @@ class SimulationService:
         if fields.get("position") is None and fields.get("wxyz") is None:
             raise ValueError("give position and/or wxyz to move the obstacle, or kind (and its size) to replace it")
         try:
-            moved = self.tracker.move(obstacle_id, fields.get("position"), fields.get("wxyz"))
+            moved = self.tracker.move(obstacle_id, fields.get("position"), fields.get("wxyz"), check=obstacle_limits)
         except KeyError as exc:
             raise NotFound(f"obstacle {obstacle_id!r} does not exist") from exc
         return moved.to_dict()

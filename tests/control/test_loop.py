@@ -12,7 +12,7 @@ import pytest
 
 from reactive_dmp.control import ControlLoop, LoopConfig, LoopStatus, ObstacleTracker, scene_obstacles
 from reactive_dmp.control.cli import sim_main
-from reactive_dmp.obstacles import Sphere
+from reactive_dmp.obstacles import Box, Sphere
 from tests.conftest import AUTHORS_NETWORK_DIR, AUTHORS_PRIMITIVE_DIR
 
 
@@ -394,3 +394,41 @@ def test_a_loop_rate_outside_the_dmps_dt_range_is_named():
     with pytest.raises(ValueError, match=r"rate_hz must lie in \[10, 10000\] Hz"):
         LoopConfig(rate_hz=8.0)
     assert LoopConfig(rate_hz=10.0).rate_hz == 10.0
+
+
+class _Unmeasurable(Box):
+    """A box whose clearance cannot be measured (as a pose the tracker had let through once could not)."""
+
+    def signed_distance(self, points):  # noqa: ANN001, ANN201
+        raise ValueError("cannot measure this obstacle")
+
+
+def test_an_obstacle_without_a_clearance_is_a_safety_stop_not_a_dead_loop(wam, authors_primitive):
+    """An error measuring the clearance stops the arm with the reason, in simulated time and in the
+    real-time thread, which lives on (it had died, and a later start answered as if it ran)."""
+    box = _Unmeasurable(position=(authors_primitive.start + authors_primitive.goal) / 2 + [0, 0, 0.3],
+                        size=np.array([0.05, 0.05, 0.05]))
+    loop = _loop(wam, authors_primitive)
+    loop.reset(run=True)
+    loop.step_once()
+    loop.set_obstacle("bad", box)
+    for _ in range(3):
+        loop.step_once()
+    snap = loop.snapshot()
+    assert snap.status is LoopStatus.SAFETY_STOP and "cannot measure this obstacle" in snap.reason
+
+    live = _loop(wam, authors_primitive)
+    live.reset(run=True)
+    live.start()
+    try:
+        time.sleep(0.2)
+        live.set_obstacle("bad", box)
+        deadline = time.monotonic() + 5.0
+        while live.snapshot().status is not LoopStatus.SAFETY_STOP and time.monotonic() < deadline:
+            time.sleep(0.02)
+        tick = live.snapshot().tick
+        time.sleep(0.1)
+        assert live.running_thread and live.snapshot().tick > tick  # still ticking
+        assert "cannot measure this obstacle" in live.snapshot().reason
+    finally:
+        live.shutdown()

@@ -786,6 +786,29 @@ def test_tokens_are_redacted_from_logs() -> None:
     assert TOKEN not in record.getMessage()
 
 
+def test_sim_obstacle_moves_are_checked_like_new_obstacles(srv: RunningServer) -> None:
+    """A move goes through the limits a new obstacle does, and a quaternion whose norm overflows is
+    the rotation it means (it had been stored as [0, 0, 0, 0] and killed the control thread)."""
+    with srv.client(headers=srv.auth) as c:
+        r = c.post(f"{API}/sim/obstacles", json={"kind": "box", "position": [-0.4, 2.02, 0.94],
+                                                 "size": [0.05, 0.05, 0.2], "id": "turned"})
+        assert r.status_code == 201, r.text
+        try:
+            r = c.put(f"{API}/sim/obstacles/turned", json={"wxyz": [1e200, 0, 0, 0]})
+            assert r.status_code == 200 and r.json()["obstacle"]["wxyz"] == [1.0, 0.0, 0.0, 0.0], r.text
+            for bad in ({"position": [1e308, 1e308, 1e308]}, {"position": [150.0, 0.0, 0.0]}):
+                r = c.put(f"{API}/sim/obstacles/turned", json=bad)
+                assert r.status_code == 422 and "within 100 m" in r.json()["detail"], r.text
+            r = c.put(f"{API}/sim/obstacles/turned", json={"wxyz": ["1", 0, 0, 0]})
+            assert r.status_code == 422, r.text
+            assert c.get(f"{API}/sim/state").json()["obstacles"]["turned"]["position"] == [-0.4, 2.02, 0.94]
+            time.sleep(0.2)
+            health = c.get("/healthz").json()
+            assert health["status"] == "ok", health
+        finally:
+            c.delete(f"{API}/sim/obstacles/turned")
+
+
 def test_redacted_access_line_is_still_formatted() -> None:
     """A REST call with ``?token=`` in its query: uvicorn's access formatter unpacks the line's five
     arguments, so the redaction must keep them (emptying them had turned the line into a logging error)."""
