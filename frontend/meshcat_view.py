@@ -14,7 +14,7 @@ from __future__ import annotations
 import io
 import logging
 import os
-import select
+import queue
 import subprocess
 import sys
 import threading
@@ -47,7 +47,14 @@ def _start_server(host: str) -> tuple[subprocess.Popen[bytes], str, str]:
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p)}
     proc = subprocess.Popen([sys.executable, "-u", "-m", "frontend._meshcat_server", "--host", host],
                             stdout=subprocess.PIPE, env=env, start_new_session=True)
-    assert proc.stdout is not None
+    lines: queue.Queue[str] = queue.Queue()
+
+    def read() -> None:  # all it prints, to the end: a full pipe would block it
+        assert proc.stdout is not None
+        for raw in proc.stdout:
+            lines.put(raw.decode("utf-8", "replace").strip())
+
+    threading.Thread(target=read, name="rdmp-meshcat-out", daemon=True).start()
     urls: dict[str, str] = {}
     deadline = time.monotonic() + SERVER_START_TIMEOUT_S
     try:
@@ -56,16 +63,15 @@ def _start_server(host: str) -> tuple[subprocess.Popen[bytes], str, str]:
             if left <= 0 or proc.poll() is not None:
                 raise RuntimeError(f"the meshcat server did not start on {host} "
                                    f"({'it exited' if proc.poll() is not None else 'no URL in time'})")
-            if select.select([proc.stdout], [], [], min(left, 0.5))[0]:
-                key, _, value = proc.stdout.readline().decode("utf-8", "replace").strip().partition("=")
-                if key in ("zmq_url", "web_url"):
-                    urls[key] = value
+            try:
+                key, _, value = lines.get(timeout=min(left, 0.5)).partition("=")
+            except queue.Empty:
+                continue
+            if key in ("zmq_url", "web_url"):
+                urls[key] = value
     except BaseException:
         _end(proc)
         raise
-    # keep reading what it prints, so a full pipe never blocks it
-    threading.Thread(target=lambda: proc.stdout.read() if proc.stdout else None, name="rdmp-meshcat-out",
-                     daemon=True).start()
     return proc, urls["zmq_url"], urls["web_url"]
 
 
