@@ -111,6 +111,16 @@ def parse_obstacles(raw: str | list[Any] | None, label: str = "obstacles") -> li
     return out
 
 
+def _check_setting(demo: Demonstration, label: str) -> None:
+    """Refuse an avoidance demo labelled ``"baseline"``, the formats' default when no setting is given:
+    it would be listed and trained as a baseline reach (the dataset loader refuses the same)."""
+    if demo.obstacles and demo.setting == "baseline":
+        raise DemonstrationError("has obstacles but the setting 'baseline' (the default when none is given): give "
+                                 "the setting it belongs to ('setting' form field or JSON key); the settings group "
+                                 "a task's demonstrations among one obstacle, baseline reaches carry none",
+                                 name=label, field="setting")
+
+
 def _check_label(value: str | None, field: str) -> str | None:
     """``value`` if it is a label the store takes: 1 to 100 characters, no white space at its ends
     (refused, not stripped: a JSON body and a form field with the same label must store the same)."""
@@ -158,6 +168,7 @@ class DemonstrationService:
             except ArithmeticError as exc:  # e.g. OverflowError from time stamps near 1e308
                 raise DemonstrationError(f"numbers out of range ({exc})", name=f.filename) from exc
             self._check_shape(demo, shape, f.filename)
+            _check_setting(demo, f.filename)
             if not demo.name:
                 demo.name = f.filename or "upload"
             demos.append(demo)
@@ -180,6 +191,7 @@ class DemonstrationService:
             raise DemonstrationError(f"numbers out of range ({exc})", name=name or "<json>") from exc
         if "shape" in body and body["shape"] is not None:
             self._check_shape(demo, str(body["shape"]), name or demo.name or "<json>")
+        _check_setting(demo, name or demo.name or "<json>")
         return demo
 
     # --- storing ---------------------------------------------------------------------------------------
@@ -194,6 +206,7 @@ class DemonstrationService:
                     _check_label(getattr(d, field), field)
                 except DemonstrationError as exc:
                     raise DemonstrationError(exc.reason, name=d.name, field=field) from None
+            _check_setting(d, d.name)
             if len(d.name or "") > 200:
                 raise DemonstrationError("must be at most 200 characters", name=d.name[:40] + "...", field="name")
             # /plan and the simulation take no more; a stored scene must be one they can replay

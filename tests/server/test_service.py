@@ -242,7 +242,19 @@ def test_malformed_upload_stores_nothing(srv: RunningServer, synthetic) -> None:
         r = c.post(f"{API}/demonstrations", files=[("files", ("g.csv", csv_bytes(baseline[0]), "text/csv"))],
                    data={"shape": "sphere"})
         assert r.status_code == 422 and "shape" in r.json()["detail"]
+        # an avoidance demo without its setting would be listed and trained as a baseline reach
+        sphere = [{"kind": "sphere", "position": baseline[0].positions[len(baseline[0].t) // 2].tolist(),
+                   "radius": 0.03}]
+        r = c.post(f"{API}/demonstrations", files=[("files", ("a.csv", csv_bytes(baseline[0]), "text/csv"))],
+                   data={"obstacles": json.dumps(sphere)})
+        assert r.status_code == 422 and "a.csv: setting: has obstacles but the setting 'baseline'" in \
+            r.json()["detail"], r.text
+        body = {"t": baseline[0].t.tolist(), "positions": baseline[0].positions.tolist(), "obstacles": sphere}
+        r = c.post(f"{API}/demonstrations/json", json=body)
+        assert r.status_code == 422 and "has obstacles but the setting 'baseline'" in r.json()["detail"], r.text
         assert c.get(f"{API}/demonstrations").json()["total"] == before
+        r = c.post(f"{API}/demonstrations/json", json={**body, "setting": "7"})
+        assert r.status_code == 201, r.text
 
 
 def test_limits_and_validation_messages(server_factory, authors_artifact_path) -> None:  # noqa: ANN001
