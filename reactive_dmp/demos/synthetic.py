@@ -173,19 +173,21 @@ class DemonstratorConfig:
         def bad(field_name: str, why: str) -> ValueError:
             return ValueError(f"DemonstratorConfig.{field_name} = {getattr(self, field_name)!r}: {why}")
 
+        def is_number(value: Any) -> bool:  # not a string or a bool that float() would also take
+            return isinstance(value, int | float | np.integer | np.floating) and not isinstance(value, bool | np.bool_)
+
         def number(field_name: str) -> float:
-            try:
-                return float(getattr(self, field_name))
-            except (TypeError, ValueError):
-                raise bad(field_name, "must be a number") from None
+            value = getattr(self, field_name)
+            if not is_number(value):
+                raise bad(field_name, "must be a number")
+            return float(value)
 
         def finite(field_name: str, size: int, what: str) -> None:
-            try:
-                v = np.asarray(getattr(self, field_name), dtype=float)
-            except (TypeError, ValueError):
-                v = np.zeros(0)
-            if v.shape != (size,) or not np.all(np.isfinite(v)):
+            value = getattr(self, field_name)
+            items = list(value) if isinstance(value, tuple | list | np.ndarray) else []
+            if len(items) != size or not all(is_number(x) and np.isfinite(x) for x in items):
                 raise bad(field_name, f"must be {size} finite {what}")
+            object.__setattr__(self, field_name, tuple(float(x) for x in items))  # one type, whatever came in
 
         for name in ("start", "goal"):
             finite(name, 3, "coordinates (m)")

@@ -187,6 +187,11 @@ def test_virtual_sphere_berth_is_configurable() -> None:
     ("detour_profile", "zigzag", "must be one of"),
     ("sideways_cost", "cheap", "must be a number"),
     ("margin_range", ("a", "b"), "2 finite numbers"),
+    # strings float() takes and bools are no numbers: kept, they broke the generator later with a traceback
+    ("start", (0.4, 0.0, "0.3"), "3 finite coordinates"),
+    ("margin_range", (0.03, "0.07"), "2 finite numbers"),
+    ("sideways_cost", "0.3", "must be a number"),
+    ("under_cost", True, "must be a number"),
 ])
 def test_demonstrator_config_refuses_what_it_cannot_honour(field: str, value, message: str) -> None:
     from reactive_dmp.demos.synthetic import DemonstratorConfig
