@@ -75,6 +75,15 @@ class ExperimentConfig:
     # None = the paper's rows only.
     plan_check: PlanCheck | None = field(default_factory=PlanCheck)
 
+    def per_setting_training(self) -> dict[str, Any]:
+        """The options every per-setting model trains with: ``train_options`` over the per-setting ones."""
+        return {**self.per_setting_options, **self.train_options}
+
+    def multi_setting_training(self) -> dict[str, Any]:
+        """The options every multi-setting model (and the all-shapes one) trains with: ``train_options``
+        over the multi-setting ones, so a CLI option reaches every model as its help says."""
+        return {**self.multi_setting_options, **self.train_options}
+
 
 # --- scoring ---------------------------------------------------------------------------------------
 
@@ -161,7 +170,7 @@ def per_setting(dataset: Dataset, primitive: Primitive, cfg: ExperimentConfig, p
     for i, (setting, demos) in enumerate(groups.items()):
         t0 = time.perf_counter()
         art = train_from_demonstrations([], demos, seed=cfg.seed, primitive=primitive, progress=False,
-                                        **{**cfg.per_setting_options, **cfg.train_options})
+                                        **cfg.per_setting_training())
         t_nn = time.perf_counter() - t0
         data = training_data(primitive, demos, goal_init=cfg.train_options.get("target_goal", "unroll"),
                              end=cfg.train_options.get("target_end", "baseline"))  # the NN's targets
@@ -215,7 +224,7 @@ def multi_setting(dataset: Dataset, primitive: Primitive, cfg: ExperimentConfig,
         demos = [d for v in settings.values() for d in v]
         t0 = time.perf_counter()
         art = train_from_demonstrations([], demos, seed=cfg.seed, primitive=primitive, progress=False,
-                                        name=f"multi-{shape}", **{**cfg.train_options, **cfg.multi_setting_options})
+                                        name=f"multi-{shape}", **cfg.multi_setting_training())
         elapsed = time.perf_counter() - t0
         base_scores, nn_scores = [], []
         for v in settings.values():
@@ -455,7 +464,10 @@ def run_experiments(which: str, out_dir: str | Path, cfg: ExperimentConfig | Non
                                    n_demos=cfg.n_demos, n_baseline=cfg.n_baseline)
     primitive = baseline_primitive(dataset.baseline())
     check = None if cfg.plan_check is None else {"gains": list(cfg.plan_check.gains), "margin": cfg.plan_check.margin}
-    results: dict[str, Any] = {"config": {**cfg.__dict__, "shapes": list(cfg.shapes), "plan_check": check},
+    results: dict[str, Any] = {"config": {**cfg.__dict__, "shapes": list(cfg.shapes), "plan_check": check,
+                                          # what the models trained with, after the CLI's options
+                                          "per_setting_training": cfg.per_setting_training(),
+                                          "multi_setting_training": cfg.multi_setting_training()},
                                "commit": _git_commit(), "command": command, "n_demos": len(dataset.demos)}
     figures: list[str] = []
     md = [f"# Experiments report\n\nCommand: `{command or 'run_experiments(' + repr(which) + ')'}`  \n"
@@ -489,7 +501,7 @@ def run_experiments(which: str, out_dir: str | Path, cfg: ExperimentConfig | Non
             groups = {k: v for k, v in dataset.by_setting().items() if k != "baseline"}
             demos = [d for v in groups.values() for d in v]
             art = train_from_demonstrations([], demos, seed=cfg.seed, primitive=primitive, progress=False,
-                                            name="multi-all", **{**cfg.train_options, **cfg.multi_setting_options})
+                                            name="multi-all", **cfg.multi_setting_training())
             models["all shapes"] = art.coupling_model()
         un = unseen_settings(primitive, models, cfg.plan_check)
         results["unseen"] = un
