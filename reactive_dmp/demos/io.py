@@ -534,6 +534,17 @@ JSON_KEYS = frozenset({"t", "positions", "velocities", "accelerations", "obstacl
                        "source", "name", "meta", "shape"})
 
 
+def _json_numbers(value: Any, label: str, field: str) -> None:
+    """Refuse anything but (nested lists of) JSON numbers: numpy would read "0.1" and true as numbers."""
+    stack = [value] if value is not None else []
+    while stack:
+        item = stack.pop()
+        if isinstance(item, list):
+            stack.extend(item)
+        elif isinstance(item, bool) or not isinstance(item, int | float):
+            raise DemonstrationError(f"must hold JSON numbers only, found {item!r}", name=label, field=field)
+
+
 def demonstration_from_json(body: Any, *, name: str | None = None, validate: bool = True) -> Demonstration:
     """A demo from a parsed REST body (see the module docstring); raises DemonstrationError naming the field."""
     label = name or "<json>"
@@ -546,6 +557,8 @@ def demonstration_from_json(body: Any, *, name: str | None = None, validate: boo
     for key in ("t", "positions"):
         if key not in body:
             raise DemonstrationError("is required", name=label, field=key)
+    for key in ("t", "positions", "velocities", "accelerations", "obstacle_points"):
+        _json_numbers(body.get(key), label, key)
     obstacles = _obstacles_from_json(body.get("obstacles"), label)
     if body.get("obstacle_points") is not None:
         obstacles.append(_points_obstacle(body["obstacle_points"], label, "obstacle_points"))

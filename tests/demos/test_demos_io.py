@@ -90,6 +90,21 @@ def test_json_rest_body_minimal(demo) -> None:
     assert np.allclose(d.velocities, np.gradient(demo.positions, demo.t, axis=0))
 
 
+@pytest.mark.parametrize(("key", "where", "bad"), [("t", (3,), "0.01"), ("positions", (5, 1), True),
+                                                   ("velocities", (2, 0), None), ("obstacle_points", (0, 2), "x")])
+def test_json_numbers_must_be_numbers(demo, key: str, where: tuple[int, ...], bad) -> None:
+    """Strings and booleans in a JSON demo's arrays are refused, naming the field, as setting: 3 is:
+    numpy would read "0.01" and true as numbers."""
+    body = {"t": demo.t.tolist(), "positions": demo.positions.tolist(), "velocities": demo.velocities.tolist(),
+            "obstacle_points": demo.obstacles[0].points().tolist(), "setting": "s1"}
+    target = body[key]
+    for i in where[:-1]:
+        target = target[i]
+    target[where[-1]] = bad
+    with pytest.raises(DemonstrationError, match=f"d.json: {key}: must hold JSON numbers only, found {bad!r}"):
+        load_demonstration(json.dumps(body).encode(), name="d.json")
+
+
 def test_json_body_with_a_misspelt_field_is_refused(demo) -> None:
     body = {"t": demo.t.tolist(), "positions": demo.positions.tolist(), "velocity": demo.velocities.tolist()}
     with pytest.raises(DemonstrationError, match=r"d.json: velocity: unknown field\(s\) \['velocity'\]"):
