@@ -4,9 +4,10 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, field_validator
 
 from reactive_dmp.artifacts import MAX_NAME_CHARS
+from reactive_dmp.demos.training_set import obstacle_shapes
 
 from .common import Page
 
@@ -53,6 +54,18 @@ class JobCreate(BaseModel):
     primitive: Literal["auto", "fit", "active"] = Field(
         default="auto", description="fit the baseline from stored baseline demos, take the active model's, "
                                     "or auto (fit when baseline demos exist)")
+
+
+    @field_validator("shapes")
+    @classmethod
+    def _known_shapes(cls, shapes: list[str] | None) -> list[str] | None:
+        # named here: otherwise "no stored demonstrations match shapes=['banana']" reads as missing data
+        known = obstacle_shapes(None)
+        unknown = [s for s in shapes or [] if s not in known]
+        if unknown:
+            what = "is not an obstacle shape" if len(unknown) == 1 else "are no obstacle shapes"
+            raise ValueError(f"{unknown} {what}; the shapes are {', '.join(known)}")
+        return shapes
 
 
 class LossPoint(BaseModel):
