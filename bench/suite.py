@@ -316,7 +316,7 @@ def _earlier_runs(env: dict[str, Any], results: dict[str, Any]) -> list[str]:
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="python -m bench", description="Run the benchmark suite.")
     parser.add_argument("--quick", action="store_true",
-                        help="fast smoke run (few repeats; seconds per bench, about a minute for the scene's); "
+                        help="fast smoke run (few repeats; about 2 minutes in all, most of it the scene bench's); "
                              f"without --out it writes into {LOCAL_DIR_NAME}/ (git-ignored), never the published "
                              "BENCHMARKS.md")
     parser.add_argument("--only", action="append", default=[], metavar="NAME",

@@ -5,9 +5,9 @@ services:
       context: ..
       dockerfile: docker/Dockerfile
     command: ["python", "-m", "server", "--scene", "--host", "0.0.0.0", "--port", "8000"]
-    ports:
-      - "8000:8000"
-      - "8080:8080"
+    ports:  # the host's loopback only: the scene has no token (README, Security); widen deliberately
+      - "127.0.0.1:8000:8000"
+      - "127.0.0.1:8080:8080"
     environment:
       RDMP_HOST: "0.0.0.0"
       RDMP_PORT: "8000"

@@ -915,10 +915,12 @@ def training_warnings(primitive: Primitive, baseline_demos: Sequence[Demonstrati
         worst = sorted(failed.items(), key=lambda kv: -kv[1]["shortfall"])[:_NAMED_IN_WARNING]
         detail = "; ".join(f"setting {k}: clearance {v['clearance'] * 100:.1f} cm, d_n {v['d_n']:.2f}, goal "
                            f"{v['goal'] * 100:.1f} cm" for k, v in worst)
+        more = (f"; and {len(failed) - len(worst)} more (all in the card's metrics.closed_loop.failed_settings)"
+                if len(failed) > len(worst) else "")
         out.append(f"the closed-loop check fails on {check['n_failed']} of {len(check.get('per_setting', {}))} "
                    f"training settings (an unroll within {clearance_margin * 1000:g} mm of the obstacle's "
                    f"surface, inside its virtual sphere, or ending more than {goal_tolerance * 100:g} cm from the "
-                   f"goal): {detail}")
+                   f"goal), the farthest from passing first: {detail}{more}")
     return out
 
 

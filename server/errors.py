@@ -9,10 +9,12 @@ import sqlite3
 from typing import Any
 
 from fastapi import FastAPI, HTTPException, Request
+from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel
+from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from .services.errors import ServiceError
@@ -118,22 +120,38 @@ def _needs_token(route: Any) -> bool:
     return False
 
 
+def _denied_first(request: Request) -> JSONResponse | None:
+    """FastAPI reads the body before it runs the token dependency: for a route that needs the token, a
+    missing or wrong one is answered (401/403) before a malformed body, whose error stays unsaid."""
+    if not _needs_token(request.scope.get("route")):
+        return None
+    from .security import check_bearer
+
+    try:
+        check_bearer(request)
+    except HTTPException as denied:
+        return JSONResponse({"detail": denied.detail}, status_code=denied.status_code, headers=denied.headers)
+    return None
+
+
 def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
         errors = [{"loc": list(e.get("loc", ())), "msg": e.get("msg"), "type": e.get("type")} for e in exc.errors()]
         # a body that is not JSON at all is malformed (400, as documented), not JSON of the wrong shape
         code = 400 if any(e["type"] == "json_invalid" for e in errors) else 422
-        if code == 400 and _needs_token(request.scope.get("route")):
-            # FastAPI reads the body before it runs the token dependency: without a valid token the
-            # answer is the 401/403 it would have been, and the body's error stays unsaid
-            from .security import check_bearer
-
-            try:
-                check_bearer(request)
-            except HTTPException as denied:
-                return JSONResponse({"detail": denied.detail}, status_code=denied.status_code, headers=denied.headers)
+        if code == 400 and (denied := _denied_first(request)) is not None:
+            return denied
         return JSONResponse({"detail": validation_message(errors), "errors": errors}, status_code=code)
+
+    @app.exception_handler(StarletteHTTPException)  # the class FastAPI raises its body errors as
+    async def _http(request: Request, exc: StarletteHTTPException) -> Any:
+        if exc.status_code == 400 and isinstance(exc.__cause__, RecursionError):
+            # FastAPI's own parse of a JSON body past Python's parser: its message names nothing
+            if (denied := _denied_first(request)) is not None:
+                return denied
+            return JSONResponse({"detail": "body: JSON nested too deeply to parse"}, status_code=400)
+        return await http_exception_handler(request, exc)
 
     @app.exception_handler(ServiceError)
     async def _service(_: Request, exc: ServiceError) -> JSONResponse:

@@ -58,7 +58,8 @@ def test_compose_matches_the_dockerfile_and_demo() -> None:
     doc = yaml.safe_load(COMPOSE.read_text())
     (name, svc), = doc["services"].items()
     assert svc["build"]["dockerfile"] == "docker/Dockerfile"
-    assert {"8000:8000", "8080:8080"} <= set(svc["ports"])
+    # published on the host's loopback only: the scene answers without a token
+    assert {"127.0.0.1:8000:8000", "127.0.0.1:8080:8080"} <= set(svc["ports"])
     assert svc["command"][:4] == ["python", "-m", "server", "--scene"]
     assert str(svc["environment"]["RDMP_SCENE_PORT"]) == "8080"
     assert any("/healthz" in part for part in svc["healthcheck"]["test"])

@@ -49,3 +49,17 @@ def test_a_failed_closed_loop_check_is_a_warning():
     failing = [w for w in art.training["warnings"] if w.startswith("the closed-loop check fails")]
     assert closed["passed"] is False, closed
     assert len(failing) == 1 and f"fails on {closed['n_failed']} of 1 training settings" in failing[0], failing
+
+
+def test_a_closed_loop_warning_names_the_worst_settings_and_counts_the_rest():
+    from reactive_dmp.learning import training_warnings
+
+    primitive = baseline_primitive(generate_baseline(seed=0, n_demos=3))
+    per = {str(k): {"failed": k < 7, "shortfall": 0.01 * k, "clearance": 0.02, "d_n": 0.5, "goal": 0.02 + 0.001 * k}
+           for k in range(10)}
+    check = {"passed": False, "n_failed": 7, "per_setting": per}
+    (warning,) = training_warnings(primitive, [], [], check)
+    assert "fails on 7 of 10 training settings" in warning
+    named = [part.split(":")[0].strip() for part in warning.split("setting ")[1:]]
+    assert named == ["6", "5", "4", "3", "2"], warning  # the farthest from passing first
+    assert warning.endswith("; and 2 more (all in the card's metrics.closed_loop.failed_settings)"), warning

@@ -360,6 +360,14 @@ def test_hostile_files_are_refused_with_their_reason_and_change_nothing(srv: Run
             r = c.post(f"{API}/models/import", files=[("files", (n, value if n == name else b, "text/plain"))
                                                       for n, b in files.items()])
             assert r.status_code == 422 and "ymin" in r.json()["detail"], (name, r.text)
+        # a request body past Python's parser: a message naming the body, and 401 first without the token
+        deep_body = ('{"start": ' + "[" * 100_000 + "]" * 100_000 + "}").encode()
+        for route in ("/plan", "/demonstrations/json"):
+            r = c.post(f"{API}{route}", content=deep_body, headers={"Content-Type": "application/json"})
+            assert r.status_code == 400 and r.json()["detail"] == "body: JSON nested too deeply to parse", r.text
+        r = httpx.post(f"{srv.base_url}{API}/demonstrations/json", content=deep_body,
+                       headers={"Content-Type": "application/json"})
+        assert r.status_code == 401, r.text
         body = json.loads(json.dumps({"t": baseline[0].t.tolist(), "positions": baseline[0].positions.tolist()}))
         for field, value, why in (("setting", {"a": 1}, "string"), ("setting", "x" * 101, "100 characters"),
                                   ("name", "n" * 201, "200 characters"), ("velocity", [[0, 0, 0]], "velocity")):
