@@ -352,6 +352,7 @@ class ControlLoop:
         # state owned by the tick
         self._status = LoopStatus.STOPPED
         self._reason: str | None = None
+        self._published_at = -math.inf
         self._fresh = False
         self._braking = False
         self._brake_qd0 = np.zeros(nv)
@@ -744,14 +745,17 @@ class ControlLoop:
                 time.sleep(remaining - spin)
                 if self.config.prewarm:
                     with self._tick_lock:
-                        self._prewarm()
+                        try:
+                            self._prewarm()
+                        except Exception:  # noqa: BLE001, S110 - pure calls whose results are thrown away;
+                            pass  # the tick makes the same calls and reports what fails
             while clock() < release:
                 pass
             wake = clock() - release
             with self._tick_lock:
                 try:
                     self._tick(release - origin, release + period, wake)
-                except Exception as exc:  # noqa: BLE001 - the loop thread must outlive any one tick
+                except Exception as exc:  # noqa: BLE001 - publishing failed: the thread outlives any one tick
                     self._tick_failed(exc)
             release += period
             late = clock() - release
@@ -765,15 +769,17 @@ class ControlLoop:
             self._time = release - origin
 
     def _tick_failed(self, exc: Exception) -> None:
-        """A tick raised where no fault path caught it: hold the arm where it is commanded (a safety
-        stop, ``reset`` to go on) and say why, once per distinct error; the thread lives on."""
+        """A tick raised where no fault path caught it: a safety stop (braking within the acceleration
+        limits where the next ticks get that far; ``reset`` to go on) that says why, logged once per
+        distinct error; the thread lives on."""
         reason = f"error in tick: {type(exc).__name__}: {exc}"
-        if self._reason != reason:
-            log.exception("control loop tick failed")
-        if self._status is not LoopStatus.SAFETY_STOP or self._reason != reason:
-            self._status, self._reason = LoopStatus.SAFETY_STOP, reason
-            self._qd_cmd = np.zeros_like(self._qd_cmd)
-            self._braking = False
+        if self._reason == reason and self._status is LoopStatus.SAFETY_STOP:
+            return
+        log.error("control loop tick failed: %s", reason, exc_info=exc)
+        try:
+            self._begin_brake(LoopStatus.SAFETY_STOP, reason)
+        except Exception:  # noqa: BLE001 - the state to brake from is broken too: hold where commanded
+            self._status, self._reason, self._braking = LoopStatus.SAFETY_STOP, reason, False
 
     def _prewarm(self) -> None:
         """Run the tick's compiled calls once on the current state and throw the results away: after a
@@ -790,6 +796,19 @@ class ControlLoop:
     def _tick(self, now: float, deadline: float | None, wake: float) -> None:
         t0 = time.perf_counter()
         applied = self._drain(notify=False) if self._commands else ()
+        try:
+            self._tick_core(now)
+        except Exception as exc:  # noqa: BLE001 - a tick that fails is a safety stop, never a dead loop
+            self._tick_failed(exc)
+        finally:
+            try:  # published and acknowledged whatever happened above, so no state or command goes stale
+                missed = deadline is not None and time.perf_counter() > deadline
+                self._publish(now, missed, time.perf_counter() - t0, deadline is not None, wake)
+            finally:
+                for cmd in applied:
+                    cmd.done.set()
+
+    def _tick_core(self, now: float) -> None:
         try:
             est = self.tracker.sample(now)
         except ValueError as exc:  # e.g. another loop's clock on the same tracker: stop, never die
@@ -824,10 +843,6 @@ class ControlLoop:
             self._ee_clear = self._arm_clear = math.nan
             if self._status in _ACTIVE:
                 self._begin_brake(LoopStatus.SAFETY_STOP, f"error measuring clearance: {type(exc).__name__}: {exc}")
-        missed = deadline is not None and time.perf_counter() > deadline
-        self._publish(now, missed, time.perf_counter() - t0, deadline is not None, wake)
-        for cmd in applied:
-            cmd.done.set()
 
     def _load_true(self) -> None:
         version, true = self.tracker.true_state()
@@ -950,8 +965,15 @@ class ControlLoop:
             self._arm_clear, self._arm_link = min_clearance(self._robot, q, obstacles,
                                                             self.config.clearance_spacing_m)
 
+    @property
+    def published_age_s(self) -> float:
+        """Seconds (monotonic clock) since a tick last published its state; inf before the first. A
+        thread that is alive but publishes nothing is stuck (health reads this)."""
+        return time.monotonic() - self._published_at
+
     def _publish(self, now: float, missed: bool, duration: float, realtime: bool = False,
                  wake: float = 0.0) -> None:
+        self._published_at = time.monotonic()
         st = self._status
         tracking = st in _ACTIVE
         with self._lock:

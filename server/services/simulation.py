@@ -32,6 +32,8 @@ from .plan import MAX_OBSTACLES, limited_obstacle, obstacle_limits
 #: Obstacle ids appear in URL paths (PUT/DELETE /sim/obstacles/{id}): letters, digits, '.', '_', '-'.
 #: A leading letter or digit: "." and ".." would be resolved away as path segments by clients.
 OBSTACLE_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
+#: a loop thread that has published no tick for this long is reported down by the health check
+STUCK_AFTER_S = 1.0
 
 
 def checked_obstacle_id(obstacle_id: Any) -> str:
@@ -324,7 +326,10 @@ class SimulationService:
         if loop is None:
             return {"enabled": True, "ok": False, "reason": self._error, "rate_hz": self.rate_hz}
         s = loop.snapshot()
-        return {"enabled": True, "ok": loop.running_thread, "thread_alive": loop.running_thread,
+        # alive is not enough: a thread whose ticks no longer publish is stuck
+        ticking = loop.running_thread and loop.published_age_s < STUCK_AFTER_S
+        return {"enabled": True, "ok": ticking, "thread_alive": loop.running_thread,
+                "published_age_s": _num(loop.published_age_s),
                 "status": s.status.value, "rate_hz": self.rate_hz, "model_id": self._model_id,
                 "deadline_misses": s.ticks.misses, "realtime_ticks": s.ticks.realtime_ticks,
                 "miss_rate": _num(s.ticks.miss_rate), "tick_p99_s": _num(s.ticks.p99_s),

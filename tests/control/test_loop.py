@@ -432,3 +432,35 @@ def test_an_obstacle_without_a_clearance_is_a_safety_stop_not_a_dead_loop(wam, a
         assert "cannot measure this obstacle" in live.snapshot().reason
     finally:
         live.shutdown()
+
+
+class _Pointless(Box):
+    """A box with no feature points to give (its tracker estimate and the features cannot be made)."""
+
+    def points(self):  # noqa: ANN201
+        raise RuntimeError("no points for this obstacle")
+
+
+def test_a_tick_failing_before_it_publishes_is_still_published_and_acknowledged(wam, authors_primitive):
+    """A tick that raises outside every fault path (here: an obstacle without points, met while
+    loading the estimate) still publishes a safety stop with its reason and acknowledges the commands
+    it drained; the published state does not go stale while the thread lives."""
+    live = _loop(wam, authors_primitive)
+    live.reset(run=True)
+    live.start()
+    try:
+        time.sleep(0.2)
+        live.set_obstacle("bad", _Pointless(position=authors_primitive.goal + [0, 0, 0.3],
+                                            size=np.array([0.05, 0.05, 0.05])))
+        deadline = time.monotonic() + 5.0
+        while live.snapshot().status is not LoopStatus.SAFETY_STOP and time.monotonic() < deadline:
+            time.sleep(0.02)
+        snap = live.snapshot()
+        assert snap.status is LoopStatus.SAFETY_STOP and "no points for this obstacle" in snap.reason, snap.reason
+        time.sleep(0.1)
+        assert live.snapshot().tick > snap.tick and live.published_age_s < 0.5
+        t0 = time.monotonic()
+        live.pause()  # acknowledged by the next tick, not after the 1 s the caller waits at most
+        assert time.monotonic() - t0 < 0.5
+    finally:
+        live.shutdown()
