@@ -427,6 +427,21 @@ _OBSTACLE_FIELDS: dict[str, set[str]] = {
 }
 
 
+def _check_numbers(value: Any, what: str) -> None:
+    """ValueError unless ``value`` is a number or (nested) sequence of numbers: float() and numpy
+    would read "0.05" and true as numbers, so a quoted radius came through as one."""
+    stack = [value]
+    while stack:
+        item = stack.pop()
+        if isinstance(item, np.ndarray):
+            if item.dtype.kind not in "fiu":
+                raise ValueError(f"{what} must hold numbers only, got an array of {item.dtype}")
+        elif isinstance(item, list | tuple):
+            stack.extend(item)
+        elif isinstance(item, bool | np.bool_) or not isinstance(item, int | float | np.integer | np.floating):
+            raise ValueError(f"{what} must hold numbers only, found {item!r}")
+
+
 def obstacle_from_dict(data: dict[str, Any]) -> Obstacle:
     """Build an obstacle from its ``to_dict`` form; raises ValueError naming a bad or missing field."""
     if not isinstance(data, dict):
@@ -439,6 +454,9 @@ def obstacle_from_dict(data: dict[str, Any]) -> Obstacle:
     if unknown:
         raise ValueError(f"obstacle of kind {kind!r} has no field(s) {unknown}; it takes "
                          f"{sorted(_OBSTACLE_FIELDS[kind])}")
+    for name in ("position", "wxyz", "size", "radius", "height", "points"):
+        if data.get(name) is not None:
+            _check_numbers(data[name], f"obstacle of kind {kind!r}: {name}")
     if kind == "points":
         if "points" not in data:
             raise ValueError("obstacle of kind 'points' needs 'points'")

@@ -6,7 +6,7 @@ from typing import Any
 
 from pydantic import BaseModel, Field
 
-from .common import ObstacleSpec, Page, Vec3
+from .common import Number, ObstacleSpec, Page, Vec3
 
 
 class DemonstrationCreate(BaseModel):
@@ -15,7 +15,7 @@ class DemonstrationCreate(BaseModel):
     # a misspelt field ("velocity") would otherwise be dropped and the demo stored without it
     model_config = {"extra": "forbid"}
 
-    t: list[float] = Field(description="(N,) time stamps, s")
+    t: list[Number] = Field(description="(N,) time stamps, s")
     positions: list[Vec3] = Field(description="(N, 3) end-effector positions, m")
     velocities: list[Vec3] | None = None
     accelerations: list[Vec3] | None = None

@@ -65,6 +65,11 @@ def test_obstacle_dict_round_trip_and_moves():
         ({"kind": "sphere", "position": [0, 0, 0], "radius": None}, "needs 'radius'"),
         ({"kind": "cube", "position": [0, 0, 0]}, "needs 'size'"),
         ({"kind": "cylinder", "position": [0, 0, 0], "radius": 0.02}, "needs 'height'"),
+        # quoted numbers and booleans are no numbers (float() and numpy take them)
+        ({"kind": "sphere", "position": ["0.5", 0, 0.5], "radius": 0.05}, "position must hold numbers only"),
+        ({"kind": "sphere", "position": [0.5, True, 0.5], "radius": 0.05}, "position must hold numbers only"),
+        ({"kind": "sphere", "position": [0.5, 0, 0.5], "radius": "0.05"}, "radius must hold numbers only"),
+        ({"kind": "points", "points": [[0, 0, 0], [0, "1", 0]]}, "points must hold numbers only"),
     ],
 )
 def test_bad_obstacles_are_refused(data, message):

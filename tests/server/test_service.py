@@ -369,6 +369,9 @@ def test_hostile_files_are_refused_with_their_reason_and_change_nothing(srv: Run
                        headers={"Content-Type": "application/json"})
         assert r.status_code == 401, r.text
         body = json.loads(json.dumps({"t": baseline[0].t.tolist(), "positions": baseline[0].positions.tolist()}))
+        stringly = {**body, "t": [str(v) for v in body["t"]]}  # pydantic would have coerced them
+        r = c.post(f"{API}/demonstrations/json", json=stringly)
+        assert r.status_code == 422 and "body.t.0" in r.json()["detail"], r.text
         for field, value, why in (("setting", {"a": 1}, "string"), ("setting", "x" * 101, "100 characters"),
                                   ("name", "n" * 201, "200 characters"), ("velocity", [[0, 0, 0]], "velocity")):
             r = c.post(f"{API}/demonstrations/json", json={**body, field: value})
