@@ -362,10 +362,16 @@ def read_csv(src: Source, *, name: str | None = None, obstacles: list[Obstacle] 
     # spreadsheet exports: semicolon or tab separated, quoted names, a separator ending every line
     sep = "," if "," in first else ";" if ";" in first else "\t" if "\t" in first else ","
 
-    def split(line: str) -> list[str]:  # the csv module, so a quoted field keeps a separator it holds
-        return [f.strip() for f in next(csv.reader([line], delimiter=sep, skipinitialspace=True))]
+    def split(line: str, lineno: int) -> list[str]:  # the csv module: a quoted field keeps a separator it holds
+        try:
+            fields = next(csv.reader([line], delimiter=sep, skipinitialspace=True))
+        except csv.Error as exc:  # e.g. a field past the module's size limit
+            raise DemonstrationError(f"line {lineno} cannot be read as CSV ({exc})", name=label,
+                                     field="values") from exc
+        # white space other than blanks before a quote ('\t"x"') is left to the csv module: strip both
+        return [f.strip().strip('"').strip() for f in fields]
 
-    names = [h.strip("'").strip().lower() for h in split(first)]
+    names = [h.strip("'").strip().lower() for h in split(first, lines[0][0])]
     trailing = len(names) > 1 and names[-1] == ""
     header = [_CSV_ALIASES.get(h, h) for h in (names[:-1] if trailing else names)]
     if all(_is_number(h) for h in header):
@@ -389,7 +395,7 @@ def read_csv(src: Source, *, name: str | None = None, obstacles: list[Obstacle] 
                                      field="header")
     rows: list[list[float]] = []
     for lineno, line in lines[1:]:
-        fields = split(line)
+        fields = split(line, lineno)
         if not any(fields):  # a spreadsheet's empty rows: separators only
             continue
         if trailing and len(fields) == len(header) + 1 and not fields[-1]:

@@ -341,3 +341,15 @@ def test_a_hand_written_manifest_over_csv_and_json_files_is_a_dataset(tmp_path) 
     (tmp_path / "manifest.json").write_text(json.dumps({"demos": entries}))
     with pytest.raises(DemonstrationError, match=r"demos\[2\]\.obstacles.*needs 'radius'"):
         read_dataset_folder(tmp_path)
+
+
+def test_csv_edge_cases_are_read_or_named(demo) -> None:
+    table = np.column_stack([demo.t, demo.positions])
+    rows = [",".join(repr(float(v)) for v in row) for row in table]
+    # a tab before a quoted name (skipinitialspace skips blanks only)
+    d = load_demonstration("\n".join(['t,\t"x", "y",z', *rows]).encode(), name="tab.csv")
+    np.testing.assert_array_equal(d.positions, demo.positions)
+    # a field past the csv module's size limit is a refusal naming the line, not a csv.Error
+    huge = rows[:3] + ["1" * 200_000 + ",0,0,0"] + rows[3:]
+    with pytest.raises(DemonstrationError, match="huge.csv: values: line 5 cannot be read as CSV"):
+        load_demonstration("\n".join(["t,x,y,z", *huge]).encode(), name="huge.csv")
