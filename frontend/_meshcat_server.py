@@ -29,7 +29,11 @@ def main(argv: list[str] | None = None) -> None:
     tornado.web.Application.listen = bound  # type: ignore[method-assign]
     bridge = ZMQWebSocketBridge(host="127.0.0.1")
     print(f"zmq_url={bridge.zmq_url}", flush=True)
-    print(f"web_url={bridge.web_url}", flush=True)
+    # the address the page is served on (meshcat's own URL names the bridge's loopback); a wildcard
+    # bind is reachable on loopback too, as the viser scene reports it
+    shown = "127.0.0.1" if args.host in ("0.0.0.0", "::", "") else args.host
+    shown = f"[{shown}]" if ":" in shown else shown
+    print(f"web_url=http://{shown}:{bridge.fileserver_port}/static/", flush=True)
     try:
         bridge.run()
     except KeyboardInterrupt:

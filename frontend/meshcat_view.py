@@ -11,6 +11,7 @@ Read-only: there is no GUI here; drive the loop through the REST API.
 
 from __future__ import annotations
 
+import atexit
 import io
 import logging
 import os
@@ -101,21 +102,23 @@ class MeshcatView:
         self.bridge = SimBridge(services)
         self.update_hz = float(update_hz)
         self.server_proc, zmq_url, web_url = _start_server(host)
+        # ended with the service as well (its own session: Ctrl-C in the terminal does not reach it)
+        atexit.register(_end, self.server_proc)
         try:
             self.vis = meshcat.Visualizer(zmq_url=zmq_url)
+            self.url: str = web_url
+            self._stop = threading.Event()
+            self._links = self._build_arm()
+            self._obstacles: dict[str, tuple[Any, ...]] = {}
+            import meshcat.geometry as g
+
+            self.vis["goal"].set_object(g.Sphere(0.015), g.MeshLambertMaterial(color=0x285ADC))
+            self.frames = 0
+            self._thread = threading.Thread(target=self._run, name="rdmp-meshcat", daemon=True)
+            self._thread.start()
         except BaseException:
             _end(self.server_proc)
             raise
-        self.url: str = web_url
-        self._stop = threading.Event()
-        self._links = self._build_arm()
-        self._obstacles: dict[str, tuple[Any, ...]] = {}
-        import meshcat.geometry as g
-
-        self.vis["goal"].set_object(g.Sphere(0.015), g.MeshLambertMaterial(color=0x285ADC))
-        self.frames = 0
-        self._thread = threading.Thread(target=self._run, name="rdmp-meshcat", daemon=True)
-        self._thread.start()
 
     @property
     def server_pid(self) -> int:

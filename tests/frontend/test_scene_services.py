@@ -144,6 +144,15 @@ def test_meshcat_view_draws_and_ends_its_server(services: Any) -> None:
     finally:
         view.stop()
     assert view.server_proc.poll() is not None, "the meshcat server process is still running"
+    # bound to another address (any of 127/8 is loopback here): served there, and its URL names it
+    other = MeshcatView(services, host="127.0.0.2")
+    try:
+        assert other.url.startswith("http://127.0.0.2:"), other.url
+        port = int(other.url.split(":")[2].split("/")[0])
+        assert _listening_addresses(port) == {"127.0.0.2"}
+        assert urllib.request.urlopen(other.url, timeout=10).status == 200
+    finally:
+        other.stop()
 
 
 def _listening_addresses(port: int) -> set[str]:
