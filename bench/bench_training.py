@@ -158,7 +158,7 @@ def _end_to_end(figures: dict[str, float], quick: bool) -> None:
         return time.perf_counter() - t0
 
     times = [timed(generate_setting("sphere", k, cfg.seed, n_demos), PER_SETTING_CAP_S,
-                   {**cfg.per_setting_options, **cfg.train_options}) for k in range(n_per)]
+                   cfg.per_setting_training()) for k in range(n_per)]
     figures["per_setting_model_median_s"] = float(np.median(times))
     figures["per_setting_model_max_s"] = float(np.max(times))
     print(f"   per setting: median {np.median(times):.2f} s, max {np.max(times):.2f} s")
@@ -167,7 +167,7 @@ def _end_to_end(figures: dict[str, float], quick: bool) -> None:
         demos = [d for k in range(n_multi) for d in generate_setting(shape, k, cfg.seed, n_demos)]
         # side by side: the candidate seeds one after the other (as before) and raced (the default)
         for label, race in (("sequential", False), ("", True)):
-            t = timed(demos, MULTI_SETTING_CAP_S, {**cfg.train_options, **cfg.multi_setting_options, "race": race})
+            t = timed(demos, MULTI_SETTING_CAP_S, {**cfg.multi_setting_training(), "race": race})
             key = f"multi_setting_{shape}_{label}_s" if label else f"multi_setting_{shape}_s"
             figures[key] = t
             slowest = slowest if label else max(slowest, t)

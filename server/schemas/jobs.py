@@ -60,7 +60,10 @@ class JobCreate(BaseModel):
     @classmethod
     def _known_shapes(cls, shapes: list[str] | None) -> list[str] | None:
         # named here: otherwise "no stored demonstrations match shapes=['banana']" reads as missing data
-        known = obstacle_shapes(None)
+        known = [s for s in obstacle_shapes(None) if s != "mixed"]
+        if "mixed" in (shapes or []):
+            raise ValueError("'mixed' demonstrations (several obstacles each) are never trained on: the coupling "
+                             f"term is learned per obstacle; the shapes are {', '.join(known)}")
         unknown = [s for s in shapes or [] if s not in known]
         if unknown:
             what = "is not an obstacle shape" if len(unknown) == 1 else "are no obstacle shapes"

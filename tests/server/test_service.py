@@ -217,7 +217,9 @@ def test_a_job_selects_its_baseline_and_warns_about_demos_of_another_task(server
             assert "'baseline', 'high-baseline'" in r.json()["detail"], r.text
         r = c.post(f"{API}/jobs", json={**job, "shapes": ["sphere", "banana"]})
         assert r.status_code == 422 and "['banana'] is not an obstacle shape; the shapes are sphere, cube" in \
-            r.json()["detail"], r.text
+            r.json()["detail"] and "mixed" not in r.json()["detail"], r.text
+        r = c.post(f"{API}/jobs", json={**job, "shapes": ["mixed"]})
+        assert r.status_code == 422 and "never trained on" in r.json()["detail"], r.text
         for empty in ("baseline_settings", "shapes", "settings"):  # selects nothing: not read as "all"
             r = c.post(f"{API}/jobs", json={**job, empty: []})
             assert r.status_code == 422 and empty in r.text and "at least 1 item" in r.text, r.text
