@@ -427,7 +427,7 @@ _OBSTACLE_FIELDS: dict[str, set[str]] = {
 }
 
 
-def _check_numbers(value: Any, what: str) -> None:
+def check_numbers(value: Any, what: str) -> None:
     """ValueError unless ``value`` is a number or (nested) sequence of numbers: float() and numpy
     would read "0.05" and true as numbers, so a quoted radius came through as one."""
     stack = [value]
@@ -456,7 +456,7 @@ def obstacle_from_dict(data: dict[str, Any]) -> Obstacle:
                          f"{sorted(_OBSTACLE_FIELDS[kind])}")
     for name in ("position", "wxyz", "size", "radius", "height", "points"):
         if data.get(name) is not None:
-            _check_numbers(data[name], f"obstacle of kind {kind!r}: {name}")
+            check_numbers(data[name], f"obstacle of kind {kind!r}: {name}")
     if kind == "points":
         if "points" not in data:
             raise ValueError("obstacle of kind 'points' needs 'points'")

@@ -21,6 +21,7 @@ import numpy as np
 
 from reactive_dmp.control import ControlLoop, LoopConfig, LoopStatus, ObstacleTracker
 from reactive_dmp.coupling import NoCoupling
+from reactive_dmp.obstacles import check_numbers
 from reactive_dmp.postprocess import PostProcessing
 from reactive_dmp.robot import RobotModel
 
@@ -246,6 +247,9 @@ class SimulationService:
             raise ValueError(f"a move takes position and/or wxyz (give kind to replace the obstacle), not {unknown}")
         if fields.get("position") is None and fields.get("wxyz") is None:
             raise ValueError("give position and/or wxyz to move the obstacle, or kind (and its size) to replace it")
+        for name in ("position", "wxyz"):  # as REST's schema: the WebSocket's messages come here unchecked
+            if fields.get(name) is not None:
+                check_numbers(fields[name], name)
         try:
             moved = self.tracker.move(obstacle_id, fields.get("position"), fields.get("wxyz"), check=obstacle_limits)
         except KeyError as exc:

@@ -666,6 +666,8 @@ def test_sim_rest_and_websocket(srv: RunningServer) -> None:
             assert reply["type"] == "ack" and reply["request"] == "set_goal", reply
             ws.send(json.dumps({"type": "move_obstacle", "id": oid, "position": [-0.41, 2.1, 1.25]}))
             assert _next_non_state(ws)["type"] == "ack"
+            ws.send(json.dumps({"type": "move_obstacle", "id": oid, "wxyz": ["1", 0, 0, 0]}))  # as REST: numbers
+            assert "wxyz must hold numbers only" in _next_non_state(ws)["detail"]
             ws.send(json.dumps({"type": "warp"}))
             assert "unknown message type" in _next_non_state(ws)["detail"]
             ws.send(json.dumps({"type": "move_obstacle", "id": 5, "position": [0, 0, 0]}))
