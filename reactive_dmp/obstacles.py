@@ -433,7 +433,12 @@ def check_numbers(value: Any, what: str) -> None:
     stack = [value]
     while stack:
         item = stack.pop()
-        if isinstance(item, np.ndarray):
+        kind = type(item)
+        if kind is float or kind is int:
+            continue
+        if kind is list or kind is tuple:  # identity tests first: a 4,096-point cloud takes ~1 ms
+            stack.extend(x for x in item if type(x) is not float and type(x) is not int)
+        elif isinstance(item, np.ndarray):
             if item.dtype.kind not in "fiu":
                 raise ValueError(f"{what} must hold numbers only, got an array of {item.dtype}")
         elif isinstance(item, list | tuple):

@@ -39,7 +39,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .. import jsonio
-from ..obstacles import Obstacle, PointCloud, Sphere, obstacle_from_dict
+from ..obstacles import Obstacle, PointCloud, Sphere, check_numbers, obstacle_from_dict
 from .types import Dataset, Demonstration, DemonstrationError
 from .validate import validate_demonstration
 
@@ -540,17 +540,6 @@ JSON_KEYS = frozenset({"t", "positions", "velocities", "accelerations", "obstacl
                        "source", "name", "meta", "shape"})
 
 
-def _json_numbers(value: Any, label: str, field: str) -> None:
-    """Refuse anything but (nested lists of) JSON numbers: numpy would read "0.1" and true as numbers."""
-    stack = [value] if value is not None else []
-    while stack:
-        item = stack.pop()
-        if isinstance(item, list):
-            stack.extend(item)
-        elif isinstance(item, bool) or not isinstance(item, int | float):
-            raise DemonstrationError(f"must hold JSON numbers only, found {item!r}", name=label, field=field)
-
-
 def demonstration_from_json(body: Any, *, name: str | None = None, validate: bool = True) -> Demonstration:
     """A demo from a parsed REST body (see the module docstring); raises DemonstrationError naming the field."""
     label = name or "<json>"
@@ -564,7 +553,11 @@ def demonstration_from_json(body: Any, *, name: str | None = None, validate: boo
         if key not in body:
             raise DemonstrationError("is required", name=label, field=key)
     for key in ("t", "positions", "velocities", "accelerations", "obstacle_points"):
-        _json_numbers(body.get(key), label, key)
+        if body.get(key) is not None:  # numpy would read "0.1" and true as numbers
+            try:
+                check_numbers(body[key], "its values")
+            except ValueError as exc:
+                raise DemonstrationError(str(exc), name=label, field=key) from None
     obstacles = _obstacles_from_json(body.get("obstacles"), label)
     if body.get("obstacle_points") is not None:
         obstacles.append(_points_obstacle(body["obstacle_points"], label, "obstacle_points"))

@@ -101,7 +101,7 @@ def test_json_numbers_must_be_numbers(demo, key: str, where: tuple[int, ...], ba
     for i in where[:-1]:
         target = target[i]
     target[where[-1]] = bad
-    with pytest.raises(DemonstrationError, match=f"d.json: {key}: must hold JSON numbers only, found {bad!r}"):
+    with pytest.raises(DemonstrationError, match=f"d.json: {key}: its values must hold numbers only, found {bad!r}"):
         load_demonstration(json.dumps(body).encode(), name="d.json")
 
 
