@@ -75,6 +75,12 @@ class SimBridge:
     def pause(self) -> dict[str, Any]:
         return self.sim.pause()
 
+    def hold_runs(self, reason: str | None) -> None:
+        """Refuse runs from elsewhere (REST, WebSocket) while ``reason`` is set (``SimulationService.hold_runs``)."""
+        fn = getattr(self.sim, "hold_runs", None)
+        if callable(fn):
+            fn(reason)
+
     def reset(self) -> dict[str, Any]:
         return self.sim.reset()
 

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import itertools
 import logging
+import math
 import os
 import threading
 import time
@@ -73,6 +74,10 @@ _COLORS = {
 }
 _DEFAULT_SIZES = {"sphere": {"radius": 0.05}, "box": {"size": [0.1, 0.1, 0.1]},
                   "cylinder": {"radius": 0.025, "height": 0.19}}
+
+
+def _obstacle_dicts(obstacles: dict[str, Obstacle]) -> dict[str, Any]:
+    return {key: ob.to_dict() for key, ob in obstacles.items()}
 
 
 def _segments(path: NDArray[np.float64]) -> NDArray[np.float32]:
@@ -163,6 +168,9 @@ class ReactiveScene:
         self._start, self._goal = self._initial_endpoints()
         self._dragging_endpoint: set[str] = set()
         self._duration: float | None = None
+        self._recorded_obstacles: dict[str, Obstacle] | None = None  # when the teleop recording started
+        self._syncing_timing = False
+        self._timing_applied_at = -math.inf  # monotonic s of the GUI's last duration change
         self._speed = 1.0
         self._loop_ref: Any = None
         self._trail_sig: tuple[Any, ...] = ()
@@ -213,6 +221,7 @@ class ReactiveScene:
         if self._teleop is not None:
             self._teleop.close()
             self._teleop = None
+            self.bridge.hold_runs(None)  # no scene left to drive the arm
         self.server.stop()
 
     # ============================================================ scene
@@ -454,6 +463,8 @@ class ReactiveScene:
             self.gui_epochs = gui.add_number("Max epochs", initial_value=50, min=1, max=100000, step=1)
             self.gui_activate = gui.add_dropdown("Activate", options=("never", "if_better", "always"),
                                                  initial_value="if_better")
+            # raw captures (uploaded files): trim, resample, low-pass first, as the job's "preprocess"
+            self.gui_preprocess = gui.add_checkbox("Preprocess raw recordings", initial_value=False)
             self.gui_train = gui.add_button("Start training")
             self.gui_progress = gui.add_progress_bar(0.0, animated=False)
             self.gui_job = gui.add_markdown("no job started from this scene")
@@ -507,12 +518,15 @@ class ReactiveScene:
         self._call(self.bridge.run)
 
     def _apply_timing(self) -> None:
+        if self._syncing_timing:  # the field shows a duration set elsewhere: nothing to apply
+            return
         speed = float(self.gui_speed.value)
         wanted = float(self.gui_duration.value) / speed
         lo, hi = self.bridge.duration_range()
         duration = min(max(wanted, lo), hi)  # else the loop would run a movement the planner refuses to draw
-        with self._lock:  # kept for the plans and for a loop that starts later (it is re-applied then)
+        with self._lock:  # kept for the plans
             self._speed, self._duration = speed, duration
+            self._timing_applied_at = time.monotonic()
         self._call(self.bridge.set_duration, duration)  # within the loop's range too: refused only without a loop
         if duration != wanted:
             self._notify(f"duration {wanted:g} s (duration / speed) is outside [{lo:g}, {hi:g}] s: "
@@ -597,7 +611,7 @@ class ReactiveScene:
         """The "Start training" button: a job in ``services.training`` (listed by ``GET /api/v1/jobs``)."""
         job = self._call(self.bridge.submit_training, algorithm=str(self.gui_algorithm.value),
                          max_epochs=int(self.gui_epochs.value), activate=str(self.gui_activate.value),
-                         name="scene-retrain")
+                         preprocess=bool(self.gui_preprocess.value), name="scene-retrain")
         if job is None:
             return None
         self._job_id = job.id
@@ -618,9 +632,14 @@ class ReactiveScene:
 
     def _on_upload(self, file: Any) -> None:
         setting = str(self.gui_setting.value).strip() or None
-        records = self._call(self.bridge.upload, file.name or "upload", bytes(file.content), setting=setting)
-        if records:
-            self.gui_upload_info.content = "stored: " + ", ".join(f"#{r.id} {r.name} ({r.shape})" for r in records)
+        try:
+            records = self.bridge.upload(file.name or "upload", bytes(file.content), setting=setting)
+        except Exception as exc:  # noqa: BLE001 - shown beside the button (the message area may be out of view)
+            log.info("scene upload refused: %s", exc)
+            self.gui_upload_info.content = f"**not stored**: {exc}"
+            self._notify(f"upload: {exc}")
+            return
+        self.gui_upload_info.content = "stored: " + ", ".join(f"#{r.id} {r.name} ({r.shape})" for r in records)
 
     # ------------------------------------------------------------ teleop
 
@@ -632,6 +651,7 @@ class ReactiveScene:
                 self._notify("teleop needs the simulation loop")
                 return
             self._call(self.bridge.pause)
+            self.bridge.hold_runs("the scene's teleop mode drives the arm: switch it off to run a movement")
             session = TeleopSession(self.bridge.robot(), snap.q)
             self.target_gizmo.position = tuple(session.ee_position)
             self.target_gizmo.visible = True
@@ -641,6 +661,10 @@ class ReactiveScene:
             session.close()
             self.target_gizmo.visible = False
             self.gui_record.label = "Start recording"  # the session and its recording are gone
+            self.gui_teleop_info.content = ""
+            if session.n_samples:
+                self._notify(f"teleop off: the unsaved recording of {session.n_samples} samples was discarded")
+            self.bridge.hold_runs(None)
             self._call(self.bridge.reset)
         if self.gui_teleop.value != enabled:
             self.gui_teleop.value = enabled
@@ -654,6 +678,8 @@ class ReactiveScene:
             session.stop_recording()
             self.gui_record.label = "Start recording"
         else:
+            # the obstacles the motion is made among: a demonstration is stored with these
+            self._recorded_obstacles = self.bridge.obstacles()[1]
             session.start_recording()
             self.gui_record.label = "Stop recording"
 
@@ -666,6 +692,12 @@ class ReactiveScene:
         session.stop_recording()
         self.gui_record.label = "Start recording"
         _, obstacles = self.bridge.obstacles()
+        before = self._recorded_obstacles
+        if session.n_samples and before is not None and _obstacle_dicts(before) != _obstacle_dicts(obstacles):
+            # stored with today's obstacles, the motion would be a demonstration among ones it never met
+            self._notify("not saved: the obstacles changed since the recording started; record again among "
+                         "the obstacles as they are")
+            return None
         try:
             demo = session.demonstration(list(obstacles.values()), name=f"teleop-{time.strftime('%Y%m%d-%H%M%S')}")
         except ValueError as exc:
@@ -707,10 +739,8 @@ class ReactiveScene:
         if snap is not None:
             loop = self.bridge.loop
             if loop is not self._loop_ref:  # a new loop (model swap): re-apply the GUI's switches
-                self._loop_ref = loop
+                self._loop_ref = loop  # (its duration the service keeps itself, REST's changes included)
                 self._call(self.bridge.apply_to_loop)
-                if self._duration is not None:
-                    self._call(self.bridge.set_duration, self._duration)
             session = self._teleop
             if session is not None:
                 q = session.q
@@ -731,8 +761,27 @@ class ReactiveScene:
         if k % int(self.update_hz) == 0:
             self._refresh_models()
             self._sync_switches()
+            if snap is not None:
+                self._sync_duration(float(snap.duration))
         if k % max(1, int(self.update_hz / 2)) == 0:
             self._refresh_job()
+
+    def _sync_duration(self, duration: float) -> None:
+        """Show a duration set elsewhere (REST) in the GUI, whose field reads T x speed, and plan with it:
+        the scene had kept its own, drawn the path for it and re-applied it over REST's."""
+        with self._lock:
+            if self._duration is not None and abs(duration - self._duration) <= 1e-6:
+                return
+            if time.monotonic() - self._timing_applied_at < 1.5:  # the GUI's own change, on its way to the loop
+                return
+            self._duration = duration
+        shown = min(max(round(duration * float(self.gui_speed.value), 3), 0.3), 20.0)
+        self._syncing_timing = True
+        try:
+            self.gui_duration.value = shown
+        finally:
+            self._syncing_timing = False
+        self._plan_wake.set()
 
     def _sync_switches(self) -> None:
         """Show switches changed elsewhere (REST) in the GUI."""
@@ -837,7 +886,9 @@ class ReactiveScene:
                 sig, req = self._plan_request()  # the newest scene wins
             last_t = time.monotonic()
             if sig[-1] is None or np.linalg.norm(req["goal"] - req["start"]) < 1e-3:
-                last_sig = sig
+                last_sig = sig  # nothing to plan: no drawing of a movement that is no longer asked for
+                empty = _segments(np.zeros((0, 3)))
+                self.predicted.points = self.baseline.points = self.arrows.points = empty
                 continue
             try:
                 self._plan_and_draw(sig, req)

@@ -118,14 +118,53 @@ def test_teleop_records_a_demonstration_with_the_obstacles(services: Any, scene:
         scene.run_movement()  # Run while teleop drives the arm: refused, the loop stays paused
         assert "teleop mode off" in scene.gui_message.content
         assert services.simulation.summary()["status"] != "running"
+        from server.services.errors import Conflict
+
+        with pytest.raises(Conflict, match="teleop"):  # and so is a run from REST or the WebSocket
+            services.simulation.run()
+        # the obstacles moved during a recording: not stored with obstacles the motion never met
+        scene._toggle_recording()
+        for k in range(1, 21):
+            session.set_target(start + np.array([0.3 * k / 20, 0.0, 0.0]))
+            time.sleep(0.05)
+        services.simulation.update_obstacle(key, {"position": [-0.2, 2.3, 1.2]})
+        assert scene.save_teleop_demo() is None
+        assert "obstacles changed since the recording started" in scene.gui_message.content
+        assert services.demonstrations.count() == n0 + 1
         scene._toggle_recording()  # recording when teleop goes off: the button must not keep saying "Stop"
         assert scene.gui_record.label == "Stop recording"
+        time.sleep(0.2)
         scene.gui_teleop.value = False
         assert scene.gui_record.label == "Start recording"
+        assert "unsaved recording" in scene.gui_message.content and scene.gui_teleop_info.content == ""
+        services.simulation.run()  # teleop off: runs are taken again
+        services.simulation.reset()
     finally:
         scene.gui_teleop.value = False
         services.simulation.remove_obstacle(key)
     assert scene._teleop is None
+
+
+def test_the_scene_follows_a_duration_set_elsewhere(services: Any, scene: Any) -> None:
+    """A duration set over REST shows in the GUI (duration x speed) and is planned with; a model swap
+    keeps it (the scene had re-applied its own)."""
+    before = services.simulation.loop.snapshot().duration
+    try:
+        services.simulation.set_duration(3.0)
+        wait_until(lambda: scene._duration == 3.0, timeout=5)
+        assert scene.gui_duration.value == pytest.approx(3.0 * float(scene.gui_speed.value), abs=1e-3)
+        assert services.simulation.loop.snapshot().duration == 3.0  # the field's echo changed nothing
+    finally:
+        services.simulation.set_duration(before)
+
+
+def test_a_refused_upload_says_so_beside_the_button(scene: Any) -> None:
+    class File:
+        name, content = "garbage.json", b"{not json"
+
+    scene._on_upload(File())
+    assert scene.gui_upload_info.content.startswith("**not stored**") and "garbage.json" in \
+        scene.gui_upload_info.content
 
 
 def test_meshcat_view_draws_and_ends_its_server(services: Any) -> None:
