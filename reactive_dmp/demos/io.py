@@ -495,8 +495,14 @@ def read_npz(src: Source, *, name: str | None = None, validate: bool = True,
     return demo
 
 
+#: the time stamp of every NPZ member: numpy's savez stamps the clock, so equal demos gave unequal bytes
+_NPZ_MEMBER_TIME = (1980, 1, 1, 0, 0, 0)
+
+
 def write_npz(demo: Demonstration, path: str | Path | io.BytesIO) -> None:
-    """Write a demo as a compressed NPZ (no object arrays: loadable with ``allow_pickle=False``)."""
+    """Write a demo as a compressed NPZ (no object arrays: loadable with ``allow_pickle=False``). The
+    bytes depend on the demo alone (fixed member time stamps), so a dataset written twice is the same
+    and the service knows a demonstration uploaded again by its sha256."""
     if not isinstance(path, io.BytesIO):
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -509,7 +515,12 @@ def write_npz(demo: Demonstration, path: str | Path | io.BytesIO) -> None:
     }
     if demo.obstacles:
         payload["obstacle_points"] = demo.obstacle_points
-    np.savez_compressed(path, **payload)
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as archive:
+        for key, value in payload.items():
+            member = zipfile.ZipInfo(f"{key}.npy", date_time=_NPZ_MEMBER_TIME)
+            member.compress_type = zipfile.ZIP_DEFLATED
+            with archive.open(member, "w", force_zip64=True) as fh:
+                np.lib.format.write_array(fh, np.asanyarray(value), allow_pickle=False)
 
 
 # --- JSON -----------------------------------------------------------------------------------------------

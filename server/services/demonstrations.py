@@ -24,8 +24,8 @@ from reactive_dmp.demos.training_set import SHAPES, TrainingDemos, obstacle_shap
 from reactive_dmp.demos.types import Demonstration, DemonstrationError
 from reactive_dmp.obstacles import Obstacle, obstacle_from_dict
 
-from ..storage import DemoRecord, NewDemo, Storage
-from .errors import NotFound, PayloadTooLarge
+from ..storage import DemoRecord, DuplicateDemonstration, NewDemo, Storage
+from .errors import Conflict, NotFound, PayloadTooLarge
 from .plan import MAX_OBSTACLES, within_point_limit
 
 #: Uncompressed total of one NPZ upload (its arrays), bytes: a demonstration of 100,000 samples with
@@ -225,7 +225,10 @@ class DemonstrationService:
                                 n_samples=d.n_samples, duration_s=d.duration,
                                 obstacles=[o.to_dict() for o in d.obstacles], meta=d.meta, data=data,
                                 sha256=hashlib.sha256(data).hexdigest()))
-        ids = self.storage.insert_demos(rows)
+        try:
+            ids = self.storage.insert_demos(rows)
+        except DuplicateDemonstration as exc:
+            raise Conflict(str(exc)) from None
         return [self.get_record(i) for i in ids]
 
     def upload(self, files: Sequence[UploadedFile], **kw: Any) -> list[DemoRecord]:

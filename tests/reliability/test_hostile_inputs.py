@@ -4,6 +4,7 @@ byte (``data_state``: row counts, a digest of every row, sha256 of every artifac
 
 from __future__ import annotations
 
+import copy
 import io
 import json
 import zipfile
@@ -280,9 +281,11 @@ def test_valid_inputs_still_work(hostile_server, tiny_demos) -> None:  # noqa: A
     """The same endpoints accept good data (the refusals above are not a service that refuses everything)."""
     srv, _ = hostile_server
     baseline, _ = tiny_demos
+    fresh = copy.deepcopy(baseline[1])
+    fresh.name = "valid-inputs-copy"  # another demonstration than the ones stored before
     with srv.client(headers=srv.auth) as c:
         r = c.post(f"{API}/demonstrations", files=[("files", ("ok.csv", csv_bytes(baseline[2]), "text/csv")),
-                                                  ("files", ("ok.npz", npz_bytes(baseline[1]), "application/zip"))])
+                                                  ("files", ("ok.npz", npz_bytes(fresh), "application/zip"))])
         assert r.status_code == 201, r.text
         r = c.post(f"{API}/plan", json={"start": S, "goal": G, "obstacles": [SPHERE]})
         assert r.status_code == 200 and r.json()["scenes"][0]["coupled"]["metrics"]["hit"] is False

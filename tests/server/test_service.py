@@ -262,6 +262,32 @@ def test_malformed_upload_stores_nothing(srv: RunningServer, synthetic) -> None:
         assert r.status_code == 201, r.text
 
 
+def test_a_demonstration_uploaded_again_is_refused(srv: RunningServer, synthetic) -> None:  # noqa: ANN001
+    """The same file (data and labels) again, or twice in a batch: 409 naming the stored one, nothing
+    stored; it would weigh twice in training. The stored blob depends on the demo alone (NPZ members
+    carry no clock time), so its sha256 finds it."""
+    import copy
+
+    baseline, _ = synthetic
+    demo = copy.deepcopy(baseline[0])
+    demo.name = "uploaded-twice"
+    data = npz_bytes(demo)
+    with srv.client(headers=srv.auth) as c:
+        first = c.post(f"{API}/demonstrations", files=[("files", ("twice.npz", data, "application/zip"))])
+        assert first.status_code == 201, first.text
+        stored_id = first.json()["created"][0]["id"]
+        total = c.get(f"{API}/demonstrations").json()["total"]
+        time.sleep(1.1)  # a later second: numpy's own NPZ writer would have stamped other bytes
+        again = c.post(f"{API}/demonstrations", files=[("files", ("twice.npz", data, "application/zip"))])
+        assert again.status_code == 409 and f"stored already as demonstration #{stored_id}" in again.json()["detail"]
+        other = copy.deepcopy(demo)
+        other.name = "uploaded-once"
+        batch = [("files", (f"{k}.npz", npz_bytes(other), "application/zip")) for k in range(2)]
+        r = c.post(f"{API}/demonstrations", files=batch)
+        assert r.status_code == 409 and "the batch holds it twice" in r.json()["detail"], r.text
+        assert c.get(f"{API}/demonstrations").json()["total"] == total
+
+
 def test_limits_and_validation_messages(server_factory, authors_artifact_path) -> None:  # noqa: ANN001
     small = server_factory(default_model=authors_artifact_path, max_upload_bytes=2000, max_upload_files=2,
                            sim_enabled=False)
