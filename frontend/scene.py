@@ -35,6 +35,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
+from reactive_dmp.demos.training_set import TRAINABLE_SHAPES
 from reactive_dmp.frames import matrix_to_quat_wxyz
 from reactive_dmp.obstacles import Obstacle
 
@@ -465,6 +466,10 @@ class ReactiveScene:
                                                  initial_value="if_better")
             # raw captures (uploaded files): trim, resample, low-pass first, as the job's "preprocess"
             self.gui_preprocess = gui.add_checkbox("Preprocess raw recordings", initial_value=False)
+            # what it trains on, as a job's shapes / baseline_settings (blank: every stored demonstration)
+            self.gui_train_shape = gui.add_dropdown("Train on shape", options=("all", *TRAINABLE_SHAPES),
+                                                    initial_value="all")
+            self.gui_train_baseline = gui.add_text("Baseline settings (comma-separated)", initial_value="")
             self.gui_train = gui.add_button("Start training")
             self.gui_progress = gui.add_progress_bar(0.0, animated=False)
             self.gui_job = gui.add_markdown("no job started from this scene")
@@ -609,9 +614,12 @@ class ReactiveScene:
 
     def start_training(self) -> int | None:
         """The "Start training" button: a job in ``services.training`` (listed by ``GET /api/v1/jobs``)."""
+        shape = str(self.gui_train_shape.value)
+        baseline = [b.strip() for b in str(self.gui_train_baseline.value).split(",") if b.strip()]
         job = self._call(self.bridge.submit_training, algorithm=str(self.gui_algorithm.value),
                          max_epochs=int(self.gui_epochs.value), activate=str(self.gui_activate.value),
-                         preprocess=bool(self.gui_preprocess.value), name="scene-retrain")
+                         preprocess=bool(self.gui_preprocess.value), name="scene-retrain",
+                         shapes=None if shape == "all" else [shape], baseline_settings=baseline or None)
         if job is None:
             return None
         self._job_id = job.id

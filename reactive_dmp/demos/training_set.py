@@ -13,10 +13,12 @@ from typing import NamedTuple
 
 from .types import Demonstration
 
-__all__ = ["SHAPES", "TrainingDemos", "obstacle_shapes", "select_training_demos"]
+__all__ = ["SHAPES", "TRAINABLE_SHAPES", "TrainingDemos", "obstacle_shapes", "select_training_demos"]
 
 #: The shape labels a demonstration can have (:attr:`Demonstration.shape`).
 SHAPES = ("none", "sphere", "cube", "box", "cylinder", "points", "mixed")
+#: The shapes a training can select: one obstacle each ("mixed" demos, among several, never train).
+TRAINABLE_SHAPES = tuple(s for s in SHAPES if s not in ("none", "mixed"))
 
 
 def obstacle_shapes(shapes: Sequence[str] | None) -> list[str]:

@@ -7,7 +7,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, Field, field_validator
 
 from reactive_dmp.artifacts import MAX_NAME_CHARS
-from reactive_dmp.demos.training_set import obstacle_shapes
+from reactive_dmp.demos.training_set import TRAINABLE_SHAPES
 
 from .common import Page
 
@@ -60,7 +60,7 @@ class JobCreate(BaseModel):
     @classmethod
     def _known_shapes(cls, shapes: list[str] | None) -> list[str] | None:
         # named here: otherwise "no stored demonstrations match shapes=['banana']" reads as missing data
-        known = [s for s in obstacle_shapes(None) if s != "mixed"]
+        known = TRAINABLE_SHAPES
         if "mixed" in (shapes or []):
             raise ValueError("'mixed' demonstrations (several obstacles each) are never trained on: the coupling "
                              f"term is learned per obstacle; the shapes are {', '.join(known)}")

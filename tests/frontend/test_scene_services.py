@@ -279,3 +279,24 @@ def test_a_cloud_keeps_its_drawing_when_moved_and_new_obstacles_do_not_coincide(
     finally:
         for k in added:
             services.simulation.remove_obstacle(k)
+
+
+def test_a_retrain_from_the_scene_takes_its_filters(services: Any, scene: Any) -> None:
+    """The Retrain folder's shape, baseline settings and preprocessing reach the job (it had taken every
+    stored demonstration, and could not preprocess raw captures as its own errors advised)."""
+    from reactive_dmp.demos.synthetic import generate_baseline, generate_setting
+
+    services.demonstrations.store([*generate_baseline(seed=5, n_demos=2),
+                                   *generate_setting("cube", 41, seed=5, n_demos=2)])
+    scene.gui_train_shape.value = "cube"
+    scene.gui_train_baseline.value = " baseline, other "
+    scene.gui_preprocess.value = True
+    try:
+        job_id = scene.start_training()
+        assert job_id is not None, scene.gui_message.content
+        params = services.training.get(job_id).params
+        assert params["shapes"] == ["cube"] and params["baseline_settings"] == ["baseline", "other"]
+        assert params["preprocess"] is True
+        services.training.cancel(job_id)
+    finally:
+        scene.gui_train_shape.value, scene.gui_train_baseline.value, scene.gui_preprocess.value = "all", "", False
