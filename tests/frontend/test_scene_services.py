@@ -302,17 +302,14 @@ def test_a_retrain_from_the_scene_takes_its_filters(services: Any, scene: Any) -
         scene.gui_train_shape.value, scene.gui_train_baseline.value, scene.gui_preprocess.value = "all", "", False
 
 
-def test_a_goal_on_the_start_clears_the_drawn_path(scene: Any) -> None:
+def test_a_goal_on_the_start_clears_the_drawn_path(services: Any, scene: Any) -> None:
     """No movement to plan: the drawing of the last one goes (it had stayed, pointing at the old goal)."""
     wait_until(lambda: np.ptp(np.asarray(scene.predicted.points)) > 0.1, timeout=15)  # a path is drawn
-    with scene._lock:
-        saved = scene._goal.copy()
-        scene._goal = scene._start.copy()
-    scene._plan_wake.set()
+    snap = services.simulation.loop.snapshot()
+    saved = np.asarray(snap.goal, float)
+    services.simulation.set_goal(np.asarray(snap.start, float))  # the scene follows the sim's goal
     try:
         wait_until(lambda: np.ptp(np.asarray(scene.predicted.points)) == 0.0, timeout=10)
         assert np.ptp(np.asarray(scene.baseline.points)) == 0.0
     finally:
-        with scene._lock:
-            scene._goal = saved
-        scene._plan_wake.set()
+        services.simulation.set_goal(saved)
