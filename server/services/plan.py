@@ -179,11 +179,21 @@ def parse_scene(data: dict[str, Any], primitive_duration: float, label: str = "s
     if len(raw) > MAX_OBSTACLES:
         raise ValueError(f"{label}.obstacles: at most {MAX_OBSTACLES} obstacles, got {len(raw)}")
     obstacles = []
+    seen: dict[str, tuple[int, NDArray[np.float64]]] = {}
     for k, item in enumerate(raw):
         try:
-            obstacles.append(limited_obstacle(item))
+            obstacle = limited_obstacle(item)
         except (TypeError, ValueError) as exc:
             raise ValueError(f"{label}.obstacles[{k}]: {exc}") from exc
+        # the coupling is summed per obstacle: a copy would double the push of one object (16 copies of
+        # a sphere ended a plan 52 cm from its goal)
+        pts = obstacle.points()  # what the coupling sees of it: equal points, equal pushes
+        key = f"{obstacle.kind}:{pts.shape}:{hash(pts.tobytes())}"
+        if key in seen and np.array_equal(seen[key][1], pts):
+            raise ValueError(f"{label}.obstacles[{k}] repeats obstacles[{seen[key][0]}]: each obstacle once (the "
+                             "coupling terms of all obstacles add up)")
+        seen[key] = (k, pts)
+        obstacles.append(obstacle)
     return Scene(start, goal, obstacles, duration)
 
 

@@ -336,6 +336,11 @@ def test_limits_and_validation_messages(server_factory, authors_artifact_path) -
         r = c.post(f"{API}/plan", json={"start": [0, 0, 0], "goal": [1, 0, 0],
                                         "obstacles": [{"kind": "sphere", "position": [1e4, 0, 0], "radius": 0.1}]})
         assert r.status_code == 422 and "obstacles[0]" in r.json()["detail"] and "100 m" in r.json()["detail"]
+        # the same obstacle twice would push twice as hard (the terms add up): named, not summed
+        ball = {"kind": "sphere", "position": [0.5, 0, 0], "radius": 0.05}
+        r = c.post(f"{API}/plan", json={"start": [0, 0, 0], "goal": [1, 0, 0],
+                                        "obstacles": [ball, {**ball, "position": [0.5, 0.2, 0]}, dict(ball)]})
+        assert r.status_code == 422 and "obstacles[2] repeats obstacles[0]" in r.json()["detail"], r.text
         r = c.post(f"{API}/plan", json={"start": [0, 0, 0], "goal": [1, 0, 0], "model_id": 999})
         assert r.status_code == 404
         r = c.post(f"{API}/plan", content=b"{not json", headers={"Content-Type": "application/json"})
