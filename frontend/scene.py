@@ -77,10 +77,6 @@ _DEFAULT_SIZES = {"sphere": {"radius": 0.05}, "box": {"size": [0.1, 0.1, 0.1]},
                   "cylinder": {"radius": 0.025, "height": 0.19}}
 
 
-def _obstacle_dicts(obstacles: dict[str, Obstacle]) -> dict[str, Any]:
-    return {key: ob.to_dict() for key, ob in obstacles.items()}
-
-
 def _segments(path: NDArray[np.float64]) -> NDArray[np.float32]:
     """(N, 3) polyline -> (max(N-1, 1), 2, 3) segments (a degenerate one when N < 2)."""
     p = np.asarray(path, dtype=np.float32).reshape(-1, 3)
@@ -169,7 +165,7 @@ class ReactiveScene:
         self._start, self._goal = self._initial_endpoints()
         self._dragging_endpoint: set[str] = set()
         self._duration: float | None = None
-        self._recorded_obstacles: dict[str, Obstacle] | None = None  # when the teleop recording started
+        self._recorded_obstacles: int | None = None  # the tracker's version when the teleop recording started
         self._syncing_timing = False
         self._timing_applied_at = -math.inf  # monotonic s of the GUI's last duration change
         self._speed = 1.0
@@ -423,7 +419,7 @@ class ReactiveScene:
             self.gui_speed = gui.add_slider("Speed", min=0.25, max=2.0, step=0.05, initial_value=1.0)
             active = self.services.models.active()
             t0 = float(active.artifact.primitive.duration) if active is not None else 1.6
-            self.gui_duration = gui.add_number("Duration (s)", initial_value=round(t0, 3), min=0.3, max=20.0,
+            self.gui_duration = gui.add_number("Duration (s)", initial_value=round(t0, 3), min=0.01, max=40.0,
                                                step=0.05)
             self.gui_status = gui.add_markdown("status: -")
         with gui.add_folder("Model & coupling"):
@@ -659,11 +655,11 @@ class ReactiveScene:
                 self._notify("teleop needs the simulation loop")
                 return
             self._call(self.bridge.pause)
-            self.bridge.hold_runs("the scene's teleop mode drives the arm: switch it off to run a movement")
             session = TeleopSession(self.bridge.robot(), snap.q)
+            self._teleop = session
+            self.bridge.hold_runs("the scene's teleop mode drives the arm: switch it off to run a movement")
             self.target_gizmo.position = tuple(session.ee_position)
             self.target_gizmo.visible = True
-            self._teleop = session
         elif not enabled and self._teleop is not None:
             session, self._teleop = self._teleop, None
             session.close()
@@ -686,8 +682,9 @@ class ReactiveScene:
             session.stop_recording()
             self.gui_record.label = "Start recording"
         else:
-            # the obstacles the motion is made among: a demonstration is stored with these
-            self._recorded_obstacles = self.bridge.obstacles()[1]
+            # the obstacles the motion is made among (the tracker's version: any change, even one put
+            # back, counts): a demonstration is stored with these only
+            self._recorded_obstacles = self.bridge.obstacles()[0]
             session.start_recording()
             self.gui_record.label = "Stop recording"
 
@@ -699,9 +696,9 @@ class ReactiveScene:
             return None
         session.stop_recording()
         self.gui_record.label = "Start recording"
-        _, obstacles = self.bridge.obstacles()
+        version, obstacles = self.bridge.obstacles()
         before = self._recorded_obstacles
-        if session.n_samples and before is not None and _obstacle_dicts(before) != _obstacle_dicts(obstacles):
+        if session.n_samples and before is not None and before != version:
             # stored with today's obstacles, the motion would be a demonstration among ones it never met
             self._notify("not saved: the obstacles changed since the recording started; record again among "
                          "the obstacles as they are")
@@ -783,7 +780,7 @@ class ReactiveScene:
             if time.monotonic() - self._timing_applied_at < 1.5:  # the GUI's own change, on its way to the loop
                 return
             self._duration = duration
-        shown = min(max(round(duration * float(self.gui_speed.value), 3), 0.3), 20.0)
+        shown = round(duration * float(self.gui_speed.value), 3)
         self._syncing_timing = True
         try:
             self.gui_duration.value = shown

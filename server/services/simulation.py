@@ -28,7 +28,7 @@ from reactive_dmp.robot import RobotModel
 from ..plan_worker import service_primitive
 from .errors import Conflict, NotFound
 from .models import ActiveModel, ModelRegistry
-from .plan import MAX_OBSTACLES, limited_obstacle, obstacle_limits
+from .plan import MAX_DURATION_S, MAX_OBSTACLES, MIN_DURATION_S, limited_obstacle, obstacle_limits
 
 #: Obstacle ids appear in URL paths (PUT/DELETE /sim/obstacles/{id}): letters, digits, '.', '_', '-'.
 #: A leading letter or digit: "." and ".." would be resolved away as path segments by clients.
@@ -200,8 +200,9 @@ class SimulationService:
     def set_duration(self, duration: float) -> dict[str, Any]:
         """The movement's duration T (s), from now on (kept across model swaps)."""
         d = float(duration)
-        if not (math.isfinite(d) and 0.05 <= d <= 60.0):
-            raise ValueError(f"duration must lie in [0.05, 60] s, got {duration}")
+        # the planner's range: the scene draws the movement the loop runs, and a plan takes no other
+        if not (math.isfinite(d) and MIN_DURATION_S <= d <= MAX_DURATION_S):
+            raise ValueError(f"duration must lie in [{MIN_DURATION_S:g}, {MAX_DURATION_S:g}] s, got {duration}")
         self._require().set_duration(d)
         self._duration = d
         return self.summary()

@@ -313,3 +313,41 @@ def test_a_goal_on_the_start_clears_the_drawn_path(services: Any, scene: Any) ->
         assert np.ptp(np.asarray(scene.baseline.points)) == 0.0
     finally:
         services.simulation.set_goal(saved)
+
+
+def test_teleop_that_fails_to_start_holds_no_runs(services: Any, scene: Any, monkeypatch: pytest.MonkeyPatch) -> None:
+    import frontend.scene as scene_module
+
+    def broken(*_a: Any, **_k: Any) -> Any:
+        raise RuntimeError("no IK today")
+
+    monkeypatch.setattr(scene_module, "TeleopSession", broken)
+    with pytest.raises(RuntimeError, match="no IK today"):
+        scene.set_teleop(True)
+    assert scene._teleop is None
+    services.simulation.run()  # not refused: no teleop drives the arm
+    services.simulation.reset()
+
+
+def test_a_recording_during_which_an_obstacle_moved_and_came_back_is_not_saved(services: Any, scene: Any) -> None:
+    key, _ = services.simulation.add_obstacle({"kind": "sphere", "position": [-0.4, 2.1, 1.05], "radius": 0.04})
+    try:
+        scene.gui_teleop.value = True
+        session = scene._teleop
+        start = session.ee_position
+        scene._toggle_recording()
+        for k in range(1, 21):
+            session.set_target(start + np.array([0.3 * k / 20, 0.0, 0.0]))
+            time.sleep(0.05)
+        services.simulation.update_obstacle(key, {"position": [-0.2, 2.3, 1.2]})
+        services.simulation.update_obstacle(key, {"position": [-0.4, 2.1, 1.05]})  # back where it was
+        assert scene.save_teleop_demo() is None
+        assert "obstacles changed since the recording started" in scene.gui_message.content
+    finally:
+        scene.gui_teleop.value = False
+        services.simulation.remove_obstacle(key)
+
+
+def test_a_duration_the_planner_cannot_take_is_refused_by_the_simulation(services: Any) -> None:
+    with pytest.raises(ValueError, match=r"duration must lie in \[0.05, 20\] s"):
+        services.simulation.set_duration(30.0)
