@@ -36,7 +36,6 @@ CREATE TABLE IF NOT EXISTS demonstrations (
     created_at REAL NOT NULL
 );
 CREATE INDEX IF NOT EXISTS demonstrations_filter ON demonstrations (shape, setting, source);
-CREATE INDEX IF NOT EXISTS demonstrations_sha256 ON demonstrations (sha256);
 CREATE TABLE IF NOT EXISTS models (
     id INTEGER PRIMARY KEY AUTOINCREMENT,
     name TEXT NOT NULL,
@@ -126,17 +125,6 @@ class JobRecord:
     created_at: float
     started_at: float | None
     finished_at: float | None
-
-
-class DuplicateDemonstration(ValueError):
-    """A demonstration stored already (``existing_id``) or given twice in one batch (``twin``)."""
-
-    def __init__(self, name: str, existing_id: int | None, twin: str | None) -> None:
-        self.name, self.existing_id, self.twin = name, existing_id, twin
-        where = (f"stored already as demonstration #{existing_id}" if existing_id is not None
-                 else f"the batch holds it twice (also as {twin!r})")
-        super().__init__(f"{name}: {where}, with the same data and labels; a copy would weigh twice in training "
-                         "(delete the stored one to store it again)")
 
 
 _DEMO_COLS = "id, name, setting, shape, source, n_samples, duration_s, obstacles, meta, sha256, created_at"
@@ -243,21 +231,10 @@ class Storage:
     # --- demonstrations ---------------------------------------------------------------------------
 
     def insert_demos(self, demos: Sequence[NewDemo]) -> list[int]:
-        """Insert all demos in one transaction (all or nothing); returns their ids in order. A demo
-        whose blob is one stored already, or twice in the batch, raises :class:`DuplicateDemonstration`
-        (its blob is the demo's own: a demonstration counted twice would weigh twice in training)."""
+        """Insert all demos in one transaction (all or nothing); returns their ids in order."""
         now = time.time()
         ids: list[int] = []
         with self.transaction() as c:
-            first: dict[str, str] = {}
-            for d in demos:
-                if d.sha256 in first:
-                    raise DuplicateDemonstration(d.name, None, first[d.sha256])
-                first[d.sha256] = d.name
-            for d in demos:
-                row = c.execute("SELECT id FROM demonstrations WHERE sha256 = ? LIMIT 1", (d.sha256,)).fetchone()
-                if row is not None:
-                    raise DuplicateDemonstration(d.name, int(row[0]), None)
             for d in demos:
                 cur = c.execute(
                     "INSERT INTO demonstrations (name, setting, shape, source, n_samples, duration_s, obstacles,"
@@ -305,6 +282,13 @@ class Storage:
         where, args = self._demo_where(shape, setting, None, n_obstacles)
         rows = self._query(f"SELECT {_DEMO_COLS}, data FROM demonstrations{where} ORDER BY id", args)
         return [(_demo(r), bytes(r["data"])) for r in rows]
+
+    def demo_blobs_like(self, shape: str, n_samples: int, duration_s: float) -> list[tuple[int, bytes]]:
+        """``(id, blob)`` of the stored demos with this shape, sample count and duration: the only ones
+        that can hold the same motion as a new one (``DemonstrationService``'s duplicate check)."""
+        rows = self._query("SELECT id, data FROM demonstrations WHERE shape = ? AND n_samples = ? AND duration_s = ?"
+                           " ORDER BY id", [shape, int(n_samples), float(duration_s)])
+        return [(int(r["id"]), bytes(r["data"])) for r in rows]
 
     def delete_demo(self, demo_id: int) -> bool:
         with self.transaction() as c:

@@ -495,14 +495,14 @@ def read_npz(src: Source, *, name: str | None = None, validate: bool = True,
     return demo
 
 
-#: the time stamp of every NPZ member: numpy's savez stamps the clock, so equal demos gave unequal bytes
+#: the time stamp of every NPZ member (numpy's savez writes the same today; fixed here, so the bytes of a
+#: demo never depend on numpy's writer)
 _NPZ_MEMBER_TIME = (1980, 1, 1, 0, 0, 0)
 
 
 def write_npz(demo: Demonstration, path: str | Path | io.BytesIO) -> None:
     """Write a demo as a compressed NPZ (no object arrays: loadable with ``allow_pickle=False``). The
-    bytes depend on the demo alone (fixed member time stamps), so a dataset written twice is the same
-    and the service knows a demonstration uploaded again by its sha256."""
+    bytes depend on the demo alone (fixed member time stamps), so a dataset written twice is the same."""
     if not isinstance(path, io.BytesIO):
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)

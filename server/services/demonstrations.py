@@ -24,7 +24,7 @@ from reactive_dmp.demos.training_set import SHAPES, TrainingDemos, obstacle_shap
 from reactive_dmp.demos.types import Demonstration, DemonstrationError
 from reactive_dmp.obstacles import Obstacle, obstacle_from_dict
 
-from ..storage import DemoRecord, DuplicateDemonstration, NewDemo, Storage
+from ..storage import DemoRecord, NewDemo, Storage
 from .errors import Conflict, NotFound, PayloadTooLarge
 from .plan import MAX_OBSTACLES, within_point_limit
 
@@ -109,6 +109,16 @@ def parse_obstacles(raw: str | list[Any] | None, label: str = "obstacles") -> li
         except ValueError as exc:
             raise DemonstrationError(str(exc), field=f"{label}[{i}]") from exc
     return out
+
+
+def _motion_key(demo: Demonstration) -> str:
+    """What makes two demonstrations one: the time stamps, positions and obstacles (not the name, the
+    labels or the metadata, which a renamed copy changes)."""
+    h = hashlib.sha256()
+    for arr in (demo.t, demo.positions):
+        h.update(np.ascontiguousarray(arr, dtype=np.float64).tobytes())
+    h.update(json.dumps([o.to_dict() for o in demo.obstacles], sort_keys=True).encode())
+    return h.hexdigest()
 
 
 def _check_setting(demo: Demonstration, label: str) -> None:
@@ -225,11 +235,25 @@ class DemonstrationService:
                                 n_samples=d.n_samples, duration_s=d.duration,
                                 obstacles=[o.to_dict() for o in d.obstacles], meta=d.meta, data=data,
                                 sha256=hashlib.sha256(data).hexdigest()))
-        try:
-            ids = self.storage.insert_demos(rows)
-        except DuplicateDemonstration as exc:
-            raise Conflict(str(exc)) from None
+        self._check_new(demos)
+        ids = self.storage.insert_demos(rows)
         return [self.get_record(i) for i in ids]
+
+    def _check_new(self, demos: Sequence[Demonstration]) -> None:
+        """Conflict (409) for a demonstration stored already, or twice in the batch: the same motion among
+        the same obstacles, whatever its file name, labels or metadata. It would weigh twice in training."""
+        first: dict[str, str] = {}
+        for d in demos:
+            key = _motion_key(d)
+            if key in first:
+                raise Conflict(f"{d.name}: the batch holds the same demonstration twice (also as {first[key]!r}): "
+                               "the same motion among the same obstacles would weigh twice in training")
+            first[key] = d.name
+            for demo_id, blob in self.storage.demo_blobs_like(d.shape, d.n_samples, d.duration):
+                if _motion_key(read_npz(blob, name=f"#{demo_id}", validate=False)) == key:
+                    raise Conflict(f"{d.name}: stored already as demonstration #{demo_id} (the same motion among "
+                                   "the same obstacles); a copy would weigh twice in training: delete the stored "
+                                   "one to store it again")
 
     def upload(self, files: Sequence[UploadedFile], **kw: Any) -> list[DemoRecord]:
         """Validate every file, then store them all in one transaction."""

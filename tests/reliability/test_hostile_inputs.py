@@ -282,7 +282,8 @@ def test_valid_inputs_still_work(hostile_server, tiny_demos) -> None:  # noqa: A
     srv, _ = hostile_server
     baseline, _ = tiny_demos
     fresh = copy.deepcopy(baseline[1])
-    fresh.name = "valid-inputs-copy"  # another demonstration than the ones stored before
+    fresh.name = "valid-inputs-copy"
+    fresh.t = fresh.t + 7.0  # another recording than the ones stored before (its own time stamps)
     with srv.client(headers=srv.auth) as c:
         r = c.post(f"{API}/demonstrations", files=[("files", ("ok.csv", csv_bytes(baseline[2]), "text/csv")),
                                                   ("files", ("ok.npz", npz_bytes(fresh), "application/zip"))])

@@ -263,29 +263,39 @@ def test_malformed_upload_stores_nothing(srv: RunningServer, synthetic) -> None:
 
 
 def test_a_demonstration_uploaded_again_is_refused(srv: RunningServer, synthetic) -> None:  # noqa: ANN001
-    """The same file (data and labels) again, or twice in a batch: 409 naming the stored one, nothing
-    stored; it would weigh twice in training. The stored blob depends on the demo alone (NPZ members
-    carry no clock time), so its sha256 finds it."""
+    """The same demonstration (motion and obstacles, whatever its name, labels or file format) again, or
+    twice in a batch: 409 naming the stored one, nothing stored; it would weigh twice in training."""
     import copy
 
     baseline, _ = synthetic
     demo = copy.deepcopy(baseline[0])
     demo.name = "uploaded-twice"
+    demo.t = demo.t + 3.0  # not the recording other tests stored: its own time stamps
     data = npz_bytes(demo)
     with srv.client(headers=srv.auth) as c:
         first = c.post(f"{API}/demonstrations", files=[("files", ("twice.npz", data, "application/zip"))])
         assert first.status_code == 201, first.text
         stored_id = first.json()["created"][0]["id"]
         total = c.get(f"{API}/demonstrations").json()["total"]
-        time.sleep(1.1)  # a later second: numpy's own NPZ writer would have stamped other bytes
         again = c.post(f"{API}/demonstrations", files=[("files", ("twice.npz", data, "application/zip"))])
         assert again.status_code == 409 and f"stored already as demonstration #{stored_id}" in again.json()["detail"]
+        # a renamed copy, with other labels and metadata, is the same demonstration
+        renamed = copy.deepcopy(demo)
+        renamed.name, renamed.source, renamed.meta = "renamed-copy", "teleop", {"note": "again"}
+        r = c.post(f"{API}/demonstrations", files=[("files", ("copy.npz", npz_bytes(renamed), "application/zip"))])
+        assert r.status_code == 409 and f"#{stored_id}" in r.json()["detail"], r.text
+        exact = "\n".join(["t,x,y,z"] + [",".join(repr(float(v)) for v in (t, *p))
+                                         for t, p in zip(demo.t, demo.positions, strict=True)]).encode()
+        r = c.post(f"{API}/demonstrations", files=[("files", ("twice.csv", exact, "text/csv"))])
+        assert r.status_code == 409 and f"#{stored_id}" in r.json()["detail"], r.text  # as CSV, another name
         other = copy.deepcopy(demo)
-        other.name = "uploaded-once"
+        other.t = other.t + 0.5  # another recording: its time stamps differ
         batch = [("files", (f"{k}.npz", npz_bytes(other), "application/zip")) for k in range(2)]
         r = c.post(f"{API}/demonstrations", files=batch)
-        assert r.status_code == 409 and "the batch holds it twice" in r.json()["detail"], r.text
+        assert r.status_code == 409 and "the batch holds the same demonstration twice" in r.json()["detail"], r.text
         assert c.get(f"{API}/demonstrations").json()["total"] == total
+        r = c.post(f"{API}/demonstrations", files=batch[:1])
+        assert r.status_code == 201, r.text
 
 
 def test_limits_and_validation_messages(server_factory, authors_artifact_path) -> None:  # noqa: ANN001
