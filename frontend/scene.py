@@ -166,7 +166,7 @@ class ReactiveScene:
         self._dragging_endpoint: set[str] = set()
         self._duration: float | None = None
         self._recorded_obstacles: int | None = None  # the tracker's version when the teleop recording started
-        self._syncing_timing = False
+        self._syncing_thread: int | None = None  # the thread writing a synced duration into the field
         self._timing_applied_at = -math.inf  # monotonic s of the GUI's last duration change
         self._speed = 1.0
         self._loop_ref: Any = None
@@ -457,7 +457,7 @@ class ReactiveScene:
             self.gui_teleop_info = gui.add_markdown("")
         with gui.add_folder("Retrain", expand_by_default=False):
             self.gui_algorithm = gui.add_dropdown("Algorithm", options=("nn", "nn-adam", "rai2014"), initial_value="nn")
-            self.gui_epochs = gui.add_number("Max epochs", initial_value=50, min=1, max=100000, step=1)
+            self.gui_epochs = gui.add_number("Max epochs", initial_value=50, min=1, max=10000, step=1)  # a job's
             self.gui_activate = gui.add_dropdown("Activate", options=("never", "if_better", "always"),
                                                  initial_value="if_better")
             # raw captures (uploaded files): trim, resample, low-pass first, as the job's "preprocess"
@@ -519,7 +519,7 @@ class ReactiveScene:
         self._call(self.bridge.run)
 
     def _apply_timing(self) -> None:
-        if self._syncing_timing:  # the field shows a duration set elsewhere: nothing to apply
+        if self._syncing_thread == threading.get_ident():  # the field shows a duration set elsewhere
             return
         speed = float(self.gui_speed.value)
         wanted = float(self.gui_duration.value) / speed
@@ -774,18 +774,17 @@ class ReactiveScene:
     def _sync_duration(self, duration: float) -> None:
         """Show a duration set elsewhere (REST) in the GUI, whose field reads T x speed, and plan with it:
         the scene had kept its own, drawn the path for it and re-applied it over REST's."""
-        with self._lock:
+        with self._lock:  # the field too, so a user's edit in between cannot be shown over or lost
             if self._duration is not None and abs(duration - self._duration) <= 1e-6:
                 return
             if time.monotonic() - self._timing_applied_at < 1.5:  # the GUI's own change, on its way to the loop
                 return
             self._duration = duration
-        shown = round(duration * float(self.gui_speed.value), 3)
-        self._syncing_timing = True
-        try:
-            self.gui_duration.value = shown
-        finally:
-            self._syncing_timing = False
+            self._syncing_thread = threading.get_ident()  # its own callback, run at once: not an edit
+            try:
+                self.gui_duration.value = round(duration * float(self.gui_speed.value), 3)
+            finally:
+                self._syncing_thread = None
         self._plan_wake.set()
 
     def _sync_switches(self) -> None:
