@@ -427,6 +427,11 @@ _OBSTACLE_FIELDS: dict[str, set[str]] = {
 }
 
 
+def is_number(value: Any) -> bool:
+    """A real number, not a string or a bool (which ``float()`` takes too)."""
+    return isinstance(value, int | float | np.integer | np.floating) and not isinstance(value, bool | np.bool_)
+
+
 def check_numbers(value: Any, what: str) -> None:
     """ValueError unless ``value`` is a number or (nested) sequence of numbers: float() and numpy
     would read "0.05" and true as numbers, so a quoted radius came through as one."""
@@ -443,7 +448,7 @@ def check_numbers(value: Any, what: str) -> None:
                 raise ValueError(f"{what} must hold numbers only, got an array of {item.dtype}")
         elif isinstance(item, list | tuple):
             stack.extend(item)
-        elif isinstance(item, bool | np.bool_) or not isinstance(item, int | float | np.integer | np.floating):
+        elif not is_number(item):
             raise ValueError(f"{what} must hold numbers only, found {item!r}")
 
 

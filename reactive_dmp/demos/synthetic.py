@@ -49,7 +49,7 @@ from scipy.optimize import brentq
 
 from ..frames import LocalFrame, matrix_to_quat_wxyz
 from ..metrics import virtual_sphere
-from ..obstacles import Box, Cylinder, Obstacle, Sphere
+from ..obstacles import Box, Cylinder, Obstacle, Sphere, is_number
 from ..paper_setup import AUTHORS_GOAL, AUTHORS_START, AUTHORS_TAU  # the paper's mean start, goal, duration
 from .preprocess import CONTROL_RATE_HZ, TRIM_THRESHOLD_M, preprocess_arrays
 from .types import Dataset, Demonstration
@@ -172,9 +172,6 @@ class DemonstratorConfig:
         silently making demos that break it (a NaN clearance, say, would fall back to the floor)."""
         def bad(field_name: str, why: str) -> ValueError:
             return ValueError(f"DemonstratorConfig.{field_name} = {getattr(self, field_name)!r}: {why}")
-
-        def is_number(value: Any) -> bool:  # not a string or a bool that float() would also take
-            return isinstance(value, int | float | np.integer | np.floating) and not isinstance(value, bool | np.bool_)
 
         def number(field_name: str) -> float:
             value = getattr(self, field_name)

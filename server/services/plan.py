@@ -178,8 +178,8 @@ def parse_scene(data: dict[str, Any], primitive_duration: float, label: str = "s
         raise ValueError(f"{label}.obstacles must be a list of obstacle objects")
     if len(raw) > MAX_OBSTACLES:
         raise ValueError(f"{label}.obstacles: at most {MAX_OBSTACLES} obstacles, got {len(raw)}")
-    obstacles = []
-    seen: dict[str, tuple[int, NDArray[np.float64]]] = {}
+    obstacles, points = [], []
+    seen: dict[tuple[str, tuple[int, ...], bytes], int] = {}
     for k, item in enumerate(raw):
         try:
             obstacle = limited_obstacle(item)
@@ -188,13 +188,14 @@ def parse_scene(data: dict[str, Any], primitive_duration: float, label: str = "s
         # the coupling is summed per obstacle: a copy would double the push of one object (16 copies of
         # a sphere ended a plan 52 cm from its goal)
         pts = obstacle.points()  # what the coupling sees of it: equal points, equal pushes
-        key = f"{obstacle.kind}:{pts.shape}:{hash(pts.tobytes())}"
-        if key in seen and np.array_equal(seen[key][1], pts):
-            raise ValueError(f"{label}.obstacles[{k}] repeats obstacles[{seen[key][0]}]: each obstacle once (the "
+        key = (obstacle.kind, pts.shape, pts.tobytes())
+        if key in seen:
+            raise ValueError(f"{label}.obstacles[{k}] repeats obstacles[{seen[key]}]: each obstacle once (the "
                              "coupling terms of all obstacles add up)")
-        seen[key] = (k, pts)
+        seen[key] = k
         obstacles.append(obstacle)
-    return Scene(start, goal, obstacles, duration)
+        points.append(pts)
+    return Scene(start, goal, obstacles, duration, points)
 
 
 def _metrics(positions: NDArray[np.float64], scene: Scene, gate: Any = None) -> dict[str, Any]:
