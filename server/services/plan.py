@@ -185,8 +185,8 @@ def parse_scene(data: dict[str, Any], primitive_duration: float, label: str = "s
             obstacle = limited_obstacle(item)
         except (TypeError, ValueError) as exc:
             raise ValueError(f"{label}.obstacles[{k}]: {exc}") from exc
-        # the coupling is summed per obstacle: a copy would double the push of one object (16 copies of
-        # a sphere ended a plan 52 cm from its goal)
+        # the coupling is summed per obstacle: a copy would double the push of one object (16 copies of a
+        # sphere 8 cm beside the shipped model's path end its plan 22 cm from the goal, one 1.5 cm)
         pts = obstacle.points()  # what the coupling sees of it: equal points, equal pushes
         key = (obstacle.kind, pts.shape, pts.tobytes())
         if key in seen:
