@@ -14,7 +14,7 @@ import json
 import sqlite3
 import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -230,11 +230,16 @@ class Storage:
 
     # --- demonstrations ---------------------------------------------------------------------------
 
-    def insert_demos(self, demos: Sequence[NewDemo]) -> list[int]:
-        """Insert all demos in one transaction (all or nothing); returns their ids in order."""
+    def insert_demos(self, demos: Sequence[NewDemo], *, check: Callable[[], None] | None = None) -> list[int]:
+        """Insert all demos in one transaction (all or nothing); returns their ids in order. ``check`` runs
+        inside the transaction, before the inserts: what it reads cannot change until they are committed
+        (two uploads of one demonstration cannot both pass a duplicate check), and what it raises rolls
+        back."""
         now = time.time()
         ids: list[int] = []
         with self.transaction() as c:
+            if check is not None:
+                check()
             for d in demos:
                 cur = c.execute(
                     "INSERT INTO demonstrations (name, setting, shape, source, n_samples, duration_s, obstacles,"

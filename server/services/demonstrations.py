@@ -235,8 +235,7 @@ class DemonstrationService:
                                 n_samples=d.n_samples, duration_s=d.duration,
                                 obstacles=[o.to_dict() for o in d.obstacles], meta=d.meta, data=data,
                                 sha256=hashlib.sha256(data).hexdigest()))
-        self._check_new(demos)
-        ids = self.storage.insert_demos(rows)
+        ids = self.storage.insert_demos(rows, check=lambda: self._check_new(demos))
         return [self.get_record(i) for i in ids]
 
     def _check_new(self, demos: Sequence[Demonstration]) -> None:

@@ -298,6 +298,55 @@ def test_a_demonstration_uploaded_again_is_refused(srv: RunningServer, synthetic
         assert r.status_code == 201, r.text
 
 
+def test_two_uploads_of_one_demonstration_at_once_store_it_once(tmp_path: Path, synthetic) -> None:  # noqa: ANN001
+    """The duplicate check and the insert are one transaction: two requests storing the same
+    demonstration at the same moment cannot both pass the check (one gets the 409)."""
+    import copy
+    import threading
+
+    from server.services.demonstrations import DemonstrationService
+    from server.services.errors import Conflict
+    from server.storage import Storage
+
+    storage = Storage(tmp_path / "db.sqlite")
+    service = DemonstrationService(storage, max_file_bytes=1 << 20, max_files=4)
+    looked, second_looks = storage.demo_blobs_like, threading.Event()
+    arrivals: list[str] = []
+
+    def slow_lookup(*args, **kw):  # noqa: ANN002, ANN003, ANN202
+        # the first request to look waits (up to 1 s) for the second to look too: without the
+        # transaction both then find nothing stored and both insert
+        arrivals.append(threading.current_thread().name)
+        if len(arrivals) == 1:
+            second_looks.wait(1.0)
+        else:
+            second_looks.set()
+        return looked(*args, **kw)
+
+    storage.demo_blobs_like = slow_lookup
+    outcomes: dict[str, str] = {}
+
+    def upload(name: str) -> None:
+        demo = copy.deepcopy(synthetic[0][1])
+        try:
+            service.store([demo])
+            outcomes[name] = "stored"
+        except Conflict as exc:
+            outcomes[name] = f"409 {exc}"
+
+    try:
+        threads = [threading.Thread(target=upload, args=(f"req{k}",), name=f"req{k}") for k in range(2)]
+        for th in threads:
+            th.start()
+        for th in threads:
+            th.join(10)
+        assert sorted(v.split(" ")[0] for v in outcomes.values()) == ["409", "stored"], outcomes
+        assert "stored already as demonstration #1" in next(v for v in outcomes.values() if v.startswith("409"))
+        assert storage.count_demos() == 1
+    finally:
+        storage.close()
+
+
 def test_limits_and_validation_messages(server_factory, authors_artifact_path) -> None:  # noqa: ANN001
     small = server_factory(default_model=authors_artifact_path, max_upload_bytes=2000, max_upload_files=2,
                            sim_enabled=False)
