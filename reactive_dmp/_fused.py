@@ -2,7 +2,7 @@
 
 One kernel computes, per state, what :mod:`reactive_dmp.features`, :class:`reactive_dmp.coupling.MinMaxMLP`,
 :class:`reactive_dmp.postprocess.PostProcessing` and :func:`reactive_dmp.dmp.dmp_step` compute in numpy:
-the 17 features against each obstacle, the network, the post-processing, the sum over obstacles and
+the 17 features against each obstacle, the network, the post-processing, the obstacles' combination and
 one reference DMP step. Those numpy modules stay the definition (and the path for any other
 coupling model); ``tests/core/test_fused.py`` holds this kernel to them.
 
@@ -46,7 +46,8 @@ _DOT_FASTMATH = {"reassoc", "contract", "nsz", "arcp"}
 P_AZ, P_BZ, P_AG, P_AV, P_BV, P_AS, P_ORDER, P_DUR_SCALE = 0, 1, 2, 3, 4, 5, 6, 7
 P_ZERO_X, P_FADE, P_DROP, P_FINITE, P_FADE_GAIN, P_COUPLED = 8, 9, 10, 11, 12, 13
 P_GATE, P_GATE_MARGIN, P_BOX = 14, 15, 16  # far_gate: flag, margin, box lo (4) then hi (4) at P_BOX..P_BOX+7
-N_DMP_P = 24
+P_STRONGEST = 24  # 1: combine_obstacles "strongest", 0: "sum"
+N_DMP_P = 25
 N_STATE = 22
 S_Y, S_Z, S_YD, S_YDD, S_G, S_GOAL, S_X, S_V, S_TAU, S_AMP = 0, 3, 6, 9, 12, 15, 18, 19, 20, 21
 MAX_WIDTH = 512  # wider networks take the numpy path (the padded layout grows as width^2)
@@ -70,7 +71,8 @@ def _dense(net_W, net_B, layer, n_in, n_out, scratch, act):
 
 @_jit()
 def _coupling(st, pts, meta, offsets, net_W, net_B, net_sizes, out_scale, out_shift, tanh_out, p, scratch, feat, ct):
-    """Post-processed C_t summed over obstacles into ct (3,); returns True if a raw output was not finite.
+    """Post-processed C_t combined over obstacles into ct (3,) (``PostProcessing.combine``); returns True if
+    a raw output was not finite.
 
     ``p[P_DUR_SCALE]`` is T / 0.5 (the features' velocity scale) for the movement at hand.
     """
@@ -86,6 +88,10 @@ def _coupling(st, pts, meta, offsets, net_W, net_B, net_sizes, out_scale, out_sh
     scale = p[P_DUR_SCALE]
     speed = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
     n_layers = net_sizes.shape[0] - 1
+    strongest = p[P_STRONGEST] != 0.0
+    # per axis the largest positive and the most negative term; "c != c" lets a NaN through, as numpy's
+    # max and min do
+    hi0, hi1, hi2, lo0, lo1, lo2 = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
     for m in range(meta.shape[0]):
         x_min, x_max = meta[m, 3], meta[m, 4]
         if p[P_DROP] != 0.0 and goal_x < x_min:
@@ -153,9 +159,25 @@ def _coupling(st, pts, meta, offsets, net_W, net_B, net_sizes, out_scale, out_sh
             c0 = c0 if math.isfinite(c0) else 0.0
             c1 = c1 if math.isfinite(c1) else 0.0
             c2 = c2 if math.isfinite(c2) else 0.0
-        ct[0] += c0
-        ct[1] += c1
-        ct[2] += c2
+        if strongest:
+            if c0 > hi0 or c0 != c0:
+                hi0 = c0
+            if c1 > hi1 or c1 != c1:
+                hi1 = c1
+            if c2 > hi2 or c2 != c2:
+                hi2 = c2
+            if c0 < lo0 or c0 != c0:
+                lo0 = c0
+            if c1 < lo1 or c1 != c1:
+                lo1 = c1
+            if c2 < lo2 or c2 != c2:
+                lo2 = c2
+        else:
+            ct[0] += c0
+            ct[1] += c1
+            ct[2] += c2
+    if strongest:
+        ct[0], ct[1], ct[2] = hi0 + lo0, hi1 + lo1, hi2 + lo2
     return raw_bad
 
 
@@ -386,6 +408,7 @@ def params(cfg, post, coupled: bool, duration_scale: float = 1.0,  # noqa: ANN00
                                                       float(post.drop_beyond_goal), float(post.finite_only))
     p[P_FADE_GAIN] = post.fade_gain
     p[P_COUPLED] = float(coupled)
+    p[P_STRONGEST] = float(post.combine_obstacles == "strongest")
     if post.far_gate and box is not None:
         p[P_GATE], p[P_GATE_MARGIN] = 1.0, post.far_gate_margin
         p[P_BOX:P_BOX + 8] = np.asarray(box, dtype=float).reshape(8)

@@ -93,17 +93,17 @@ def _obstacle_batches(obstacle_points: Sequence[ArrayLike | Obstacle], s: int) -
 
 def coupled_term(model: CouplingModel, post: PostProcessing, p: NDArray, v: NDArray,
                  obstacles_local: Sequence[NDArray], goal_local: NDArray, duration: ArrayLike) -> NDArray:
-    """C_t (B, 3), local frame: each obstacle's post-processed term, summed over obstacles."""
-    total = np.zeros_like(p)
-    if isinstance(model, NoCoupling):
-        return total
+    """C_t (B, 3), local frame: each obstacle's post-processed term, combined by ``post.combine``."""
+    if isinstance(model, NoCoupling) or not len(obstacles_local):
+        return np.zeros_like(p)
     prepared = getattr(model, "accepts_prepared_obstacles", False)
     box = getattr(model, "far_gate_box", None)
+    terms = []
     for pts in obstacles_local:
         arg = pts.points if isinstance(pts, ObstacleBatch) and not prepared else pts
         ct = np.array(model.coupling_term(p, v, arg, duration), dtype=float)
-        total += post.apply(ct, p, pts, goal_local, box)
-    return total
+        terms.append(post.apply(ct, p, pts, goal_local, box))
+    return post.combine(terms)
 
 
 Backend = Literal["auto", "numpy", "compiled"]
@@ -180,7 +180,7 @@ def rollout(
         obstacle_points: a list with one entry per obstacle: its points (S, P, 3) or (P, 3), world
             frame, m, or an :class:`~reactive_dmp.obstacles.Obstacle` (its ``points()``). A bare array
             is refused (it would be ambiguous). Each obstacle's coupling term is computed and
-            post-processed separately and the terms summed.
+            post-processed separately, then combined by ``post.combine_obstacles``.
         model: coupling model; default none.
         post: post-processing steps; default all on.
         dt: integration step, s, in :data:`reactive_dmp.dmp.DT_RANGE`; default the primitive's.
@@ -533,8 +533,7 @@ class DMPController:
             return ct
         if self._net is not None:
             net = self._net
-            bad = _fused.coupling_one(self._st, self._pts, self._meta, self._offsets, net.W, net.B,
-                        net.sizes,
+            bad = _fused.coupling_one(self._st, self._pts, self._meta, self._offsets, net.W, net.B, net.sizes,
                                       net.out_scale, net.out_shift, net.tanh_out, self._p, ct)
             if bad and check_finite:
                 raise NonFiniteCoupling(f"coupling model {self.model.name!r} returned a non-finite term")
@@ -543,14 +542,15 @@ class DMPController:
         p = st[None, _fused.S_Y:_fused.S_Y + 3].copy()
         v = st[None, _fused.S_YD:_fused.S_YD + 3].copy()
         goal = st[None, _fused.S_GOAL:_fused.S_GOAL + 3].copy()
+        terms = []
         for batch in self._local_batches:
             if self.post.drop_beyond_goal and goal[0, 0] < batch.x_min[0]:
                 continue  # post-processing would zero it: skip the model
             raw = np.array(self.model.coupling_term(p, v, batch.points, self.duration), dtype=float).reshape(1, 3)
             if check_finite and not np.all(np.isfinite(raw)):
                 raise NonFiniteCoupling(f"coupling model {self.model.name!r} returned {raw[0].tolist()}")
-            ct += self.post.apply(raw, p, batch, goal, self._box)[0]
-        return ct
+            terms.append(self.post.apply(raw, p, batch, goal, self._box))
+        return self.post.combine(terms)[0] if terms else ct
 
     def step(self, coupling: ArrayLike | None = None) -> StepOutput:
         """Advance one step. ``coupling`` (3,), local frame, overrides the model's term if given."""

@@ -20,16 +20,33 @@ Two guards that are not the paper's, each switchable:
   their training range (``far_gate_box``: the network, from the range its training recorded, else
   its input scaling) are gated; obstacles nearer than in training are never gated.
 - ``finite_only`` replaces non-finite outputs by zero (the control loop also stops on them).
+
+Several obstacles (``combine_obstacles``, not the paper's, which has one obstacle per scene): each
+obstacle's term is computed and post-processed on its own, then ``"sum"`` (the default) adds them, as
+a potential field would, and ``"strongest"`` keeps per local axis the strongest push each way (the
+largest positive term plus the most negative one): pushes the same way do not pile up, pushes
+opposite ways still balance. Neither is better on both counts (``python -m
+reactive_dmp.experiments.several_obstacles --model models/default.json``: 7 families x 100 scenes).
+Summed, touching obstacles add up their detours: the shipped model's plans end up to 46 cm from the
+goal, against 14 cm with the strongest push; but they hit 1 obstacle in the 700 scenes against 6,
+as the extra push of a sum also covers a net's own shortfalls (6 models of the seed study, seeds 0-1:
+73 hits in 4,200 scenes against 156). So the safer rule is the default. With the plan check
+(``--plan-check``, ``POST /plan``'s ``plan_check``) the seven models hit 11 against 13 times, and the
+worst goal distance stays 68 cm against 22 cm.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
 from .features import ObstacleBatch
+
+#: how the terms of several obstacles make one (``PostProcessing.combine_obstacles``)
+COMBINE_RULES = ("sum", "strongest")
 
 
 @dataclass(frozen=True)
@@ -43,6 +60,7 @@ class PostProcessing:
     fade_gain: float = 10.0
     far_gate: bool = True
     far_gate_margin: float = 0.1
+    combine_obstacles: str = "sum"
 
     def __post_init__(self) -> None:
         # Checked here, as it is built from artifacts and request bodies: a string or NaN gain would
@@ -56,6 +74,8 @@ class PostProcessing:
         margin = self.far_gate_margin
         if isinstance(margin, bool) or not isinstance(margin, int | float) or not (np.isfinite(margin) and margin > 0):
             raise ValueError(f"far_gate_margin must be a positive number of metres, got {self.far_gate_margin!r}")
+        if self.combine_obstacles not in COMBINE_RULES:
+            raise ValueError(f"combine_obstacles must be one of {list(COMBINE_RULES)}, got {self.combine_obstacles!r}")
 
     @classmethod
     def off(cls) -> PostProcessing:
@@ -63,6 +83,16 @@ class PostProcessing:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    def combine(self, terms: Sequence[NDArray[np.float64]]) -> NDArray[np.float64]:
+        """One term (B, 3) from each obstacle's post-processed term (K of them, each (B, 3)), by the rule
+        ``combine_obstacles`` (module docstring). A non-finite term makes the result non-finite."""
+        if len(terms) == 1:
+            return terms[0]
+        stacked = np.stack(terms)
+        if self.combine_obstacles == "sum":
+            return stacked.sum(axis=0)
+        return np.clip(stacked, 0.0, None).max(axis=0) + np.clip(stacked, None, 0.0).min(axis=0)
 
     def fade(self, p_x: NDArray[np.float64], o_max: NDArray[np.float64] | float) -> NDArray[np.float64]:
         """The factor step 2 multiplies the coupling term by at local x positions ``p_x`` (1 before the

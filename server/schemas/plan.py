@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import BaseModel, Field, model_validator
 
@@ -33,6 +33,10 @@ class PostProcessingSpec(BaseModel):
     far_gate: bool | None = Field(default=None, description="no coupling for an obstacle farther away than "
                                   "the network's training range (not the paper's)")
     far_gate_margin: Number | None = Field(default=None, gt=0, le=10, description="m over which far_gate fades")
+    combine_obstacles: Literal["sum", "strongest"] | None = Field(
+        default=None, description="how several obstacles' terms make one (not the paper's: it has one "
+        "obstacle): their sum (the default), or per axis the strongest push each way (touching obstacles do "
+        "not add up their detours: plans end nearer the goal, but hit more often)")
 
 
 class PlanCheckSpec(BaseModel):

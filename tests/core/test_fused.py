@@ -53,7 +53,8 @@ def test_sixty_three_sphere_settings_match_the_numpy_unroll(authors_primitive, a
 
 @pytest.mark.parametrize("post", [PostProcessing(), PostProcessing.off(),
                                   PostProcessing(zero_x=False, fade_gain=3.0),
-                                  PostProcessing(fade_past_obstacle=False, drop_beyond_goal=False)])
+                                  PostProcessing(fade_past_obstacle=False, drop_beyond_goal=False),
+                                  PostProcessing(combine_obstacles="strongest")])
 def test_mixed_obstacles_durations_and_switches_match(authors_primitive, authors_network, post):
     """Two obstacles of different point counts (1 and 2 points: fewer than the 3 nearest; a box), scenes of
     different durations (so some freeze before others), goals beyond some obstacles."""

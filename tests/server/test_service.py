@@ -607,6 +607,27 @@ def test_plan_far_gate_keeps_a_far_sphere_from_bending_the_plan(srv: RunningServ
         assert r.status_code == 422 and "far_gate_margin" in r.text
 
 
+def test_plan_sums_the_obstacles_terms_unless_asked_for_the_strongest_push(srv: RunningServer) -> None:
+    """Three touching spheres along the path, 6 cm above it: by default their terms add up; with
+    ``combine_obstacles: "strongest"`` the plan still clears them and ends nearer the goal (the authors'
+    network: 5.7 cm against 26.7 cm)."""
+    start, goal = np.array([-0.725, 2.0015, 0.9435]), np.array([-0.0622, 2.0383, 0.9402])
+    mid = (start + goal) / 2
+    chain = [{"kind": "sphere", "position": (mid + [dx, 0.0, 0.06]).tolist(), "radius": 0.05}
+             for dx in (-0.09, 0.0, 0.09)]
+    with srv.client() as c:
+        body = {"start": start.tolist(), "goal": goal.tolist(), "obstacles": chain}
+        summed = c.post(f"{API}/plan", json=body).json()
+        strongest = c.post(f"{API}/plan", json={**body, "post_processing": {"combine_obstacles": "strongest"}}).json()
+        assert summed["post_processing"]["combine_obstacles"] == "sum"
+        assert strongest["post_processing"]["combine_obstacles"] == "strongest"
+        a, b = strongest["scenes"][0]["coupled"]["metrics"], summed["scenes"][0]["coupled"]["metrics"]
+        assert a["hit"] is False and b["hit"] is False
+        assert a["goal_distance"] + 0.02 < b["goal_distance"], (a["goal_distance"], b["goal_distance"])
+        r = c.post(f"{API}/plan", json={**body, "post_processing": {"combine_obstacles": "max"}})
+        assert r.status_code == 422 and "combine_obstacles" in r.text, r.text
+
+
 def test_cancel_a_job(srv: RunningServer) -> None:
     with srv.client(headers=srv.auth) as c:
         r = c.post(f"{API}/jobs", json={"shapes": ["sphere"], "max_epochs": 5000, "restarts": 5})
@@ -785,7 +806,9 @@ def test_sim_rest_and_websocket(srv: RunningServer) -> None:
         assert r.status_code == 200 and r.json() == {**r.json(), "enabled": False}
         assert r.json()["post_processing"]["zero_x"] is False
         assert c.put(f"{API}/sim/coupling", json={"post_processing": {"bogus": True}}).status_code == 422
-        for bad in ({"fade_gain": -5}, {"zero_x": 3.5}):  # what /plan refuses, the loop refuses too
+        r = c.put(f"{API}/sim/coupling", json={"post_processing": {"combine_obstacles": "strongest"}})
+        assert r.status_code == 200 and r.json()["post_processing"]["combine_obstacles"] == "strongest", r.text
+        for bad in ({"fade_gain": -5}, {"zero_x": 3.5}, {"combine_obstacles": "max"}):  # as /plan, the loop refuses
             r = c.put(f"{API}/sim/coupling", json={"post_processing": bad})
             assert r.status_code == 422 and next(iter(bad)) in r.json()["detail"], r.text
         assert c.put(f"{API}/sim/coupling", json={"enabled": True, "post_processing": {"zero_x": True}}).json()[
