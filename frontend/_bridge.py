@@ -17,7 +17,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from reactive_dmp.coupling import NoCoupling
 from reactive_dmp.obstacles import Obstacle
-from reactive_dmp.postprocess import PostProcessing
+from reactive_dmp.postprocess import COMBINE_RULES, PostProcessing
 
 if TYPE_CHECKING:
     from reactive_dmp.control import ControlLoop, LoopSnapshot
@@ -28,6 +28,8 @@ log = logging.getLogger(__name__)
 
 POST_STEPS = ("zero_x", "fade_past_obstacle", "drop_beyond_goal", "far_gate")
 """The post-processing steps the GUI switches (``reactive_dmp.postprocess.PostProcessing`` fields)."""
+COMBINE = "combine_obstacles"
+"""The GUI's one post-processing choice that is not a switch: one of ``COMBINE_RULES``."""
 
 
 class SimBridge:
@@ -38,7 +40,7 @@ class SimBridge:
         self._lock = threading.Lock()
         self._robot: RobotModel | None = None
         self._coupling = True
-        self._post: dict[str, bool] = {k: True for k in POST_STEPS}
+        self._post: dict[str, Any] = {**{k: True for k in POST_STEPS}, COMBINE: PostProcessing().combine_obstacles}
         self._orig_loop: Any = None  # the loop whose original (model, post) is in _orig
         self._orig: tuple[Any, PostProcessing] = (NoCoupling(), PostProcessing())
 
@@ -109,36 +111,42 @@ class SimBridge:
 
     # --- coupling switches -------------------------------------------------------------------------
 
-    def coupling_settings(self) -> tuple[bool, dict[str, bool]]:
-        """(coupling on, {post-processing step: on}): the service's (``SimulationService.coupling()``)
-        when it has them, so a switch made through REST shows in the scene too; else the scene's own."""
+    def coupling_settings(self) -> tuple[bool, dict[str, Any]]:
+        """(coupling on, {post-processing step: on, ``COMBINE``: rule}): the service's
+        (``SimulationService.coupling()``) when it has them, so a switch made through REST shows in the
+        scene too; else the scene's own."""
         read = getattr(self.sim, "coupling", None)
         if callable(read):
             state = read()
             post = state.get("post_processing") or {}
             with self._lock:
-                flags = {k: bool(post.get(k, self._post[k])) for k in POST_STEPS}
+                flags: dict[str, Any] = {k: bool(post.get(k, self._post[k])) for k in POST_STEPS}
+                flags[COMBINE] = str(post.get(COMBINE, self._post[COMBINE]))
             return bool(state.get("enabled", True)), flags
         with self._lock:
             return self._coupling, dict(self._post)
 
-    def set_coupling(self, enabled: bool | None = None, **post: bool) -> None:
-        """Switch the coupling term and post-processing steps for the loop (and the scene's plans).
+    def set_coupling(self, enabled: bool | None = None, **post: Any) -> None:
+        """Switch the coupling term and post-processing steps (``POST_STEPS``: bool; ``COMBINE``: one of
+        ``COMBINE_RULES``) for the loop (and the scene's plans).
 
         Uses ``SimulationService.set_coupling(enabled=..., post_processing={...})`` when the server
         has it; otherwise sets the loop's public ``model`` / ``post`` attributes (read every tick)
         and re-applies them whenever the loop is rebuilt (``apply_to_loop``).
         """
-        unknown = set(post) - set(POST_STEPS)
+        unknown = set(post) - {*POST_STEPS, COMBINE}
         if unknown:
-            raise ValueError(f"unknown post-processing steps {sorted(unknown)}; known: {list(POST_STEPS)}")
+            raise ValueError(f"unknown post-processing steps {sorted(unknown)}; known: {[*POST_STEPS, COMBINE]}")
+        if COMBINE in post and post[COMBINE] not in COMBINE_RULES:
+            raise ValueError(f"{COMBINE} must be one of {list(COMBINE_RULES)}, got {post[COMBINE]!r}")
+        checked = {k: (str(v) if k == COMBINE else bool(v)) for k, v in post.items()}
         with self._lock:
             if enabled is not None:
                 self._coupling = bool(enabled)
-            self._post.update({k: bool(v) for k, v in post.items()})
+            self._post.update(checked)
         hook = getattr(self.sim, "set_coupling", None)
         if callable(hook):
-            hook(enabled=enabled, post_processing={k: bool(v) for k, v in post.items()})
+            hook(enabled=enabled, post_processing=checked)
             return
         self.apply_to_loop()
 

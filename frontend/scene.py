@@ -38,8 +38,9 @@ from numpy.typing import NDArray
 from reactive_dmp.demos.training_set import TRAINABLE_SHAPES
 from reactive_dmp.frames import matrix_to_quat_wxyz
 from reactive_dmp.obstacles import Obstacle
+from reactive_dmp.postprocess import COMBINE_RULES, PostProcessing
 
-from ._bridge import POST_STEPS, SimBridge
+from ._bridge import COMBINE, POST_STEPS, SimBridge
 from .teleop import TeleopSession
 
 if TYPE_CHECKING:
@@ -426,6 +427,10 @@ class ReactiveScene:
             self.gui_model = gui.add_dropdown("Model", options=("(none)",), initial_value="(none)")
             self.gui_coupling = gui.add_checkbox("Coupling term", initial_value=True)
             self.gui_post = {k: gui.add_checkbox(k, initial_value=True) for k in POST_STEPS}
+            # how several obstacles' terms make one (README "Several obstacles"): summed (the default) they
+            # hit less, with the strongest push the plans end nearer the goal
+            self.gui_combine = gui.add_dropdown("Several obstacles", options=COMBINE_RULES,
+                                                initial_value=PostProcessing().combine_obstacles)
             self.gui_show_baseline = gui.add_checkbox("Show uncoupled baseline", initial_value=True)
             self.gui_show_arrows = gui.add_checkbox("Show C_t along the path", initial_value=True)
             self.gui_plan_info = gui.add_markdown("")
@@ -491,12 +496,13 @@ class ReactiveScene:
 
         def switch(_event: Any) -> None:
             self._call(self.bridge.set_coupling, self.gui_coupling.value,
-                       **{k: cb.value for k, cb in self.gui_post.items()})
+                       **{k: cb.value for k, cb in self.gui_post.items()}, **{COMBINE: str(self.gui_combine.value)})
             self._plan_wake.set()
 
         self.gui_coupling.on_update(switch)
         for cb in self.gui_post.values():
             cb.on_update(switch)
+        self.gui_combine.on_update(switch)
         self.gui_show_baseline.on_update(lambda e: setattr(self.baseline, "visible", bool(e.target.value)))
         self.gui_show_arrows.on_update(lambda e: setattr(self.arrows, "visible", bool(e.target.value)))
         self.gui_add_obstacle.on_click(lambda _e: self.add_obstacle_from_gui())
@@ -795,6 +801,8 @@ class ReactiveScene:
         for k, cb in self.gui_post.items():
             if cb.value != flags[k]:
                 cb.value = flags[k]
+        if self.gui_combine.value != flags[COMBINE]:
+            self.gui_combine.value = flags[COMBINE]
 
     def _draw_trail(self, snap: Any) -> None:
         trail = np.asarray(snap.trail, float)

@@ -92,6 +92,32 @@ def test_coupling_switches_reach_the_loop(services: Any, scene: Any) -> None:
     assert services.simulation.loop.post.far_gate is True
 
 
+def test_the_several_obstacles_rule_reaches_the_loop_and_the_plans_and_follows_rest(services: Any,
+                                                                                  scene: Any) -> None:
+    """The "Several obstacles" choice sets ``combine_obstacles`` for the loop and the scene's plans; a
+    change made through the service (REST's PUT /sim/coupling) shows in the dropdown."""
+
+    wait_until(lambda: scene.bridge.loop is scene._loop_ref, timeout=5)
+    assert scene.gui_combine.value == "sum" and services.simulation.loop.post.combine_obstacles == "sum"
+    start, goal = np.array([-0.725, 2.0015, 0.9435]), np.array([-0.0622, 2.0383, 0.9402])
+    chain = [{"kind": "sphere", "position": ((start + goal) / 2 + [dx, 0.0, 0.06]).tolist(), "radius": 0.05}
+             for dx in (-0.09, 0.0, 0.09)]
+    summed = scene.bridge.plan(start, goal, chain, None)["coupled"]["metrics"]["goal_distance"]
+    scene.gui_combine.value = "strongest"
+    try:
+        assert services.simulation.loop.post.combine_obstacles == "strongest"
+        strongest = scene.bridge.plan(start, goal, chain, None)["coupled"]["metrics"]["goal_distance"]
+        assert strongest + 0.02 < summed, (strongest, summed)  # the plans use it too
+        services.simulation.set_coupling(post_processing={"combine_obstacles": "sum"})
+        scene._sync_switches()
+        assert scene.gui_combine.value == "sum"
+        with pytest.raises(ValueError, match="combine_obstacles must be one of"):
+            scene.bridge.set_coupling(combine_obstacles="max")
+        assert services.simulation.loop.post.combine_obstacles == "sum"
+    finally:
+        services.simulation.set_coupling(post_processing={"combine_obstacles": "sum"})
+
+
 def test_teleop_records_a_demonstration_with_the_obstacles(services: Any, scene: Any) -> None:
     key, _ = services.simulation.add_obstacle({"kind": "sphere", "position": [-0.4, 2.1, 1.05], "radius": 0.04})
     try:
