@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import uuid
 from dataclasses import replace
 from typing import TYPE_CHECKING, Any
 
@@ -43,6 +44,7 @@ class SimBridge:
         self._post: dict[str, Any] = {**{k: True for k in POST_STEPS}, COMBINE: PostProcessing().combine_obstacles}
         self._orig_loop: Any = None  # the loop whose original (model, post) is in _orig
         self._orig: tuple[Any, PostProcessing] = (NoCoupling(), PostProcessing())
+        self._hold_owner = f"scene-{uuid.uuid4().hex[:12]}"  # this scene's run hold (hold_runs)
 
     # --- loop --------------------------------------------------------------------------------------
 
@@ -78,10 +80,11 @@ class SimBridge:
         return self.sim.pause()
 
     def hold_runs(self, reason: str | None) -> None:
-        """Refuse runs from elsewhere (REST, WebSocket) while ``reason`` is set (``SimulationService.hold_runs``)."""
+        """Refuse runs from elsewhere (REST, WebSocket) while ``reason`` is set (``SimulationService.hold_runs``),
+        as this bridge's own hold: another scene's release does not lift it."""
         fn = getattr(self.sim, "hold_runs", None)
         if callable(fn):
-            fn(reason)
+            fn(self._hold_owner, reason)
 
     def reset(self) -> dict[str, Any]:
         return self.sim.reset()

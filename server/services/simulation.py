@@ -82,7 +82,7 @@ class SimulationService:
         self._coupling_enabled = True
         self._post_flags: dict[str, Any] = {}
         self._duration: float | None = None
-        self._hold: str | None = None  # why runs are refused now (hold_runs)
+        self._holds: dict[str, str] = {}  # owner -> why runs are refused now (hold_runs)
         self._artifact: Any = None
         registry.subscribe(self._on_active_model)
 
@@ -149,15 +149,22 @@ class SimulationService:
 
     # --- commands ----------------------------------------------------------------------------------
 
-    def hold_runs(self, reason: str | None) -> None:
-        """While ``reason`` is set, ``run`` is refused with it (409): the scene's teleop mode drives the
-        arm, and a movement started over REST would run out of its sight and be reset when it ends."""
-        self._hold = reason
+    def hold_runs(self, owner: str, reason: str | None) -> None:
+        """While ``owner`` holds a ``reason``, ``run`` is refused with it (409): a scene's teleop mode
+        drives the arm, and a movement started over REST would run out of its sight and be reset when it
+        ends. ``reason`` None releases ``owner``'s hold only: two scenes on one service keep their own."""
+        with self._lock:
+            if reason is None:
+                self._holds.pop(owner, None)
+            else:
+                self._holds[owner] = reason
 
     def run(self) -> dict[str, Any]:
         """Run the movement (resume from pause; after a finished or stopped movement, restart it)."""
-        if self._hold is not None:
-            raise Conflict(f"not run: {self._hold}")
+        with self._lock:
+            holds = list(self._holds.values())
+        if holds:
+            raise Conflict(f"not run: {holds[0]}" + (f" (and {len(holds) - 1} more holds)" if len(holds) > 1 else ""))
         loop = self._require()
         if loop.status in (LoopStatus.FINISHED, LoopStatus.SAFETY_STOP) or (
                 loop.status is LoopStatus.STOPPED and loop.snapshot().dmp_time > 0):

@@ -355,6 +355,29 @@ def test_teleop_that_fails_to_start_holds_no_runs(services: Any, scene: Any, mon
     services.simulation.reset()
 
 
+def test_one_scenes_hold_on_runs_is_not_lifted_by_another(services: Any) -> None:
+    """Two scenes on one service: the second turning teleop off (releasing its hold) leaves the first
+    one's hold in place; runs are taken again only when every hold is released."""
+    from frontend._bridge import SimBridge
+    from server.services.errors import Conflict
+
+    first, second = SimBridge(services), SimBridge(services)
+    first.hold_runs("the first scene's teleop mode drives the arm")
+    second.hold_runs("the second scene's teleop mode drives the arm")
+    try:
+        second.hold_runs(None)
+        with pytest.raises(Conflict, match="the first scene's teleop"):
+            services.simulation.run()
+        second.hold_runs(None)  # releasing twice changes nothing
+        with pytest.raises(Conflict, match="the first scene's teleop"):
+            services.simulation.run()
+    finally:
+        first.hold_runs(None)
+        second.hold_runs(None)
+    services.simulation.run()  # no hold left
+    services.simulation.reset()
+
+
 def test_a_recording_during_which_an_obstacle_moved_and_came_back_is_not_saved(services: Any, scene: Any) -> None:
     key, _ = services.simulation.add_obstacle({"kind": "sphere", "position": [-0.4, 2.1, 1.05], "radius": 0.04})
     try:
