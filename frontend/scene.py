@@ -59,6 +59,8 @@ PLAN_MIN_INTERVAL_S = 0.01
 """Least time (s) between two plans: while dragging, the newest scene wins and the rest are dropped."""
 WARN_CLEARANCE_M = 0.02
 """Clearance (m) below which the proximity marker turns on."""
+MESSAGE_KEEP_S = 20.0
+"""How long (s) a notice stays in the message area: an old error must not read as the last action's."""
 ARROW_M_PER_UNIT = 0.0008
 """Length (m) drawn per unit of |C_t| (m/s^2) for the coupling-term segments."""
 ARROW_EVERY = 6
@@ -176,6 +178,7 @@ class ReactiveScene:
         self._plan_listeners: list[Callable[[PlanRecord], None]] = []
         self._teleop: TeleopSession | None = None
         self._job_id: int | None = None
+        self._message_at: float | None = None  # when the message area's notice was shown (monotonic s)
         self._models_sig: tuple[Any, ...] = ()
         self._plots: dict[str, deque] = {k: deque(maxlen=int(PLOT_SECONDS * PLOT_HZ))
                                          for k in ("t", "clearance", "coupling", "tick_ms")}
@@ -332,6 +335,14 @@ class ReactiveScene:
     def _notify(self, text: str) -> None:
         if hasattr(self, "gui_message"):
             self.gui_message.content = f"**{time.strftime('%H:%M:%S')}** {text}"
+            self._message_at = time.monotonic()
+
+    def _expire_message(self) -> None:
+        """Clear the message area once its notice is MESSAGE_KEEP_S old."""
+        at = self._message_at
+        if at is not None and time.monotonic() - at >= MESSAGE_KEEP_S:
+            self._message_at = None
+            self.gui_message.content = ""
 
     # ------------------------------------------------------------ obstacles
 
@@ -772,6 +783,7 @@ class ReactiveScene:
         if k % int(self.update_hz) == 0:
             self._refresh_models()
             self._sync_switches()
+            self._expire_message()
             if snap is not None:
                 self._sync_duration(float(snap.duration))
         if k % max(1, int(self.update_hz / 2)) == 0:

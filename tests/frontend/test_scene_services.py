@@ -400,3 +400,18 @@ def test_a_recording_during_which_an_obstacle_moved_and_came_back_is_not_saved(s
 def test_a_duration_the_planner_cannot_take_is_refused_by_the_simulation(services: Any) -> None:
     with pytest.raises(ValueError, match=r"duration must lie in \[0.05, 20\] s"):
         services.simulation.set_duration(30.0)
+
+
+def test_an_old_notice_leaves_the_message_area(scene: Any, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A notice (e.g. an error) is cleared once it is MESSAGE_KEEP_S old, so it cannot read as the
+    outcome of a later action; a newer notice restarts the clock."""
+    import frontend.scene as scene_module
+
+    monkeypatch.setattr(scene_module, "MESSAGE_KEEP_S", 1.5)
+    scene._notify("upload refused: example")
+    assert "upload refused: example" in scene.gui_message.content
+    time.sleep(0.8)
+    scene._notify("stored demonstration #7")
+    time.sleep(0.9)  # the first notice would have expired by now
+    assert "stored demonstration #7" in scene.gui_message.content
+    wait_until(lambda: scene.gui_message.content == "", timeout=5)
