@@ -147,6 +147,14 @@ def obstacle_limits(obstacle: Obstacle) -> Obstacle:
     return obstacle
 
 
+def obstacle_identity(obstacle: Obstacle,
+                      points: NDArray[np.float64] | None = None) -> tuple[str, tuple[int, ...], bytes]:
+    """What makes two obstacles one for the coupling: their kind and the points it sees (equal points,
+    equal pushes). ``points``: ``obstacle.points()`` where the caller has them already."""
+    pts = obstacle.points() if points is None else points
+    return obstacle.kind, pts.shape, pts.tobytes()
+
+
 def parse_scene(data: dict[str, Any], primitive_duration: float, label: str = "scene",
                 min_duration_s: float = MIN_DURATION_S) -> Scene:
     """A Scene from a request dict; ValueError naming the field on any problem. The duration must lie in
@@ -187,8 +195,8 @@ def parse_scene(data: dict[str, Any], primitive_duration: float, label: str = "s
             raise ValueError(f"{label}.obstacles[{k}]: {exc}") from exc
         # the coupling is summed per obstacle: a copy would double the push of one object (16 copies of a
         # sphere 8 cm beside the shipped model's path end its plan 22 cm from the goal, one 1.5 cm)
-        pts = obstacle.points()  # what the coupling sees of it: equal points, equal pushes
-        key = (obstacle.kind, pts.shape, pts.tobytes())
+        pts = obstacle.points()
+        key = obstacle_identity(obstacle, pts)
         if key in seen:
             raise ValueError(f"{label}.obstacles[{k}] repeats obstacles[{seen[key]}]: each obstacle once (the "
                              "coupling terms of all obstacles add up)")

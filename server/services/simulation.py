@@ -21,14 +21,14 @@ import numpy as np
 
 from reactive_dmp.control import ControlLoop, LoopConfig, LoopStatus, ObstacleTracker
 from reactive_dmp.coupling import NoCoupling
-from reactive_dmp.obstacles import check_numbers
+from reactive_dmp.obstacles import Obstacle, check_numbers
 from reactive_dmp.postprocess import PostProcessing
 from reactive_dmp.robot import RobotModel
 
 from ..plan_worker import service_primitive
 from .errors import Conflict, NotFound
 from .models import ActiveModel, ModelRegistry
-from .plan import MAX_DURATION_S, MAX_OBSTACLES, MIN_DURATION_S, limited_obstacle, obstacle_limits
+from .plan import MAX_DURATION_S, MAX_OBSTACLES, MIN_DURATION_S, limited_obstacle, obstacle_identity, obstacle_limits
 
 #: Obstacle ids appear in URL paths (PUT/DELETE /sim/obstacles/{id}): letters, digits, '.', '_', '-'.
 #: A leading letter or digit: "." and ".." would be resolved away as path segments by clients.
@@ -58,6 +58,19 @@ def _vec(a: Any) -> list[float | None]:
     return [v if math.isfinite(v) else None for v in arr.tolist()]
 
 
+
+def _check_not_a_copy(obstacle: Obstacle, others: dict[str, Obstacle]) -> Obstacle:
+    """``obstacle``, or Conflict (409) if it is the same as one of ``others`` (id -> obstacle): as
+    ``/plan`` refuses a scene that lists one obstacle twice, the coupling terms of all obstacles add up
+    (``combine_obstacles`` "sum", the default), so a copy would double the push of one object."""
+    key = obstacle_identity(obstacle)
+    for other_id, other in others.items():
+        if obstacle_identity(other) == key:
+            raise Conflict(f"the same obstacle as {other_id!r} (kind, pose and size): the coupling terms of all "
+                           "obstacles add up, so a copy would double its push; move or remove that one instead")
+    return obstacle
+
+
 class SimulationService:
     """Run/pause/reset the simulated arm, move the goal and obstacles, read its state."""
 
@@ -70,6 +83,9 @@ class SimulationService:
         self.trail_points = trail_points
         self.tracker = ObstacleTracker()
         self._lock = threading.RLock()
+        # obstacle edits (count, ids, copy check) apart from _lock, which a model swap's loop rebuild holds:
+        # a drag must not wait for that
+        self._obstacle_lock = threading.Lock()
         self._loop: ControlLoop | None = None
         self._model_id: int | None = None
         self._robot: RobotModel | None = None
@@ -237,7 +253,7 @@ class SimulationService:
 
     def add_obstacle(self, spec: dict[str, Any], obstacle_id: str | None = None) -> tuple[str, dict[str, Any]]:
         obstacle = limited_obstacle(spec)  # /plan's point limit: 100,000 points made a third of the ticks miss
-        with self._lock:
+        with self._obstacle_lock:
             existing = self.tracker.true_obstacles()
             if len(existing) >= MAX_OBSTACLES:  # as /plan: the per-obstacle point cap alone bounds no tick
                 raise ValueError(f"at most {MAX_OBSTACLES} obstacles in the simulation; remove one first")
@@ -246,16 +262,23 @@ class SimulationService:
             elif checked_obstacle_id(obstacle_id) in existing:
                 raise Conflict(f"obstacle {obstacle_id!r} exists; move or replace it with PUT /sim/obstacles/"
                                f"{obstacle_id} (WebSocket: update_obstacle)")
+            _check_not_a_copy(obstacle, existing)
             self.tracker.add(obstacle_id, obstacle)
         return obstacle_id, obstacle.to_dict()
 
     def update_obstacle(self, obstacle_id: str, fields: dict[str, Any]) -> dict[str, Any]:
         """Move (position / wxyz) or replace (``kind`` given) an obstacle."""
+        with self._obstacle_lock:  # as add_obstacle: the copy check sees every other obstacle as it stands
+            return self._update_obstacle(obstacle_id, fields)
+
+    def _update_obstacle(self, obstacle_id: str, fields: dict[str, Any]) -> dict[str, Any]:
         current = self.tracker.true_obstacles()
         if obstacle_id not in current:
             raise NotFound(f"obstacle {obstacle_id!r} does not exist")
+        others = {k: o for k, o in current.items() if k != obstacle_id}
         if fields.get("kind") is not None:
             obstacle = limited_obstacle(fields)
+            _check_not_a_copy(obstacle, others)
             self.tracker.add(obstacle_id, obstacle)
             return obstacle.to_dict()
         unknown = sorted(set(fields) - {"position", "wxyz"})
@@ -267,7 +290,8 @@ class SimulationService:
             if fields.get(name) is not None:
                 check_numbers(fields[name], name)
         try:
-            moved = self.tracker.move(obstacle_id, fields.get("position"), fields.get("wxyz"), check=obstacle_limits)
+            moved = self.tracker.move(obstacle_id, fields.get("position"), fields.get("wxyz"),
+                                      check=lambda ob: _check_not_a_copy(obstacle_limits(ob), others))
         except KeyError as exc:
             raise NotFound(f"obstacle {obstacle_id!r} does not exist") from exc
         return moved.to_dict()

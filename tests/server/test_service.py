@@ -729,8 +729,9 @@ def test_sim_rest_and_websocket(srv: RunningServer) -> None:
         n_before = len(c.get(f"{API}/sim/state").json()["obstacles"])
         assert n_before >= 1  # the sphere above
         extra = []
-        for _ in range(16 - n_before):
-            r = c.post(f"{API}/sim/obstacles", json={"kind": "sphere", "position": [0.5, 0.5, 0.5], "radius": 0.01})
+        for k in range(16 - n_before):  # each its own (a copy of another is refused)
+            r = c.post(f"{API}/sim/obstacles", json={"kind": "sphere", "position": [0.5, 0.5, 0.5 + 0.03 * k],
+                                                     "radius": 0.01})
             assert r.status_code == 201, r.text
             extra.append(r.json()["id"])
         r = c.post(f"{API}/sim/obstacles", json={"kind": "sphere", "position": [0.5, 0.5, 0.5], "radius": 0.01})
@@ -820,6 +821,40 @@ def test_sim_rest_and_websocket(srv: RunningServer) -> None:
         assert health["loop"]["thread_alive"] is True and health["loop"]["rate_hz"] == 300.0
         # the loop thread asks for SCHED_FIFO (sim_realtime_priority) and says whether it got it
         assert health["loop"]["scheduler"] == "SCHED_FIFO 50" or health["loop"]["scheduler"].startswith("normal")
+
+
+def test_the_simulation_refuses_a_copy_of_an_obstacle_as_plan_does(srv: RunningServer) -> None:
+    """An obstacle the same as one in the simulation (kind, pose, size), added, replaced or moved onto it,
+    is 409 naming the other, and nothing changes: the coupling terms add up, so it would double the push."""
+    ball = {"kind": "sphere", "position": [-0.39, 2.1, 1.05], "radius": 0.04}
+    with srv.client(headers=srv.auth) as c:
+        a = c.post(f"{API}/sim/obstacles", json={**ball, "id": "copy-a"})
+        assert a.status_code == 201, a.text
+        try:
+            r = c.post(f"{API}/sim/obstacles", json={**ball, "id": "copy-b"})
+            assert r.status_code == 409 and "the same obstacle as 'copy-a'" in r.json()["detail"], r.text
+            assert "copy-b" not in c.get(f"{API}/sim/state").json()["obstacles"]
+            b = c.post(f"{API}/sim/obstacles", json={**ball, "radius": 0.05, "id": "copy-b"})
+            assert b.status_code == 201, b.text  # another size: another obstacle
+            r = c.put(f"{API}/sim/obstacles/copy-b", json={**ball})  # replaced by a copy of copy-a
+            assert r.status_code == 409 and "'copy-a'" in r.json()["detail"], r.text
+            moved = c.put(f"{API}/sim/obstacles/copy-b", json={"position": [-0.3, 2.1, 1.05]})
+            assert moved.status_code == 200, moved.text
+            a_as_b = c.put(f"{API}/sim/obstacles/copy-a", json={"position": [-0.3, 2.1, 1.05], "radius": 0.05,
+                                                                 "kind": "sphere"})
+            assert a_as_b.status_code == 409 and "'copy-b'" in a_as_b.json()["detail"], a_as_b.text
+            state = c.get(f"{API}/sim/state").json()["obstacles"]
+            assert state["copy-a"]["position"] == ball["position"] and state["copy-a"]["radius"] == 0.04
+            assert c.put(f"{API}/sim/obstacles/copy-a", json={"position": [-0.39, 2.1, 1.0]}).status_code == 200
+            cc = c.post(f"{API}/sim/obstacles", json={**ball, "radius": 0.05, "position": [-0.5, 2.1, 1.05],
+                                                      "id": "copy-c"})
+            assert cc.status_code == 201, cc.text
+            r = c.put(f"{API}/sim/obstacles/copy-c", json={"position": [-0.3, 2.1, 1.05]})  # onto copy-b
+            assert r.status_code == 409 and "'copy-b'" in r.json()["detail"], r.text
+            assert c.get(f"{API}/sim/state").json()["obstacles"]["copy-c"]["position"] == [-0.5, 2.1, 1.05]
+        finally:
+            for key in ("copy-a", "copy-b", "copy-c"):
+                c.delete(f"{API}/sim/obstacles/{key}")
 
 
 def test_killed_worker_fails_the_job_and_if_better_keeps_a_better_model(srv: RunningServer) -> None:
