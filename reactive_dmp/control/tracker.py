@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ..obstacles import Obstacle, PointCloud
+from ..obstacles import Obstacle, coupling_parts
 
 __all__ = ["ObstacleEstimate", "ObstacleTracker"]
 
@@ -161,8 +161,7 @@ class ObstacleTracker:
             raise ValueError(f"obstacle {key!r} must be an Obstacle, got {type(obstacle).__name__}")
         # a point cloud's parts are worked out here, in the caller's thread: the 300 Hz loop then only
         # reads them (moves carry them over), where a 4,096-point scan would cost ~15 ms of a 3.3 ms tick
-        if isinstance(obstacle, PointCloud):
-            obstacle.parts()
+        coupling_parts(obstacle)
         with self._lock:
             self._true[key] = obstacle
             self._version += 1
