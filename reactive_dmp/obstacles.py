@@ -414,23 +414,21 @@ class PointCloud(Obstacle):
         The coupling term reads an obstacle's centroid and nearest points: for two objects in one
         cloud the centroid lies between them, where neither is (the shipped model hit 7 of 40 pairs
         of spheres 15-35 cm apart given as one cloud, none given as two)."""
-        label = self._part_labels()
-        if label is None:
-            return [self]
-        return [PointCloud(self.cloud[label == g]) for g in range(int(label.max()) + 1)]
-
-    def _part_labels(self) -> NDArray[np.intp] | None:
-        """Each point's part (0, 1, ...), or None for one part; cached, and carried over by :meth:`moved`
-        (a rigid move keeps the parts), so the 300 Hz loop never computes it for a moved cloud."""
-        if "_labels" in self.__dict__:  # frozen: a cache, as _tree's
-            return self.__dict__["_labels"]
-        result = None
+        if "_parts" in self.__dict__:  # frozen: a cache, as _tree's
+            return self.__dict__["_parts"]
+        parts: list[PointCloud] = [self]
         nn = self._neighbour_distances()
         if self.cloud.shape[0] >= 2 * MIN_PART_POINTS and nn.size:
-            label = _linked_groups(self.cloud, self._tree(),
-                                   max(PART_GAP_M, PART_GAP_SPACINGS * float(np.percentile(nn, 90))))
-            if label is not None:
-                sizes = np.bincount(label)
+            from scipy.sparse import coo_matrix
+            from scipy.sparse.csgraph import connected_components
+
+            link = max(PART_GAP_M, PART_GAP_SPACINGS * float(np.percentile(nn, 90)))
+            pairs = self._tree().query_pairs(link, output_type="ndarray")
+            n = self.cloud.shape[0]
+            graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+            n_groups, label = connected_components(graph, directed=False)
+            if n_groups > 1:
+                sizes = np.bincount(label, minlength=n_groups)
                 big = np.flatnonzero(sizes >= MIN_PART_POINTS)
                 if big.size > 1:
                     small = ~np.isin(label, big)
@@ -440,9 +438,9 @@ class PointCloud(Obstacle):
                         kept = np.flatnonzero(~small)
                         _, idx = cKDTree(self.cloud[kept]).query(self.cloud[small])
                         label[small] = label[kept[idx]]
-                    result = np.searchsorted(big, label)
-        object.__setattr__(self, "_labels", result)
-        return result
+                    parts = [PointCloud(self.cloud[label == g]) for g in big]
+        object.__setattr__(self, "_parts", parts)
+        return parts
 
     def surface_gap(self) -> float:
         """:meth:`spacing`, at most 1 cm: how close a path may pass a point before it counts as going
@@ -453,53 +451,10 @@ class PointCloud(Obstacle):
         c = self.cloud.mean(axis=0)
         rot = np.eye(3) if wxyz is None else quat_wxyz_to_matrix(_quat(wxyz))
         target = c if position is None else as_point(position, "position")
-        moved = PointCloud((self.cloud - c) @ rot.T + target)
-        if "_labels" in self.__dict__:  # the same points in the same order: the same parts
-            object.__setattr__(moved, "_labels", self.__dict__["_labels"])
-        return moved
+        return PointCloud((self.cloud - c) @ rot.T + target)
 
     def to_dict(self) -> dict[str, Any]:
         return {"kind": self.kind, "points": self.cloud.tolist()}
-
-
-#: a cloud falling apart into more groups than this is read as one (noise, not a few objects)
-MAX_PARTS = 16
-
-
-def _linked_groups(cloud: NDArray[np.float64], tree: Any, link: float) -> NDArray[np.intp] | None:
-    """A group label per point: points closer than ``link`` (m) share one, transitively (single linkage);
-    None for one group or more than :data:`MAX_PARTS`. All pairs within ``link`` would be millions in a
-    dense scan, so it links each point to its nearest neighbours first, then joins the groups any of
-    whose points lies within ``link`` of another group's: the same groups (4,096 points of a dense scan:
-    about 15 ms with the spacings, against 70 ms through all pairs)."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-    from scipy.spatial import cKDTree
-
-    n = cloud.shape[0]
-    bound = link * (1.0 + 1e-9)  # the queries' bound is exclusive; a gap of exactly ``link`` links
-    d, j = tree.query(cloud, k=min(n, 9), distance_upper_bound=bound)
-    i = np.broadcast_to(np.arange(n)[:, None], j.shape)
-    ok = np.isfinite(d)
-    graph = coo_matrix((np.ones(int(ok.sum())), (i[ok], j[ok])), shape=(n, n))
-    n_groups, label = connected_components(graph, directed=False)
-    if n_groups == 1 or n_groups > MAX_PARTS:
-        return None
-    join = np.arange(n_groups)  # union-find over the groups
-
-    def root(g: int) -> int:
-        while join[g] != g:
-            g = join[g]
-        return g
-
-    for g in range(n_groups):
-        inside = label == g
-        dist, k = cKDTree(cloud[~inside]).query(cloud[inside], distance_upper_bound=bound)
-        for other in np.unique(label[~inside][k[np.isfinite(dist)]]):
-            join[root(int(other))] = root(g)
-    roots = np.array([root(g) for g in range(n_groups)])
-    _, merged = np.unique(roots[label], return_inverse=True)
-    return None if merged.max() == 0 else merged
 
 
 def coupling_parts(obstacle: Obstacle) -> list[NDArray[np.float64]]:

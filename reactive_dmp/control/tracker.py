@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ..obstacles import Obstacle, coupling_parts
+from ..obstacles import Obstacle
 
 __all__ = ["ObstacleEstimate", "ObstacleTracker"]
 
@@ -159,9 +159,6 @@ class ObstacleTracker:
             raise ValueError(f"obstacle id must be a non-empty string, got {key!r}")
         if not isinstance(obstacle, Obstacle):
             raise ValueError(f"obstacle {key!r} must be an Obstacle, got {type(obstacle).__name__}")
-        # a point cloud's parts are worked out here, in the caller's thread: the 300 Hz loop then only
-        # reads them (moves carry them over), where a 4,096-point scan would cost ~15 ms of a 3.3 ms tick
-        coupling_parts(obstacle)
         with self._lock:
             self._true[key] = obstacle
             self._version += 1

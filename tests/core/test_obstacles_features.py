@@ -235,21 +235,3 @@ def test_a_cloud_of_one_object_stays_one(cloud: str) -> None:
         "repeated frames": np.vstack([ball + rng.normal(0, 5e-4, ball.shape) for _ in range(3)]),
     }[cloud]
     assert len(PointCloud(pts).parts()) == 1
-
-
-def test_a_moved_cloud_keeps_its_parts() -> None:
-    """A rigid move keeps the parts (carried over, so the 300 Hz loop never splits a tracked cloud anew):
-    they are the parts of the moved points."""
-    from reactive_dmp.frames import matrix_to_quat_wxyz
-
-    a = Sphere(position=[0.0, 0.0, 0.0], radius=0.05).points()
-    b = Box(position=[0.3, 0.0, 0.0], size=(0.1, 0.1, 0.1)).points()
-    cloud = PointCloud(np.vstack([a, b]))
-    assert len(cloud.parts()) == 2
-    angle = 0.7
-    rot = np.array([[np.cos(angle), -np.sin(angle), 0.0], [np.sin(angle), np.cos(angle), 0.0], [0.0, 0.0, 1.0]])
-    moved = cloud.moved([1.0, 2.0, 0.5], matrix_to_quat_wxyz(rot))
-    fresh = PointCloud(moved.cloud.copy())  # no cache: split from scratch
-    assert [p.cloud.shape for p in moved.parts()] == [p.cloud.shape for p in fresh.parts()] == [(35, 3), b.shape]
-    for x, y in zip(moved.parts(), fresh.parts(), strict=True):
-        np.testing.assert_array_equal(x.cloud, y.cloud)
