@@ -23,13 +23,6 @@ _IDENTITY_WXYZ = (1.0, 0.0, 0.0, 0.0)
 MAX_SURFACE_GAP_M = 0.01
 _SAME_MARKER_M = 1e-3  # m; closer points are one marker seen twice (frames of a static object stacked)
 _GAP_NEIGHBOURS = 16  # neighbours searched for a distinct one (a marker repeated in up to 16 frames)
-#: a cloud splits into parts (PointCloud.parts) across gaps wider than this (m) and than
-#: PART_GAP_SPACINGS of its points' sparser spacings (90th percentile), so a sparse scan of one object
-#: stays whole
-PART_GAP_M = 0.05
-PART_GAP_SPACINGS = 3.0
-#: a part needs the 3 nearest points the features read; fewer stray points join the nearest part
-MIN_PART_POINTS = 3
 
 
 def _hull_facets(points: NDArray[np.float64]) -> NDArray[np.float64] | None:
@@ -388,59 +381,20 @@ class PointCloud(Obstacle):
             object.__setattr__(self, "_enclosed", _enclosed_volume(self.cloud, self.spacing()))
         return self.__dict__["_enclosed"]
 
-    def _neighbour_distances(self) -> NDArray[np.float64]:
-        """Each point's distance to its nearest distinct neighbour (farther than 1 mm: the same marker
-        in another capture frame is no neighbour); points with none left out."""
-        if "_nn" not in self.__dict__:  # frozen: a cache, as _tree's
-            n = self.cloud.shape[0]
-            d = np.zeros(0)
-            if n >= 2:
-                d, _ = self._tree().query(self.cloud, k=min(n, _GAP_NEIGHBOURS + 1))
-                d = np.where(d[:, 1:] > _SAME_MARKER_M, d[:, 1:], np.inf).min(axis=1)
-                d = d[np.isfinite(d)]
-            object.__setattr__(self, "_nn", d)
-        return self.__dict__["_nn"]
-
     def spacing(self) -> float:
-        """The median distance from a point to its nearest distinct neighbour; 0 for a single point."""
-        d = self._neighbour_distances()
-        return float(np.median(d)) if d.size else 0.0
-
-    def parts(self) -> list[PointCloud]:
-        """The separate objects the cloud samples: its points linked across gaps up to :data:`PART_GAP_M`
-        or :data:`PART_GAP_SPACINGS` times their sparser spacings (90th percentile), whichever is wider;
-        groups of fewer than :data:`MIN_PART_POINTS` join the nearest larger part. ``[self]`` for one.
-
-        The coupling term reads an obstacle's centroid and nearest points: for two objects in one
-        cloud the centroid lies between them, where neither is (the shipped model hit 7 of 40 pairs
-        of spheres 15-35 cm apart given as one cloud, none given as two)."""
-        if "_parts" in self.__dict__:  # frozen: a cache, as _tree's
-            return self.__dict__["_parts"]
-        parts: list[PointCloud] = [self]
-        nn = self._neighbour_distances()
-        if self.cloud.shape[0] >= 2 * MIN_PART_POINTS and nn.size:
-            from scipy.sparse import coo_matrix
-            from scipy.sparse.csgraph import connected_components
-
-            link = max(PART_GAP_M, PART_GAP_SPACINGS * float(np.percentile(nn, 90)))
-            pairs = self._tree().query_pairs(link, output_type="ndarray")
-            n = self.cloud.shape[0]
-            graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
-            n_groups, label = connected_components(graph, directed=False)
-            if n_groups > 1:
-                sizes = np.bincount(label, minlength=n_groups)
-                big = np.flatnonzero(sizes >= MIN_PART_POINTS)
-                if big.size > 1:
-                    small = ~np.isin(label, big)
-                    if small.any():  # stray points join the part of their nearest point in a large one
-                        from scipy.spatial import cKDTree
-
-                        kept = np.flatnonzero(~small)
-                        _, idx = cKDTree(self.cloud[kept]).query(self.cloud[small])
-                        label[small] = label[kept[idx]]
-                    parts = [PointCloud(self.cloud[label == g]) for g in big]
-        object.__setattr__(self, "_parts", parts)
-        return parts
+        """The median distance from a point to its nearest distinct neighbour (farther than 1 mm: the
+        same marker in another capture frame is no neighbour); 0 for a single point."""
+        if "_spacing" in self.__dict__:  # frozen: a cache, as _tree's
+            return self.__dict__["_spacing"]
+        n = self.cloud.shape[0]
+        spacing = 0.0
+        if n >= 2:
+            d, _ = self._tree().query(self.cloud, k=min(n, _GAP_NEIGHBOURS + 1))
+            d = np.where(d[:, 1:] > _SAME_MARKER_M, d[:, 1:], np.inf).min(axis=1)
+            d = d[np.isfinite(d)]
+            spacing = float(np.median(d)) if d.size else 0.0
+        object.__setattr__(self, "_spacing", spacing)
+        return spacing
 
     def surface_gap(self) -> float:
         """:meth:`spacing`, at most 1 cm: how close a path may pass a point before it counts as going
@@ -455,14 +409,6 @@ class PointCloud(Obstacle):
 
     def to_dict(self) -> dict[str, Any]:
         return {"kind": self.kind, "points": self.cloud.tolist()}
-
-
-def coupling_parts(obstacle: Obstacle) -> list[NDArray[np.float64]]:
-    """The point sets the coupling term sees of ``obstacle``, one term each: a point cloud's
-    :meth:`PointCloud.parts`, else its points."""
-    if isinstance(obstacle, PointCloud):
-        return [part.points() for part in obstacle.parts()]
-    return [obstacle.points()]
 
 
 OBSTACLE_KINDS: dict[str, type[Obstacle]] = {

@@ -49,7 +49,7 @@ from numpy.typing import ArrayLike, NDArray
 from ..coupling import CouplingModel, NoCoupling
 from ..dmp import DT_RANGE, Primitive, check_durations
 from ..frames import as_point
-from ..obstacles import Obstacle, coupling_parts
+from ..obstacles import Obstacle
 from ..planning import DMPController, NonFiniteCoupling, warm_up_kernels
 from ..postprocess import PostProcessing
 from ..robot import DLSIK, IKConfig, RobotModel
@@ -895,8 +895,7 @@ class ControlLoop:
 
     def _load_estimate(self, est: ObstacleEstimate) -> None:
         """Hand the new estimate to the DMP controller (which maps it to the movement's local frame)."""
-        # a point cloud's separate objects each get their own term, as in /plan
-        self.controller.set_obstacles([part for o in est.obstacles for part in coupling_parts(o)])
+        self.controller.set_obstacles([o.points() for o in est.obstacles])
         self._est_seq = est.seq
 
     def _begin_brake(self, status: LoopStatus, reason: str) -> None:

@@ -32,7 +32,7 @@ from numpy.typing import NDArray
 from reactive_dmp.artifacts import ModelArtifact
 from reactive_dmp.dmp import min_duration, n_steps
 from reactive_dmp.metrics import goal_distance, normalized_distance, virtual_sphere
-from reactive_dmp.obstacles import Obstacle, PointCloud, coupling_parts, obstacle_from_dict
+from reactive_dmp.obstacles import Obstacle, obstacle_from_dict
 from reactive_dmp.postprocess import PostProcessing
 
 from .errors import Conflict
@@ -61,16 +61,10 @@ class Scene:
     obstacles: list[Obstacle]
     duration: float
     points: list[NDArray[np.float64]] = field(default_factory=list)  # each obstacle's (P, 3) feature points
-    #: what the coupling term sees, one term each: the obstacles' points, a point cloud's split into the
-    #: objects it samples (``reactive_dmp.obstacles.coupling_parts``); the metrics stay per obstacle
-    coupling_points: list[NDArray[np.float64]] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         if not self.points:
             self.points = [o.points() for o in self.obstacles]
-        if not self.coupling_points:
-            self.coupling_points = [part for o, pts in zip(self.obstacles, self.points, strict=True)
-                                    for part in (coupling_parts(o) if isinstance(o, PointCloud) else [pts])]
 
 
 @dataclass
@@ -231,9 +225,8 @@ def _metrics(positions: NDArray[np.float64], scene: Scene, gate: Any = None) -> 
                                  "hit": bool(np.any(obs.contains(positions, distance)))}
         if gate is not None:
             post, box, rotation = gate
-            parts = coupling_parts(obs) if isinstance(obs, PointCloud) else [pts]
-            entry["far_gated"] = all(  # centroid - p, local frame, of every part the coupling saw
-                bool(np.all(post.gate((part.mean(axis=0) - positions) @ rotation, box) == 0.0)) for part in parts)
+            relative = (pts.mean(axis=0) - positions) @ rotation  # centroid - p, local frame
+            entry["far_gated"] = bool(np.all(post.gate(relative, box) == 0.0))
         per.append(entry)
     clearances = [p["min_clearance"] for p in per if p["min_clearance"] is not None]
     normalized = [p["min_normalized_distance"] for p in per if p["min_normalized_distance"] is not None]
@@ -446,7 +439,7 @@ class PlanService:
 
     def _submit(self, model_id: int, art: ModelArtifact, post: PostProcessing, coupled: bool, scene: Scene,
                 check: Any = None) -> Future:
-        layout = tuple(p.shape[0] for p in scene.coupling_points) if coupled else ()
+        layout = tuple(p.shape[0] for p in scene.points) if coupled else ()
         check = check if coupled else None  # a PlanCheck is frozen, so it keys the batch as it is
         key = (id(art), model_id, post if coupled else None, coupled, layout, check)
         item = _Item(key, art, post, coupled, scene, check)
@@ -486,8 +479,8 @@ class PlanService:
             starts = np.stack([it.scene.start for it in group])
             goals = np.stack([it.scene.goal for it in group])
             durations = np.array([it.scene.duration for it in group])
-            n_obs = len(first.scene.coupling_points) if first.coupled else 0
-            obstacle_points = [np.stack([it.scene.coupling_points[k] for it in group]) for k in range(n_obs)]
+            n_obs = len(first.scene.obstacles) if first.coupled else 0
+            obstacle_points = [np.stack([it.scene.points[k] for it in group]) for k in range(n_obs)]
             if self.workers > 0:
                 from ..plan_worker import run_rollout
 

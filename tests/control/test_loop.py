@@ -155,25 +155,6 @@ def test_moving_obstacle_is_followed(wam, authors_primitive, authors_network):
     assert moved.summary()["ee_hits"] == 0
 
 
-def test_each_object_in_a_tracked_point_cloud_gets_its_own_term(wam, authors_primitive, authors_network):
-    """A tracked cloud of two spheres 15 cm apart, the lower one on the path: the loop moves as it does
-    for the two spheres tracked apart, and clears them."""
-    from reactive_dmp.obstacles import PointCloud
-
-    mid = (authors_primitive.start + authors_primitive.goal) / 2
-    a, b = Sphere(position=mid, radius=0.05), Sphere(position=mid + [0.0, 0.0, 0.25], radius=0.05)
-    runs = {}
-    for name, obstacles in (("cloud", {"scan": PointCloud(np.vstack([a.points(), b.points()]))}),
-                            ("apart", {"a": PointCloud(a.points()), "b": PointCloud(b.points())})):
-        loop = ControlLoop(wam, authors_primitive, model=authors_network, tracker=ObstacleTracker(obstacles=obstacles))
-        loop.run()
-        loop.run_for(3.5)
-        runs[name] = loop.history()["ee_position"]
-        assert loop.summary()["ee_hits"] == 0
-    np.testing.assert_allclose(runs["cloud"], runs["apart"], atol=1e-9)
-    assert a.signed_distance(runs["cloud"]).min() > 0.0 and b.signed_distance(runs["cloud"]).min() > 0.0
-
-
 def test_a_loop_taking_over_a_tracker_sees_the_obstacles_of_now(wam, authors_primitive, authors_network):
     # the service builds a new loop on the same tracker when the active model changes; the new loop's
     # clock starts at 0 while the tracker last sampled the old loop's later time

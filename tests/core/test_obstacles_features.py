@@ -200,38 +200,3 @@ def test_a_closed_scan_of_a_concave_object_keeps_its_notch_out() -> None:
     bin_pts = _box_surface(lo, np.array([0.2, 0.2, 0.2]), 0.01)
     open_bin = PointCloud(bin_pts[bin_pts[:, 2] < 0.2 - 1e-9])
     assert open_bin._volume() is None and open_bin.contains(np.array([[0.1, 0.1, 0.15]]))[0]
-
-
-def test_a_cloud_of_two_separate_objects_splits_into_them() -> None:
-    from reactive_dmp.obstacles import coupling_parts
-
-    a = Sphere(position=[0.0, 0.0, 0.0], radius=0.05).points()
-    b = Sphere(position=[0.0, 0.0, 0.25], radius=0.05).points()  # 15 cm between the surfaces
-    parts = PointCloud(np.vstack([a, b])).parts()
-    assert len(parts) == 2
-    np.testing.assert_array_equal(parts[0].cloud, a)
-    np.testing.assert_array_equal(parts[1].cloud, b)
-    assert [p.shape for p in coupling_parts(PointCloud(np.vstack([a, b])))] == [(35, 3), (35, 3)]
-    # objects closer than the link distance stay one (the coupling sees them as one obstacle)
-    near = Sphere(position=[0.0, 0.0, 0.16], radius=0.05).points()  # a 6 cm gap
-    assert len(PointCloud(np.vstack([a, near])).parts()) == 1
-    # two stray points far away do not make an obstacle of their own: they join the nearest part
-    stray = PointCloud(np.vstack([a, [[0.0, 0.0, 0.5], [0.0, 0.005, 0.5]]])).parts()
-    assert len(stray) == 1 and stray[0].cloud.shape == (37, 3)
-    assert [p.shape for p in coupling_parts(Sphere(position=[0, 0, 0], radius=0.05))] == [(35, 3)]
-
-
-@pytest.mark.parametrize("cloud", ["big sparse sphere", "dense scan", "uneven scan", "sparse wall", "repeated frames"])
-def test_a_cloud_of_one_object_stays_one(cloud: str) -> None:
-    rng = np.random.default_rng(3)
-    d = rng.normal(size=(2000, 3))
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    ball = Sphere(position=[0.0, 0.0, 0.0], radius=0.05).points()
-    pts = {
-        "big sparse sphere": Sphere(position=[0.0, 0.0, 0.0], radius=0.2).points(),  # 35 points 16 cm apart
-        "dense scan": 0.1 * d,
-        "uneven scan": 0.1 * np.vstack([d[d[:, 0] > 0][:900], d[d[:, 0] <= 0][:40]]),
-        "sparse wall": np.stack(np.meshgrid(np.arange(0, 1.0, 0.1), np.arange(0, 1.0, 0.1), [0.0]), -1).reshape(-1, 3),
-        "repeated frames": np.vstack([ball + rng.normal(0, 5e-4, ball.shape) for _ in range(3)]),
-    }[cloud]
-    assert len(PointCloud(pts).parts()) == 1

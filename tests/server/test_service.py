@@ -615,9 +615,8 @@ def test_plan_sums_the_obstacles_terms_unless_asked_for_the_strongest_push(srv: 
     mid = (start + goal) / 2
     chain = [{"kind": "sphere", "position": (mid + [dx, 0.0, 0.06]).tolist(), "radius": 0.05}
              for dx in (-0.09, 0.0, 0.09)]
-    with srv.client() as c:  # the authors' model by id: tests before this one may activate others
-        authors = next(m["id"] for m in c.get(f"{API}/models").json()["items"] if m["name"] == "authors-cyl-multi")
-        body = {"start": start.tolist(), "goal": goal.tolist(), "obstacles": chain, "model_id": authors}
+    with srv.client() as c:
+        body = {"start": start.tolist(), "goal": goal.tolist(), "obstacles": chain}
         summed = c.post(f"{API}/plan", json=body).json()
         strongest = c.post(f"{API}/plan", json={**body, "post_processing": {"combine_obstacles": "strongest"}}).json()
         assert summed["post_processing"]["combine_obstacles"] == "sum"
@@ -627,25 +626,6 @@ def test_plan_sums_the_obstacles_terms_unless_asked_for_the_strongest_push(srv: 
         assert a["goal_distance"] + 0.02 < b["goal_distance"], (a["goal_distance"], b["goal_distance"])
         r = c.post(f"{API}/plan", json={**body, "post_processing": {"combine_obstacles": "max"}})
         assert r.status_code == 422 and "combine_obstacles" in r.text, r.text
-
-
-def test_plan_gives_each_object_in_a_point_cloud_its_own_coupling_term(srv: RunningServer) -> None:
-    """One point cloud holding two spheres 15 cm apart (the lower on the path) plans as the two spheres
-    would: its centroid, between them, is where neither is. The answer still lists the one obstacle."""
-    from reactive_dmp.obstacles import Sphere
-
-    start, goal = np.array([-0.725, 2.0015, 0.9435]), np.array([-0.0622, 2.0383, 0.9402])
-    mid = (start + goal) / 2
-    a, b = Sphere(position=mid, radius=0.05), Sphere(position=mid + [0.0, 0.0, 0.25], radius=0.05)
-    cloud = {"kind": "points", "points": np.vstack([a.points(), b.points()]).tolist()}
-    both = [{"kind": "points", "points": a.points().tolist()}, {"kind": "points", "points": b.points().tolist()}]
-    with srv.client() as c:
-        body = {"start": start.tolist(), "goal": goal.tolist()}
-        one = c.post(f"{API}/plan", json={**body, "obstacles": [cloud]}).json()["scenes"][0]["coupled"]
-        two = c.post(f"{API}/plan", json={**body, "obstacles": both}).json()["scenes"][0]["coupled"]
-    np.testing.assert_allclose(one["positions"], two["positions"], atol=1e-9)
-    assert len(one["metrics"]["obstacles"]) == 1 and one["metrics"]["hit"] is False
-    assert a.signed_distance(np.asarray(one["positions"])).min() > 0.0
 
 
 def test_cancel_a_job(srv: RunningServer) -> None:
