@@ -179,6 +179,7 @@ class ReactiveScene:
         self._teleop: TeleopSession | None = None
         self._job_id: int | None = None
         self._message_at: float | None = None  # when the message area's notice was shown (monotonic s)
+        self._message_lock = threading.Lock()
         self._models_sig: tuple[Any, ...] = ()
         self._plots: dict[str, deque] = {k: deque(maxlen=int(PLOT_SECONDS * PLOT_HZ))
                                          for k in ("t", "clearance", "coupling", "tick_ms")}
@@ -334,15 +335,17 @@ class ReactiveScene:
 
     def _notify(self, text: str) -> None:
         if hasattr(self, "gui_message"):
-            self.gui_message.content = f"**{time.strftime('%H:%M:%S')}** {text}"
-            self._message_at = time.monotonic()
+            with self._message_lock:  # GUI callbacks notify from their threads, the update loop expires
+                self.gui_message.content = f"**{time.strftime('%H:%M:%S')}** {text}"
+                self._message_at = time.monotonic()
 
     def _expire_message(self) -> None:
         """Clear the message area once its notice is MESSAGE_KEEP_S old."""
-        at = self._message_at
-        if at is not None and time.monotonic() - at >= MESSAGE_KEEP_S:
-            self._message_at = None
-            self.gui_message.content = ""
+        with self._message_lock:
+            at = self._message_at
+            if at is not None and time.monotonic() - at >= MESSAGE_KEEP_S:
+                self._message_at = None
+                self.gui_message.content = ""
 
     # ------------------------------------------------------------ obstacles
 

@@ -147,12 +147,13 @@ def obstacle_limits(obstacle: Obstacle) -> Obstacle:
     return obstacle
 
 
-def obstacle_identity(obstacle: Obstacle,
-                      points: NDArray[np.float64] | None = None) -> tuple[str, tuple[int, ...], bytes]:
-    """What makes two obstacles one for the coupling: their kind and the points it sees (equal points,
-    equal pushes). ``points``: ``obstacle.points()`` where the caller has them already."""
-    pts = obstacle.points() if points is None else points
-    return obstacle.kind, pts.shape, pts.tobytes()
+def obstacle_identity(obstacle: Obstacle, points: NDArray[np.float64] | None = None) -> bytes:
+    """What makes two obstacles one for the coupling: the points it sees (equal points, equal pushes),
+    whatever their kind or order (a box turned half a turn lists its points in another order), to the
+    nanometre (a cloud moved onto its twin differs in the last bits). ``points``: ``obstacle.points()``
+    where the caller has them already."""
+    pts = np.round(obstacle.points() if points is None else points, 9) + 0.0  # + 0.0: -0.0 is 0.0
+    return pts[np.lexsort(pts.T[::-1])].tobytes()
 
 
 def parse_scene(data: dict[str, Any], primitive_duration: float, label: str = "scene",
@@ -187,7 +188,7 @@ def parse_scene(data: dict[str, Any], primitive_duration: float, label: str = "s
     if len(raw) > MAX_OBSTACLES:
         raise ValueError(f"{label}.obstacles: at most {MAX_OBSTACLES} obstacles, got {len(raw)}")
     obstacles, points = [], []
-    seen: dict[tuple[str, tuple[int, ...], bytes], int] = {}
+    seen: dict[bytes, int] = {}
     for k, item in enumerate(raw):
         try:
             obstacle = limited_obstacle(item)

@@ -59,15 +59,27 @@ def _vec(a: Any) -> list[float | None]:
 
 
 
-def _check_not_a_copy(obstacle: Obstacle, others: dict[str, Obstacle]) -> Obstacle:
-    """``obstacle``, or Conflict (409) if it is the same as one of ``others`` (id -> obstacle): as
+def _footprint(obstacle: Obstacle) -> tuple[int, bytes]:
+    """Point count and centroid (to the nanometre): equal for copies, and cheap, so the full
+    :func:`obstacle_identity` (a sort of the points) is computed only for an obstacle that shares them."""
+    pts = obstacle.points()
+    return pts.shape[0], (np.round(pts.mean(axis=0), 9) + 0.0).tobytes()
+
+
+def _footprints(obstacles: dict[str, Obstacle]) -> dict[str, tuple[tuple[int, bytes], Obstacle]]:
+    return {k: (_footprint(o), o) for k, o in obstacles.items()}
+
+
+def _check_not_a_copy(obstacle: Obstacle, others: dict[str, tuple[tuple[int, bytes], Obstacle]]) -> Obstacle:
+    """``obstacle``, or Conflict (409) if it is the same as one of ``others`` (:func:`_footprints`): as
     ``/plan`` refuses a scene that lists one obstacle twice, the coupling terms of all obstacles add up
     (``combine_obstacles`` "sum", the default), so a copy would double the push of one object."""
-    key = obstacle_identity(obstacle)
-    for other_id, other in others.items():
-        if obstacle_identity(other) == key:
-            raise Conflict(f"the same obstacle as {other_id!r} (kind, pose and size): the coupling terms of all "
-                           "obstacles add up, so a copy would double its push; move or remove that one instead")
+    mine = _footprint(obstacle)
+    for other_id, (footprint, other) in others.items():
+        if footprint == mine and obstacle_identity(other) == obstacle_identity(obstacle):
+            raise Conflict(f"the same obstacle as {other_id!r} (the same points: kind, pose and size): the "
+                           "coupling terms of all obstacles add up, so a copy would double its push; move or "
+                           "remove that one instead")
     return obstacle
 
 
@@ -262,7 +274,7 @@ class SimulationService:
             elif checked_obstacle_id(obstacle_id) in existing:
                 raise Conflict(f"obstacle {obstacle_id!r} exists; move or replace it with PUT /sim/obstacles/"
                                f"{obstacle_id} (WebSocket: update_obstacle)")
-            _check_not_a_copy(obstacle, existing)
+            _check_not_a_copy(obstacle, _footprints(existing))
             self.tracker.add(obstacle_id, obstacle)
         return obstacle_id, obstacle.to_dict()
 
@@ -275,7 +287,8 @@ class SimulationService:
         current = self.tracker.true_obstacles()
         if obstacle_id not in current:
             raise NotFound(f"obstacle {obstacle_id!r} does not exist")
-        others = {k: o for k, o in current.items() if k != obstacle_id}
+        # worked out before the move: its check runs under the tracker's lock, which every tick takes
+        others = _footprints({k: o for k, o in current.items() if k != obstacle_id})
         if fields.get("kind") is not None:
             obstacle = limited_obstacle(fields)
             _check_not_a_copy(obstacle, others)

@@ -400,6 +400,12 @@ def test_limits_and_validation_messages(server_factory, authors_artifact_path) -
         r = c.post(f"{API}/plan", json={"start": [0, 0, 0], "goal": [1, 0, 0],
                                         "obstacles": [ball, {**ball, "position": [0.5, 0.2, 0]}, dict(ball)]})
         assert r.status_code == 422 and "obstacles[2] repeats obstacles[0]" in r.json()["detail"], r.text
+        # what the coupling sees decides, not the kind or the order of the points
+        from reactive_dmp.obstacles import Sphere
+
+        as_cloud = {"kind": "points", "points": Sphere(position=[0.5, 0, 0], radius=0.05).points()[::-1].tolist()}
+        r = c.post(f"{API}/plan", json={"start": [0, 0, 0], "goal": [1, 0, 0], "obstacles": [ball, as_cloud]})
+        assert r.status_code == 422 and "obstacles[1] repeats obstacles[0]" in r.json()["detail"], r.text
         r = c.post(f"{API}/plan", json={"start": [0, 0, 0], "goal": [1, 0, 0], "model_id": 999})
         assert r.status_code == 404
         r = c.post(f"{API}/plan", content=b"{not json", headers={"Content-Type": "application/json"})
@@ -852,8 +858,21 @@ def test_the_simulation_refuses_a_copy_of_an_obstacle_as_plan_does(srv: RunningS
             r = c.put(f"{API}/sim/obstacles/copy-c", json={"position": [-0.3, 2.1, 1.05]})  # onto copy-b
             assert r.status_code == 409 and "'copy-b'" in r.json()["detail"], r.text
             assert c.get(f"{API}/sim/state").json()["obstacles"]["copy-c"]["position"] == [-0.5, 2.1, 1.05]
+            # a cube turned half a turn lists its points in another order; a cloud moved onto its twin
+            # differs in the last bits: both are the same obstacle to the coupling
+            cube = {"kind": "box", "position": [-0.4, 1.9, 1.1], "size": [0.06, 0.06, 0.06], "id": "cube-a"}
+            assert c.post(f"{API}/sim/obstacles", json=cube).status_code == 201
+            r = c.post(f"{API}/sim/obstacles", json={**cube, "wxyz": [0.0, 0.0, 0.0, 1.0], "id": "cube-b"})
+            assert r.status_code == 409 and "'cube-a'" in r.json()["detail"], r.text
+            twin = np.random.default_rng(1).normal(0.0, 0.02, (20, 3)) + [-0.2, 1.9, 1.2]
+            assert c.post(f"{API}/sim/obstacles", json={"kind": "points", "points": twin.tolist(),
+                                                        "id": "cloud-a"}).status_code == 201
+            assert c.post(f"{API}/sim/obstacles", json={"kind": "points", "points": (twin + 0.1).tolist(),
+                                                        "id": "cloud-b"}).status_code == 201
+            r = c.put(f"{API}/sim/obstacles/cloud-b", json={"position": twin.mean(axis=0).tolist()})
+            assert r.status_code == 409 and "'cloud-a'" in r.json()["detail"], r.text
         finally:
-            for key in ("copy-a", "copy-b", "copy-c"):
+            for key in ("copy-a", "copy-b", "copy-c", "cube-a", "cloud-a", "cloud-b"):
                 c.delete(f"{API}/sim/obstacles/{key}")
 
 
