@@ -147,13 +147,18 @@ def obstacle_limits(obstacle: Obstacle) -> Obstacle:
     return obstacle
 
 
-def obstacle_identity(obstacle: Obstacle, points: NDArray[np.float64] | None = None) -> bytes:
+def obstacle_identity(points: NDArray[np.float64]) -> bytes:
     """What makes two obstacles one for the coupling: the points it sees (equal points, equal pushes),
     whatever their kind or order (a box turned half a turn lists its points in another order), to the
-    nanometre (a cloud moved onto its twin differs in the last bits). ``points``: ``obstacle.points()``
-    where the caller has them already."""
-    pts = np.round(obstacle.points() if points is None else points, 9) + 0.0  # + 0.0: -0.0 is 0.0
+    nanometre (a cloud moved onto its twin differs in the last bits)."""
+    pts = np.round(points, 9) + 0.0  # + 0.0: -0.0 is 0.0
     return pts[np.lexsort(pts.T[::-1])].tobytes()
+
+
+def obstacle_footprint(points: NDArray[np.float64]) -> tuple[int, bytes]:
+    """Point count and centroid (to the nanometre): equal for copies, and cheap, so the full
+    :func:`obstacle_identity` (a sort of the points) is needed only where two footprints agree."""
+    return points.shape[0], (np.round(points.mean(axis=0), 9) + 0.0).tobytes()
 
 
 def parse_scene(data: dict[str, Any], primitive_duration: float, label: str = "scene",
@@ -188,7 +193,7 @@ def parse_scene(data: dict[str, Any], primitive_duration: float, label: str = "s
     if len(raw) > MAX_OBSTACLES:
         raise ValueError(f"{label}.obstacles: at most {MAX_OBSTACLES} obstacles, got {len(raw)}")
     obstacles, points = [], []
-    seen: dict[bytes, int] = {}
+    seen: dict[tuple[int, bytes], list[int]] = {}
     for k, item in enumerate(raw):
         try:
             obstacle = limited_obstacle(item)
@@ -197,11 +202,12 @@ def parse_scene(data: dict[str, Any], primitive_duration: float, label: str = "s
         # the coupling is summed per obstacle: a copy would double the push of one object (16 copies of a
         # sphere 8 cm beside the shipped model's path end its plan 22 cm from the goal, one 1.5 cm)
         pts = obstacle.points()
-        key = obstacle_identity(obstacle, pts)
-        if key in seen:
-            raise ValueError(f"{label}.obstacles[{k}] repeats obstacles[{seen[key]}]: each obstacle once (the "
-                             "coupling terms of all obstacles add up)")
-        seen[key] = k
+        footprint = obstacle_footprint(pts)
+        for j in seen.get(footprint, []):
+            if obstacle_identity(points[j]) == obstacle_identity(pts):
+                raise ValueError(f"{label}.obstacles[{k}] repeats obstacles[{j}]: each obstacle once (the "
+                                 "coupling terms of all obstacles add up)")
+        seen.setdefault(footprint, []).append(k)
         obstacles.append(obstacle)
         points.append(pts)
     return Scene(start, goal, obstacles, duration, points)

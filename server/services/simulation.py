@@ -28,7 +28,15 @@ from reactive_dmp.robot import RobotModel
 from ..plan_worker import service_primitive
 from .errors import Conflict, NotFound
 from .models import ActiveModel, ModelRegistry
-from .plan import MAX_DURATION_S, MAX_OBSTACLES, MIN_DURATION_S, limited_obstacle, obstacle_identity, obstacle_limits
+from .plan import (
+    MAX_DURATION_S,
+    MAX_OBSTACLES,
+    MIN_DURATION_S,
+    limited_obstacle,
+    obstacle_footprint,
+    obstacle_identity,
+    obstacle_limits,
+)
 
 #: Obstacle ids appear in URL paths (PUT/DELETE /sim/obstacles/{id}): letters, digits, '.', '_', '-'.
 #: A leading letter or digit: "." and ".." would be resolved away as path segments by clients.
@@ -59,24 +67,18 @@ def _vec(a: Any) -> list[float | None]:
 
 
 
-def _footprint(obstacle: Obstacle) -> tuple[int, bytes]:
-    """Point count and centroid (to the nanometre): equal for copies, and cheap, so the full
-    :func:`obstacle_identity` (a sort of the points) is computed only for an obstacle that shares them."""
-    pts = obstacle.points()
-    return pts.shape[0], (np.round(pts.mean(axis=0), 9) + 0.0).tobytes()
-
-
 def _footprints(obstacles: dict[str, Obstacle]) -> dict[str, tuple[tuple[int, bytes], Obstacle]]:
-    return {k: (_footprint(o), o) for k, o in obstacles.items()}
+    return {k: (obstacle_footprint(o.points()), o) for k, o in obstacles.items()}
 
 
 def _check_not_a_copy(obstacle: Obstacle, others: dict[str, tuple[tuple[int, bytes], Obstacle]]) -> Obstacle:
     """``obstacle``, or Conflict (409) if it is the same as one of ``others`` (:func:`_footprints`): as
     ``/plan`` refuses a scene that lists one obstacle twice, the coupling terms of all obstacles add up
     (``combine_obstacles`` "sum", the default), so a copy would double the push of one object."""
-    mine = _footprint(obstacle)
+    pts = obstacle.points()
+    mine = obstacle_footprint(pts)
     for other_id, (footprint, other) in others.items():
-        if footprint == mine and obstacle_identity(other) == obstacle_identity(obstacle):
+        if footprint == mine and obstacle_identity(other.points()) == obstacle_identity(pts):
             raise Conflict(f"the same obstacle as {other_id!r} (the same points: kind, pose and size): the "
                            "coupling terms of all obstacles add up, so a copy would double its push; move or "
                            "remove that one instead")
