@@ -11,7 +11,8 @@ seven families of seeded random scenes:
   leave at most 1 cm between them);
 * ``gap``: two spheres either side of the path, centres 11-16 cm from it (a passable gap);
 * ``sequential``: two spheres on or near the path, one after the other;
-* ``box+cylinder``: a 10 cm cube with a cylinder within 8 cm of its centre.
+* ``box+cylinder``: a 10 cm cube with a cylinder whose centre is within 8 cm of the cube's along each
+  axis.
 
 For each rule it reports hits (a plan that reaches an obstacle's true surface), the smallest and
 the median clearance, and the median and largest distance from the goal at the end.

@@ -100,6 +100,7 @@ class SimulationService:
         # obstacle edits (count, ids, copy check) apart from _lock, which a model swap's loop rebuild holds:
         # a drag must not wait for that
         self._obstacle_lock = threading.Lock()
+        self._hold_lock = threading.Lock()  # the run holds, apart from _lock for the same reason
         self._loop: ControlLoop | None = None
         self._model_id: int | None = None
         self._robot: RobotModel | None = None
@@ -183,7 +184,7 @@ class SimulationService:
         """While ``owner`` holds a ``reason``, ``run`` is refused with it (409): a scene's teleop mode
         drives the arm, and a movement started over REST would run out of its sight and be reset when it
         ends. ``reason`` None releases ``owner``'s hold only: two scenes on one service keep their own."""
-        with self._lock:
+        with self._hold_lock:
             if reason is None:
                 self._holds.pop(owner, None)
             else:
@@ -191,7 +192,7 @@ class SimulationService:
 
     def run(self) -> dict[str, Any]:
         """Run the movement (resume from pause; after a finished or stopped movement, restart it)."""
-        with self._lock:
+        with self._hold_lock:
             holds = list(self._holds.values())
         if holds:
             raise Conflict(f"not run: {holds[0]}" + (f" (and {len(holds) - 1} more holds)" if len(holds) > 1 else ""))
