@@ -621,8 +621,9 @@ def test_plan_sums_the_obstacles_terms_unless_asked_for_the_strongest_push(srv: 
     mid = (start + goal) / 2
     chain = [{"kind": "sphere", "position": (mid + [dx, 0.0, 0.06]).tolist(), "radius": 0.05}
              for dx in (-0.09, 0.0, 0.09)]
-    with srv.client() as c:
-        body = {"start": start.tolist(), "goal": goal.tolist(), "obstacles": chain}
+    with srv.client() as c:  # the authors' model by id: tests before this one may activate others
+        authors = next(m["id"] for m in c.get(f"{API}/models").json()["items"] if m["name"] == "authors-cyl-multi")
+        body = {"start": start.tolist(), "goal": goal.tolist(), "obstacles": chain, "model_id": authors}
         summed = c.post(f"{API}/plan", json=body).json()
         strongest = c.post(f"{API}/plan", json={**body, "post_processing": {"combine_obstacles": "strongest"}}).json()
         assert summed["post_processing"]["combine_obstacles"] == "sum"
