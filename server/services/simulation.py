@@ -313,9 +313,10 @@ class SimulationService:
         return moved.to_dict()
 
     def remove_obstacle(self, obstacle_id: str) -> None:
-        if obstacle_id not in self.tracker.true_obstacles():
-            raise NotFound(f"obstacle {obstacle_id!r} does not exist")
-        self.tracker.remove(obstacle_id)
+        with self._obstacle_lock:  # a replace running beside it must not bring the obstacle back
+            if obstacle_id not in self.tracker.true_obstacles():
+                raise NotFound(f"obstacle {obstacle_id!r} does not exist")
+            self.tracker.remove(obstacle_id)
 
     def obstacles(self) -> dict[str, dict[str, Any]]:
         return {k: o.to_dict() for k, o in self.tracker.true_obstacles().items()}
