@@ -32,6 +32,7 @@ import io
 import json
 import re
 import zipfile
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Literal
 
@@ -612,7 +613,8 @@ _EXTENSIONS: dict[str, Format] = {".txt": "reference", ".dat": "reference", ".cs
                                   ".json": "json"}
 
 
-def _sniff(data: bytes, name: str) -> Format:
+def sniff_format(data: bytes, name: str) -> Format:
+    """The format of a file's bytes: by its name's extension, else by its content."""
     suffix = Path(name).suffix.lower()
     if suffix in _EXTENSIONS:
         return _EXTENSIONS[suffix]
@@ -644,7 +646,7 @@ def load_demonstration(src: Source, format: Format | None = None, *, name: str |
         validate: run :func:`validate_demonstration`; raises :class:`DemonstrationError` on bad data.
     """
     data, label = _read_source(src, name)
-    fmt = format or _sniff(data, label)
+    fmt = format or sniff_format(data, label)
     if fmt == "reference":
         demo = read_reference_trajectory(data, name=label, obstacles=obstacles, setting=setting or "baseline",
                                          source=source or "upload", validate=validate)
@@ -713,6 +715,25 @@ def save_dataset(dataset: Dataset, directory: str | Path) -> Path:
     return manifest_path
 
 
+def same_obstacles(listed: Any, carried: Sequence[Obstacle]) -> bool:
+    """Whether ``listed`` (obstacle dicts or objects, as a manifest entry or a form field gives them)
+    describe the obstacles a file carries (their points within 1 nm: a JSON round trip may change a
+    float's last bit)."""
+    try:
+        given = [o if isinstance(o, Obstacle) else obstacle_from_dict(o) for o in listed]
+    except (TypeError, ValueError, AttributeError):
+        return False
+    return len(given) == len(carried) and all(
+        a.kind == b.kind and a.points().shape == b.points().shape and np.allclose(a.points(), b.points(), rtol=0,
+                                                                                  atol=1e-9)
+        for a, b in zip(given, carried, strict=True))
+
+
+#: the keys a manifest entry may hold (``Demonstration.manifest_entry`` writes them all)
+_MANIFEST_KEYS = frozenset({"file", "name", "setting", "shape", "source", "n_samples", "duration_s", "obstacles",
+                            "meta"})
+
+
 def load_dataset(directory: str | Path, *, validate: bool = True) -> Dataset:
     """Read a dataset written by :func:`save_dataset` (NPZ files are loaded with ``allow_pickle=False``),
     or a manifest written by hand: its entries may also name CSV, JSON or reference text files (any
@@ -726,6 +747,8 @@ def load_dataset(directory: str | Path, *, validate: bool = True) -> Dataset:
         manifest = json.loads(manifest_path.read_text())
     except json.JSONDecodeError as exc:
         raise DemonstrationError(f"is not valid JSON ({exc.msg})", name=str(manifest_path)) from exc
+    if not isinstance(manifest, dict):
+        raise DemonstrationError("must be a JSON object with a 'demos' list", name=str(manifest_path))
     entries = manifest.get("demos")
     if not isinstance(entries, list):
         raise DemonstrationError("must hold a 'demos' list", name=str(manifest_path), field="demos")
@@ -733,12 +756,26 @@ def load_dataset(directory: str | Path, *, validate: bool = True) -> Dataset:
     for i, entry in enumerate(entries):
         if not isinstance(entry, dict) or "file" not in entry:
             raise DemonstrationError("needs a 'file'", name=str(manifest_path), field=f"demos[{i}]")
+        unknown = sorted(set(entry) - _MANIFEST_KEYS)
+        if unknown:  # a misspelt "Setting" or "obstacle" would leave an avoidance demo a baseline reach
+            raise DemonstrationError(f"unknown keys {unknown}; an entry takes {sorted(_MANIFEST_KEYS)}",
+                                     name=str(manifest_path), field=f"demos[{i}]")
+        if not isinstance(entry["file"], str) or not entry["file"].strip():
+            raise DemonstrationError(f"must be a file name, got {entry['file']!r}", name=str(manifest_path),
+                                     field=f"demos[{i}].file")
         path = (directory / entry["file"]).resolve()
         if directory.resolve() not in path.parents:
             raise DemonstrationError("points outside the dataset folder", name=str(manifest_path),
                                      field=f"demos[{i}].file")
         if path.suffix.lower() == ".npz":
+            if not path.is_file():
+                raise DemonstrationError("does not exist", name=str(path))
             demo = read_npz(path, validate=validate)
+            if entry.get("obstacles") is not None and not same_obstacles(entry["obstacles"], demo.obstacles):
+                # save_dataset lists the file's own obstacles; other ones here would be ignored silently
+                raise DemonstrationError("differ from the obstacles its NPZ file carries: edit the file, or "
+                                         "list the file's own (or none)", name=str(manifest_path),
+                                         field=f"demos[{i}].obstacles")
         else:  # a hand-written manifest over CSV, JSON or reference text files: the entry gives the obstacles
             obstacles = None
             if entry.get("obstacles") is not None:

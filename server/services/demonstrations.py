@@ -18,6 +18,8 @@ from reactive_dmp.demos.io import (
     demonstration_to_json,
     load_demonstration,
     read_npz,
+    same_obstacles,
+    sniff_format,
     write_npz,
 )
 from reactive_dmp.demos.training_set import SHAPES, TrainingDemos, obstacle_shapes, select_training_demos
@@ -172,11 +174,19 @@ class DemonstrationService:
                 raise DemonstrationError("is empty", name=f.filename)
             if f.data[:4] == b"PK\x03\x04":
                 check_npz_limits(f.data, f.filename)
+            # NPZ and JSON carry their obstacles (none for a baseline reach): the form field, for formats that
+            # carry none, must not replace them silently (an empty list made a detour demo a baseline reach)
+            carries = sniff_format(f.data, f.filename or "upload") in ("npz", "json")
             try:
-                demo = load_demonstration(f.data, name=f.filename or "upload", obstacles=obstacles, setting=setting,
-                                          source=source)
+                demo = load_demonstration(f.data, name=f.filename or "upload",
+                                          obstacles=None if carries else obstacles, setting=setting, source=source)
             except ArithmeticError as exc:  # e.g. OverflowError from time stamps near 1e308
                 raise DemonstrationError(f"numbers out of range ({exc})", name=f.filename) from exc
+            if carries and obstacles is not None and not same_obstacles(obstacles, demo.obstacles):
+                raise DemonstrationError(
+                    f"carries its own obstacles ({len(demo.obstacles)}), and the 'obstacles' form field gives "
+                    "others: the field is for formats that carry none (CSV, reference text); leave it out",
+                    name=f.filename, field="obstacles")
             self._check_shape(demo, shape, f.filename)
             _check_setting(demo, f.filename)
             if not demo.name:

@@ -341,6 +341,32 @@ def test_a_hand_written_manifest_over_csv_and_json_files_is_a_dataset(tmp_path) 
     (tmp_path / "manifest.json").write_text(json.dumps({"demos": entries}))
     with pytest.raises(DemonstrationError, match=r"demos\[2\]\.obstacles.*needs 'radius'"):
         read_dataset_folder(tmp_path)
+    # a misspelt key would leave the avoidance demo a baseline reach: refused, naming the entry
+    typo = [dict(e) for e in entries[:2]] + [{"file": entries[2]["file"], "Setting": "3",
+                                             "obstacle": [o.to_dict() for o in avoid[0].obstacles]}]
+    (tmp_path / "manifest.json").write_text(json.dumps({"demos": typo}))
+    with pytest.raises(DemonstrationError, match=r"demos\[2\]: unknown keys \['Setting', 'obstacle'\]"):
+        read_dataset_folder(tmp_path)
+    for bad, message in (([1, 2], "must be a JSON object"), ({"demos": [{"file": 5}]}, r"demos\[0\]\.file: must be")):
+        (tmp_path / "manifest.json").write_text(json.dumps(bad))
+        with pytest.raises(DemonstrationError, match=message):
+            read_dataset_folder(tmp_path)
+
+
+def test_a_manifest_entry_cannot_give_an_npz_file_other_obstacles(tmp_path) -> None:
+    """An NPZ file carries its obstacles; an entry listing others would have been ignored silently."""
+    from reactive_dmp.demos import DemonstrationError, read_dataset_folder
+    from reactive_dmp.demos.io import save_dataset
+    from reactive_dmp.demos.types import Dataset
+
+    save_dataset(Dataset(generate_baseline(seed=0, n_demos=2) + generate_setting("sphere", 0, seed=0, n_demos=1),
+                         {}), tmp_path)
+    manifest = json.loads((tmp_path / "manifest.json").read_text())
+    assert len(read_dataset_folder(tmp_path)[0].demos) == 3  # as written: the file's own obstacles
+    manifest["demos"][2]["obstacles"] = [{"kind": "sphere", "position": [0.0, 0.0, 1.5], "radius": 0.2}]
+    (tmp_path / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(DemonstrationError, match=r"demos\[2\]\.obstacles: differ from the obstacles its NPZ"):
+        read_dataset_folder(tmp_path)
 
 
 def test_csv_edge_cases_are_read_or_named(demo) -> None:

@@ -231,7 +231,7 @@ def test_a_job_selects_its_baseline_and_warns_about_demos_of_another_task(server
 
 
 def test_malformed_upload_stores_nothing(srv: RunningServer, synthetic) -> None:  # noqa: ANN001
-    baseline, _ = synthetic
+    baseline, avoid = synthetic
     with srv.client(headers=srv.auth) as c:
         before = c.get(f"{API}/demonstrations").json()["total"]
         bad = b"t,x,y,z\n0,0,0,0\n0.1,0,nan,0\n0.2,0,0,0\n"
@@ -260,6 +260,15 @@ def test_malformed_upload_stores_nothing(srv: RunningServer, synthetic) -> None:
         assert c.get(f"{API}/demonstrations").json()["total"] == before
         r = c.post(f"{API}/demonstrations/json", json={**body, "setting": "7"})
         assert r.status_code == 201, r.text
+        # an NPZ carries its obstacles: the form field (for formats that carry none) must not replace them
+        total = c.get(f"{API}/demonstrations").json()["total"]
+        detour = avoid[0]
+        for field in ("[]", json.dumps(sphere)):
+            r = c.post(f"{API}/demonstrations", files=[("files", ("own.npz", npz_bytes(detour), "application/zip"))],
+                       data={"obstacles": field})
+            assert r.status_code == 422 and "own.npz: obstacles: carries its own obstacles (1)" in \
+                r.json()["detail"], r.text
+        assert c.get(f"{API}/demonstrations").json()["total"] == total
 
 
 def test_a_demonstration_uploaded_again_is_refused(srv: RunningServer, synthetic) -> None:  # noqa: ANN001
