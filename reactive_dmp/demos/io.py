@@ -242,9 +242,22 @@ def _read_setting_obstacles(setting_dir: Path) -> list[Obstacle]:
         return [_points_obstacle(pts, str(markers), "obstacle points")]
     centre, radius = setting_dir / "obs_sph_center_coord.txt", setting_dir / "obs_sph_radius.txt"
     if centre.is_file() and radius.is_file():
-        c = np.asarray(centre.read_text().split(), dtype=float)
-        r = float(radius.read_text().split()[0])
-        return [Sphere(position=c, radius=r)]
+        try:
+            c = np.asarray(centre.read_text().split(), dtype=float)
+        except ValueError as exc:
+            raise DemonstrationError(f"must hold 3 numbers, the centre x y z in m ({exc})", name=str(centre)) from exc
+        words = radius.read_text().split()
+        try:
+            r = float(words[0]) if len(words) == 1 else float("nan")
+        except ValueError:
+            r = float("nan")
+        if not np.isfinite(r):
+            raise DemonstrationError(f"must hold one number, the radius in m, got {' '.join(words)[:40]!r}",
+                                     name=str(radius))
+        try:
+            return [Sphere(position=c, radius=r)]
+        except ValueError as exc:  # a centre of 2 numbers, a radius <= 0
+            raise DemonstrationError(str(exc), name=str(centre.parent / "obs_sph_*.txt")) from exc
     return []
 
 

@@ -379,3 +379,28 @@ def test_csv_edge_cases_are_read_or_named(demo) -> None:
     huge = rows[:3] + ["1" * 200_000 + ",0,0,0"] + rows[3:]
     with pytest.raises(DemonstrationError, match="huge.csv: values: line 5 cannot be read as CSV"):
         load_demonstration("\n".join(["t,x,y,z", *huge]).encode(), name="huge.csv")
+
+
+@pytest.mark.parametrize(("centre", "radius", "message"), [
+    ("0.1 abc 0.3", "0.05", r"obs_sph_center_coord\.txt: must hold 3 numbers"),
+    ("0.1 0.2", "0.05", r"obs_sph_\*\.txt: position must have shape \(3,\)"),
+    ("0.1 0.2 0.3", "", r"obs_sph_radius\.txt: must hold one number, the radius in m"),
+    ("0.1 0.2 0.3", "-0.05", r"obs_sph_\*\.txt: radius must be a positive"),
+])
+def test_a_bad_sphere_file_of_a_reference_setting_is_named(tmp_path, centre: str, radius: str, message: str) -> None:
+    """The reference layout's sphere centre/radius pair: a bad one names its file (it had raised an
+    IndexError, or a message without the file)."""
+    from reactive_dmp.demos import DemonstrationError
+    from reactive_dmp.demos.io import read_reference_folder, write_reference_trajectory
+
+    for sub, demo in (("baseline", generate_baseline(seed=0, n_demos=1)[0]),
+                      ("1", generate_setting("sphere", 0, seed=0, n_demos=1)[0])):
+        (tmp_path / sub / "endeff_trajs").mkdir(parents=True)
+        write_reference_trajectory(demo, tmp_path / sub / "endeff_trajs" / "1.txt")
+    (tmp_path / "1" / "obs_sph_center_coord.txt").write_text(centre)
+    (tmp_path / "1" / "obs_sph_radius.txt").write_text(radius)
+    with pytest.raises(DemonstrationError, match=message):
+        read_reference_folder(tmp_path)
+    (tmp_path / "1" / "obs_sph_center_coord.txt").write_text("-0.4 2.0 0.95")
+    (tmp_path / "1" / "obs_sph_radius.txt").write_text("0.05\n")
+    assert read_reference_folder(tmp_path).demos[1].obstacles[0].to_dict()["radius"] == 0.05
