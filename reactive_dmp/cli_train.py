@@ -154,6 +154,12 @@ def summary(artifact: Any, *, layout: str, n_baseline: int, n_demos: int, n_skip
                  f"goal distance mean {u['goal_distance_mean']:.3f} m, max {u['goal_distance_max']:.3f} m")
     lines.append(f"wrote {out}")
     lines += [f"warning: {w}" for w in t.get("warnings", [])]
+    from .learning import misses_goal
+
+    miss = misses_goal({**u, "reach_m": p.amplitude})
+    if miss is not None:  # the rule by which a REST job's if_better never activates such a model
+        lines.append(f"warning: on the unseen spheres {miss}: the coupling term steers the plans away from the "
+                     "goal; a job with activate 'if_better' would not activate this model")
     return "\n".join(lines)
 
 

@@ -271,3 +271,23 @@ def test_train_preprocesses_raw_captures_when_asked(tmp_path, capsys) -> None:  
     assert main(["train", str(tmp_path), "--out", str(tmp_path / "m.json"), "--preprocess", *quick]) == 0
     art = ModelArtifact.load(tmp_path / "m.json")
     assert art.primitive.amplitude > 0.6
+
+
+def test_the_report_warns_when_the_unseen_plans_miss_the_goal(tmp_path) -> None:
+    """A model whose unseen-benchmark plans end far from the goal (a diverging Rai-2014 fit ended one
+    25 m away) is written, but the report says so, by the rule that keeps if_better from activating it."""
+    import copy
+
+    from reactive_dmp.artifacts import ModelArtifact
+    from reactive_dmp.cli_train import summary
+    from tests.conftest import PROJECT_ROOT
+
+    art = ModelArtifact.load(PROJECT_ROOT / "models" / "default.json")
+    kw = {"layout": "dataset", "n_baseline": 21, "n_demos": 10, "n_skipped": 0, "primitive_from": None,
+          "out": tmp_path / "m.json", "seconds": 1.0}
+    assert "on the unseen spheres" not in summary(art, **kw)  # the shipped model's plans arrive
+    bad = copy.deepcopy(art)
+    bad.metrics["unseen"]["goal_distance_max"] = 25.5
+    report = summary(bad, **kw)
+    assert "warning: on the unseen spheres a plan ends 25.5 m from the goal" in report, report
+    assert "would not activate this model" in report
