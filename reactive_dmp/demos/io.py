@@ -277,6 +277,11 @@ def read_reference_folder(root: str | Path, *, source: str = "reference", valida
         raise DemonstrationError("is not a folder", name=str(root))
     folders = [root / "baseline"] if (root / "baseline").is_dir() else []
     folders += sorted((p for p in root.iterdir() if p.is_dir() and p.name.isdigit()), key=lambda p: int(p.name))
+    for p in sorted(root.iterdir()):
+        if p.is_dir() and p.name != "baseline" and not p.name.isdigit() and (p / "endeff_trajs").is_dir():
+            # its demos would be left out without a word
+            raise DemonstrationError("holds endeff_trajs/ but its name is not a setting number (the layout is "
+                                     "baseline/ and numbered settings 1/, 2/, ...): rename it", name=str(p))
     demos: list[Demonstration] = []
     for folder in folders:
         traj_dir = folder / "endeff_trajs"

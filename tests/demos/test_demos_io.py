@@ -404,3 +404,19 @@ def test_a_bad_sphere_file_of_a_reference_setting_is_named(tmp_path, centre: str
     (tmp_path / "1" / "obs_sph_center_coord.txt").write_text("-0.4 2.0 0.95")
     (tmp_path / "1" / "obs_sph_radius.txt").write_text("0.05\n")
     assert read_reference_folder(tmp_path).demos[1].obstacles[0].to_dict()["radius"] == 0.05
+
+
+def test_a_reference_setting_folder_that_is_not_numbered_is_named_not_skipped(tmp_path) -> None:
+    from reactive_dmp.demos import DemonstrationError
+    from reactive_dmp.demos.io import read_reference_folder, write_reference_trajectory
+
+    for sub, demo in (("baseline", generate_baseline(seed=0, n_demos=1)[0]),
+                      ("sphere2", generate_setting("sphere", 0, seed=0, n_demos=1)[0])):
+        (tmp_path / sub / "endeff_trajs").mkdir(parents=True)
+        write_reference_trajectory(demo, tmp_path / sub / "endeff_trajs" / "1.txt")
+    (tmp_path / "sphere2" / "obs_sph_center_coord.txt").write_text("-0.4 2.0 0.95")
+    (tmp_path / "sphere2" / "obs_sph_radius.txt").write_text("0.05")
+    with pytest.raises(DemonstrationError, match=r"sphere2: holds endeff_trajs/ but its name is not a setting"):
+        read_reference_folder(tmp_path)
+    (tmp_path / "sphere2").rename(tmp_path / "2")
+    assert [d.setting for d in read_reference_folder(tmp_path).demos] == ["baseline", "2"]
