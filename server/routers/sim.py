@@ -123,8 +123,15 @@ def _control(sim: SimulationService, msg: dict[str, Any]) -> Any:
         return {"id": new_id, "obstacle": obstacle}
     if kind in ("move_obstacle", "update_obstacle"):
         oid = checked_obstacle_id(msg.get("id"))
+        unknown = sorted(set(msg) - {"type", "id", "position", "wxyz", "obstacle"})
+        if unknown:  # as REST's PUT refuses them: a "radius" here would be dropped without a word
+            raise ValueError(f"{kind} takes id, position, wxyz and obstacle (a replacement's spec, with its "
+                             f"kind and size), not {unknown}")
+        replacement = msg.get("obstacle")
+        if replacement is not None and not isinstance(replacement, dict):
+            raise ValueError(f"obstacle must be an object (a replacement's spec), got {type(replacement).__name__}")
         fields = {k: msg[k] for k in ("position", "wxyz") if k in msg}
-        fields.update(msg.get("obstacle") or {})
+        fields.update(replacement or {})
         return {"id": oid, "obstacle": sim.update_obstacle(oid, fields)}
     if kind == "remove_obstacle":
         sim.remove_obstacle(checked_obstacle_id(msg.get("id")))

@@ -796,6 +796,11 @@ def test_sim_rest_and_websocket(srv: RunningServer) -> None:
             assert _next_non_state(ws)["type"] == "ack"
             ws.send(json.dumps({"type": "move_obstacle", "id": oid, "wxyz": ["1", 0, 0, 0]}))  # as REST: numbers
             assert "wxyz must hold numbers only" in _next_non_state(ws)["detail"]
+            # as REST's PUT: a field a move does not take is named, not dropped
+            ws.send(json.dumps({"type": "move_obstacle", "id": oid, "position": [-0.41, 2.1, 1.2], "radius": 0.1}))
+            assert "not ['radius']" in _next_non_state(ws)["detail"]
+            ws.send(json.dumps({"type": "move_obstacle", "id": oid, "obstacle": [1, 2]}))
+            assert "obstacle must be an object" in _next_non_state(ws)["detail"]
             ws.send(json.dumps({"type": "warp"}))
             assert "unknown message type" in _next_non_state(ws)["detail"]
             ws.send(json.dumps({"type": "move_obstacle", "id": 5, "position": [0, 0, 0]}))
