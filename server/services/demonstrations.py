@@ -276,6 +276,8 @@ class DemonstrationService:
 
     def list(self, *, shape: str | None = None, setting: str | None = None, source: str | None = None,
              offset: int = 0, limit: int = 100) -> tuple[list[DemoRecord], int]:
+        if shape is not None and shape not in SHAPES:  # as uploads and jobs: a misspelt shape lists nothing
+            raise DemonstrationError(f"must be one of {list(SHAPES)}, got {shape!r}", field="shape")
         items = self.storage.list_demos(shape=shape, setting=setting, source=source, offset=offset, limit=limit)
         return items, self.storage.count_demos(shape=shape, setting=setting, source=source)
 

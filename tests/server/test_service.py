@@ -260,6 +260,9 @@ def test_malformed_upload_stores_nothing(srv: RunningServer, synthetic) -> None:
         assert c.get(f"{API}/demonstrations").json()["total"] == before
         r = c.post(f"{API}/demonstrations/json", json={**body, "setting": "7"})
         assert r.status_code == 201, r.text
+        r = c.get(f"{API}/demonstrations", params={"shape": "torus"})  # as uploads and jobs: named, not empty
+        assert r.status_code == 422 and "shape: must be one of" in r.json()["detail"], r.text
+        assert c.get(f"{API}/demonstrations", params={"shape": "sphere"}).status_code == 200
         # an NPZ carries its obstacles: the form field (for formats that carry none) must not replace them
         total = c.get(f"{API}/demonstrations").json()["total"]
         detour = avoid[0]
