@@ -741,10 +741,13 @@ def same_obstacles(listed: Any, carried: Sequence[Obstacle]) -> bool:
         given = [o if isinstance(o, Obstacle) else obstacle_from_dict(o) for o in listed]
     except (TypeError, ValueError, AttributeError):
         return False
-    return len(given) == len(carried) and all(
-        a.kind == b.kind and a.points().shape == b.points().shape and np.allclose(a.points(), b.points(), rtol=0,
-                                                                                  atol=1e-9)
-        for a, b in zip(given, carried, strict=True))
+    if len(given) != len(carried):
+        return False
+    for a, b in zip(given, carried, strict=True):
+        pa, pb = a.points(), b.points()
+        if a.kind != b.kind or pa.shape != pb.shape or not np.allclose(pa, pb, rtol=0, atol=1e-9):
+            return False
+    return True
 
 
 #: the keys a manifest entry may hold (``Demonstration.manifest_entry`` writes them all)

@@ -245,19 +245,29 @@ class DemonstrationService:
                                 n_samples=d.n_samples, duration_s=d.duration,
                                 obstacles=[o.to_dict() for o in d.obstacles], meta=d.meta, data=data,
                                 sha256=hashlib.sha256(data).hexdigest()))
-        ids = self.storage.insert_demos(rows, check=lambda: self._check_new(demos))
+        keys = self._motion_keys(demos)
+        ids = self.storage.insert_demos(rows, check=lambda: self._check_not_stored(demos, keys))
         return [self.get_record(i) for i in ids]
 
-    def _check_new(self, demos: Sequence[Demonstration]) -> None:
-        """Conflict (409) for a demonstration stored already, or twice in the batch: the same motion among
-        the same obstacles, whatever its file name, labels or metadata. It would weigh twice in training."""
+    @staticmethod
+    def _motion_keys(demos: Sequence[Demonstration]) -> list[str]:
+        """Each demo's :func:`_motion_key`; Conflict (409) for a batch holding one demonstration twice (it
+        would weigh twice in training). Needs no database, so it runs before the insert's transaction."""
         first: dict[str, str] = {}
+        keys = []
         for d in demos:
             key = _motion_key(d)
             if key in first:
                 raise Conflict(f"{d.name}: the batch holds the same demonstration twice (also as {first[key]!r}): "
                                "the same motion among the same obstacles would weigh twice in training")
             first[key] = d.name
+            keys.append(key)
+        return keys
+
+    def _check_not_stored(self, demos: Sequence[Demonstration], keys: Sequence[str]) -> None:
+        """Conflict (409) for a demonstration stored already: the same motion among the same obstacles,
+        whatever its file name, labels or metadata. Runs inside the insert's transaction."""
+        for d, key in zip(demos, keys, strict=True):
             for demo_id, blob in self.storage.demo_blobs_like(d.shape, d.n_samples, d.duration):
                 if _motion_key(read_npz(blob, name=f"#{demo_id}", validate=False)) == key:
                     raise Conflict(f"{d.name}: stored already as demonstration #{demo_id} (the same motion among "
