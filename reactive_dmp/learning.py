@@ -26,7 +26,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -47,6 +47,9 @@ from .dmp import (
 from .features import MIRROR_Y_SIGNS, obstacle_features
 from .frames import FrameRule, local_axes
 from .postprocess import PostProcessing
+
+if TYPE_CHECKING:
+    from .training.unroll_tuning import UnrollTuning
 
 ProgressCallback = Callable[[float, dict[str, Any]], None]
 
@@ -558,6 +561,7 @@ def train_from_demonstrations(
     probe_shifts: Sequence[float] = (),
     far_scenes: int = 0,
     far_distance: tuple[float, float] = (FAR_MIN_DISTANCE, FAR_MAX_DISTANCE),
+    unroll_tuning: int | dict[str, Any] | UnrollTuning = 0,
     **train_options: Any,
 ) -> ModelArtifact:
     """Train a coupling model from demonstrations and wrap it as an artifact.
@@ -658,6 +662,13 @@ def train_from_demonstrations(
             NMSE is then that of the faded output against C_t). False = the paper's targets.
         post: the post-processing the model will be unrolled with (stored in the artifact; used by
             ``fade_aware`` and the closed-loop steps); default the paper's.
+        unroll_tuning: with ``select="closed_loop"``, when the kept net still fails the closed-loop check,
+            tune it by gradient steps through its own unroll on the training settings
+            (:mod:`reactive_dmp.training.unroll_tuning`): the number of steps, or the options of
+            :class:`~reactive_dmp.training.unroll_tuning.UnrollTuning` as a dict or that object; 0 = off.
+            The tuned net is kept only where the closed-loop check ranks it better (fewer failing
+            settings, then a smaller shortfall, then a nearer worst goal). ``training["unroll_tuning"]``
+            records what it did.
         train_options: passed to the trainer (e.g. ``max_epochs``, ``restarts``).
     """
     if algorithm not in ("nn", "nn-adam", "rai2014"):
@@ -673,6 +684,7 @@ def train_from_demonstrations(
     if int(far_scenes) < 0:
         raise ValueError(f"far_scenes must be >= 0, got {far_scenes}")
     _check_probe_shifts(probe_shifts)
+    tuning = _unroll_tuning_options(unroll_tuning)
     if target_end not in TARGET_ENDS:
         raise ValueError(f"target_end must be one of {TARGET_ENDS}, got {target_end!r}")
     primitive = primitive or baseline_primitive(baseline_demos)
@@ -840,6 +852,12 @@ def train_from_demonstrations(
                 passed = advance(leader)
         assert best is not None
         _, result, check, kept_seed = best
+        tuning_summary: dict[str, Any] | None = None
+        if tuning.steps and check is not None and not check["passed"]:
+            result, check, tuning_summary = _tune_kept_net(
+                result, check, primitive, demos, data, tuning, post=train_post, cancel=cancel,
+                clearance_margin=clearance_margin, goal_tolerance=goal_tolerance,
+                progress=progress, done=n_trained / max_trainings)
         # The far gate's range: every row a round trained on, held-out and closed-loop rows included
         # (the input scaling saw round 0's fit rows only).
         seen = np.concatenate([X, *(c.X for c in pool)])
@@ -870,10 +888,72 @@ def train_from_demonstrations(
             training["kept_seed"] = kept_seed
         if probe_summary is not None:
             training["probe"] = probe_summary
+        if tuning_summary is not None:
+            training["unroll_tuning"] = tuning_summary
     training["warnings"] = training_warnings(primitive, baseline_demos, demos, check,
                                              clearance_margin=clearance_margin, goal_tolerance=goal_tolerance)
     return ModelArtifact.from_model(name or f"{algorithm}-seed{seed}", model, primitive, training=training,
                                     metrics=metrics, post_processing=post)
+
+
+def _unroll_tuning_options(value: int | dict[str, Any] | UnrollTuning) -> UnrollTuning:
+    """``train_from_demonstrations``'s ``unroll_tuning`` as :class:`UnrollTuning` (0 steps = off)."""
+    from .training.unroll_tuning import UnrollTuning  # torch: imported only where a net is trained
+    if isinstance(value, UnrollTuning):
+        return value
+    if isinstance(value, dict):
+        unknown = sorted(set(value) - set(UnrollTuning.__dataclass_fields__))
+        if unknown:
+            raise ValueError(f"unroll_tuning takes {sorted(UnrollTuning.__dataclass_fields__)}, not {unknown}")
+        return UnrollTuning(**value)
+    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        raise ValueError(f"unroll_tuning must be a number of steps or a dict of options, got {value!r}")
+    return UnrollTuning(steps=int(value))
+
+
+def _tune_kept_net(result: Any, check: dict[str, Any], primitive: Primitive, demos: Sequence[Demonstration],
+                   data: TrainingData, tuning: UnrollTuning, *, post: PostProcessing,
+                   cancel: Callable[[], bool] | None, clearance_margin: float, goal_tolerance: float,
+                   progress: ProgressCallback | bool | None, done: float) -> tuple[Any, dict[str, Any], dict[str, Any]]:
+    """Tune the kept net through its unroll (:func:`~reactive_dmp.training.unroll_tuning.tune_through_unroll`)
+    on the training settings; returns the (possibly unchanged) result, its closed-loop check and a summary."""
+    from .coupling import NeuralCoupling
+    from .training.unroll_tuning import tune_through_unroll
+
+    checks: dict[int, dict[str, Any]] = {}
+
+    def score(params: Any) -> tuple:
+        found = closed_loop_check(primitive, demos, NeuralCoupling(params), clearance_margin=clearance_margin,
+                                  goal_tolerance=goal_tolerance, post=post)
+        checks[id(params)] = found
+        return (found["n_failed"], round(found["shortfall"], 4), round(found["goal_max"], 5))
+
+    frame = primitive.frame
+    settings = [(frame.points_to_local(demos[group[0]].obstacles[0].points()),
+                 [float(demos[k].duration) for k in group]) for group in _setting_groups(demos).values()]
+    bar = None
+    report: Callable[[float, dict[str, Any]], None] | None = None
+    if progress is True:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=tuning.steps, unit="step", desc="unroll tuning", leave=False)
+
+        def report(frac: float, info: dict[str, Any]) -> None:
+            bar.update(1)
+    elif callable(progress):
+        def report(frac: float, info: dict[str, Any]) -> None:
+            progress(min(1.0, done), info)
+    # the anchor rows: every demonstrated row the fit saw, thinned to a few thousand
+    anchor = data.features[:: max(1, data.n // 4000)]
+    try:
+        tuned, summary = tune_through_unroll(result.params, primitive, settings, anchor, score, options=tuning,
+                                             post=post, progress=report, cancel=cancel)
+    finally:
+        if bar is not None:
+            bar.close()
+    if tuned is result.params:
+        return result, check, summary
+    return replace(result, params=tuned), checks[id(tuned)], summary
 
 
 #: Per-demo notes a training warning lists by name before it only counts the rest.

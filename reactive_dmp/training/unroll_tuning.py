@@ -1,0 +1,413 @@
+"""Tuning a coupling network through its own closed-loop unroll (not the paper's).
+
+The Levenberg-Marquardt fit, and the closed-loop rounds after it, match C_t targets one row at a
+time. What a user needs is the unrolled path: clear of the obstacle and at the goal at T. Small
+errors of the net add up along an unroll, and most near the end, where nothing pulls the path back
+but the DMP's spring: the multi-setting nets of the report (c4e53c1) ended up to 2.8 / 2.8 / 3.3 cm
+from the goal on their own training settings.
+
+This step differentiates the unroll itself: torch autograd through the DMP's Euler steps, the 17
+features (the 3 nearest points are chosen, then differentiated as points), the net and the paper's
+post-processing, exactly as :func:`reactive_dmp.planning.rollout` computes them (a test holds the two
+to 1e-12). It then takes a few Adam steps on
+
+    goal:      mean over the unrolls of (max(0, |y(T) - g| - goal_margin) / 1 cm)^2
+  + clearance: mean of max(0, clearance_margin - min_t d_n)^2 (the paper's normalised distance)
+  + anchor:    anchor_weight * mean of the squared change of the net's scaled outputs on the
+               training rows, / 0.01 (keeps the fitted coupling where the demonstrations were)
+
+over the training settings, each unrolled from the baseline start to its goal with a few of its
+demonstrations' durations. Every ``check_every`` steps the net is scored by the closed-loop check of
+the training settings (the caller's ``score``, all durations); the best-scored iterate is kept, so the
+step never returns a net the check ranks worse than the one it was given.
+
+Only the training demonstrations' obstacles are used: nothing here sees a test scene.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .._jit import jit, prange
+from ..coupling import MinMaxMLP
+from ..dmp import Primitive, forcing_sequence, n_steps
+from ..metrics import virtual_sphere
+from ..postprocess import PostProcessing
+from .nn import TrainingCancelled
+
+#: the goal term's unit (m): a 1 cm miss past the margin costs 1
+GOAL_SCALE_M = 0.01
+#: the anchor term's unit: an rms change of 0.1 in the net's scaled outputs ([-1, 1]) costs 1
+ANCHOR_SCALE = 0.01
+
+
+@dataclass(frozen=True)
+class UnrollTuning:
+    """Options of :func:`tune_through_unroll`. ``steps = 0`` turns the step off."""
+
+    steps: int = 20
+    learning_rate: float = 1e-3
+    goal_margin: float = 0.012
+    clearance_margin: float = 0.3
+    anchor_weight: float = 1.0
+    durations_per_setting: int = 3
+    check_every: int = 5
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "durations_per_setting", "check_every"):
+            value, least = getattr(self, name), 0 if name == "steps" else 1
+            if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < least:
+                raise ValueError(f"unroll tuning {name} must be an integer >= {least}, got {value!r}")
+        for name in ("learning_rate", "goal_margin", "clearance_margin", "anchor_weight"):
+            value = getattr(self, name)
+            ok = not isinstance(value, bool) and isinstance(value, int | float) and np.isfinite(value)
+            if not ok or value < 0 or (name == "learning_rate" and value == 0):
+                kind = "positive" if name == "learning_rate" else "non-negative"
+                raise ValueError(f"unroll tuning {name} must be a {kind} number, got {value!r}")
+
+
+class UnrollBatch:
+    """Scenes to unroll: one obstacle cloud (local frame) and one duration each, all from the
+    primitive's own start to its goal, in the layout of :func:`_loss_and_gradient`."""
+
+    def __init__(self, primitive: Primitive, clouds_local: Sequence[ArrayLike], durations: ArrayLike) -> None:
+        clouds = [np.asarray(c, dtype=float) for c in clouds_local]
+        dur = np.asarray(durations, dtype=float).reshape(-1)
+        if not clouds or len(clouds) != dur.size:
+            raise ValueError(f"need one duration per obstacle cloud, got {len(clouds)} clouds and {dur.size} durations")
+        cfg = primitive.config
+        self.primitive = primitive
+        self.points = np.zeros((len(clouds), max(c.shape[0] for c in clouds), 3))
+        for i, c in enumerate(clouds):
+            self.points[i, : c.shape[0]] = c
+        self.n_points = np.array([c.shape[0] for c in clouds], dtype=np.int64)
+        spheres = [virtual_sphere(c) for c in clouds]
+        self.centroid = np.stack([c.mean(axis=0) for c in clouds])
+        self.x_max = np.array([c[:, 0].max() for c in clouds])
+        self.sphere_center = np.stack([sp[0] for sp in spheres])
+        self.sphere_radius = np.array([sp[1] for sp in spheres])
+        self.duration = dur.copy()
+        self.steps = np.array([n_steps(float(t), cfg.dt) for t in dur], dtype=np.int64)
+        n_max = int(self.steps.max())
+        unique, which = np.unique(dur, return_inverse=True)
+        # the primitive's own start and goal: amplitude scaling is 1
+        forcing = np.stack([forcing_sequence(cfg, primitive.weights, float(t), cfg.dt, n_max) for t in unique])
+        self.forcing = np.ascontiguousarray(forcing[which])
+        frame = primitive.frame
+        self.start = np.asarray(frame.points_to_local(primitive.start), dtype=float)
+        self.goal = np.asarray(frame.points_to_local(primitive.goal), dtype=float)
+        self.beyond_goal = self.goal[0] < np.array([c[:, 0].min() for c in clouds])
+
+    def __len__(self) -> int:
+        return int(self.points.shape[0])
+
+
+def unroll_loss(params: MinMaxMLP, batch: UnrollBatch, post: PostProcessing, *, goal_margin: float,
+                clearance_margin: float) -> dict[str, Any]:
+    """The unroll's goal and clearance terms and their gradient with respect to ``params``.
+
+    Returns ``goal`` and ``clearance`` (the terms of the module docstring, means over the scenes),
+    ``final`` (S, 3) the last positions (local frame), ``d_n_min`` (S,) and ``grad_weights`` /
+    ``grad_biases``: the gradient of goal + clearance, one array per layer as ``params.weights``.
+    """
+    from .._fused import PackedNet
+
+    packed = PackedNet.from_mlp(params)
+    if packed is None:
+        raise ValueError(f"unroll tuning takes layers up to the compiled kernel's width, got {params.layer_sizes}")
+    cfg = batch.primitive.config
+    s = len(batch)
+    consts = np.array([cfg.alpha_z, cfg.beta_z, cfg.alpha_g, cfg.dt, post.fade_gain, float(post.zero_x),
+                       float(post.fade_past_obstacle), float(post.drop_beyond_goal), goal_margin, GOAL_SCALE_M,
+                       clearance_margin])
+    n_layers, width = packed.W.shape[0], packed.W.shape[1]
+    grad_w = np.zeros((s, n_layers, width, width))
+    grad_b = np.zeros((s, n_layers, width))
+    out = np.zeros((s, 6))  # goal term, clearance term, final position, d_n min
+    _loss_and_gradient(batch.points, batch.n_points, batch.centroid, batch.x_max, batch.beyond_goal,
+                       batch.sphere_center, batch.sphere_radius, batch.duration, batch.steps, batch.forcing,
+                       batch.start, batch.goal, consts, packed.W, packed.B, packed.sizes, packed.out_scale,
+                       packed.out_shift, packed.tanh_out, grad_w, grad_b, out)
+    gw, gb = grad_w.sum(axis=0) / s, grad_b.sum(axis=0) / s
+    sizes = params.layer_sizes
+    weights, biases = [], []
+    for k in range(n_layers):
+        w = gw[k, : sizes[k + 1], : sizes[k]]
+        if k == 0:  # the packed first layer folds in the input scaling: W0 * x_gain, b0 + W0 @ shift
+            shift = params.x_ymin - params.x_offset * params.x_gain
+            w = w * params.x_gain + np.outer(gb[0, : sizes[1]], shift)
+        weights.append(w)
+        biases.append(gb[k, : sizes[k + 1]].copy())
+    return {"goal": float(out[:, 0].mean()), "clearance": float(out[:, 1].mean()), "final": out[:, 2:5].copy(),
+            "d_n_min": out[:, 5].copy(), "grad_weights": weights, "grad_biases": biases}
+
+
+@jit(parallel=True)
+def _loss_and_gradient(pts, n_pts, centroid, x_max, beyond, sph_c, sph_r, dur, steps, forcing, start, goal, consts,
+                       net_w, net_b, sizes, out_scale, out_shift, tanh_out, grad_w, grad_b, out):
+    """Per scene: the coupled unroll (as ``reactive_dmp.planning``'s), its loss terms and, by the adjoint
+    of every step in reverse, the gradient of their sum with respect to the packed net's weights.
+
+    The state after step i is (y, z, yd) with ``y' = y + yd dt``, ``z' = z + dt tau_r (alpha_z (beta_z
+    (g - y') - z) + f + C_t(y, yd))``, ``yd' = tau_r z``; the goal filter g does not depend on the net.
+    """
+    alpha_z, beta_z, alpha_g, dt, fade_gain = consts[0], consts[1], consts[2], consts[3], consts[4]
+    zero_x, fade_on, drop_on = consts[5] != 0.0, consts[6] != 0.0, consts[7] != 0.0
+    goal_margin, goal_scale, clear_margin = consts[8], consts[9], consts[10]
+    n_layers = sizes.shape[0] - 1
+    width = net_w.shape[1]
+    for s in prange(pts.shape[0]):
+        n = steps[s]
+        tr = 0.5 / dur[s]
+        vscale = dur[s] / 0.5
+        ys = np.empty((n, 3))
+        vs = np.empty((n, 3))
+        near = np.empty((n, 3), dtype=np.int64)
+        acts = np.zeros((n, n_layers + 1, width))  # each layer's input; [n_layers] the net's output
+        fades = np.ones(n)
+        y = start.copy()
+        g = start.copy()
+        z = np.zeros(3)
+        yd = np.zeros(3)
+        ct = np.zeros(3)
+        d_min = np.inf
+        i_min = -1
+        coupled = not (drop_on and beyond[s])
+        for i in range(n):
+            ys[i, :] = y
+            vs[i, :] = yd
+            ct[:] = 0.0
+            if coupled:
+                i1 = i2 = i3 = -1
+                d1 = d2 = d3 = np.inf
+                for k in range(n_pts[s]):
+                    dx, dy, dz = pts[s, k, 0] - y[0], pts[s, k, 1] - y[1], pts[s, k, 2] - y[2]
+                    d = dx * dx + dy * dy + dz * dz
+                    if d < d1:
+                        i3, d3, i2, d2, i1, d1 = i2, d2, i1, d1, k, d
+                    elif d < d2:
+                        i3, d3, i2, d2 = i2, d2, k, d
+                    elif d < d3:
+                        i3, d3 = k, d
+                if i2 < 0:
+                    i2 = i1
+                if i3 < 0:
+                    i3 = i2
+                near[i, 0], near[i, 1], near[i, 2] = i1, i2, i3
+                f = acts[i, 0]
+                for a in range(3):
+                    f[a] = centroid[s, a] - y[a]
+                    f[3 + 3 * a] = pts[s, i1, a] - y[a]
+                    f[4 + 3 * a] = pts[s, i2, a] - y[a]
+                    f[5 + 3 * a] = pts[s, i3, a] - y[a]
+                    f[12 + a] = yd[a] * vscale
+                f[15] = math.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
+                n1 = math.sqrt(f[3] * f[3] + f[6] * f[6] + f[9] * f[9])
+                speed = math.sqrt(yd[0] * yd[0] + yd[1] * yd[1] + yd[2] * yd[2])
+                denom = n1 * speed
+                f[16] = (f[3] * yd[0] + f[6] * yd[1] + f[9] * yd[2]) / denom if denom > 0.0 else -1.0
+                for layer in range(n_layers):
+                    last = layer == n_layers - 1
+                    for r in range(sizes[layer + 1]):
+                        acc = net_b[layer, r]
+                        for c in range(sizes[layer]):
+                            acc += net_w[layer, r, c] * acts[i, layer, c]
+                        if not last:
+                            acc = acc if acc > 0.0 else 0.0
+                        elif tanh_out:
+                            acc = math.tanh(acc)
+                        acts[i, layer + 1, r] = acc
+                for a in range(3):
+                    ct[a] = acts[i, n_layers, a] * out_scale[a] + out_shift[a]
+                if zero_x:
+                    ct[0] = 0.0
+                if fade_on and y[0] > x_max[s]:
+                    past = y[0] - x_max[s]
+                    fades[i] = math.exp(-fade_gain * past * past)
+                    for a in range(3):
+                        ct[a] *= fades[i]
+            for a in range(3):
+                y_new = y[a] + yd[a] * dt
+                zd = tr * (alpha_z * (beta_z * (g[a] - y_new) - z[a]) + forcing[s, i, a] + ct[a])
+                yd[a] = tr * z[a]
+                z[a] = z[a] + zd * dt
+                g[a] = g[a] + tr * alpha_g * (goal[a] - g[a]) * dt
+                y[a] = y_new
+            dc0, dc1, dc2 = y[0] - sph_c[s, 0], y[1] - sph_c[s, 1], y[2] - sph_c[s, 2]
+            d_n = (math.sqrt(dc0 * dc0 + dc1 * dc1 + dc2 * dc2) - sph_r[s]) / sph_r[s]
+            if d_n < d_min:
+                d_min, i_min = d_n, i
+        # loss terms, then the adjoint (lam_*) of the state after each step, from the last step back
+        e0, e1, e2 = y[0] - goal[0], y[1] - goal[1], y[2] - goal[2]
+        gd = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+        miss = max(gd - goal_margin, 0.0)
+        short = max(clear_margin - d_min, 0.0)
+        out[s, 0] = (miss / goal_scale) ** 2
+        out[s, 1] = short * short
+        out[s, 2], out[s, 3], out[s, 4], out[s, 5] = y[0], y[1], y[2], d_min
+        lam_y = np.zeros(3)
+        lam_z = np.zeros(3)
+        lam_v = np.zeros(3)
+        if miss > 0.0:
+            k = 2.0 * miss / (goal_scale * goal_scale * gd)
+            lam_y[0], lam_y[1], lam_y[2] = k * e0, k * e1, k * e2
+        lam_pre = np.zeros(width)
+        lam_act = np.zeros(width)
+        lam_f = np.zeros(width)
+        for i in range(n - 1, -1, -1):
+            if i == i_min and short > 0.0:  # d_n at the state after step i
+                yn = np.empty(3)
+                for a in range(3):  # the position after step i: the next step's input, or the last one
+                    yn[a] = ys[i + 1, a] if i + 1 < n else y[a]
+                dc0, dc1, dc2 = yn[0] - sph_c[s, 0], yn[1] - sph_c[s, 1], yn[2] - sph_c[s, 2]
+                dist = math.sqrt(dc0 * dc0 + dc1 * dc1 + dc2 * dc2)
+                k = -2.0 * short / (sph_r[s] * dist)
+                lam_y[0] += k * dc0
+                lam_y[1] += k * dc1
+                lam_y[2] += k * dc2
+            lam_ct = np.empty(3)
+            for a in range(3):
+                lam_ynew = lam_y[a] - lam_z[a] * dt * tr * alpha_z * beta_z
+                lam_ct[a] = lam_z[a] * dt * tr
+                lam_z[a] = lam_z[a] * (1.0 - dt * tr * alpha_z) + lam_v[a] * tr
+                lam_y[a] = lam_ynew
+                lam_v[a] = lam_ynew * dt
+            if not coupled:
+                continue
+            # C_t = mask(y) * (out_scale * o + out_shift): the fade's dependence on y_x, then the net
+            if zero_x:
+                lam_ct[0] = 0.0
+            if fades[i] != 1.0:
+                past = ys[i, 0] - x_max[s]
+                dfade = -2.0 * fade_gain * past * fades[i]
+                for a in range(3):
+                    u = acts[i, n_layers, a] * out_scale[a] + out_shift[a]
+                    lam_y[0] += lam_ct[a] * u * dfade
+                    lam_ct[a] *= fades[i]
+            for r in range(3):
+                o = acts[i, n_layers, r]
+                lam_pre[r] = lam_ct[r] * out_scale[r] * ((1.0 - o * o) if tanh_out else 1.0)
+            for layer in range(n_layers - 1, -1, -1):
+                n_in, n_out = sizes[layer], sizes[layer + 1]
+                for c in range(n_in):
+                    lam_act[c] = 0.0
+                for r in range(n_out):
+                    lp = lam_pre[r]
+                    if lp == 0.0:
+                        continue
+                    grad_b[s, layer, r] += lp
+                    for c in range(n_in):
+                        grad_w[s, layer, r, c] += lp * acts[i, layer, c]
+                        lam_act[c] += net_w[layer, r, c] * lp
+                if layer > 0:  # through the ReLU of the layer below
+                    for c in range(n_in):
+                        lam_pre[c] = lam_act[c] if acts[i, layer, c] > 0.0 else 0.0
+                else:
+                    for c in range(n_in):
+                        lam_f[c] = lam_act[c]
+            # the features' dependence on the state (y, yd) at step i; the nearest points stay chosen
+            f = acts[i, 0]
+            for a in range(3):
+                lam_y[a] -= lam_f[a] + lam_f[3 + 3 * a] + lam_f[4 + 3 * a] + lam_f[5 + 3 * a]
+                lam_v[a] += lam_f[12 + a] * vscale
+            if f[15] > 0.0:
+                for a in range(3):
+                    lam_y[a] -= lam_f[15] * f[a] / f[15]
+            v0, v1, v2 = vs[i, 0], vs[i, 1], vs[i, 2]
+            speed = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+            n1x, n1y, n1z = f[3], f[6], f[9]
+            n1 = math.sqrt(n1x * n1x + n1y * n1y + n1z * n1z)
+            if n1 * speed > 0.0:
+                cos = f[16]
+                for a, na, va in ((0, n1x, v0), (1, n1y, v1), (2, n1z, v2)):
+                    lam_y[a] -= lam_f[16] * (va / (n1 * speed) - cos * na / (n1 * n1))
+                    lam_v[a] += lam_f[16] * (na / (n1 * speed) - cos * va / (speed * speed))
+
+
+def pick_durations(durations: ArrayLike, count: int) -> NDArray[np.float64]:
+    """``count`` of a setting's durations spread from its shortest to its longest (all if it has fewer)."""
+    d = np.sort(np.asarray(durations, dtype=float))
+    if d.size <= count:
+        return d
+    return d[np.unique(np.linspace(0, d.size - 1, count).round().astype(int))]
+
+
+def tune_through_unroll(params: MinMaxMLP, primitive: Primitive, settings: Sequence[tuple[ArrayLike, ArrayLike]],
+                        anchor_features: ArrayLike, score: Callable[[MinMaxMLP], tuple], *,
+                        options: UnrollTuning | None = None, post: PostProcessing | None = None,
+                        progress: Callable[[float, dict[str, Any]], None] | None = None,
+                        cancel: Callable[[], bool] | None = None) -> tuple[MinMaxMLP, dict[str, Any]]:
+    """Tune ``params`` by gradient steps through the unroll (module docstring).
+
+    Args:
+        params: the fitted network (its scaling is kept; only weights and biases change).
+        primitive: the baseline primitive the net is unrolled with.
+        settings: per training setting, its obstacle points (P, 3, local frame) and its demonstrations'
+            durations (s).
+        anchor_features: (M, 17) training rows at which the net's outputs are kept near the fitted ones.
+        score: ranks a net, lower is better (the closed-loop check's key); the best-scored iterate
+            is returned, ``params`` itself unless a step beats it.
+        options: :class:`UnrollTuning`; post: the post-processing of the unroll (its far gate is not used).
+        progress: ``progress(fraction, info)`` after each step; cancel: polled before each step.
+
+    Returns the kept network and a summary (``steps``, ``kept_step`` (-1: the input), the score before
+    and of the kept net, and the loss at each step).
+    """
+    options = options or UnrollTuning()
+    post = post or PostProcessing()
+    first = score(params)
+    summary: dict[str, Any] = {"options": {**options.__dict__}, "score_before": list(first), "kept_step": -1,
+                               "loss": []}
+    if options.steps == 0 or not settings:
+        summary["score_kept"] = list(first)
+        return params, summary
+    import torch
+
+    from ..torch_nets import MinMaxMLPModule
+
+    clouds, durations = [], []
+    for points, durs in settings:
+        for t in pick_durations(durs, options.durations_per_setting):
+            clouds.append(points)
+            durations.append(t)
+    batch = UnrollBatch(primitive, clouds, durations)
+    net = MinMaxMLPModule.from_params(params)
+    rows = torch.as_tensor(np.asarray(anchor_features, dtype=float))
+    scaled_rows = (rows - net.x_offset) * net.x_gain + net.x_ymin
+    with torch.no_grad():
+        anchor = net.forward_scaled(scaled_rows)
+    optimiser = torch.optim.Adam(net.parameters(), lr=float(options.learning_rate))
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, options.steps)
+    best = (tuple(first), None, -1)
+    for step in range(options.steps):
+        if cancel is not None and cancel():
+            raise TrainingCancelled("training cancelled")
+        optimiser.zero_grad()
+        terms = unroll_loss(net.to_params(metadata=params.metadata), batch, post, goal_margin=options.goal_margin,
+                            clearance_margin=options.clearance_margin)
+        drift = ((net.forward_scaled(scaled_rows) - anchor) ** 2).mean() / ANCHOR_SCALE
+        (options.anchor_weight * drift).backward()
+        with torch.no_grad():  # the unroll's terms: the compiled adjoint's gradient
+            for layer, gw, gb in zip(net.layers, terms["grad_weights"], terms["grad_biases"], strict=True):
+                layer.weight.grad += torch.from_numpy(gw)
+                layer.bias.grad += torch.from_numpy(gb)
+        optimiser.step()
+        schedule.step()
+        summary["loss"].append({"goal": terms["goal"], "clearance": terms["clearance"], "anchor": drift.item()})
+        if (step + 1) % options.check_every == 0 or step == options.steps - 1:
+            candidate = net.to_params(metadata=params.metadata)
+            key = tuple(score(candidate))
+            if key < best[0]:
+                best = (key, candidate, step)
+        if progress is not None:
+            progress((step + 1) / options.steps, {"stage": "unroll tuning", "step": step + 1})
+    summary["steps"] = options.steps
+    summary["kept_step"] = best[2]
+    summary["score_kept"] = list(best[0])
+    return (best[1] if best[1] is not None else params), summary

@@ -1,0 +1,199 @@
+"""Tuning a net through its own unroll (reactive_dmp.training.unroll_tuning).
+
+The torch unroll must be the library's unroll (else the gradient tunes something else), and the
+tuning must bring plans that miss the goal nearer to it without touching the obstacle, or give the
+net back unchanged.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from reactive_dmp.coupling import NeuralCoupling
+from reactive_dmp.experiments.unseen import unseen_sphere_centers
+from reactive_dmp.metrics import normalized_distance, virtual_sphere
+from reactive_dmp.obstacles import Sphere
+from reactive_dmp.planning import rollout
+from reactive_dmp.postprocess import PostProcessing
+from reactive_dmp.training.unroll_tuning import UnrollBatch, UnrollTuning, tune_through_unroll, unroll_loss
+
+
+def _library_unroll(primitive, model, clouds_world, durations, post):
+    """Final positions (local frame) and smallest d_n of planning.rollout, one scene per cloud."""
+    finals, d_n = [], []
+    for pts, t in zip(clouds_world, durations, strict=True):
+        ro = rollout(primitive, durations=[t], obstacle_points=[pts], model=model, post=post, backend="numpy")
+        c, r = virtual_sphere(pts)
+        finals.append(primitive.frame.points_to_local(ro.final_positions()[0]))
+        d_n.append(normalized_distance(ro.positions[0, : ro.n_steps[0]], c, r).min())
+    return np.array(finals), np.array(d_n)
+
+
+def _spheres(primitive, which, radius=0.05):
+    centers = unseen_sphere_centers(primitive.start, primitive.goal)
+    return [Sphere(position=centers[k], radius=radius).points() for k in which]
+
+
+def _torch_unroll_terms(params, batch, post, goal_margin, clearance_margin):
+    """The oracle: the same unroll in torch, differentiated by autograd (the goal + clearance terms)."""
+    from reactive_dmp.torch_nets import MinMaxMLPModule
+    from reactive_dmp.training.unroll_tuning import GOAL_SCALE_M
+
+    net = MinMaxMLPModule.from_params(params)
+    cfg = batch.primitive.config
+    dt, s = cfg.dt, len(batch)
+    pts = torch.from_numpy(batch.points.copy())
+    for i, n in enumerate(batch.n_points):
+        pts[i, n:] = 1e3  # padding: never among the nearest three
+    centroid, x_max = torch.from_numpy(batch.centroid), torch.from_numpy(batch.x_max)
+    dur = torch.from_numpy(batch.duration)
+    forcing = torch.from_numpy(batch.forcing)
+    goal = torch.from_numpy(batch.goal).expand(s, 3)
+    y = torch.from_numpy(batch.start).expand(s, 3).clone()
+    g = y.clone()
+    z = torch.zeros(s, 3, dtype=torch.float64)
+    yd = torch.zeros_like(z)
+    tr, vscale = (0.5 / dur)[:, None], (dur / 0.5)[:, None]
+    d_n_min = torch.full((s,), float("inf"), dtype=torch.float64)
+    keep = torch.tensor([0.0 if post.zero_x else 1.0, 1.0, 1.0], dtype=torch.float64)
+    for i in range(forcing.shape[1]):
+        rel = pts - y[:, None, :]
+        idx = (rel * rel).sum(-1).topk(3, dim=1, largest=False, sorted=True).indices
+        near = torch.gather(rel, 1, idx[..., None].expand(s, 3, 3))
+        oc, n1 = centroid - y, near[:, 0, :]
+        denom = n1.norm(dim=1) * yd.norm(dim=1)
+        moving = denom > 0
+        cos = torch.where(moving, (n1 * yd).sum(1) / torch.where(moving, denom, 1.0), -1.0)
+        feats = torch.cat([oc, near.transpose(1, 2).reshape(s, 9), yd * vscale, oc.norm(dim=1, keepdim=True),
+                           cos[:, None]], 1)
+        ct = net(feats) * keep
+        if post.fade_past_obstacle:
+            past = torch.relu(y[:, 0] - x_max)
+            ct = ct * torch.exp(-post.fade_gain * past * past)[:, None]
+        if post.drop_beyond_goal:
+            ct = torch.where(torch.from_numpy(batch.beyond_goal)[:, None], 0.0, ct)
+        y_new = y + yd * dt
+        zd = tr * (cfg.alpha_z * (cfg.beta_z * (g - y_new) - z) + forcing[:, i] + ct)
+        act = torch.from_numpy(i < batch.steps)[:, None]
+        yd, z = torch.where(act, tr * z, yd), torch.where(act, z + zd * dt, z)
+        g = torch.where(act, g + tr * cfg.alpha_g * (goal - g) * dt, g)
+        y = torch.where(act, y_new, y)
+        d_n = ((y - torch.from_numpy(batch.sphere_center)).norm(dim=1) - torch.from_numpy(batch.sphere_radius)) \
+            / torch.from_numpy(batch.sphere_radius)
+        d_n_min = torch.where(act[:, 0], torch.minimum(d_n_min, d_n), d_n_min)
+    goal_term = (torch.relu((y - goal).norm(dim=1) - goal_margin) ** 2).mean() / GOAL_SCALE_M**2
+    clear_term = (torch.relu(clearance_margin - d_n_min) ** 2).mean()
+    (goal_term + clear_term).backward()
+    return {"goal": goal_term.item(), "clearance": clear_term.item(), "final": y.detach().numpy(),
+            "d_n_min": d_n_min.detach().numpy(), "grad_weights": [lay.weight.grad.numpy() for lay in net.layers],
+            "grad_biases": [lay.bias.grad.numpy() for lay in net.layers]}
+
+
+POSTS = [PostProcessing(far_gate=False), PostProcessing(zero_x=False, fade_past_obstacle=False, far_gate=False)]
+
+
+def _scenes(prim):
+    clouds = _spheres(prim, [7, 24, 31, 45, 59])
+    clouds[1] = clouds[1][::7]  # fewer points than the others
+    clouds.append(clouds[0][:2])  # fewer than three points: the farthest one repeats
+    far = prim.goal + np.array([0.4, 0.0, 0.0])  # beyond the goal along the path: no coupling (step 3)
+    clouds.append(Sphere(position=far, radius=0.05).points())
+    return clouds, [prim.duration, 1.2, 2.0, 1.7, 1.5, 1.6, 1.5]
+
+
+@pytest.mark.parametrize("post", POSTS, ids=["paper", "zero_x and fade off"])
+def test_the_tuning_unroll_is_the_library_unroll(authors_primitive, authors_network, post):
+    prim = authors_primitive
+    clouds, durations = _scenes(prim)
+    expected_final, expected_dn = _library_unroll(prim, authors_network, clouds, durations, post)
+    batch = UnrollBatch(prim, [prim.frame.points_to_local(c) for c in clouds], durations)
+    out = unroll_loss(authors_network.params, batch, post, goal_margin=0.01, clearance_margin=0.3)
+    np.testing.assert_allclose(out["final"], expected_final, atol=1e-11, rtol=0)
+    # d_n: the library measures in the world frame, the tuning in the local one (a rotation)
+    np.testing.assert_allclose(out["d_n_min"], expected_dn, atol=1e-9, rtol=0)
+    # the cases are not trivial: the coupling moved the plans, and by different amounts
+    uncoupled, _ = _library_unroll(prim, None, clouds, durations, post)
+    moved = np.linalg.norm(expected_final - uncoupled, axis=1)
+    assert moved[:5].min() > 1e-3 and moved[-1] == 0.0
+
+
+@pytest.mark.parametrize("post", POSTS, ids=["paper", "zero_x and fade off"])
+def test_the_compiled_gradient_is_autograds(authors_primitive, authors_network, post):
+    prim = authors_primitive
+    clouds, durations = _scenes(prim)
+    # not the two-point cloud: the oracle's padding would count as its third point (the forward test
+    # holds that case to the library)
+    del clouds[5], durations[5]
+    batch = UnrollBatch(prim, [prim.frame.points_to_local(c) for c in clouds], durations)
+    # margins that every scene's goal and clearance terms are active at
+    mine = unroll_loss(authors_network.params, batch, post, goal_margin=0.001, clearance_margin=3.0)
+    oracle = _torch_unroll_terms(authors_network.params, batch, post, 0.001, 3.0)
+    assert mine["goal"] > 0 and mine["clearance"] > 0
+    np.testing.assert_allclose([mine["goal"], mine["clearance"]], [oracle["goal"], oracle["clearance"]], rtol=1e-10)
+    for mine_g, oracle_g in zip(mine["grad_weights"] + mine["grad_biases"],
+                                oracle["grad_weights"] + oracle["grad_biases"], strict=True):
+        scale = np.abs(oracle_g).max()
+        assert scale > 0
+        np.testing.assert_allclose(mine_g, oracle_g, atol=1e-8 * scale, rtol=0)
+
+
+def _worst_goal_score(primitive, clouds_world, durations):
+    def score(params):
+        model = NeuralCoupling(params)
+        worst, hits = 0.0, 0
+        for pts, t in zip(clouds_world, durations, strict=True):
+            ro = rollout(primitive, durations=[t], obstacle_points=[pts], model=model,
+                         post=PostProcessing(far_gate=False))
+            c, r = virtual_sphere(pts)
+            hits += int(normalized_distance(ro.positions[0, : ro.n_steps[0]], c, r).min() <= 0)
+            worst = max(worst, float(np.linalg.norm(ro.final_positions()[0] - primitive.goal)))
+        return (hits, round(worst, 5))
+    return score
+
+
+def test_tuning_brings_the_plans_nearer_the_goal_without_a_hit(authors_primitive, authors_network, real_samples):
+    prim = authors_primitive
+    # spheres just before the goal, where the authors' net ends its plans centimetres away
+    clouds = _spheres(prim, [31, 56, 59])
+    durations = [prim.duration]
+    score = _worst_goal_score(prim, clouds, durations * len(clouds))
+    before = score(authors_network.params)
+    assert before[0] == 0 and before[1] > 0.02
+    settings = [(prim.frame.points_to_local(c), durations) for c in clouds]
+    tuned, summary = tune_through_unroll(authors_network.params, prim, settings, real_samples[0], score,
+                                         options=UnrollTuning(steps=10, check_every=2),
+                                         post=PostProcessing(far_gate=False))
+    after = score(tuned)
+    assert after[0] == 0 and after[1] < before[1] - 0.005
+    assert summary["kept_step"] >= 0 and summary["score_kept"] == list(after)
+    assert tuned.layer_sizes == authors_network.params.layer_sizes
+    # the input scaling is the fitted one; only weights and biases moved
+    np.testing.assert_array_equal(tuned.x_gain, authors_network.params.x_gain)
+    again, _ = tune_through_unroll(authors_network.params, prim, settings, real_samples[0], score,
+                                   options=UnrollTuning(steps=10, check_every=2), post=PostProcessing(far_gate=False))
+    for a, b in zip(tuned.weights, again.weights, strict=True):  # repeatable
+        np.testing.assert_array_equal(a, b)
+
+
+def test_the_input_comes_back_when_no_step_scores_better(authors_primitive, authors_network, real_samples):
+    prim = authors_primitive
+    clouds = _spheres(prim, [59])
+    settings = [(prim.frame.points_to_local(clouds[0]), [prim.duration])]
+    tuned, summary = tune_through_unroll(authors_network.params, prim, settings, real_samples[0][:50],
+                                         lambda params: (0,), options=UnrollTuning(steps=2, check_every=1))
+    assert tuned is authors_network.params
+    assert summary["kept_step"] == -1 and len(summary["loss"]) == 2
+
+
+@pytest.mark.parametrize(("options", "message"), [
+    ({"steps": -1}, "steps must be an integer >= 0"),
+    ({"steps": 2.5}, "steps must be an integer"),
+    ({"learning_rate": 0.0}, "learning_rate must be a positive number"),
+    ({"goal_margin": float("nan")}, "goal_margin must be a non-negative number"),
+    ({"durations_per_setting": 0}, "durations_per_setting must be an integer >= 1"),
+])
+def test_bad_options_are_refused(options, message):
+    with pytest.raises(ValueError, match=message):
+        UnrollTuning(**options)
