@@ -20,6 +20,10 @@ Where the network training goes beyond the paper (each switchable in :func:`trai
   training settings clear the obstacles and reach the goal; otherwise the best round of up to
   ``candidates`` seeds is kept; the seeds are raced: after round 1 only the one nearest to passing
   goes on.
+* **Unroll tuning** (:mod:`reactive_dmp.training.unroll_tuning`): a kept net that still fails the
+  check is tuned by gradient steps through its own unroll on the training settings (to the goal,
+  clear of the obstacle, and of the obstacle moved a few cm, near its fitted outputs), and kept
+  only where the check ranks it better.
 """
 
 from __future__ import annotations

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -39,6 +39,8 @@ from ..coupling import MinMaxMLP
 from ..dmp import Primitive, forcing_sequence, n_steps
 from ..metrics import virtual_sphere
 from ..postprocess import PostProcessing
+from ._mlp import Layout, _sensitivities
+from ._mlp import forward as mlp_forward
 from .nn import TrainingCancelled
 
 #: the goal term's unit (m): a 1 cm miss past the margin costs 1
@@ -56,15 +58,24 @@ class UnrollTuning:
     goal_margin: float = 0.012
     clearance_margin: float = 0.3
     anchor_weight: float = 1.0
-    durations_per_setting: int = 3
+    durations_per_setting: int = 15
     check_every: int = 5
+    shifts: tuple[float, ...] = ()
+    shift_weight: float = 1.0
 
     def __post_init__(self) -> None:
         for name in ("steps", "durations_per_setting", "check_every"):
             value, least = getattr(self, name), 0 if name == "steps" else 1
             if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < least:
                 raise ValueError(f"unroll tuning {name} must be an integer >= {least}, got {value!r}")
-        for name in ("learning_rate", "goal_margin", "clearance_margin", "anchor_weight"):
+        try:
+            shifts = tuple(float(d) for d in self.shifts)
+        except (TypeError, ValueError):
+            raise ValueError(f"unroll tuning shifts must be distances in m, got {self.shifts!r}") from None
+        if any(not (np.isfinite(d) and d > 0) for d in shifts):
+            raise ValueError(f"unroll tuning shifts must be positive distances in m, got {list(shifts)}")
+        object.__setattr__(self, "shifts", shifts)
+        for name in ("learning_rate", "goal_margin", "clearance_margin", "anchor_weight", "shift_weight"):
             value = getattr(self, name)
             ok = not isinstance(value, bool) and isinstance(value, int | float) and np.isfinite(value)
             if not ok or value < 0 or (name == "learning_rate" and value == 0):
@@ -109,10 +120,12 @@ class UnrollBatch:
 
 
 def unroll_loss(params: MinMaxMLP, batch: UnrollBatch, post: PostProcessing, *, goal_margin: float,
-                clearance_margin: float) -> dict[str, Any]:
+                clearance_margin: float, goal_weight: ArrayLike = 1.0, clearance_weight: ArrayLike = 1.0
+                ) -> dict[str, Any]:
     """The unroll's goal and clearance terms and their gradient with respect to ``params``.
 
-    Returns ``goal`` and ``clearance`` (the terms of the module docstring, means over the scenes),
+    ``goal_weight`` and ``clearance_weight`` (scalars or one per scene) weight each scene's terms.
+    Returns ``goal`` and ``clearance`` (the terms of the module docstring, weighted means over the scenes),
     ``final`` (S, 3) the last positions (local frame), ``d_n_min`` (S,) and ``grad_weights`` /
     ``grad_biases``: the gradient of goal + clearance, one array per layer as ``params.weights``.
     """
@@ -130,10 +143,12 @@ def unroll_loss(params: MinMaxMLP, batch: UnrollBatch, post: PostProcessing, *, 
     grad_w = np.zeros((s, n_layers, width, width))
     grad_b = np.zeros((s, n_layers, width))
     out = np.zeros((s, 6))  # goal term, clearance term, final position, d_n min
+    scene_weights = np.empty((s, 2))
+    scene_weights[:, 0], scene_weights[:, 1] = goal_weight, clearance_weight
     _loss_and_gradient(batch.points, batch.n_points, batch.centroid, batch.x_max, batch.beyond_goal,
                        batch.sphere_center, batch.sphere_radius, batch.duration, batch.steps, batch.forcing,
                        batch.start, batch.goal, consts, packed.W, packed.B, packed.sizes, packed.out_scale,
-                       packed.out_shift, packed.tanh_out, grad_w, grad_b, out)
+                       packed.out_shift, packed.tanh_out, scene_weights, grad_w, grad_b, out)
     gw, gb = grad_w.sum(axis=0) / s, grad_b.sum(axis=0) / s
     sizes = params.layer_sizes
     weights, biases = [], []
@@ -144,13 +159,15 @@ def unroll_loss(params: MinMaxMLP, batch: UnrollBatch, post: PostProcessing, *, 
             w = w * params.x_gain + np.outer(gb[0, : sizes[1]], shift)
         weights.append(w)
         biases.append(gb[k, : sizes[k + 1]].copy())
-    return {"goal": float(out[:, 0].mean()), "clearance": float(out[:, 1].mean()), "final": out[:, 2:5].copy(),
+    terms = scene_weights * out[:, :2]
+    return {"goal": float(terms[:, 0].mean()), "clearance": float(terms[:, 1].mean()),
+            "final": out[:, 2:5].copy(),
             "d_n_min": out[:, 5].copy(), "grad_weights": weights, "grad_biases": biases}
 
 
 @jit(parallel=True)
 def _loss_and_gradient(pts, n_pts, centroid, x_max, beyond, sph_c, sph_r, dur, steps, forcing, start, goal, consts,
-                       net_w, net_b, sizes, out_scale, out_shift, tanh_out, grad_w, grad_b, out):
+                       net_w, net_b, sizes, out_scale, out_shift, tanh_out, weights, grad_w, grad_b, out):
     """Per scene: the coupled unroll (as ``reactive_dmp.planning``'s), its loss terms and, by the adjoint
     of every step in reverse, the gradient of their sum with respect to the packed net's weights.
 
@@ -255,19 +272,19 @@ def _loss_and_gradient(pts, n_pts, centroid, x_max, beyond, sph_c, sph_r, dur, s
         lam_z = np.zeros(3)
         lam_v = np.zeros(3)
         if miss > 0.0:
-            k = 2.0 * miss / (goal_scale * goal_scale * gd)
+            k = weights[s, 0] * 2.0 * miss / (goal_scale * goal_scale * gd)
             lam_y[0], lam_y[1], lam_y[2] = k * e0, k * e1, k * e2
         lam_pre = np.zeros(width)
         lam_act = np.zeros(width)
         lam_f = np.zeros(width)
         for i in range(n - 1, -1, -1):
-            if i == i_min and short > 0.0:  # d_n at the state after step i
+            if i == i_min and short > 0.0 and weights[s, 1] != 0.0:  # d_n at the state after step i
                 yn = np.empty(3)
                 for a in range(3):  # the position after step i: the next step's input, or the last one
                     yn[a] = ys[i + 1, a] if i + 1 < n else y[a]
                 dc0, dc1, dc2 = yn[0] - sph_c[s, 0], yn[1] - sph_c[s, 1], yn[2] - sph_c[s, 2]
                 dist = math.sqrt(dc0 * dc0 + dc1 * dc1 + dc2 * dc2)
-                k = -2.0 * short / (sph_r[s] * dist)
+                k = -weights[s, 1] * 2.0 * short / (sph_r[s] * dist)
                 lam_y[0] += k * dc0
                 lam_y[1] += k * dc1
                 lam_y[2] += k * dc2
@@ -330,6 +347,25 @@ def _loss_and_gradient(pts, n_pts, centroid, x_max, beyond, sph_c, sph_r, dur, s
                     lam_v[a] += lam_f[16] * (na / (n1 * speed) - cos * va / (speed * speed))
 
 
+def _with_theta(params: MinMaxMLP, layout: Layout, theta: NDArray[np.float64]) -> MinMaxMLP:
+    """``params`` with the weights and biases of the flat vector ``theta`` (copies)."""
+    weights, biases = layout.unpack(theta)
+    return replace(params, weights=[w.copy() for w in weights], biases=[b.copy() for b in biases])
+
+
+def _anchor_term(layout: Layout, theta: NDArray[np.float64], rows: NDArray[np.float64],
+                 anchor: NDArray[np.float64]) -> tuple[float, NDArray[np.float64]]:
+    """The anchor term (mean squared change of the scaled outputs at the scaled ``rows``, / ANCHOR_SCALE)
+    and its gradient with respect to ``theta``."""
+    out, acts, sens = _sensitivities(layout, theta, rows)
+    residual = 2.0 * (out - anchor) / (out.size * ANCHOR_SCALE)
+    grad = np.empty_like(theta)
+    for (lo, hi), a, g in zip(layout.offsets, acts, sens, strict=True):
+        back = np.einsum("nm,nmo->no", residual, g)  # d term / d z_l, per row
+        grad[lo:hi] = (back.T @ a).ravel()
+    return float(np.sum((out - anchor) ** 2) / (out.size * ANCHOR_SCALE)), grad
+
+
 def pick_durations(durations: ArrayLike, count: int) -> NDArray[np.float64]:
     """``count`` of a setting's durations spread from its shortest to its longest (all if it has fewer)."""
     d = np.sort(np.asarray(durations, dtype=float))
@@ -367,41 +403,46 @@ def tune_through_unroll(params: MinMaxMLP, primitive: Primitive, settings: Seque
     if options.steps == 0 or not settings:
         summary["score_kept"] = list(first)
         return params, summary
-    import torch
-
-    from ..torch_nets import MinMaxMLPModule
-
-    clouds, durations = [], []
+    clouds, durations, shifted = [], [], []
     for points, durs in settings:
         for t in pick_durations(durs, options.durations_per_setting):
             clouds.append(points)
             durations.append(t)
+        for d in options.shifts:  # the obstacle moved across the path: no demonstration, clearance only
+            for offset in ((0.0, d, 0.0), (0.0, -d, 0.0), (0.0, 0.0, d), (0.0, 0.0, -d)):
+                clouds.append(np.asarray(points, dtype=float) + offset)
+                durations.append(float(np.median(durs)))
+                shifted.append(len(clouds) - 1)
     batch = UnrollBatch(primitive, clouds, durations)
-    net = MinMaxMLPModule.from_params(params)
-    rows = torch.as_tensor(np.asarray(anchor_features, dtype=float))
-    scaled_rows = (rows - net.x_offset) * net.x_gain + net.x_ymin
-    with torch.no_grad():
-        anchor = net.forward_scaled(scaled_rows)
-    optimiser = torch.optim.Adam(net.parameters(), lr=float(options.learning_rate))
-    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, options.steps)
+    goal_weight = np.ones(len(batch))
+    clearance_weight = np.ones(len(batch))
+    goal_weight[shifted] = 0.0
+    clearance_weight[shifted] = options.shift_weight
+    layout = Layout(tuple(params.layer_sizes), params.output_activation)
+    theta = layout.pack(params.weights, params.biases)
+    rows = (np.asarray(anchor_features, dtype=float) - params.x_offset) * params.x_gain + params.x_ymin
+    anchor = mlp_forward(layout, theta, rows)
+    # Adam (Kingma & Ba) with a cosine decay of the step size, on the flat [W | b] vector
+    mean, second = np.zeros_like(theta), np.zeros_like(theta)
+    beta1, beta2, eps = 0.9, 0.999, 1e-8
     best = (tuple(first), None, -1)
     for step in range(options.steps):
         if cancel is not None and cancel():
             raise TrainingCancelled("training cancelled")
-        optimiser.zero_grad()
-        terms = unroll_loss(net.to_params(metadata=params.metadata), batch, post, goal_margin=options.goal_margin,
-                            clearance_margin=options.clearance_margin)
-        drift = ((net.forward_scaled(scaled_rows) - anchor) ** 2).mean() / ANCHOR_SCALE
-        (options.anchor_weight * drift).backward()
-        with torch.no_grad():  # the unroll's terms: the compiled adjoint's gradient
-            for layer, gw, gb in zip(net.layers, terms["grad_weights"], terms["grad_biases"], strict=True):
-                layer.weight.grad += torch.from_numpy(gw)
-                layer.bias.grad += torch.from_numpy(gb)
-        optimiser.step()
-        schedule.step()
-        summary["loss"].append({"goal": terms["goal"], "clearance": terms["clearance"], "anchor": drift.item()})
+        current = _with_theta(params, layout, theta)
+        terms = unroll_loss(current, batch, post, goal_margin=options.goal_margin,
+                            clearance_margin=options.clearance_margin, goal_weight=goal_weight,
+                            clearance_weight=clearance_weight)
+        drift, drift_grad = _anchor_term(layout, theta, rows, anchor)
+        grad = layout.pack(terms["grad_weights"], terms["grad_biases"]) + options.anchor_weight * drift_grad
+        mean = beta1 * mean + (1.0 - beta1) * grad
+        second = beta2 * second + (1.0 - beta2) * grad * grad
+        rate = options.learning_rate * 0.5 * (1.0 + math.cos(math.pi * step / options.steps))
+        theta = theta - rate * (mean / (1.0 - beta1 ** (step + 1))) / (np.sqrt(second / (1.0 - beta2 ** (step + 1)))
+                                                                       + eps)
+        summary["loss"].append({"goal": terms["goal"], "clearance": terms["clearance"], "anchor": drift})
         if (step + 1) % options.check_every == 0 or step == options.steps - 1:
-            candidate = net.to_params(metadata=params.metadata)
+            candidate = _with_theta(params, layout, theta)
             key = tuple(score(candidate))
             if key < best[0]:
                 best = (key, candidate, step)

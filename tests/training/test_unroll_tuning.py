@@ -36,7 +36,7 @@ def _spheres(primitive, which, radius=0.05):
     return [Sphere(position=centers[k], radius=radius).points() for k in which]
 
 
-def _torch_unroll_terms(params, batch, post, goal_margin, clearance_margin):
+def _torch_unroll_terms(params, batch, post, goal_margin, clearance_margin, goal_weight, clearance_weight):
     """The oracle: the same unroll in torch, differentiated by autograd (the goal + clearance terms)."""
     from reactive_dmp.torch_nets import MinMaxMLPModule
     from reactive_dmp.training.unroll_tuning import GOAL_SCALE_M
@@ -83,8 +83,9 @@ def _torch_unroll_terms(params, batch, post, goal_margin, clearance_margin):
         d_n = ((y - torch.from_numpy(batch.sphere_center)).norm(dim=1) - torch.from_numpy(batch.sphere_radius)) \
             / torch.from_numpy(batch.sphere_radius)
         d_n_min = torch.where(act[:, 0], torch.minimum(d_n_min, d_n), d_n_min)
-    goal_term = (torch.relu((y - goal).norm(dim=1) - goal_margin) ** 2).mean() / GOAL_SCALE_M**2
-    clear_term = (torch.relu(clearance_margin - d_n_min) ** 2).mean()
+    goal_term = (torch.from_numpy(goal_weight) * torch.relu((y - goal).norm(dim=1) - goal_margin) ** 2).mean() \
+        / GOAL_SCALE_M**2
+    clear_term = (torch.from_numpy(clearance_weight) * torch.relu(clearance_margin - d_n_min) ** 2).mean()
     (goal_term + clear_term).backward()
     return {"goal": goal_term.item(), "clearance": clear_term.item(), "final": y.detach().numpy(),
             "d_n_min": d_n_min.detach().numpy(), "grad_weights": [lay.weight.grad.numpy() for lay in net.layers],
@@ -127,9 +128,12 @@ def test_the_compiled_gradient_is_autograds(authors_primitive, authors_network, 
     # holds that case to the library)
     del clouds[5], durations[5]
     batch = UnrollBatch(prim, [prim.frame.points_to_local(c) for c in clouds], durations)
-    # margins that every scene's goal and clearance terms are active at
-    mine = unroll_loss(authors_network.params, batch, post, goal_margin=0.001, clearance_margin=3.0)
-    oracle = _torch_unroll_terms(authors_network.params, batch, post, 0.001, 3.0)
+    # margins that every scene's goal and clearance terms are active at; per-scene weights, some zero
+    w_goal = np.array([1.0, 0.0, 2.0, 1.0, 0.5, 1.0])
+    w_clear = np.array([1.0, 1.0, 0.0, 3.0, 1.0, 1.0])
+    mine = unroll_loss(authors_network.params, batch, post, goal_margin=0.001, clearance_margin=3.0,
+                       goal_weight=w_goal, clearance_weight=w_clear)
+    oracle = _torch_unroll_terms(authors_network.params, batch, post, 0.001, 3.0, w_goal, w_clear)
     assert mine["goal"] > 0 and mine["clearance"] > 0
     np.testing.assert_allclose([mine["goal"], mine["clearance"]], [oracle["goal"], oracle["clearance"]], rtol=1e-10)
     for mine_g, oracle_g in zip(mine["grad_weights"] + mine["grad_biases"],
@@ -197,3 +201,91 @@ def test_the_input_comes_back_when_no_step_scores_better(authors_primitive, auth
 def test_bad_options_are_refused(options, message):
     with pytest.raises(ValueError, match=message):
         UnrollTuning(**options)
+
+
+@pytest.fixture(scope="module")
+def small_cylinder_set():
+    from reactive_dmp.demos.synthetic import generate_baseline, generate_setting
+    from reactive_dmp.learning import baseline_primitive
+
+    primitive = baseline_primitive(generate_baseline(seed=0, n_demos=3))
+    demos = [d for k in range(4) for d in generate_setting("cylinder", k, seed=0, n_demos=3)]
+    return primitive, demos
+
+
+SMALL = {"seed": 0, "candidates": 1, "max_epochs": 40, "restarts": 1, "num_threads": 1, "closed_loop_rounds": 1}
+
+
+def test_training_tunes_a_net_that_misses_the_goal(small_cylinder_set):
+    from reactive_dmp.learning import closed_loop_check, train_from_demonstrations
+
+    primitive, demos = small_cylinder_set
+    plain = train_from_demonstrations([], demos, primitive=primitive, **SMALL)
+    assert "unroll_tuning" not in plain.training  # off by default (0 steps)
+    before = plain.metrics["closed_loop"]
+    assert not before["passed"] and before["goal_max"] > 0.03, before  # a short training: a goal miss
+    tuned = train_from_demonstrations([], demos, primitive=primitive, unroll_tuning={"steps": 20, "shifts": [0.02]},
+                                      **SMALL)
+    record = tuned.training["unroll_tuning"]
+    # it started from the plain training's net, and what it recorded is what the kept net does
+    assert record["score_before"][0] == before["n_failed"]
+    assert record["score_before"][2] == pytest.approx(before["goal_max"], abs=1e-5)
+    again = closed_loop_check(primitive, demos, tuned.coupling_model(), post=PostProcessing(far_gate=False))
+    assert again["passed"] and again["goal_max"] < 0.02, again
+    assert tuned.metrics["closed_loop"]["goal_max"] == pytest.approx(again["goal_max"], abs=1e-9)
+    assert record["kept_step"] >= 0 and record["options"]["shifts"] == (0.02,)
+    # the NMSE the card reports is the tuned net's (the tuning moves it, a little)
+    assert tuned.metrics["nmse_train"] != plain.metrics["nmse_train"]
+    assert max(tuned.metrics["nmse_train"]) < 2 * max(plain.metrics["nmse_train"]) + 0.05
+
+
+def test_tuning_can_be_cancelled(small_cylinder_set):
+    from reactive_dmp.learning import train_from_demonstrations
+    from reactive_dmp.training import TrainingCancelled
+
+    primitive, demos = small_cylinder_set
+    stages = []
+
+    def progress(frac, info):
+        stages.append(info.get("stage"))
+
+    def cancel():
+        return "unroll tuning" in stages
+
+    with pytest.raises(TrainingCancelled):
+        train_from_demonstrations([], demos, primitive=primitive, unroll_tuning=20, progress=progress, cancel=cancel,
+                                  **SMALL)
+    assert stages.count("unroll tuning") == 1  # the first step's report, then the cancel
+
+
+@pytest.mark.parametrize(("value", "message"), [
+    ({"step": 3}, r"unroll_tuning takes \[.*\], not \['step'\]"),
+    ("many", "unroll_tuning must be a number of steps or a dict"),
+    (True, "unroll_tuning must be a number of steps or a dict"),
+    ({"shifts": [0.02, -0.01]}, "shifts must be positive distances"),
+])
+def test_bad_training_options_are_refused_before_training(small_cylinder_set, value, message):
+    from reactive_dmp.learning import train_from_demonstrations
+
+    primitive, demos = small_cylinder_set
+    with pytest.raises(ValueError, match=message):
+        train_from_demonstrations([], demos, primitive=primitive, unroll_tuning=value, **SMALL)
+
+
+def test_the_anchor_gradient_is_the_finite_difference(authors_network, real_samples):
+    from reactive_dmp.training._mlp import Layout
+    from reactive_dmp.training.unroll_tuning import _anchor_term
+
+    p = authors_network.params
+    layout = Layout(tuple(p.layer_sizes), p.output_activation)
+    theta = layout.pack(p.weights, p.biases)
+    rows = (real_samples[0][:200] - p.x_offset) * p.x_gain + p.x_ymin
+    anchor = np.random.default_rng(0).uniform(-0.5, 0.5, size=(200, 3))
+    value, grad = _anchor_term(layout, theta, rows, anchor)
+    assert value > 0
+    for k in np.random.default_rng(1).choice(theta.size, 12, replace=False):
+        step = np.zeros_like(theta)
+        step[k] = 1e-6
+        numeric = (_anchor_term(layout, theta + step, rows, anchor)[0]
+                   - _anchor_term(layout, theta - step, rows, anchor)[0]) / 2e-6
+        assert numeric == pytest.approx(grad[k], rel=1e-5, abs=1e-9)
