@@ -20,6 +20,9 @@ from .learning import baseline_primitive, evaluate_unseen, train_from_demonstrat
 DEFAULT_RECIPE: dict[str, Any] = {
     "seed": 0, "shapes": ("sphere", "cube", "cylinder"), "n_settings": 40, "n_demos": 15, "row_stride": "auto",
     "augment": 0, "candidates": 1, "closed_loop_rounds": 3, "max_epochs": 300, "restarts": 1,
+    # the shipped model predates the unroll tuning (reactive_dmp.training.unroll_tuning): off, so that this
+    # recipe rebuilds it
+    "unroll_tuning": False,
 }
 
 
@@ -35,7 +38,8 @@ def build_default_model(out: str | Path, *, progress: bool = True, **overrides: 
                                     name="default-synthetic-nn", row_stride=recipe["row_stride"],
                                     augment=recipe["augment"], candidates=recipe["candidates"],
                                     closed_loop_rounds=recipe["closed_loop_rounds"],
-                                    max_epochs=recipe["max_epochs"], restarts=recipe["restarts"])
+                                    max_epochs=recipe["max_epochs"], restarts=recipe["restarts"],
+                                    unroll_tuning=recipe["unroll_tuning"])
     art.metrics["unseen"] = evaluate_unseen(art)
     art.training["recipe"] = {k: list(v) if isinstance(v, tuple) else v for k, v in recipe.items()}
     art.training["build_seconds"] = time.perf_counter() - t0

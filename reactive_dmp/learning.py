@@ -565,7 +565,7 @@ def train_from_demonstrations(
     probe_shifts: Sequence[float] = (),
     far_scenes: int = 0,
     far_distance: tuple[float, float] = (FAR_MIN_DISTANCE, FAR_MAX_DISTANCE),
-    unroll_tuning: int | dict[str, Any] | UnrollTuning = 0,
+    unroll_tuning: int | dict[str, Any] | UnrollTuning | bool = True,
     **train_options: Any,
 ) -> ModelArtifact:
     """Train a coupling model from demonstrations and wrap it as an artifact.
@@ -910,8 +910,10 @@ def _unroll_tuning_options(value: int | dict[str, Any] | UnrollTuning) -> Unroll
         if unknown:
             raise ValueError(f"unroll_tuning takes {sorted(UnrollTuning.__dataclass_fields__)}, not {unknown}")
         return UnrollTuning(**value)
-    if isinstance(value, bool) or not isinstance(value, int | np.integer):
-        raise ValueError(f"unroll_tuning must be a number of steps or a dict of options, got {value!r}")
+    if isinstance(value, bool):  # True: the default options, False: off
+        return UnrollTuning() if value else UnrollTuning(steps=0)
+    if not isinstance(value, int | np.integer):
+        raise ValueError(f"unroll_tuning must be true, false, a number of steps or a dict of options, got {value!r}")
     return UnrollTuning(steps=int(value))
 
 

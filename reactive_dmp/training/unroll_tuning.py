@@ -53,14 +53,14 @@ ANCHOR_SCALE = 0.01
 class UnrollTuning:
     """Options of :func:`tune_through_unroll`. ``steps = 0`` turns the step off."""
 
-    steps: int = 20
+    steps: int = 60
     learning_rate: float = 1e-3
     goal_margin: float = 0.012
     clearance_margin: float = 0.3
     anchor_weight: float = 1.0
     durations_per_setting: int = 15
     check_every: int = 5
-    shifts: tuple[float, ...] = ()
+    shifts: tuple[float, ...] = (0.02, 0.04)
     shift_weight: float = 1.0
 
     def __post_init__(self) -> None:
@@ -165,7 +165,7 @@ def unroll_loss(params: MinMaxMLP, batch: UnrollBatch, post: PostProcessing, *, 
             "d_n_min": out[:, 5].copy(), "grad_weights": weights, "grad_biases": biases}
 
 
-@jit(parallel=True)
+@jit(parallel=True, fastmath={"reassoc", "contract", "nsz", "arcp"})
 def _loss_and_gradient(pts, n_pts, centroid, x_max, beyond, sph_c, sph_r, dur, steps, forcing, start, goal, consts,
                        net_w, net_b, sizes, out_scale, out_shift, tanh_out, weights, grad_w, grad_b, out):
     """Per scene: the coupled unroll (as ``reactive_dmp.planning``'s), its loss terms and, by the adjoint
@@ -268,6 +268,8 @@ def _loss_and_gradient(pts, n_pts, centroid, x_max, beyond, sph_c, sph_r, dur, s
         out[s, 0] = (miss / goal_scale) ** 2
         out[s, 1] = short * short
         out[s, 2], out[s, 3], out[s, 4], out[s, 5] = y[0], y[1], y[2], d_min
+        if not ((miss > 0.0 and weights[s, 0] != 0.0) or (short > 0.0 and weights[s, 1] != 0.0)):
+            continue  # no loss from this scene: its adjoint is zero throughout
         lam_y = np.zeros(3)
         lam_z = np.zeros(3)
         lam_v = np.zeros(3)

@@ -220,12 +220,11 @@ def test_training_tunes_a_net_that_misses_the_goal(small_cylinder_set):
     from reactive_dmp.learning import closed_loop_check, train_from_demonstrations
 
     primitive, demos = small_cylinder_set
-    plain = train_from_demonstrations([], demos, primitive=primitive, **SMALL)
-    assert "unroll_tuning" not in plain.training  # off by default (0 steps)
+    plain = train_from_demonstrations([], demos, primitive=primitive, unroll_tuning=False, **SMALL)
+    assert "unroll_tuning" not in plain.training
     before = plain.metrics["closed_loop"]
     assert not before["passed"] and before["goal_max"] > 0.03, before  # a short training: a goal miss
-    tuned = train_from_demonstrations([], demos, primitive=primitive, unroll_tuning={"steps": 20, "shifts": [0.02]},
-                                      **SMALL)
+    tuned = train_from_demonstrations([], demos, primitive=primitive, **SMALL)  # on by default
     record = tuned.training["unroll_tuning"]
     # it started from the plain training's net, and what it recorded is what the kept net does
     assert record["score_before"][0] == before["n_failed"]
@@ -233,7 +232,11 @@ def test_training_tunes_a_net_that_misses_the_goal(small_cylinder_set):
     again = closed_loop_check(primitive, demos, tuned.coupling_model(), post=PostProcessing(far_gate=False))
     assert again["passed"] and again["goal_max"] < 0.02, again
     assert tuned.metrics["closed_loop"]["goal_max"] == pytest.approx(again["goal_max"], abs=1e-9)
-    assert record["kept_step"] >= 0 and record["options"]["shifts"] == (0.02,)
+    assert record["kept_step"] >= 0 and record["options"]["shifts"] == (0.02, 0.04)
+    short = train_from_demonstrations([], demos, primitive=primitive, unroll_tuning={"steps": 5, "shifts": []},
+                                      **SMALL)
+    record = short.training["unroll_tuning"]
+    assert record["options"]["steps"] == 5 and len(record["loss"]) == 5
     # the NMSE the card reports is the tuned net's (the tuning moves it, a little)
     assert tuned.metrics["nmse_train"] != plain.metrics["nmse_train"]
     assert max(tuned.metrics["nmse_train"]) < 2 * max(plain.metrics["nmse_train"]) + 0.05
@@ -260,8 +263,8 @@ def test_tuning_can_be_cancelled(small_cylinder_set):
 
 @pytest.mark.parametrize(("value", "message"), [
     ({"step": 3}, r"unroll_tuning takes \[.*\], not \['step'\]"),
-    ("many", "unroll_tuning must be a number of steps or a dict"),
-    (True, "unroll_tuning must be a number of steps or a dict"),
+    ("many", "unroll_tuning must be true, false, a number of steps or a dict"),
+    (2.5, "unroll_tuning must be true, false, a number of steps or a dict"),
     ({"shifts": [0.02, -0.01]}, "shifts must be positive distances"),
 ])
 def test_bad_training_options_are_refused_before_training(small_cylinder_set, value, message):
