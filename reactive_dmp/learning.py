@@ -861,7 +861,8 @@ def train_from_demonstrations(
             result, check, tuning_summary = _tune_kept_net(
                 result, check, primitive, demos, data, tuning, post=train_post, cancel=cancel,
                 clearance_margin=clearance_margin, goal_tolerance=goal_tolerance,
-                progress=progress, done=n_trained / max_trainings)
+                progress=progress, done=n_trained / max_trainings,
+                parallel=int(train_options.get("num_threads") or 2) > 1)
         # The far gate's range: every row a round trained on, held-out and closed-loop rows included
         # (the input scaling saw round 0's fit rows only).
         seen = np.concatenate([X, *(c.X for c in pool)])
@@ -920,7 +921,8 @@ def _unroll_tuning_options(value: int | dict[str, Any] | UnrollTuning) -> Unroll
 def _tune_kept_net(result: Any, check: dict[str, Any], primitive: Primitive, demos: Sequence[Demonstration],
                    data: TrainingData, tuning: UnrollTuning, *, post: PostProcessing,
                    cancel: Callable[[], bool] | None, clearance_margin: float, goal_tolerance: float,
-                   progress: ProgressCallback | bool | None, done: float) -> tuple[Any, dict[str, Any], dict[str, Any]]:
+                   progress: ProgressCallback | bool | None, done: float, parallel: bool = True
+                   ) -> tuple[Any, dict[str, Any], dict[str, Any]]:
     """Tune the kept net through its unroll (:func:`~reactive_dmp.training.unroll_tuning.tune_through_unroll`)
     on the training settings; returns the (possibly unchanged) result, its closed-loop check and a summary."""
     from .coupling import NeuralCoupling
@@ -953,7 +955,7 @@ def _tune_kept_net(result: Any, check: dict[str, Any], primitive: Primitive, dem
     anchor = data.features[:: max(1, data.n // 4000)]
     try:
         tuned, summary = tune_through_unroll(result.params, primitive, settings, anchor, score, options=tuning,
-                                             post=post, progress=report, cancel=cancel)
+                                             post=post, progress=report, cancel=cancel, parallel=parallel)
     finally:
         if bar is not None:
             bar.close()

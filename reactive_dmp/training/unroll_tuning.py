@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .._jit import jit, prange
+from .._jit import HAVE_NUMBA, jit, prange
 from ..coupling import MinMaxMLP
 from ..dmp import Primitive, forcing_sequence, n_steps
 from ..metrics import virtual_sphere
@@ -120,16 +120,17 @@ class UnrollBatch:
 
 
 def unroll_loss(params: MinMaxMLP, batch: UnrollBatch, post: PostProcessing, *, goal_margin: float,
-                clearance_margin: float, goal_weight: ArrayLike = 1.0, clearance_weight: ArrayLike = 1.0
-                ) -> dict[str, Any]:
+                clearance_margin: float, goal_weight: ArrayLike = 1.0, clearance_weight: ArrayLike = 1.0,
+                parallel: bool = True) -> dict[str, Any]:
     """The unroll's goal and clearance terms and their gradient with respect to ``params``.
 
-    ``goal_weight`` and ``clearance_weight`` (scalars or one per scene) weight each scene's terms.
+    ``goal_weight`` and ``clearance_weight`` (scalars or one per scene) weight each scene's terms;
+    ``parallel``: spread the scenes over numba's threads (False: one thread).
     Returns ``goal`` and ``clearance`` (the terms of the module docstring, weighted means over the scenes),
     ``final`` (S, 3) the last positions (local frame), ``d_n_min`` (S,) and ``grad_weights`` /
     ``grad_biases``: the gradient of goal + clearance, one array per layer as ``params.weights``.
     """
-    from .._fused import PackedNet
+    from .._fused import _PARALLEL_LOCK, PARALLEL_MIN_SCENES, PackedNet
 
     packed = PackedNet.from_mlp(params)
     if packed is None:
@@ -145,10 +146,19 @@ def unroll_loss(params: MinMaxMLP, batch: UnrollBatch, post: PostProcessing, *, 
     out = np.zeros((s, 6))  # goal term, clearance term, final position, d_n min
     scene_weights = np.empty((s, 2))
     scene_weights[:, 0], scene_weights[:, 1] = goal_weight, clearance_weight
-    _loss_and_gradient(batch.points, batch.n_points, batch.centroid, batch.x_max, batch.beyond_goal,
-                       batch.sphere_center, batch.sphere_radius, batch.duration, batch.steps, batch.forcing,
-                       batch.start, batch.goal, consts, packed.W, packed.B, packed.sizes, packed.out_scale,
-                       packed.out_shift, packed.tanh_out, scene_weights, grad_w, grad_b, out)
+    # numba's default threading layer runs one parallel kernel at a time: take the compiled unroll's lock,
+    # waiting for it (a serial fallback would change the gradient by ~1e-14, and a tuning would no longer
+    # repeat); the unroll itself never waits for it (it runs serially while this holds it)
+    threaded = parallel and HAVE_NUMBA and s >= PARALLEL_MIN_SCENES and _PARALLEL_LOCK.acquire()
+    try:
+        kernel = _loss_and_gradient_parallel if threaded else _loss_and_gradient_serial
+        kernel(batch.points, batch.n_points, batch.centroid, batch.x_max, batch.beyond_goal, batch.sphere_center,
+               batch.sphere_radius, batch.duration, batch.steps, batch.forcing, batch.start, batch.goal, consts,
+               packed.W, packed.B, packed.sizes, packed.out_scale, packed.out_shift, packed.tanh_out, scene_weights,
+               grad_w, grad_b, out)
+    finally:
+        if threaded:
+            _PARALLEL_LOCK.release()
     gw, gb = grad_w.sum(axis=0) / s, grad_b.sum(axis=0) / s
     sizes = params.layer_sizes
     weights, biases = [], []
@@ -165,10 +175,31 @@ def unroll_loss(params: MinMaxMLP, batch: UnrollBatch, post: PostProcessing, *, 
             "d_n_min": out[:, 5].copy(), "grad_weights": weights, "grad_biases": biases}
 
 
-@jit(parallel=True, fastmath={"reassoc", "contract", "nsz", "arcp"})
-def _loss_and_gradient(pts, n_pts, centroid, x_max, beyond, sph_c, sph_r, dur, steps, forcing, start, goal, consts,
-                       net_w, net_b, sizes, out_scale, out_shift, tanh_out, weights, grad_w, grad_b, out):
-    """Per scene: the coupled unroll (as ``reactive_dmp.planning``'s), its loss terms and, by the adjoint
+@jit(parallel=True)
+def _loss_and_gradient_parallel(pts, n_pts, centroid, x_max, beyond, sph_c, sph_r, dur, steps, forcing, start, goal,
+                                consts, net_w, net_b, sizes, out_scale, out_shift, tanh_out, weights, grad_w, grad_b,
+                                out):
+    for s in prange(pts.shape[0]):
+        _scene_loss_and_gradient(s, pts, n_pts, centroid, x_max, beyond, sph_c, sph_r, dur, steps, forcing, start,
+                                 goal, consts, net_w, net_b, sizes, out_scale, out_shift, tanh_out, weights, grad_w,
+                                 grad_b, out)
+
+
+@jit()
+def _loss_and_gradient_serial(pts, n_pts, centroid, x_max, beyond, sph_c, sph_r, dur, steps, forcing, start, goal,
+                              consts, net_w, net_b, sizes, out_scale, out_shift, tanh_out, weights, grad_w, grad_b,
+                              out):
+    for s in range(pts.shape[0]):
+        _scene_loss_and_gradient(s, pts, n_pts, centroid, x_max, beyond, sph_c, sph_r, dur, steps, forcing, start,
+                                 goal, consts, net_w, net_b, sizes, out_scale, out_shift, tanh_out, weights, grad_w,
+                                 grad_b, out)
+
+
+# the compiled unroll's flags (reactive_dmp._fused): LLVM may reorder the net's sums to vectorise them
+@jit(fastmath={"reassoc", "contract", "nsz", "arcp"})
+def _scene_loss_and_gradient(s, pts, n_pts, centroid, x_max, beyond, sph_c, sph_r, dur, steps, forcing, start, goal,
+                             consts, net_w, net_b, sizes, out_scale, out_shift, tanh_out, weights, grad_w, grad_b, out):
+    """Scene ``s``: the coupled unroll (as ``reactive_dmp.planning``'s), its loss terms and, by the adjoint
     of every step in reverse, the gradient of their sum with respect to the packed net's weights.
 
     The state after step i is (y, z, yd) with ``y' = y + yd dt``, ``z' = z + dt tau_r (alpha_z (beta_z
@@ -179,174 +210,173 @@ def _loss_and_gradient(pts, n_pts, centroid, x_max, beyond, sph_c, sph_r, dur, s
     goal_margin, goal_scale, clear_margin = consts[8], consts[9], consts[10]
     n_layers = sizes.shape[0] - 1
     width = net_w.shape[1]
-    for s in prange(pts.shape[0]):
-        n = steps[s]
-        tr = 0.5 / dur[s]
-        vscale = dur[s] / 0.5
-        ys = np.empty((n, 3))
-        vs = np.empty((n, 3))
-        near = np.empty((n, 3), dtype=np.int64)
-        acts = np.zeros((n, n_layers + 1, width))  # each layer's input; [n_layers] the net's output
-        fades = np.ones(n)
-        y = start.copy()
-        g = start.copy()
-        z = np.zeros(3)
-        yd = np.zeros(3)
-        ct = np.zeros(3)
-        d_min = np.inf
-        i_min = -1
-        coupled = not (drop_on and beyond[s])
-        for i in range(n):
-            ys[i, :] = y
-            vs[i, :] = yd
-            ct[:] = 0.0
-            if coupled:
-                i1 = i2 = i3 = -1
-                d1 = d2 = d3 = np.inf
-                for k in range(n_pts[s]):
-                    dx, dy, dz = pts[s, k, 0] - y[0], pts[s, k, 1] - y[1], pts[s, k, 2] - y[2]
-                    d = dx * dx + dy * dy + dz * dz
-                    if d < d1:
-                        i3, d3, i2, d2, i1, d1 = i2, d2, i1, d1, k, d
-                    elif d < d2:
-                        i3, d3, i2, d2 = i2, d2, k, d
-                    elif d < d3:
-                        i3, d3 = k, d
-                if i2 < 0:
-                    i2 = i1
-                if i3 < 0:
-                    i3 = i2
-                near[i, 0], near[i, 1], near[i, 2] = i1, i2, i3
-                f = acts[i, 0]
-                for a in range(3):
-                    f[a] = centroid[s, a] - y[a]
-                    f[3 + 3 * a] = pts[s, i1, a] - y[a]
-                    f[4 + 3 * a] = pts[s, i2, a] - y[a]
-                    f[5 + 3 * a] = pts[s, i3, a] - y[a]
-                    f[12 + a] = yd[a] * vscale
-                f[15] = math.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
-                n1 = math.sqrt(f[3] * f[3] + f[6] * f[6] + f[9] * f[9])
-                speed = math.sqrt(yd[0] * yd[0] + yd[1] * yd[1] + yd[2] * yd[2])
-                denom = n1 * speed
-                f[16] = (f[3] * yd[0] + f[6] * yd[1] + f[9] * yd[2]) / denom if denom > 0.0 else -1.0
-                for layer in range(n_layers):
-                    last = layer == n_layers - 1
-                    for r in range(sizes[layer + 1]):
-                        acc = net_b[layer, r]
-                        for c in range(sizes[layer]):
-                            acc += net_w[layer, r, c] * acts[i, layer, c]
-                        if not last:
-                            acc = acc if acc > 0.0 else 0.0
-                        elif tanh_out:
-                            acc = math.tanh(acc)
-                        acts[i, layer + 1, r] = acc
-                for a in range(3):
-                    ct[a] = acts[i, n_layers, a] * out_scale[a] + out_shift[a]
-                if zero_x:
-                    ct[0] = 0.0
-                if fade_on and y[0] > x_max[s]:
-                    past = y[0] - x_max[s]
-                    fades[i] = math.exp(-fade_gain * past * past)
-                    for a in range(3):
-                        ct[a] *= fades[i]
-            for a in range(3):
-                y_new = y[a] + yd[a] * dt
-                zd = tr * (alpha_z * (beta_z * (g[a] - y_new) - z[a]) + forcing[s, i, a] + ct[a])
-                yd[a] = tr * z[a]
-                z[a] = z[a] + zd * dt
-                g[a] = g[a] + tr * alpha_g * (goal[a] - g[a]) * dt
-                y[a] = y_new
-            dc0, dc1, dc2 = y[0] - sph_c[s, 0], y[1] - sph_c[s, 1], y[2] - sph_c[s, 2]
-            d_n = (math.sqrt(dc0 * dc0 + dc1 * dc1 + dc2 * dc2) - sph_r[s]) / sph_r[s]
-            if d_n < d_min:
-                d_min, i_min = d_n, i
-        # loss terms, then the adjoint (lam_*) of the state after each step, from the last step back
-        e0, e1, e2 = y[0] - goal[0], y[1] - goal[1], y[2] - goal[2]
-        gd = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
-        miss = max(gd - goal_margin, 0.0)
-        short = max(clear_margin - d_min, 0.0)
-        out[s, 0] = (miss / goal_scale) ** 2
-        out[s, 1] = short * short
-        out[s, 2], out[s, 3], out[s, 4], out[s, 5] = y[0], y[1], y[2], d_min
-        if not ((miss > 0.0 and weights[s, 0] != 0.0) or (short > 0.0 and weights[s, 1] != 0.0)):
-            continue  # no loss from this scene: its adjoint is zero throughout
-        lam_y = np.zeros(3)
-        lam_z = np.zeros(3)
-        lam_v = np.zeros(3)
-        if miss > 0.0:
-            k = weights[s, 0] * 2.0 * miss / (goal_scale * goal_scale * gd)
-            lam_y[0], lam_y[1], lam_y[2] = k * e0, k * e1, k * e2
-        lam_pre = np.zeros(width)
-        lam_act = np.zeros(width)
-        lam_f = np.zeros(width)
-        for i in range(n - 1, -1, -1):
-            if i == i_min and short > 0.0 and weights[s, 1] != 0.0:  # d_n at the state after step i
-                yn = np.empty(3)
-                for a in range(3):  # the position after step i: the next step's input, or the last one
-                    yn[a] = ys[i + 1, a] if i + 1 < n else y[a]
-                dc0, dc1, dc2 = yn[0] - sph_c[s, 0], yn[1] - sph_c[s, 1], yn[2] - sph_c[s, 2]
-                dist = math.sqrt(dc0 * dc0 + dc1 * dc1 + dc2 * dc2)
-                k = -weights[s, 1] * 2.0 * short / (sph_r[s] * dist)
-                lam_y[0] += k * dc0
-                lam_y[1] += k * dc1
-                lam_y[2] += k * dc2
-            lam_ct = np.empty(3)
-            for a in range(3):
-                lam_ynew = lam_y[a] - lam_z[a] * dt * tr * alpha_z * beta_z
-                lam_ct[a] = lam_z[a] * dt * tr
-                lam_z[a] = lam_z[a] * (1.0 - dt * tr * alpha_z) + lam_v[a] * tr
-                lam_y[a] = lam_ynew
-                lam_v[a] = lam_ynew * dt
-            if not coupled:
-                continue
-            # C_t = mask(y) * (out_scale * o + out_shift): the fade's dependence on y_x, then the net
-            if zero_x:
-                lam_ct[0] = 0.0
-            if fades[i] != 1.0:
-                past = ys[i, 0] - x_max[s]
-                dfade = -2.0 * fade_gain * past * fades[i]
-                for a in range(3):
-                    u = acts[i, n_layers, a] * out_scale[a] + out_shift[a]
-                    lam_y[0] += lam_ct[a] * u * dfade
-                    lam_ct[a] *= fades[i]
-            for r in range(3):
-                o = acts[i, n_layers, r]
-                lam_pre[r] = lam_ct[r] * out_scale[r] * ((1.0 - o * o) if tanh_out else 1.0)
-            for layer in range(n_layers - 1, -1, -1):
-                n_in, n_out = sizes[layer], sizes[layer + 1]
-                for c in range(n_in):
-                    lam_act[c] = 0.0
-                for r in range(n_out):
-                    lp = lam_pre[r]
-                    if lp == 0.0:
-                        continue
-                    grad_b[s, layer, r] += lp
-                    for c in range(n_in):
-                        grad_w[s, layer, r, c] += lp * acts[i, layer, c]
-                        lam_act[c] += net_w[layer, r, c] * lp
-                if layer > 0:  # through the ReLU of the layer below
-                    for c in range(n_in):
-                        lam_pre[c] = lam_act[c] if acts[i, layer, c] > 0.0 else 0.0
-                else:
-                    for c in range(n_in):
-                        lam_f[c] = lam_act[c]
-            # the features' dependence on the state (y, yd) at step i; the nearest points stay chosen
+    n = steps[s]
+    tr = 0.5 / dur[s]
+    vscale = dur[s] / 0.5
+    ys = np.empty((n, 3))
+    vs = np.empty((n, 3))
+    near = np.empty((n, 3), dtype=np.int64)
+    acts = np.zeros((n, n_layers + 1, width))  # each layer's input; [n_layers] the net's output
+    fades = np.ones(n)
+    y = start.copy()
+    g = start.copy()
+    z = np.zeros(3)
+    yd = np.zeros(3)
+    ct = np.zeros(3)
+    d_min = np.inf
+    i_min = -1
+    coupled = not (drop_on and beyond[s])
+    for i in range(n):
+        ys[i, :] = y
+        vs[i, :] = yd
+        ct[:] = 0.0
+        if coupled:
+            i1 = i2 = i3 = -1
+            d1 = d2 = d3 = np.inf
+            for k in range(n_pts[s]):
+                dx, dy, dz = pts[s, k, 0] - y[0], pts[s, k, 1] - y[1], pts[s, k, 2] - y[2]
+                d = dx * dx + dy * dy + dz * dz
+                if d < d1:
+                    i3, d3, i2, d2, i1, d1 = i2, d2, i1, d1, k, d
+                elif d < d2:
+                    i3, d3, i2, d2 = i2, d2, k, d
+                elif d < d3:
+                    i3, d3 = k, d
+            if i2 < 0:
+                i2 = i1
+            if i3 < 0:
+                i3 = i2
+            near[i, 0], near[i, 1], near[i, 2] = i1, i2, i3
             f = acts[i, 0]
             for a in range(3):
-                lam_y[a] -= lam_f[a] + lam_f[3 + 3 * a] + lam_f[4 + 3 * a] + lam_f[5 + 3 * a]
-                lam_v[a] += lam_f[12 + a] * vscale
-            if f[15] > 0.0:
+                f[a] = centroid[s, a] - y[a]
+                f[3 + 3 * a] = pts[s, i1, a] - y[a]
+                f[4 + 3 * a] = pts[s, i2, a] - y[a]
+                f[5 + 3 * a] = pts[s, i3, a] - y[a]
+                f[12 + a] = yd[a] * vscale
+            f[15] = math.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
+            n1 = math.sqrt(f[3] * f[3] + f[6] * f[6] + f[9] * f[9])
+            speed = math.sqrt(yd[0] * yd[0] + yd[1] * yd[1] + yd[2] * yd[2])
+            denom = n1 * speed
+            f[16] = (f[3] * yd[0] + f[6] * yd[1] + f[9] * yd[2]) / denom if denom > 0.0 else -1.0
+            for layer in range(n_layers):
+                last = layer == n_layers - 1
+                for r in range(sizes[layer + 1]):
+                    acc = net_b[layer, r]
+                    for c in range(sizes[layer]):
+                        acc += net_w[layer, r, c] * acts[i, layer, c]
+                    if not last:
+                        acc = acc if acc > 0.0 else 0.0
+                    elif tanh_out:
+                        acc = math.tanh(acc)
+                    acts[i, layer + 1, r] = acc
+            for a in range(3):
+                ct[a] = acts[i, n_layers, a] * out_scale[a] + out_shift[a]
+            if zero_x:
+                ct[0] = 0.0
+            if fade_on and y[0] > x_max[s]:
+                past = y[0] - x_max[s]
+                fades[i] = math.exp(-fade_gain * past * past)
                 for a in range(3):
-                    lam_y[a] -= lam_f[15] * f[a] / f[15]
-            v0, v1, v2 = vs[i, 0], vs[i, 1], vs[i, 2]
-            speed = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
-            n1x, n1y, n1z = f[3], f[6], f[9]
-            n1 = math.sqrt(n1x * n1x + n1y * n1y + n1z * n1z)
-            if n1 * speed > 0.0:
-                cos = f[16]
-                for a, na, va in ((0, n1x, v0), (1, n1y, v1), (2, n1z, v2)):
-                    lam_y[a] -= lam_f[16] * (va / (n1 * speed) - cos * na / (n1 * n1))
-                    lam_v[a] += lam_f[16] * (na / (n1 * speed) - cos * va / (speed * speed))
+                    ct[a] *= fades[i]
+        for a in range(3):
+            y_new = y[a] + yd[a] * dt
+            zd = tr * (alpha_z * (beta_z * (g[a] - y_new) - z[a]) + forcing[s, i, a] + ct[a])
+            yd[a] = tr * z[a]
+            z[a] = z[a] + zd * dt
+            g[a] = g[a] + tr * alpha_g * (goal[a] - g[a]) * dt
+            y[a] = y_new
+        dc0, dc1, dc2 = y[0] - sph_c[s, 0], y[1] - sph_c[s, 1], y[2] - sph_c[s, 2]
+        d_n = (math.sqrt(dc0 * dc0 + dc1 * dc1 + dc2 * dc2) - sph_r[s]) / sph_r[s]
+        if d_n < d_min:
+            d_min, i_min = d_n, i
+    # loss terms, then the adjoint (lam_*) of the state after each step, from the last step back
+    e0, e1, e2 = y[0] - goal[0], y[1] - goal[1], y[2] - goal[2]
+    gd = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+    miss = max(gd - goal_margin, 0.0)
+    short = max(clear_margin - d_min, 0.0)
+    out[s, 0] = (miss / goal_scale) ** 2
+    out[s, 1] = short * short
+    out[s, 2], out[s, 3], out[s, 4], out[s, 5] = y[0], y[1], y[2], d_min
+    if not ((miss > 0.0 and weights[s, 0] != 0.0) or (short > 0.0 and weights[s, 1] != 0.0)):
+        return  # no loss from this scene: its adjoint is zero throughout
+    lam_y = np.zeros(3)
+    lam_z = np.zeros(3)
+    lam_v = np.zeros(3)
+    if miss > 0.0:
+        k = weights[s, 0] * 2.0 * miss / (goal_scale * goal_scale * gd)
+        lam_y[0], lam_y[1], lam_y[2] = k * e0, k * e1, k * e2
+    lam_pre = np.zeros(width)
+    lam_act = np.zeros(width)
+    lam_f = np.zeros(width)
+    for i in range(n - 1, -1, -1):
+        if i == i_min and short > 0.0 and weights[s, 1] != 0.0:  # d_n at the state after step i
+            yn = np.empty(3)
+            for a in range(3):  # the position after step i: the next step's input, or the last one
+                yn[a] = ys[i + 1, a] if i + 1 < n else y[a]
+            dc0, dc1, dc2 = yn[0] - sph_c[s, 0], yn[1] - sph_c[s, 1], yn[2] - sph_c[s, 2]
+            dist = math.sqrt(dc0 * dc0 + dc1 * dc1 + dc2 * dc2)
+            k = -weights[s, 1] * 2.0 * short / (sph_r[s] * dist)
+            lam_y[0] += k * dc0
+            lam_y[1] += k * dc1
+            lam_y[2] += k * dc2
+        lam_ct = np.empty(3)
+        for a in range(3):
+            lam_ynew = lam_y[a] - lam_z[a] * dt * tr * alpha_z * beta_z
+            lam_ct[a] = lam_z[a] * dt * tr
+            lam_z[a] = lam_z[a] * (1.0 - dt * tr * alpha_z) + lam_v[a] * tr
+            lam_y[a] = lam_ynew
+            lam_v[a] = lam_ynew * dt
+        if not coupled:
+            continue
+        # C_t = mask(y) * (out_scale * o + out_shift): the fade's dependence on y_x, then the net
+        if zero_x:
+            lam_ct[0] = 0.0
+        if fades[i] != 1.0:
+            past = ys[i, 0] - x_max[s]
+            dfade = -2.0 * fade_gain * past * fades[i]
+            for a in range(3):
+                u = acts[i, n_layers, a] * out_scale[a] + out_shift[a]
+                lam_y[0] += lam_ct[a] * u * dfade
+                lam_ct[a] *= fades[i]
+        for r in range(3):
+            o = acts[i, n_layers, r]
+            lam_pre[r] = lam_ct[r] * out_scale[r] * ((1.0 - o * o) if tanh_out else 1.0)
+        for layer in range(n_layers - 1, -1, -1):
+            n_in, n_out = sizes[layer], sizes[layer + 1]
+            for c in range(n_in):
+                lam_act[c] = 0.0
+            for r in range(n_out):
+                lp = lam_pre[r]
+                if lp == 0.0:
+                    continue
+                grad_b[s, layer, r] += lp
+                for c in range(n_in):
+                    grad_w[s, layer, r, c] += lp * acts[i, layer, c]
+                    lam_act[c] += net_w[layer, r, c] * lp
+            if layer > 0:  # through the ReLU of the layer below
+                for c in range(n_in):
+                    lam_pre[c] = lam_act[c] if acts[i, layer, c] > 0.0 else 0.0
+            else:
+                for c in range(n_in):
+                    lam_f[c] = lam_act[c]
+        # the features' dependence on the state (y, yd) at step i; the nearest points stay chosen
+        f = acts[i, 0]
+        for a in range(3):
+            lam_y[a] -= lam_f[a] + lam_f[3 + 3 * a] + lam_f[4 + 3 * a] + lam_f[5 + 3 * a]
+            lam_v[a] += lam_f[12 + a] * vscale
+        if f[15] > 0.0:
+            for a in range(3):
+                lam_y[a] -= lam_f[15] * f[a] / f[15]
+        v0, v1, v2 = vs[i, 0], vs[i, 1], vs[i, 2]
+        speed = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+        n1x, n1y, n1z = f[3], f[6], f[9]
+        n1 = math.sqrt(n1x * n1x + n1y * n1y + n1z * n1z)
+        if n1 * speed > 0.0:
+            cos = f[16]
+            for a, na, va in ((0, n1x, v0), (1, n1y, v1), (2, n1z, v2)):
+                lam_y[a] -= lam_f[16] * (va / (n1 * speed) - cos * na / (n1 * n1))
+                lam_v[a] += lam_f[16] * (na / (n1 * speed) - cos * va / (speed * speed))
 
 
 def _with_theta(params: MinMaxMLP, layout: Layout, theta: NDArray[np.float64]) -> MinMaxMLP:
@@ -380,7 +410,8 @@ def tune_through_unroll(params: MinMaxMLP, primitive: Primitive, settings: Seque
                         anchor_features: ArrayLike, score: Callable[[MinMaxMLP], tuple], *,
                         options: UnrollTuning | None = None, post: PostProcessing | None = None,
                         progress: Callable[[float, dict[str, Any]], None] | None = None,
-                        cancel: Callable[[], bool] | None = None) -> tuple[MinMaxMLP, dict[str, Any]]:
+                        cancel: Callable[[], bool] | None = None, parallel: bool = True
+                        ) -> tuple[MinMaxMLP, dict[str, Any]]:
     """Tune ``params`` by gradient steps through the unroll (module docstring).
 
     Args:
@@ -393,6 +424,7 @@ def tune_through_unroll(params: MinMaxMLP, primitive: Primitive, settings: Seque
             is returned, ``params`` itself unless a step beats it.
         options: :class:`UnrollTuning`; post: the post-processing of the unroll (its far gate is not used).
         progress: ``progress(fraction, info)`` after each step; cancel: polled before each step.
+        parallel: unroll the scenes on numba's threads (False: on the calling thread only).
 
     Returns the kept network and a summary (``steps``, ``kept_step`` (-1: the input), the score before
     and of the kept net, and the loss at each step).
@@ -434,7 +466,7 @@ def tune_through_unroll(params: MinMaxMLP, primitive: Primitive, settings: Seque
         current = _with_theta(params, layout, theta)
         terms = unroll_loss(current, batch, post, goal_margin=options.goal_margin,
                             clearance_margin=options.clearance_margin, goal_weight=goal_weight,
-                            clearance_weight=clearance_weight)
+                            clearance_weight=clearance_weight, parallel=parallel)
         drift, drift_grad = _anchor_term(layout, theta, rows, anchor)
         grad = layout.pack(terms["grad_weights"], terms["grad_biases"]) + options.anchor_weight * drift_grad
         mean = beta1 * mean + (1.0 - beta1) * grad

@@ -292,3 +292,21 @@ def test_the_anchor_gradient_is_the_finite_difference(authors_network, real_samp
         numeric = (_anchor_term(layout, theta + step, rows, anchor)[0]
                    - _anchor_term(layout, theta - step, rows, anchor)[0]) / 2e-6
         assert numeric == pytest.approx(grad[k], rel=1e-5, abs=1e-9)
+
+
+def test_the_threaded_and_the_serial_kernel_agree(authors_primitive, authors_network):
+    prim = authors_primitive
+    clouds, durations = _scenes(prim)
+    clouds, durations = clouds * 3, durations * 3  # enough scenes for the threaded kernel
+    batch = UnrollBatch(prim, [prim.frame.points_to_local(c) for c in clouds], durations)
+    kw = {"goal_margin": 0.001, "clearance_margin": 3.0}
+    post = PostProcessing(far_gate=False)
+    threaded = unroll_loss(authors_network.params, batch, post, **kw)
+    again = unroll_loss(authors_network.params, batch, post, **kw)
+    serial = unroll_loss(authors_network.params, batch, post, parallel=False, **kw)
+    np.testing.assert_array_equal(threaded["final"], serial["final"])
+    for t, a, s in zip(threaded["grad_weights"], again["grad_weights"], serial["grad_weights"], strict=True):
+        np.testing.assert_array_equal(t, a)  # the threaded kernel repeats itself bit for bit
+        # the two compilations of the adjoint may vectorise its sums differently (fastmath)
+        np.testing.assert_allclose(t, s, rtol=0, atol=1e-12 * np.abs(s).max())
+    assert np.abs(threaded["grad_weights"][0]).max() > 0
