@@ -49,6 +49,8 @@ def train_options(args: argparse.Namespace) -> dict[str, Any]:
             options[key] = int(getattr(args, key))
     if args.no_fade_aware:
         options["fade_aware"] = False
+    if args.no_unroll_tuning:
+        options["unroll_tuning"] = False
     return options
 
 
@@ -196,6 +198,9 @@ def register_cli(sub: argparse._SubParsersAction) -> None:
                          "(default: the library's, 3)")
     tr.add_argument("--no-fade-aware", action="store_true",
                     help="train on the paper's targets, not on ones compensated for the post-processing's fade")
+    tr.add_argument("--no-unroll-tuning", action="store_true",
+                    help="keep the fitted net as it is where it fails the closed-loop check (no gradient steps "
+                         "through its own unroll)")
     tr.add_argument("--name", type=_model_name,
                     help=f"the model's name, at most {MAX_NAME_CHARS} characters (default DATASETNAME-ALGORITHM-seedN)")
     tr.add_argument("--preprocess", action="store_true",

@@ -108,8 +108,9 @@ def _train(db_path: str, job_id: int, params: dict[str, Any], queue: Any, cancel
     for key in ("max_epochs", "restarts", "candidates", "augment", "closed_loop_rounds"):
         if params.get(key) is not None:
             options[key] = int(params[key])
-    if params.get("fade_aware") is not None:
-        options["fade_aware"] = bool(params["fade_aware"])
+    for key in ("fade_aware", "unroll_tuning"):
+        if params.get(key) is not None:
+            options[key] = bool(params[key])
     if params.get("select") is not None:
         options["select"] = str(params["select"])
     if params.get("algorithm", "nn") != "rai2014":

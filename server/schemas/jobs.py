@@ -47,6 +47,9 @@ class JobCreate(BaseModel):
     fade_aware: bool | None = Field(
         default=None, description="fit the network so that its output after the post-processing's fade equals "
                                   "the demonstrated coupling (default: the library's, on); false = the paper's targets")
+    unroll_tuning: bool | None = Field(
+        default=None, description="tune a net that still fails the closed-loop check by gradient steps through its "
+                                  "own unroll on the training settings (default: the library's, on); false = off")
     preprocess: bool = Field(
         default=False, description="apply the reference preprocessing (trim the still ends, resample to 300 Hz, "
                                    "zero-phase low-pass) to the stored demonstrations before training: for raw "

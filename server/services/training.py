@@ -58,6 +58,7 @@ class JobParams:
     augment: int | None = None
     closed_loop_rounds: int | None = None
     fade_aware: bool | None = None
+    unroll_tuning: bool | None = None
     preprocess: bool = False
 
     def check(self) -> None:

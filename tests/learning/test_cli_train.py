@@ -213,6 +213,7 @@ def test_help_names_the_library_defaults(capsys: pytest.CaptureFixture[str]) -> 
     for key in ("candidates", "closed_loop_rounds"):
         assert f"(default: the library's, {defaults[key].default})" in text, key
     assert defaults["fade_aware"].default is True and "--no-fade-aware" in text
+    assert defaults["unroll_tuning"].default is True and "--no-unroll-tuning" in text
 
 
 def test_train_names_fit_an_artifact(tmp_path) -> None:  # noqa: ANN001
@@ -291,3 +292,14 @@ def test_the_report_warns_when_the_unseen_plans_miss_the_goal(tmp_path) -> None:
     report = summary(bad, **kw)
     assert "warning: on the unseen spheres a plan ends 25.5 m from the goal" in report, report
     assert "would not activate this model" in report
+
+
+def test_no_unroll_tuning_keeps_the_fitted_net(generated: Path, tmp_path: Path,
+                                                capsys: pytest.CaptureFixture[str]) -> None:
+    rc, _, _ = train(capsys, generated, tmp_path / "tuned.json")
+    assert rc == 0
+    tuned = ModelArtifact.load(tmp_path / "tuned.json").training
+    assert tuned["unroll_tuning"]["steps"] == 60  # five epochs fail the closed-loop check: tuned
+    rc, _, _ = train(capsys, generated, tmp_path / "plain.json", "--no-unroll-tuning")
+    assert rc == 0
+    assert "unroll_tuning" not in ModelArtifact.load(tmp_path / "plain.json").training

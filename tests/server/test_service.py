@@ -1118,14 +1118,15 @@ def test_a_job_cancelled_while_the_dispatcher_starts_it_is_not_started(tmp_path:
         assert training.get(first.id).status == "cancelled"
         assert training.running_job() is None
         # The next job runs (not held behind the cancelled one), here with the paper's training:
-        # no closed-loop rounds, targets without the fade compensation.
+        # no closed-loop rounds, targets without the fade compensation, no unroll tuning.
         second = training.submit(JobParams(shapes=["sphere"], max_epochs=3, restarts=1, candidates=1,
-                                           closed_loop_rounds=0, fade_aware=False))
+                                           closed_loop_rounds=0, fade_aware=False, unroll_tuning=False))
         final = training.wait(second.id, timeout=120)
         assert final.status == "succeeded", final
         trained = services.models.artifact(final.model_id).training
         assert trained["closed_loop_rounds"] == 0 and trained["fade_aware"] is False
         assert [c["round"] for c in trained["closed_loop_candidates"]] == [0]
+        assert "unroll_tuning" not in trained
         with pytest.raises(ValueError, match="closed_loop_rounds"):
             training.submit(JobParams(shapes=["sphere"], closed_loop_rounds=-1))
     finally:
