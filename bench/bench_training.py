@@ -13,9 +13,10 @@ Prints hardware and versions, then median (and min) wall times:
    with the harness's options, synthetic demonstrations): one per-setting model (15 demos of one
    sphere setting; median over settings) and one multi-setting model per shape (all 40 settings);
    targets <= 2 s and <= 60 s (issue 3, the slowest shape). The per-setting figure is the median over
-   one setting of each of the 7 categories. Each multi-setting model is timed twice, side by side: its
-   candidate seeds trained one after the other (``race=False``, ``*_sequential_s``, as before) and
-   raced (the default).
+   one setting of each of the 7 categories. Each multi-setting model is timed twice, side by side:
+   without the unroll tuning (``unroll_tuning=False``, ``*_untuned_s``, as before it) and with it (the
+   default). (Raced candidate seeds were compared with sequential ones the same way at 302123c: 45-51 s
+   against 65-70 s.)
 
 Run: ``python bench/bench_training.py [--repeats 5]``, or through the suite (``python -m bench --only
 training``: :func:`run` returns the figures, :data:`TARGETS` the goals). Timings on a shared 2-core VM
@@ -165,9 +166,9 @@ def _end_to_end(figures: dict[str, float], quick: bool) -> None:
     slowest = 0.0  # the target's figure: the slowest shape's model, on the default path
     for shape in ("sphere",) if quick else ("sphere", "cube", "cylinder"):
         demos = [d for k in range(n_multi) for d in generate_setting(shape, k, cfg.seed, n_demos)]
-        # side by side: the candidate seeds one after the other (as before) and raced (the default)
-        for label, race in (("sequential", False), ("", True)):
-            t = timed(demos, MULTI_SETTING_CAP_S, {**cfg.multi_setting_training(), "race": race})
+        # side by side: without the unroll tuning (as before it) and with it (the default)
+        for label, tuning in (("untuned", False), ("", True)):
+            t = timed(demos, MULTI_SETTING_CAP_S, {**cfg.multi_setting_training(), "unroll_tuning": tuning})
             key = f"multi_setting_{shape}_{label}_s" if label else f"multi_setting_{shape}_s"
             figures[key] = t
             slowest = slowest if label else max(slowest, t)

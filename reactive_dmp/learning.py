@@ -7,7 +7,8 @@ as the unroll computes C_t from the previous step's state) -> a coupling model (
 or the Rai-2014 baseline) -> a :class:`ModelArtifact`.
 
 Where the network training goes beyond the paper (each switchable in :func:`train_from_demonstrations`;
-``closed_loop_rounds=0, fade_aware=False, select="first", row_stride=1`` is the paper's procedure):
+``closed_loop_rounds=0, fade_aware=False, select="first", row_stride=1, unroll_tuning=False`` is the
+paper's procedure):
 
 * **Closed-loop data aggregation** (:func:`closed_loop_rows`, DAgger): the paper's net, fitted to
   demonstrated states only, fails in closed loop on most synthetic settings (it starts at rest where
@@ -670,8 +671,9 @@ def train_from_demonstrations(
             tune it by gradient steps through its own unroll on the training settings
             (:mod:`reactive_dmp.training.unroll_tuning`): the number of steps, or the options of
             :class:`~reactive_dmp.training.unroll_tuning.UnrollTuning` as a dict or that object; 0 = off.
-            The tuned net is kept only where the closed-loop check ranks it better (fewer failing
-            settings, then a smaller shortfall, then a nearer worst goal). ``training["unroll_tuning"]``
+            The tuned net is kept only where the closed-loop check ranks it better (no more settings
+            that touch their obstacle, then fewer failing ones, then a smaller shortfall, then a nearer
+            worst goal). ``training["unroll_tuning"]``
             records what it did.
         train_options: passed to the trainer (e.g. ``max_epochs``, ``restarts``).
     """
@@ -931,10 +933,13 @@ def _tune_kept_net(result: Any, check: dict[str, Any], primitive: Primitive, dem
     checks: dict[int, dict[str, Any]] = {}
 
     def score(params: Any) -> tuple:
+        """Fewest settings that touch their obstacle, then fewest failing the check, then the shortfall and the
+        worst goal: a net that reaches the goal on more settings never wins by touching an obstacle more often."""
         found = closed_loop_check(primitive, demos, NeuralCoupling(params), clearance_margin=clearance_margin,
                                   goal_tolerance=goal_tolerance, post=post)
         checks[id(params)] = found
-        return (found["n_failed"], round(found["shortfall"], 4), round(found["goal_max"], 5))
+        touching = sum(v["clearance"] <= clearance_margin or v["d_n"] <= 0.0 for v in found["per_setting"].values())
+        return (touching, found["n_failed"], round(found["shortfall"], 4), round(found["goal_max"], 5))
 
     frame = primitive.frame
     settings = [(frame.points_to_local(demos[group[0]].obstacles[0].points()),

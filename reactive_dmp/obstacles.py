@@ -116,8 +116,13 @@ def _quat(value: ArrayLike) -> NDArray[np.float64]:
     q = np.asarray(value, dtype=float)
     if q.shape != (4,) or not np.all(np.isfinite(q)) or np.linalg.norm(q) < 1e-9:
         raise ValueError(f"wxyz must be a finite non-zero quaternion of shape (4,), got {q.tolist()}")
-    q = q / np.max(np.abs(q))  # first to about 1: the norm of [1e200, 0, 0, 0] overflows to inf
-    return q / np.linalg.norm(q)
+    norm = np.linalg.norm(q)
+    if not np.isfinite(norm):  # [1e200, 0, 0, 0]: its norm overflows; scaled to about 1 first
+        q = q / np.max(np.abs(q))
+        norm = np.linalg.norm(q)
+    # only then: scaling every quaternion first changed a rotated cube's points by an ulp, and with them
+    # the chaotic LM training's nets (the report's models no longer came out of the same demonstrations)
+    return q / norm
 
 
 def reference_sphere_points(center: ArrayLike, radius: float) -> NDArray[np.float64]:

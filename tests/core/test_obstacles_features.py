@@ -200,3 +200,14 @@ def test_a_closed_scan_of_a_concave_object_keeps_its_notch_out() -> None:
     bin_pts = _box_surface(lo, np.array([0.2, 0.2, 0.2]), 0.01)
     open_bin = PointCloud(bin_pts[bin_pts[:, 2] < 0.2 - 1e-9])
     assert open_bin._volume() is None and open_bin.contains(np.array([[0.1, 0.1, 0.15]]))[0]
+
+
+def test_an_obstacle_quaternion_is_normalised_as_it_always_was():
+    """q / |q| bit for bit (a rescaling first moved a turned cube's points by an ulp, and the chaotic
+    training with them: the report's models no longer came out of its demonstrations); only a
+    quaternion whose norm overflows is scaled down first."""
+    q = np.array([0.9, 0.1, -0.3, 0.2])
+    box = Box(position=[0.1, 0.2, 0.3], size=[0.1, 0.1, 0.1], wxyz=q)
+    np.testing.assert_array_equal(box.wxyz, q / np.linalg.norm(q))
+    huge = Box(position=[0.1, 0.2, 0.3], size=[0.1, 0.1, 0.1], wxyz=[1e200, 0.0, 0.0, 1e200])
+    np.testing.assert_allclose(huge.wxyz, [2**-0.5, 0.0, 0.0, 2**-0.5], rtol=1e-15)

@@ -227,8 +227,9 @@ def test_training_tunes_a_net_that_misses_the_goal(small_cylinder_set):
     tuned = train_from_demonstrations([], demos, primitive=primitive, **SMALL)  # on by default
     record = tuned.training["unroll_tuning"]
     # it started from the plain training's net, and what it recorded is what the kept net does
-    assert record["score_before"][0] == before["n_failed"]
-    assert record["score_before"][2] == pytest.approx(before["goal_max"], abs=1e-5)
+    assert record["score_before"][1] == before["n_failed"]
+    assert record["score_before"][3] == pytest.approx(before["goal_max"], abs=1e-5)
+    assert record["score_kept"][0] <= record["score_before"][0]  # no more settings touching their obstacle
     again = closed_loop_check(primitive, demos, tuned.coupling_model(), post=PostProcessing(far_gate=False))
     assert again["passed"] and again["goal_max"] < 0.02, again
     assert tuned.metrics["closed_loop"]["goal_max"] == pytest.approx(again["goal_max"], abs=1e-9)
