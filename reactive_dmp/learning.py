@@ -1037,23 +1037,38 @@ def closed_loop_check(primitive: Primitive, demos: Sequence[Demonstration], mode
     from .metrics import normalized_distance, virtual_sphere
     from .planning import rollout
 
-    per: dict[str, dict[str, float]] = {}
-    for key, group in _setting_groups(demos).items():
-        ob = demos[group[0]].obstacles[0]
-        pts = ob.points()
-        dur = np.array([float(demos[k].duration) for k in group])
+    groups = _setting_groups(demos)
+    obstacles = {key: demos[group[0]].obstacles[0] for key, group in groups.items()}
+    points = {key: ob.points() for key, ob in obstacles.items()}
+    # One rollout for all settings whose obstacles have as many points (each scene with its own): a
+    # batch large enough for the compiled unroll's threads, instead of one small rollout per setting.
+    by_size: dict[int, list[str]] = {}
+    for key, pts in points.items():
+        by_size.setdefault(pts.shape[0], []).append(key)
+    per_unsorted: dict[str, dict[str, float]] = {}
+    for keys in by_size.values():
+        dur = np.array([float(demos[k].duration) for key in keys for k in groups[key]])
+        cloud = np.concatenate([np.broadcast_to(points[key], (len(groups[key]), *points[key].shape)) for key in keys])
         ro = rollout(primitive, starts=np.broadcast_to(primitive.start, (dur.size, 3)),
                      goals=np.broadcast_to(primitive.goal, (dur.size, 3)), durations=dur,
-                     obstacle_points=[pts], model=model, post=post)
+                     obstacle_points=[cloud], model=model, post=post)
         valid = np.arange(ro.positions.shape[1])[None, :] < ro.n_steps[:, None]
-        clear = np.where(valid, ob.signed_distance(ro.positions), np.inf).min()
-        c, r = virtual_sphere(pts)
-        dn = np.where(valid, normalized_distance(ro.positions, c, r), np.inf).min()
-        goal = float(np.linalg.norm(ro.final_positions() - primitive.goal, axis=1).max())
-        # how far (m) the setting is from passing: surface clearance, virtual-sphere depth, goal
-        shortfall = max(0.0, clearance_margin - clear) + max(0.0, -dn) * r + max(0.0, goal - goal_tolerance)
-        per[key] = {"clearance": float(clear), "d_n": float(dn), "goal": goal, "shortfall": float(shortfall),
-                    "failed": bool(clear <= clearance_margin or dn <= 0.0 or goal > goal_tolerance)}
+        finals = ro.final_positions()
+        first = 0
+        for key in keys:
+            rows = slice(first, first + len(groups[key]))
+            first = rows.stop
+            ob, pts = obstacles[key], points[key]
+            clear = np.where(valid[rows], ob.signed_distance(ro.positions[rows]), np.inf).min()
+            c, r = virtual_sphere(pts)
+            dn = np.where(valid[rows], normalized_distance(ro.positions[rows], c, r), np.inf).min()
+            goal = float(np.linalg.norm(finals[rows] - primitive.goal, axis=1).max())
+            # how far (m) the setting is from passing: surface clearance, virtual-sphere depth, goal
+            shortfall = max(0.0, clearance_margin - clear) + max(0.0, -dn) * r + max(0.0, goal - goal_tolerance)
+            per_unsorted[key] = {"clearance": float(clear), "d_n": float(dn), "goal": goal,
+                                 "shortfall": float(shortfall),
+                                 "failed": bool(clear <= clearance_margin or dn <= 0.0 or goal > goal_tolerance)}
+    per = {key: per_unsorted[key] for key in groups}  # the demos' order
     failed = [key for key, v in per.items() if v["failed"]]
     return {"passed": not failed, "n_failed": len(failed), "failed_settings": failed,
             "shortfall": float(sum(v["shortfall"] for v in per.values())),
