@@ -59,9 +59,10 @@ class UnrollTuning:
     clearance_margin: float = 0.3
     anchor_weight: float = 1.0
     durations_per_setting: int = 15
-    check_every: int = 5
+    check_every: int = 10
     shifts: tuple[float, ...] = (0.02, 0.04)
     shift_weight: float = 1.0
+    clearance_weight: float = 30.0
 
     def __post_init__(self) -> None:
         for name in ("steps", "durations_per_setting", "check_every"):
@@ -75,7 +76,8 @@ class UnrollTuning:
         if any(not (np.isfinite(d) and d > 0) for d in shifts):
             raise ValueError(f"unroll tuning shifts must be positive distances in m, got {list(shifts)}")
         object.__setattr__(self, "shifts", shifts)
-        for name in ("learning_rate", "goal_margin", "clearance_margin", "anchor_weight", "shift_weight"):
+        for name in ("learning_rate", "goal_margin", "clearance_margin", "anchor_weight", "shift_weight",
+                     "clearance_weight"):
             value = getattr(self, name)
             ok = not isinstance(value, bool) and isinstance(value, int | float) and np.isfinite(value)
             if not ok or value < 0 or (name == "learning_rate" and value == 0):
@@ -449,7 +451,7 @@ def tune_through_unroll(params: MinMaxMLP, primitive: Primitive, settings: Seque
                 shifted.append(len(clouds) - 1)
     batch = UnrollBatch(primitive, clouds, durations)
     goal_weight = np.ones(len(batch))
-    clearance_weight = np.ones(len(batch))
+    clearance_weight = np.full(len(batch), options.clearance_weight)
     goal_weight[shifted] = 0.0
     clearance_weight[shifted] = options.shift_weight
     layout = Layout(tuple(params.layer_sizes), params.output_activation)
