@@ -135,12 +135,16 @@ def _table_row(scores: Sequence[dict[str, NDArray]]) -> dict[str, float | int]:
 
 
 def _training_summary(art: Any) -> dict[str, Any]:
-    """How a network was trained: row stride, kept seed and each closed-loop round's check."""
+    """How a network was trained: row stride, kept seed, each closed-loop round's check and what the
+    unroll tuning did (its scores before and after, the step kept, its seconds)."""
     t = art.training
+    tuning = t.get("unroll_tuning")
     return {"row_stride": t.get("data", {}).get("row_stride"), "kept_seed": t.get("kept_seed"),
             "rounds": [{k: c[k] for k in ("seed", "round", "n_failed", "clearance_min", "d_n_min", "goal_max",
                                           "raced_out") if k in c}
-                       for c in t.get("closed_loop_candidates", [])]}
+                       for c in t.get("closed_loop_candidates", [])],
+            "unroll_tuning": None if tuning is None else {k: tuning.get(k) for k in ("score_before", "score_kept",
+                                                                                     "kept_step", "seconds")}}
 
 
 def _dominant_axis(targets: NDArray[np.float64], demos: Sequence[Demonstration]) -> int | None:

@@ -27,6 +27,7 @@ Only the training demonstrations' obstacles are used: nothing here sees a test s
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from typing import Any
@@ -429,10 +430,11 @@ def tune_through_unroll(params: MinMaxMLP, primitive: Primitive, settings: Seque
         parallel: unroll the scenes on numba's threads (False: on the calling thread only).
 
     Returns the kept network and a summary (``steps``, ``kept_step`` (-1: the input), the score before
-    and of the kept net, and the loss at each step).
+    and of the kept net, the loss at each step and the ``seconds`` it took).
     """
     options = options or UnrollTuning()
     post = post or PostProcessing()
+    started = time.perf_counter()
     first = score(params)
     summary: dict[str, Any] = {"options": {**options.__dict__}, "score_before": list(first), "kept_step": -1,
                                "loss": []}
@@ -485,6 +487,7 @@ def tune_through_unroll(params: MinMaxMLP, primitive: Primitive, settings: Seque
         if progress is not None:
             progress((step + 1) / options.steps, {"stage": "unroll tuning", "step": step + 1})
     summary["steps"] = options.steps
+    summary["seconds"] = time.perf_counter() - started
     summary["kept_step"] = best[2]
     summary["score_kept"] = list(best[0])
     return (best[1] if best[1] is not None else params), summary
