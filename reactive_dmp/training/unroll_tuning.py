@@ -3,25 +3,31 @@
 The Levenberg-Marquardt fit, and the closed-loop rounds after it, match C_t targets one row at a
 time. What a user needs is the unrolled path: clear of the obstacle and at the goal at T. Small
 errors of the net add up along an unroll, and most near the end, where nothing pulls the path back
-but the DMP's spring: the multi-setting nets of the report (c4e53c1) ended up to 2.8 / 2.8 / 3.3 cm
+but the DMP's spring: the multi-setting nets of the report at c4e53c1 ended up to 2.4 / 2.8 / 3.3 cm
 from the goal on their own training settings.
 
-This step differentiates the unroll itself: torch autograd through the DMP's Euler steps, the 17
-features (the 3 nearest points are chosen, then differentiated as points), the net and the paper's
-post-processing, exactly as :func:`reactive_dmp.planning.rollout` computes them (a test holds the two
-to 1e-12). It then takes a few Adam steps on
+This step differentiates the unroll itself: a compiled reverse pass (adjoint) of the DMP's Euler
+steps, the 17 features (the 3 nearest points are chosen, then differentiated as points), the net and
+the paper's post-processing, as :func:`reactive_dmp.planning.rollout` computes them (tests hold the
+forward pass to it to 1e-11 m, and the gradient to torch autograd). It then takes Adam steps (a cosine
+decay of the step size) on the weights and biases of
 
-    goal:      mean over the unrolls of (max(0, |y(T) - g| - goal_margin) / 1 cm)^2
-  + clearance: mean of max(0, clearance_margin - min_t d_n)^2 (the paper's normalised distance)
+    goal:      mean over the scenes of w_goal * (max(0, |y(T) - g| - goal_margin) / 1 cm)^2
+  + clearance: mean of w_clear * max(0, clearance_margin - min_t d_n)^2 (the paper's normalised distance)
   + anchor:    anchor_weight * mean of the squared change of the net's scaled outputs on the
                training rows, / 0.01 (keeps the fitted coupling where the demonstrations were)
 
-over the training settings, each unrolled from the baseline start to its goal with a few of its
-demonstrations' durations. Every ``check_every`` steps the net is scored by the closed-loop check of
-the training settings (the caller's ``score``, all durations); the best-scored iterate is kept, so the
-step never returns a net the check ranks worse than the one it was given.
+The scenes: each training setting unrolled from the baseline start to its goal with up to
+``durations_per_setting`` of its demonstrations' durations (w_goal = 1, w_clear = ``clearance_weight``),
+and its obstacle moved by each of ``shifts`` along local +-y and +-z at the setting's median duration
+(w_goal = 0, w_clear = ``shift_weight``: a clearance that needs no demonstration). Every ``check_every``
+steps the net is scored by the caller's ``score`` (training: the closed-loop check of the training
+settings, touching settings first); the best-scored iterate is kept, so the step never returns a net
+the check ranks worse than the one it was given.
 
-Only the training demonstrations' obstacles are used: nothing here sees a test scene.
+Only the training demonstrations' obstacles are used: nothing here sees a test scene. Measured with
+the seed study (training seeds 0-3, ``reports/synthetic-40x15-seed0/seed_study_unroll_tuning.md``):
+see the README's "Unroll tuning" section.
 """
 
 from __future__ import annotations
