@@ -70,6 +70,28 @@ def _dense(net_W, net_B, layer, n_in, n_out, scratch, act):
 
 
 @_jit()
+def nearest_three(pts, lo, hi, y0, y1, y2):
+    """Indices of the three rows of ``pts[lo:hi]`` nearest (y0, y1, y2), ascending; strict '<' keeps the
+    lower index on ties (a stable sort); with fewer than three points the farthest one repeats."""
+    i1 = i2 = i3 = -1
+    d1 = d2 = d3 = np.inf
+    for k in range(lo, hi):
+        dx, dy, dz = pts[k, 0] - y0, pts[k, 1] - y1, pts[k, 2] - y2
+        d = dx * dx + dy * dy + dz * dz
+        if d < d1:
+            i3, d3, i2, d2, i1, d1 = i2, d2, i1, d1, k, d
+        elif d < d2:
+            i3, d3, i2, d2 = i2, d2, k, d
+        elif d < d3:
+            i3, d3 = k, d
+    if i2 < 0:
+        i2 = i1
+    if i3 < 0:
+        i3 = i2
+    return i1, i2, i3
+
+
+@_jit()
 def _coupling(st, pts, meta, offsets, net_W, net_B, net_sizes, out_scale, out_shift, tanh_out, p, scratch, feat, ct):
     """Post-processed C_t combined over obstacles into ct (3,) (``PostProcessing.combine``); returns True if
     a raw output was not finite.
@@ -107,23 +129,7 @@ def _coupling(st, pts, meta, offsets, net_W, net_B, net_sizes, out_scale, out_sh
                 if u >= 1.0:
                     continue  # the term is zero: skip the nearest points and the network
                 gate = 1.0 - u * u * (3.0 - 2.0 * u)
-        lo, hi = offsets[m], offsets[m + 1]
-        # three nearest points, ascending; strict '<' keeps the lower index on ties (a stable sort)
-        i1 = i2 = i3 = -1
-        d1 = d2 = d3 = np.inf
-        for k in range(lo, hi):
-            dx, dy, dz = pts[k, 0] - y0, pts[k, 1] - y1, pts[k, 2] - y2
-            d = dx * dx + dy * dy + dz * dz
-            if d < d1:
-                i3, d3, i2, d2, i1, d1 = i2, d2, i1, d1, k, d
-            elif d < d2:
-                i3, d3, i2, d2 = i2, d2, k, d
-            elif d < d3:
-                i3, d3 = k, d
-        if i2 < 0:
-            i2 = i1
-        if i3 < 0:
-            i3 = i2
+        i1, i2, i3 = nearest_three(pts, offsets[m], offsets[m + 1], y0, y1, y2)
         feat[0], feat[1], feat[2] = oc0, oc1, oc2
         for a in range(3):
             ya = st[S_Y + a]

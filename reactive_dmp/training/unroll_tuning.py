@@ -41,6 +41,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .._fused import nearest_three
 from .._jit import HAVE_NUMBA, jit, prange
 from ..coupling import MinMaxMLP
 from ..dmp import Primitive, forcing_sequence, n_steps
@@ -224,7 +225,6 @@ def _scene_loss_and_gradient(s, pts, n_pts, centroid, x_max, beyond, sph_c, sph_
     vscale = dur[s] / 0.5
     ys = np.empty((n, 3))
     vs = np.empty((n, 3))
-    near = np.empty((n, 3), dtype=np.int64)
     acts = np.zeros((n, n_layers + 1, width))  # each layer's input; [n_layers] the net's output
     fades = np.ones(n)
     y = start.copy()
@@ -240,22 +240,7 @@ def _scene_loss_and_gradient(s, pts, n_pts, centroid, x_max, beyond, sph_c, sph_
         vs[i, :] = yd
         ct[:] = 0.0
         if coupled:
-            i1 = i2 = i3 = -1
-            d1 = d2 = d3 = np.inf
-            for k in range(n_pts[s]):
-                dx, dy, dz = pts[s, k, 0] - y[0], pts[s, k, 1] - y[1], pts[s, k, 2] - y[2]
-                d = dx * dx + dy * dy + dz * dz
-                if d < d1:
-                    i3, d3, i2, d2, i1, d1 = i2, d2, i1, d1, k, d
-                elif d < d2:
-                    i3, d3, i2, d2 = i2, d2, k, d
-                elif d < d3:
-                    i3, d3 = k, d
-            if i2 < 0:
-                i2 = i1
-            if i3 < 0:
-                i3 = i2
-            near[i, 0], near[i, 1], near[i, 2] = i1, i2, i3
+            i1, i2, i3 = nearest_three(pts[s], 0, n_pts[s], y[0], y[1], y[2])  # the compiled unroll's choice
             f = acts[i, 0]
             for a in range(3):
                 f[a] = centroid[s, a] - y[a]
