@@ -128,7 +128,8 @@ def test_dagger_rounds_fix_the_paper_nets_closed_loop_failure(primitive, cube_be
     """The paper's procedure alone (no rounds) leaves the net failing the closed-loop check for most
     seeds; rounds of closed-loop data make it clear the cube and reach the goal for every seed, with
     the NMSE still small."""
-    kw = {"max_epochs": 200, "restarts": 1, "num_threads": 1, "candidates": 1}
+    # the rounds alone: the unroll tuning, which would rescue the paper's nets too, is off
+    kw = {"max_epochs": 200, "restarts": 1, "num_threads": 1, "candidates": 1, "unroll_tuning": False}
     befores, afters, arts = [], [], []
     for seed in (0, 1, 2):
         paper = train_from_demonstrations([], cube_below, seed=seed, primitive=primitive, closed_loop_rounds=0,
@@ -227,7 +228,9 @@ def four_cube_settings():
 
 def test_candidates_are_raced_after_round_one(primitive, four_cube_settings, monkeypatch):
     demos = four_cube_settings
-    kw = {"max_epochs": 5, "restarts": 1, "num_threads": 1, "candidates": 3, "closed_loop_rounds": 2}
+    # the scripted checks are the rounds' (the unroll tuning would check again)
+    kw = {"max_epochs": 5, "restarts": 1, "num_threads": 1, "candidates": 3, "closed_loop_rounds": 2,
+          "unroll_tuning": False}
 
     def runs(art):
         return [(c["seed"], c["round"]) for c in art.training["closed_loop_candidates"]]
