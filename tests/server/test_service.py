@@ -908,7 +908,9 @@ def test_killed_worker_fails_the_job_and_if_better_keeps_a_better_model(srv: Run
             info = c.get(f"{API}/jobs/{job['id']}").json()
         # The worker's pid stays in the job's info while it trains (progress updates replace the info).
         pid = info["info"].get("pid")
-        assert info["status"] == "running" and info["progress"] > 0 and pid is not None, info
+        # (a rare stall seen in CI: the job stayed queued; the other jobs' states say what held the queue)
+        others = [(j["id"], j["status"], j.get("info")) for j in c.get(f"{API}/jobs").json()["items"]]
+        assert info["status"] == "running" and info["progress"] > 0 and pid is not None, (info, others)
         os.kill(pid, signal.SIGKILL)
         final = wait_job(c, job["id"], timeout=30)[-1]
         assert final["status"] == "failed" and "exited with code" in final["error"], final
