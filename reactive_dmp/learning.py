@@ -864,7 +864,7 @@ def train_from_demonstrations(
                 result, check, primitive, demos, data, tuning, post=train_post, cancel=cancel,
                 clearance_margin=clearance_margin, goal_tolerance=goal_tolerance,
                 progress=progress, done=n_trained / max_trainings,
-                parallel=int(train_options.get("num_threads") or 2) > 1)
+                parallel=train_options.get("num_threads") != 1)  # one thread asked for: the tuning's too
         # The far gate's range: every row a round trained on, held-out and closed-loop rows included
         # (the input scaling saw round 0's fit rows only).
         seen = np.concatenate([X, *(c.X for c in pool)])

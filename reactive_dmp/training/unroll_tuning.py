@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .._fused import nearest_three
+from .._fused import _DOT_FASTMATH, _PARALLEL_LOCK, PARALLEL_MIN_SCENES, PackedNet, nearest_three
 from .._jit import HAVE_NUMBA, jit, prange
 from ..coupling import MinMaxMLP
 from ..dmp import Primitive, forcing_sequence, n_steps
@@ -95,7 +95,7 @@ class UnrollTuning:
 
 class UnrollBatch:
     """Scenes to unroll: one obstacle cloud (local frame) and one duration each, all from the
-    primitive's own start to its goal, in the layout of :func:`_loss_and_gradient`."""
+    primitive's own start to its goal, in the layout of :func:`_scene_loss_and_gradient`."""
 
     def __init__(self, primitive: Primitive, clouds_local: Sequence[ArrayLike], durations: ArrayLike) -> None:
         clouds = [np.asarray(c, dtype=float) for c in clouds_local]
@@ -140,8 +140,6 @@ def unroll_loss(params: MinMaxMLP, batch: UnrollBatch, post: PostProcessing, *, 
     ``final`` (S, 3) the last positions (local frame), ``d_n_min`` (S,) and ``grad_weights`` /
     ``grad_biases``: the gradient of goal + clearance, one array per layer as ``params.weights``.
     """
-    from .._fused import _PARALLEL_LOCK, PARALLEL_MIN_SCENES, PackedNet
-
     packed = PackedNet.from_mlp(params)
     if packed is None:
         raise ValueError(f"unroll tuning takes layers up to the compiled kernel's width, got {params.layer_sizes}")
@@ -205,8 +203,8 @@ def _loss_and_gradient_serial(pts, n_pts, centroid, x_max, beyond, sph_c, sph_r,
                                  grad_b, out)
 
 
-# the compiled unroll's flags (reactive_dmp._fused): LLVM may reorder the net's sums to vectorise them
-@jit(fastmath={"reassoc", "contract", "nsz", "arcp"})
+# the compiled unroll's flags: LLVM may reorder the net's sums to vectorise them
+@jit(fastmath=_DOT_FASTMATH)
 def _scene_loss_and_gradient(s, pts, n_pts, centroid, x_max, beyond, sph_c, sph_r, dur, steps, forcing, start, goal,
                              consts, net_w, net_b, sizes, out_scale, out_shift, tanh_out, weights, grad_w, grad_b, out):
     """Scene ``s``: the coupled unroll (as ``reactive_dmp.planning``'s), its loss terms and, by the adjoint
@@ -384,12 +382,13 @@ def _anchor_term(layout: Layout, theta: NDArray[np.float64], rows: NDArray[np.fl
     """The anchor term (mean squared change of the scaled outputs at the scaled ``rows``, / ANCHOR_SCALE)
     and its gradient with respect to ``theta``."""
     out, acts, sens = _sensitivities(layout, theta, rows)
-    residual = 2.0 * (out - anchor) / (out.size * ANCHOR_SCALE)
+    change = out - anchor
+    residual = 2.0 * change / (out.size * ANCHOR_SCALE)
     grad = np.empty_like(theta)
     for (lo, hi), a, g in zip(layout.offsets, acts, sens, strict=True):
         back = np.einsum("nm,nmo->no", residual, g)  # d term / d z_l, per row
         grad[lo:hi] = (back.T @ a).ravel()
-    return float(np.sum((out - anchor) ** 2) / (out.size * ANCHOR_SCALE)), grad
+    return float(np.sum(change**2) / (out.size * ANCHOR_SCALE)), grad
 
 
 def pick_durations(durations: ArrayLike, count: int) -> NDArray[np.float64]:
