@@ -2,7 +2,7 @@
 
 It reads the job's demonstrations from the database (read-only), calls
 ``reactive_dmp.learning.train_from_demonstrations``, evaluates the result on the 63-sphere
-benchmark (``evaluate_unseen``) and sends messages back through a queue:
+benchmark (``evaluate_unseen``) and sends messages back through a one-way pipe (:class:`Outbox`):
 
 * ``("started", {"pid": ...})``
 * ``("progress", fraction, info, loss_points)``: throttled; ``loss_points`` are new loss-curve points
@@ -40,10 +40,25 @@ def exit_with_parent(parent_pid: int) -> None:
     threading.Thread(target=watch, name="rdmp-parent-watch", daemon=True).start()
 
 
-def run_job(db_path: str, job_id: int, params: dict[str, Any], queue: Any, cancel_event: Any,
+class Outbox:
+    """The worker's end of its pipe to the service. ``put`` sends one whole message; a lock keeps the
+    messages of two threads from interleaving on the pipe."""
+
+    def __init__(self, conn: Any) -> None:
+        self._conn = conn
+        self._lock = threading.Lock()
+
+    def put(self, message: tuple[Any, ...]) -> None:
+        with self._lock:
+            self._conn.send(message)
+
+
+def run_job(db_path: str, job_id: int, params: dict[str, Any], conn: Any, cancel_event: Any,
             primitive_json: dict[str, Any] | None = None, parent_pid: int | None = None) -> None:
-    """Entry point of the worker process (its arguments must be picklable); ``parent_pid``: the server's."""
+    """Entry point of the worker process (its arguments must be picklable); ``conn``: the write end of
+    the pipe the service reads; ``parent_pid``: the server's."""
     exit_with_parent(parent_pid if parent_pid is not None else os.getppid())
+    outbox = Outbox(conn)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     os.environ.setdefault("MKL_NUM_THREADS", "1")
@@ -51,19 +66,19 @@ def run_job(db_path: str, job_id: int, params: dict[str, Any], queue: Any, cance
         os.nice(int(params.get("nice", 5)))
     except (OSError, AttributeError):
         pass
-    queue.put(("started", {"pid": os.getpid()}))
+    outbox.put(("started", {"pid": os.getpid()}))
     try:
-        _train(db_path, job_id, params, queue, cancel_event, primitive_json)
+        _train(db_path, job_id, params, outbox, cancel_event, primitive_json)
     except Exception as exc:  # reported to the parent, which marks the job failed
         cancelled = type(exc).__name__ == "TrainingCancelled" or cancel_event.is_set()
         if cancelled:
-            queue.put(("cancelled", str(exc) or "cancelled"))
+            outbox.put(("cancelled", str(exc) or "cancelled"))
         else:
             message = str(exc) if isinstance(exc, ValueError) else f"{type(exc).__name__}: {exc}"
-            queue.put(("error", message, traceback.format_exc(limit=5)))
+            outbox.put(("error", message, traceback.format_exc(limit=5)))
 
 
-def _train(db_path: str, job_id: int, params: dict[str, Any], queue: Any, cancel_event: Any,
+def _train(db_path: str, job_id: int, params: dict[str, Any], outbox: Outbox, cancel_event: Any,
            primitive_json: dict[str, Any] | None) -> None:
     from reactive_dmp.dmp import Primitive
     from reactive_dmp.learning import evaluate_unseen, train_from_demonstrations
@@ -101,7 +116,7 @@ def _train(db_path: str, job_id: int, params: dict[str, Any], queue: Any, cancel
         if now - last[0] >= PROGRESS_INTERVAL_S or fraction >= 1.0:
             last[0] = now
             small = {k: v for k, v in info.items() if isinstance(v, int | float | str | bool)}
-            queue.put(("progress", 0.95 * float(fraction), small, list(pending)))
+            outbox.put(("progress", 0.95 * float(fraction), small, list(pending)))
             pending.clear()
 
     options: dict[str, Any] = {}
@@ -122,13 +137,13 @@ def _train(db_path: str, job_id: int, params: dict[str, Any], queue: Any, cancel
         name=params.get("name") or f"job{job_id}-{params.get('algorithm', 'nn')}-seed{params.get('seed', 0)}",
         progress=progress, cancel=cancel_event.is_set, primitive=primitive, **options)
     if pending:
-        queue.put(("progress", 0.95, {}, list(pending)))
+        outbox.put(("progress", 0.95, {}, list(pending)))
     if cancel_event.is_set():
-        queue.put(("cancelled", "cancelled before evaluation"))
+        outbox.put(("cancelled", "cancelled before evaluation"))
         return
-    queue.put(("progress", 0.96, {"stage": "evaluating on the 63 unseen spheres"}, []))
+    outbox.put(("progress", 0.96, {"stage": "evaluating on the 63 unseen spheres"}, []))
     unseen = evaluate_unseen(artifact)
     artifact.metrics = {**artifact.metrics, "unseen": unseen}
     # demonstrations among several obstacles match the job's filter but have no per-obstacle target
     artifact.training = {**artifact.training, "job_id": job_id, "skipped_multi_obstacle_demos": n_skipped}
-    queue.put(("done", artifact.to_json_dict(), unseen))
+    outbox.put(("done", artifact.to_json_dict(), unseen))

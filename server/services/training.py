@@ -14,7 +14,6 @@ from __future__ import annotations
 import logging
 import multiprocessing as mp
 import os
-import queue as queue_mod
 import threading
 import time
 from collections.abc import Sequence
@@ -36,6 +35,8 @@ ACTIVATE_POLICIES = ("never", "always", "if_better")
 PRIMITIVE_SOURCES = ("auto", "fit", "active")
 CANCEL_GRACE_S = 5.0
 MAX_LOSS_CURVE = 5000
+#: what :meth:`TrainingService._receive` returns once the worker's end of the pipe is closed
+_GONE = ("gone",)
 INTERRUPTED = "interrupted: the server stopped while the job was queued or running"
 
 
@@ -83,7 +84,8 @@ class JobParams:
 class _Running:
     job_id: int
     process: Any
-    queue: Any
+    #: the service's end of the worker's one-way pipe (the worker holds the only write end)
+    conn: Any
     cancel: Any
     thread: threading.Thread | None = None
     cancel_requested_at: float | None = None
@@ -219,18 +221,26 @@ class TrainingService:
                 busy = self._running is not None
             if busy:
                 continue
-            queued = self.storage.list_jobs(status="queued", limit=1000)
-            if queued:
-                job = min(queued, key=lambda j: j.id)
-                try:
-                    self._launch(job)
-                except Exception as exc:  # never let the dispatcher die
-                    log.warning("could not start training job %s: %s", job.id, exc)
-                    with self._lock:
-                        self._running = None
-                    message = str(exc) if isinstance(exc, ValueError) else f"could not start the worker: {exc}"
-                    self._finish(job.id, "failed", error=message)
-                    self._wake.set()
+            try:
+                self._dispatch_next()
+            except Exception:  # a database error, say: never let the dispatcher die (the queue would stall)
+                if not self._closed:
+                    log.exception("training dispatcher: could not start the next job; trying again")
+
+    def _dispatch_next(self) -> None:
+        queued = self.storage.list_jobs(status="queued", limit=1000)
+        if not queued:
+            return
+        job = min(queued, key=lambda j: j.id)
+        try:
+            self._launch(job)
+        except Exception as exc:
+            log.warning("could not start training job %s: %s", job.id, exc)
+            with self._lock:
+                self._running = None
+            message = str(exc) if isinstance(exc, ValueError) else f"could not start the worker: {exc}"
+            self._finish(job.id, "failed", error=message)
+            self._wake.set()
 
     def _primitive_for(self, job: JobRecord) -> dict[str, Any] | None:
         source = job.params.get("primitive", "auto")
@@ -246,52 +256,75 @@ class TrainingService:
         from ..worker import run_job
 
         primitive_json = self._primitive_for(job)
-        q = self._ctx.Queue()
+        # A pipe, not a multiprocessing.Queue: a Queue keeps a write end open in this process too, so a
+        # worker killed in the middle of a message (kill -9, the OOM killer) left the monitor blocked for
+        # ever on the rest of it, and the queue of jobs stalled behind it. With the worker holding the
+        # only write end, its death ends the read (EOFError).
+        conn, worker_end = self._ctx.Pipe(duplex=False)
         cancel = self._ctx.Event()
         proc = self._ctx.Process(target=run_job, name=f"rdmp-train-{job.id}", daemon=True,
-                                 args=(str(self.storage.path), job.id, job.params, q, cancel, primitive_json,
-                                       os.getpid()))
-        run = _Running(job.id, proc, q, cancel)
+                                 args=(str(self.storage.path), job.id, job.params, worker_end, cancel,
+                                       primitive_json, os.getpid()))
+        run = _Running(job.id, proc, conn, cancel)
         with self._lock:
             current = self.storage.get_job(job.id)
             if current is None or current.status != "queued":  # cancelled since the dispatcher listed it
+                conn.close()
+                worker_end.close()
                 return
             self.storage.update_job(job.id, status="running", started_at=time.time(), progress=0.0,
                                     info={"stage": "starting worker"})
             self._running = run
-        proc.start()
+        try:
+            proc.start()
+        finally:
+            worker_end.close()  # the worker has its own copy now
         run.thread = threading.Thread(target=self._monitor, args=(run,), name=f"rdmp-train-monitor-{job.id}",
                                       daemon=True)
         run.thread.start()
         self._notify(job.id)
 
+    @staticmethod
+    def _receive(run: _Running, timeout: float) -> tuple[Any, ...] | None:
+        """The worker's next message; None if none came within ``timeout``; :data:`_GONE` once its end of
+        the pipe is closed (it exited, or died, maybe in the middle of a message)."""
+        try:
+            if not run.conn.poll(timeout):
+                return None
+            return run.conn.recv()
+        except (EOFError, OSError):
+            return _GONE
+
+    def _worker_exited(self, run: _Running) -> None:
+        run.process.join(2.0)
+        message = f"training worker exited with code {run.process.exitcode} before finishing"
+        if run.cancel.is_set():
+            self._stopped(run, message)
+        else:
+            self._finish(run.job_id, "failed", error=message)
+
     def _monitor(self, run: _Running) -> None:
         final = False
         try:
             while not final:
-                try:
-                    msg = run.queue.get(timeout=0.2)
-                except queue_mod.Empty:
+                msg = self._receive(run, 0.2)
+                if msg is None:
                     if run.cancel_requested_at is not None and \
                             time.monotonic() - run.cancel_requested_at > CANCEL_GRACE_S:
                         run.process.terminate()
                         run.process.join(2.0)
                         self._finish(run.job_id, "cancelled", error="cancelled (worker terminated)")
                         final = True
-                    elif not run.process.is_alive():
-                        # the worker may have put its last message just before exiting
-                        try:
-                            msg = run.queue.get(timeout=0.5)
-                        except queue_mod.Empty:
-                            message = f"training worker exited with code {run.process.exitcode} before finishing"
-                            if run.cancel.is_set():
-                                self._stopped(run, message)
-                            else:
-                                self._finish(run.job_id, "failed", error=message)
-                            final = True
-                            continue
-                    else:
                         continue
+                    if run.process.is_alive():
+                        continue
+                    msg = self._receive(run, 0.5)  # it may have sent its last message just before exiting
+                    if msg is None:
+                        msg = _GONE
+                if msg is _GONE:
+                    self._worker_exited(run)
+                    final = True
+                    continue
                 final = self._handle(run, msg)
         except Exception as exc:
             if self._closed:  # the service is shutting down and its database may be closed already
@@ -301,6 +334,7 @@ class TrainingService:
                 log.exception("training monitor failed")
                 self._finish(run.job_id, "failed", error=f"monitor error: {exc}")
         finally:
+            run.conn.close()
             run.process.join(5.0)
             if run.process.is_alive():
                 run.process.terminate()

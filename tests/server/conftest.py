@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import io
 import socket
+import sys
 import threading
 import time
+import traceback
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,6 +25,14 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def thread_stacks(prefix: str = "rdmp-") -> str:
+    """Where this process's threads named ``prefix...`` (the services' background threads: the training
+    dispatcher and monitors, the loop) are now: for the message of a test that waited on them in vain."""
+    frames = sys._current_frames()
+    return "\n".join(f"--- {t.name}\n" + "".join(traceback.format_stack(frames[t.ident]))
+                     for t in threading.enumerate() if t.name.startswith(prefix) and t.ident in frames)
 
 
 @dataclass

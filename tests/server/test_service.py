@@ -17,7 +17,7 @@ import pytest
 
 from tests.conftest import AUTHORS_NETWORK_DIR, PROJECT_ROOT
 
-from .conftest import TOKEN, RunningServer, csv_bytes, npz_bytes
+from .conftest import TOKEN, RunningServer, csv_bytes, npz_bytes, thread_stacks
 
 API = "/api/v1"
 
@@ -908,9 +908,11 @@ def test_killed_worker_fails_the_job_and_if_better_keeps_a_better_model(srv: Run
             info = c.get(f"{API}/jobs/{job['id']}").json()
         # The worker's pid stays in the job's info while it trains (progress updates replace the info).
         pid = info["info"].get("pid")
-        # (a rare stall seen in CI: the job stayed queued; the other jobs' states say what held the queue)
-        others = [(j["id"], j["status"], j.get("info")) for j in c.get(f"{API}/jobs").json()["items"]]
-        assert info["status"] == "running" and info["progress"] > 0 and pid is not None, (info, others)
+        # (a rare stall seen in CI: the job stayed queued; the other jobs' states and where the service's
+        # threads are say what held the queue)
+        if not (info["status"] == "running" and info["progress"] > 0 and pid is not None):
+            others = [(j["id"], j["status"], j.get("info")) for j in c.get(f"{API}/jobs").json()["items"]]
+            pytest.fail(f"{info}\nall jobs: {others}\n{thread_stacks()}")
         os.kill(pid, signal.SIGKILL)
         final = wait_job(c, job["id"], timeout=30)[-1]
         assert final["status"] == "failed" and "exited with code" in final["error"], final
