@@ -6,7 +6,7 @@ the file, the field and the reason; it returns a list of warnings for suspicious
 
 Thresholds (SI units, world frame): fewer than 20 samples, speed above 3 m/s or acceleration above
 50 m/s^2 (both after light smoothing, so marker noise at a high capture rate is not taken for
-motion), path shorter than 5 cm, coordinates above 10 m (millimetres), or a demo over a minute long
+motion), path shorter than 5 cm, coordinates above 10 m (cm or mm), or a demo over a minute long
 that never reaches 1 cm/s (time stamps in milliseconds or nanoseconds) are refused, and so are
 given velocities (accelerations) whose time integral strays from the positions (velocities) by
 more than 5 cm + 25 % of the path length (0.05 m/s + 25 % of the peak speed): another unit, another
@@ -41,7 +41,14 @@ MIN_SAMPLES = 20
 MAX_SPEED = 3.0  # m/s
 MAX_ACCELERATION = 50.0  # m/s^2, after light smoothing
 MIN_PATH_LENGTH = 0.05  # m
-MAX_ABS_POSITION_M = 10.0  # m; larger coordinates are taken as millimetres
+MAX_ABS_POSITION_M = 10.0  # m; larger coordinates are taken as centimetres or millimetres
+
+
+def _units_guess(biggest: float) -> str:
+    """What coordinates up to ``biggest`` (> 10) are likely in: beyond 1000 they would be more than 10 m
+    even in centimetres; below, a workspace in cm (up to 10 m) and one in mm (up to 1 m) both fit."""
+    return "units look like millimetres" if biggest > 100 * MAX_ABS_POSITION_M else \
+        "units look like centimetres or millimetres"
 #: m/s; a demo longer than a minute whose hand never gets this fast has its time stamps in another
 #: unit than seconds (a 0.5 m, 1.5 s reach stamped in ms peaks at 0.6 mm/s over "1500 s"); a slow,
 #: careful 10 cm reach over 20 s is a demonstration
@@ -138,7 +145,7 @@ def validate_arrays(t: ArrayLike, positions: ArrayLike, *, name: str | None = No
     biggest = float(np.max(np.abs(p)))
     if biggest > MAX_ABS_POSITION_M:
         raise DemonstrationError(
-            f"coordinates up to {biggest:.4g} exceed {MAX_ABS_POSITION_M:g} m: units look like millimetres; "
+            f"coordinates up to {biggest:.4g} exceed {MAX_ABS_POSITION_M:g} m: {_units_guess(biggest)}; "
             "give positions in metres", name=name, field="positions")
     # smoothed first: raw differences of 0.5 mm marker noise at 1 kHz read as metres per second (and
     # add a metre of path length to a still hand)
@@ -210,9 +217,10 @@ def validate_demonstration(demo: Demonstration, *, name: str | None = None,
             raise DemonstrationError("obstacle has no points", name=label, field=f"obstacles[{i}]")
         if not np.all(np.isfinite(pts)):
             raise DemonstrationError("obstacle points contain NaN or Inf", name=label, field=f"obstacles[{i}]")
-        if float(np.max(np.abs(pts))) > MAX_ABS_POSITION_M:
-            raise DemonstrationError("obstacle coordinates exceed 10 m: units look like millimetres",
-                                     name=label, field=f"obstacles[{i}]")
+        biggest = float(np.max(np.abs(pts)))
+        if biggest > MAX_ABS_POSITION_M:
+            raise DemonstrationError(f"obstacle coordinates up to {biggest:.4g} exceed {MAX_ABS_POSITION_M:g} m: "
+                                     f"{_units_guess(biggest)}", name=label, field=f"obstacles[{i}]")
         distance = obs.signed_distance(demo.positions)
         if np.any(obs.contains(demo.positions, distance)):
             clearance = float(np.min(distance))

@@ -163,6 +163,15 @@ def test_millimetres_are_refused() -> None:
     t, p = _good()
     with pytest.raises(DemonstrationError, match="units look like millimetres"):
         load_demonstration(_csv(t, p * 1000.0), name="mm.csv")
+    # the same reach in centimetres is not called millimetres: both units fit coordinates of a few hundred
+    assert np.abs(p).max() * 100.0 < 1000.0
+    with pytest.raises(DemonstrationError, match="units look like centimetres or millimetres"):
+        load_demonstration(_csv(t, p * 100.0), name="cm.csv")
+    # an obstacle placed in millimetres beside a reach in metres
+    from reactive_dmp.obstacles import Sphere
+
+    with pytest.raises(DemonstrationError, match=r"obstacles\[0\].*up to .* exceed 10 m: units look like millimetres"):
+        validate_demonstration(Demonstration(t, p, obstacles=[Sphere(p[len(p) // 2] * 1000.0, radius=50.0)]))
     # small coordinates in mm near the origin: caught by the step sizes
     t2, p2 = _good()
     p2 = (p2 - p2[0]) * 1000.0 / 100.0  # a 5 m "reach" in 1.5 s
