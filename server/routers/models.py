@@ -66,6 +66,8 @@ def delete(model_id: ResourceId, services: ServicesDep) -> None:
 
 
 @router.post("/import", status_code=status.HTTP_201_CREATED, response_model=ModelPublic, dependencies=[RequireToken],
+             responses={409: {"description": "the artifact is registered already (as the model named in the "
+                                             "message); import it with a name to keep a second copy"}},
              summary="Import a project artifact (one JSON file) or a network in the authors' format "
                      "(IW1_1.txt, b1.txt, ... as files, or one zip)")
 async def import_model(

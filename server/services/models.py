@@ -196,10 +196,11 @@ class ModelRegistry:
     # --- registering -------------------------------------------------------------------------------
 
     def register(self, artifact: ModelArtifact, *, origin: str, activate: bool = False,
-                 job_update: tuple[int, dict[str, Any]] | None = None) -> ModelRecord:
+                 job_update: tuple[int, dict[str, Any]] | None = None, unique: bool = False) -> ModelRecord:
         """Write the artifact atomically under ``artifacts/``, then commit its row (and maybe activate it;
         ``job_update``: the job that made it, finished in the same transaction, see ``insert_model``).
-        ValueError, with nothing written, for a model the planner could not use."""
+        ValueError, with nothing written, for a model the planner could not use. ``unique`` (imports):
+        Conflict, with nothing written, when a registered model's file holds the same bytes."""
         from .plan import check_plannable  # plan imports this module
 
         try:
@@ -212,6 +213,11 @@ class ModelRegistry:
         # Under the lock activate() and delete() take: the active flag committed here and the model in
         # memory change together, with no other activation in between (which left them disagreeing).
         with self._lock:
+            twin = next((r for r in self.storage.list_models() if r.sha256 == sha256), None) if unique else None
+            if twin is not None:
+                path.unlink(missing_ok=True)
+                raise Conflict(f"this artifact is registered already, as model {twin.id} ({twin.name!r}); "
+                               "import it under another name to keep a second copy")
             try:
                 model_id = self.storage.insert_model(name=artifact.name, kind=artifact.kind, card=artifact.card(),
                                                      artifact_path=path.name, sha256=sha256, origin=origin,
@@ -229,7 +235,7 @@ class ModelRegistry:
 
     def import_artifact_bytes(self, data: bytes, *, name: str | None = None, activate: bool = False) -> ModelRecord:
         art = ModelArtifact.loads(data, name=name)
-        return self.register(art, origin="import:artifact", activate=activate)
+        return self.register(art, origin="import:artifact", activate=activate, unique=True)
 
     def import_authors_network(self, files: dict[str, bytes], *, name: str | None = None,
                                primitive_from: int | None = None, activate: bool = False) -> ModelRecord:

@@ -282,7 +282,8 @@ def _two_models_then(server_factory, authors_artifact_path, damage: Callable[[Pa
     first = server_factory(default_model=authors_artifact_path, sim_enabled=False, plan_workers=0)
     with first.client(headers=first.auth) as c:
         art = c.get(f"{API}/models/1/artifact").content
-        r = c.post(f"{API}/models/import", files=[("files", ("m.json", art, "application/json"))])
+        r = c.post(f"{API}/models/import", files=[("files", ("m.json", art, "application/json"))],
+                   data={"name": "copy"})
         assert r.status_code == 201 and r.json()["id"] == 2, r.text
     first.stop()
     conn = sqlite3.connect(first.data_dir / "rdmp.sqlite3")

@@ -553,6 +553,11 @@ def test_import_authors_network_and_delete_rules(srv: RunningServer) -> None:
         assert r.status_code == 422 and "format" in r.json()["detail"]
         # artifact round trip: download one and import it back
         art = c.get(f"{API}/models/{imported['id']}/artifact").content
+        n_files = len(list((srv.data_dir / "artifacts").iterdir()))
+        r = c.post(f"{API}/models/import", files=[("files", ("m.json", art, "application/json"))])
+        assert r.status_code == 409, r.text  # as it is: the same model again, refused, nothing written
+        assert f"registered already, as model {imported['id']} ('imported-files')" in r.json()["detail"], r.text
+        assert len(list((srv.data_dir / "artifacts").iterdir())) == n_files
         r = c.post(f"{API}/models/import", files=[("files", ("m.json", art, "application/json"))],
                    data={"name": "round-trip"})
         assert r.status_code == 201 and r.json()["name"] == "round-trip"
