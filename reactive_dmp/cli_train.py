@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import errno
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -21,6 +22,8 @@ from typing import Any
 from .artifacts import MAX_NAME_CHARS
 
 ALGORITHMS = ("nn", "nn-adam", "rai2014")
+#: validation warnings about the demonstrations printed before training; the rest are counted
+MAX_DEMO_WARNINGS = 10
 
 
 def _at_least(minimum: int):  # noqa: ANN202 - an argparse type: an integer >= minimum
@@ -95,6 +98,12 @@ def cmd_train(args: argparse.Namespace) -> int:
         raise ValueError(f"{args.dataset}: no single-obstacle avoidance demonstrations{match}{several}{have}")
     baseline = [] if primitive is not None else chosen.baseline  # with --primitive none is used
     demos = chosen.demos
+    # what validation found suspicious but usable (a REST upload answers with the same), before training
+    found = [w for d in (*baseline, *demos) for w in d.meta.get("warnings", []) if isinstance(w, str)]
+    for w in found[:MAX_DEMO_WARNINGS]:
+        print(f"warning: {w}", file=sys.stderr)
+    if len(found) > MAX_DEMO_WARNINGS:
+        print(f"warning: and {len(found) - MAX_DEMO_WARNINGS} more about the demonstrations", file=sys.stderr)
     if args.preprocess:  # raw captures: the reference preprocessing first (trim, resample, low-pass), as a job's
         from .demos import preprocess
 

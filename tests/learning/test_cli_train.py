@@ -303,3 +303,20 @@ def test_no_unroll_tuning_keeps_the_fitted_net(generated: Path, tmp_path: Path,
     rc, _, _ = train(capsys, generated, tmp_path / "plain.json", "--no-unroll-tuning")
     assert rc == 0
     assert "unroll_tuning" not in ModelArtifact.load(tmp_path / "plain.json").training
+
+
+def test_validation_warnings_about_the_demos_are_printed_before_training(
+        generated: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """What a REST upload answers with (suspicious but usable data) the command prints on stderr."""
+    ds = load_dataset(generated)
+    demo = ds.with_obstacles()[0]
+    keep = np.ones(demo.t.size, bool)
+    keep[40:60:2] = False  # ten samples dropped: irregular sampling, still a valid demonstration
+    for field in ("t", "positions", "velocities", "accelerations"):
+        if getattr(demo, field) is not None:
+            setattr(demo, field, getattr(demo, field)[keep])
+    save_dataset(ds, tmp_path / "data")
+    rc, stdout, err = train(capsys, tmp_path / "data", tmp_path / "m.json")
+    assert rc == 0, err
+    assert f"/{demo.name}.npz: t: sampling is irregular" in err and err.startswith("warning: "), err
+    assert err.count("sampling is irregular") == 1, err  # the other demonstrations are regular
