@@ -13,7 +13,7 @@ from typing import NamedTuple
 
 from .types import Demonstration
 
-__all__ = ["SHAPES", "TRAINABLE_SHAPES", "TrainingDemos", "obstacle_shapes", "select_training_demos"]
+__all__ = ["SHAPES", "TRAINABLE_SHAPES", "TrainingDemos", "matching_shapes", "obstacle_shapes", "select_training_demos"]
 
 #: The shape labels a demonstration can have (:attr:`Demonstration.shape`).
 SHAPES = ("none", "sphere", "cube", "box", "cylinder", "points", "mixed")
@@ -21,9 +21,15 @@ SHAPES = ("none", "sphere", "cube", "box", "cylinder", "points", "mixed")
 TRAINABLE_SHAPES = tuple(s for s in SHAPES if s not in ("none", "mixed"))
 
 
+def matching_shapes(shape: str) -> list[str]:
+    """The shape labels a filter or check for ``shape`` accepts: a cube is a box too (a Box with equal
+    sides is labelled "cube"), so "box" takes both; every other label only itself."""
+    return ["box", "cube"] if shape == "box" else [shape]
+
+
 def obstacle_shapes(shapes: Sequence[str] | None) -> list[str]:
-    """The obstacle shapes a ``shapes`` filter means (None: every one; never "none")."""
-    return [s for s in (shapes or SHAPES) if s != "none"]
+    """The obstacle shapes a ``shapes`` filter means (None: every one; never "none"; "box" with "cube")."""
+    return list(dict.fromkeys(m for s in (shapes or SHAPES) if s != "none" for m in matching_shapes(s)))
 
 
 class TrainingDemos(NamedTuple):

@@ -146,7 +146,8 @@ class Demonstration:
     @property
     def shape(self) -> str:
         """The obstacle kind: ``"none"`` (baseline), ``"sphere"``, ``"cube"`` (a Box with equal
-        edges), ``"box"``, ``"cylinder"``, ``"points"``; ``"mixed"`` when several kinds are present."""
+        edges; a ``"box"`` filter takes it too, see ``training_set.matching_shapes``), ``"box"``, ``"cylinder"``,
+        ``"points"``; ``"mixed"`` when several kinds are present."""
         kinds = {_shape_name(o) for o in self.obstacles}
         if not kinds:
             return "none"

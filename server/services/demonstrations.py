@@ -22,7 +22,13 @@ from reactive_dmp.demos.io import (
     sniff_format,
     write_npz,
 )
-from reactive_dmp.demos.training_set import SHAPES, TrainingDemos, obstacle_shapes, select_training_demos
+from reactive_dmp.demos.training_set import (
+    SHAPES,
+    TrainingDemos,
+    matching_shapes,
+    obstacle_shapes,
+    select_training_demos,
+)
 from reactive_dmp.demos.types import Demonstration, DemonstrationError
 from reactive_dmp.obstacles import Obstacle, obstacle_from_dict
 
@@ -196,7 +202,7 @@ class DemonstrationService:
 
     @staticmethod
     def _check_shape(demo: Demonstration, shape: str | None, label: str) -> None:
-        if shape is None or shape == demo.shape:
+        if shape is None or demo.shape in matching_shapes(shape):
             return
         if not demo.obstacles:
             raise DemonstrationError(f"shape {shape!r} given but the demonstration carries no obstacle; "
@@ -288,8 +294,9 @@ class DemonstrationService:
              offset: int = 0, limit: int = 100) -> tuple[list[DemoRecord], int]:
         if shape is not None and shape not in SHAPES:  # as uploads and jobs: a misspelt shape lists nothing
             raise DemonstrationError(f"must be one of {list(SHAPES)}, got {shape!r}", field="shape")
-        items = self.storage.list_demos(shape=shape, setting=setting, source=source, offset=offset, limit=limit)
-        return items, self.storage.count_demos(shape=shape, setting=setting, source=source)
+        shapes = None if shape is None else matching_shapes(shape)  # ?shape=box lists the cubes too
+        items = self.storage.list_demos(shape=shapes, setting=setting, source=source, offset=offset, limit=limit)
+        return items, self.storage.count_demos(shape=shapes, setting=setting, source=source)
 
     def count(self) -> int:
         return self.storage.count_demos()

@@ -1253,3 +1253,31 @@ def test_a_job_preprocesses_raw_captures_when_asked(server_factory, authors_arti
         assert failed["status"] == "failed" and '"preprocess": true' in failed["error"], failed
         done = wait_job(c, c.post(f"{API}/jobs", json={**job, "preprocess": True}).json()["id"])[-1]
         assert done["status"] == "succeeded", done
+
+
+def test_a_cube_is_a_box_to_the_shape_filters_and_checks(srv: RunningServer, synthetic) -> None:  # noqa: ANN001
+    """A Box with equal sides is labelled "cube": ``shape=box`` accepts it on upload and lists it, and a
+    training job for boxes takes it; ``shape=cube`` still refuses a box that is not one."""
+    baseline, _ = synthetic
+    reach = baseline[0]
+    beside = (reach.positions[len(reach.t) // 2] + np.array([0.0, 0.3, 0.0])).tolist()  # 30 cm off the path
+    body = {"t": reach.t.tolist(), "positions": reach.positions.tolist(), "setting": "cube-as-box"}
+    cube = {"kind": "box", "position": beside, "size": [0.06, 0.06, 0.06]}
+    brick = {"kind": "box", "position": beside, "size": [0.06, 0.1, 0.04]}
+    with srv.client(headers=srv.auth) as c:
+        r = c.post(f"{API}/demonstrations/json", json={**body, "obstacles": [cube], "shape": "box"})
+        assert r.status_code == 201, r.text
+        stored = r.json()["created"][0]
+        assert stored["shape"] == "cube"
+        r = c.post(f"{API}/demonstrations/json", json={**body, "name": "brick", "obstacles": [brick], "shape": "cube"})
+        assert r.status_code == 422 and "obstacles are of shape 'box'" in r.json()["detail"], r.text
+        for shape in ("box", "cube"):
+            listed = c.get(f"{API}/demonstrations", params={"shape": shape, "setting": "cube-as-box"}).json()
+            assert [d["id"] for d in listed["items"]] == [stored["id"]] and listed["total"] == 1, (shape, listed)
+        # a job for boxes trains on it
+        r = c.post(f"{API}/jobs", json={"shapes": ["box"], "settings": ["cube-as-box"], "max_epochs": 2,
+                                        "restarts": 1, "candidates": 1, "closed_loop_rounds": 0})
+        assert r.status_code == 202, r.text
+        final = wait_job(c, r.json()["id"])[-1]
+        assert final["status"] == "succeeded", final
+        assert c.get(f"{API}/models/{final['model_id']}").json()["card"]["training"]["data"]["n_demos"] == 1
