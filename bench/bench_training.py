@@ -7,7 +7,9 @@ Prints hardware and versions, then median (and min) wall times:
    Kronecker-factored ``J^T J`` (default: float32 products), the same in float64 and the explicit Jacobian
    (the two "before" paths);
 2. the per-epoch cost pieces: ``J^T J`` kron vs explicit, Jacobian via ``torch.func.vmap(jacrev)``,
-   one ``scipy.optimize.least_squares(method="lm")`` iteration (why LM is hand-written);
+   one ``scipy.optimize.least_squares(method="lm")`` iteration (why LM is hand-written); and, in
+   child processes side by side, the normal equations of a 30,000-row fit set with glibc's default
+   malloc and with the freed memory retained (``reactive_dmp._memory``, what ``train_lm`` sets);
 3. one Rai-2014 fit (features + pruning + ARD per axis) on 7500 synthetic states;
 4. end to end, as ``reactive-dmp experiment`` trains (``reactive_dmp.learning.train_from_demonstrations``
    with the harness's options, synthetic demonstrations): one per-setting model (15 demos of one
@@ -129,6 +131,7 @@ def run(quick: bool = False, repeats: int = 5) -> dict[str, float]:
 
     if not quick:
         _comparisons(layout, theta, xs, ys, jbuf, reps)
+        _retained_memory(figures)
     _rai(figures, reps)
     _end_to_end(figures, quick)
     return figures
@@ -217,6 +220,58 @@ def _comparisons(layout: Layout, theta: np.ndarray, xs: np.ndarray, ys: np.ndarr
     print(f"   scipy least_squares 'lm' (MINPACK): {dt / max(sol.njev, 1) * 1e3:.0f} ms per Jacobian evaluation "
           f"({sol.nfev} f-evals, {sol.njev} J-evals in {dt:.2f} s)")
 
+
+
+#: One child process's timing of the LM's normal equations, as ``train_lm`` builds them on a multi-setting
+#: size fit set (two threads over 4,096-row chunks), with glibc's default malloc or with
+#: ``reactive_dmp._memory.retain_freed_memory`` (argv[1]); prints ms per call and page faults per call.
+_NORMAL_EQUATIONS_CHILD = """
+import json, resource, sys, time
+from concurrent.futures import ThreadPoolExecutor
+import numpy as np
+from reactive_dmp._memory import retain_freed_memory
+from reactive_dmp.training._mlp import Layout, init_theta
+from reactive_dmp.training.lm import _normal_equations
+if sys.argv[1] == "retained":
+    retain_freed_memory()
+layout = Layout((17, 20, 10, 3))
+rng = np.random.default_rng(0)
+theta = init_theta(layout, rng)
+x, y = rng.uniform(-1, 1, (30000, 17)), rng.uniform(-1, 1, (30000, 3))
+caches = {}
+with ThreadPoolExecutor(2) as pool:
+    for _ in range(2):
+        _normal_equations(layout, theta, x, y, "kron", True, pool, caches)
+    f0, t0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt, time.perf_counter()
+    for _ in range(8):
+        _normal_equations(layout, theta, x, y, "kron", True, pool, caches)
+    ms = (time.perf_counter() - t0) / 8 * 1e3
+print(json.dumps({"ms": ms, "faults": (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0) / 8}))
+"""
+
+
+def _retained_memory(figures: dict[str, float]) -> None:
+    """Side by side, alternating child processes (malloc settings are per process): the normal equations
+    of 30,000 rows with glibc's default malloc (before) and with the freed memory retained (after)."""
+    import json
+    import subprocess
+    import sys
+
+    print("\n2b. normal equations, 30,000 rows, 2 threads: default malloc (before) vs retained freed memory")
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    runs: dict[str, list[dict[str, float]]] = {"default": [], "retained": []}
+    for _ in range(3):
+        for mode, out in runs.items():
+            done = subprocess.run([sys.executable, "-c", _NORMAL_EQUATIONS_CHILD, mode], capture_output=True,
+                                  text=True, env=env, check=True)
+            out.append(json.loads(done.stdout.strip().splitlines()[-1]))
+    for mode, out in runs.items():
+        ms = statistics.median(r["ms"] for r in out)
+        faults = statistics.median(r["faults"] for r in out)
+        each = ", ".join(f"{r['ms']:.0f}" for r in out)
+        print(f"   {mode:9s}: median {ms:.0f} ms per call ({each}), {faults:.0f} page faults per call")
+        figures[f"normal_equations_30k_{mode}_ms"] = ms
+        figures[f"normal_equations_30k_{mode}_faults"] = faults
 
 
 def _rai(figures: dict[str, float], reps: int) -> None:

@@ -35,6 +35,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.linalg import solve_triangular
 
+from .._memory import retain_freed_memory
 from ._mlp import Layout, forward, gauss_newton, jacobian_into
 
 
@@ -154,6 +155,7 @@ def train_lm(
     Loss: MSE over all N_tr * n_out scaled residuals.
     """
     cfg = config or LMConfig()
+    retain_freed_memory()  # the epochs' large temporaries are reused, not faulted in afresh (see _memory)
     theta = np.array(theta0, dtype=float, copy=True)
     p = layout.n_params
     has_test = x_test is not None and y_test is not None and x_test.shape[0] > 0
