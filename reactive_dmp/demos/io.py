@@ -158,9 +158,11 @@ def _points_obstacle(points: Any, name: str, field: str) -> PointCloud:
 
 def _finish(demo: Demonstration, validate: bool) -> Demonstration:
     if validate:
+        # meta["warnings"] is the validator's: this validation's replace whatever the file or a client put
+        # there (a re-uploaded export's from another validation, say), and none leaves none
         warnings = validate_demonstration(demo)
-        if warnings:
-            demo.meta = {**demo.meta, "warnings": warnings}
+        meta = {k: v for k, v in demo.meta.items() if k != "warnings"}
+        demo.meta = {**meta, "warnings": warnings} if warnings else meta
     return demo
 
 

@@ -1281,3 +1281,27 @@ def test_a_cube_is_a_box_to_the_shape_filters_and_checks(srv: RunningServer, syn
         final = wait_job(c, r.json()["id"])[-1]
         assert final["status"] == "succeeded", final
         assert c.get(f"{API}/models/{final['model_id']}").json()["card"]["training"]["data"]["n_demos"] == 1
+
+
+def test_a_demonstrations_warnings_are_its_own_validations(srv: RunningServer, synthetic) -> None:  # noqa: ANN001
+    """``warnings`` (meta.warnings) are what validating this upload found: a client's or an old export's
+    list under that key is replaced, and a clean demonstration has none; other metadata stays."""
+    baseline, _ = synthetic
+    reach = baseline[1]
+    positions = reach.positions + np.array([0.0, 0.0, 0.002])  # not one stored by an earlier test
+    body = {"t": reach.t.tolist(), "positions": positions.tolist(), "name": "clean",
+            "meta": {"warnings": ["stale: from another validation"], "operator": "ana"}}
+    with srv.client(headers=srv.auth) as c:
+        r = c.post(f"{API}/demonstrations/json", json=body)
+        assert r.status_code == 201, r.text
+        clean = r.json()["created"][0]
+        assert clean["warnings"] == [], clean
+        data = c.get(f"{API}/demonstrations/{clean['id']}").json()["data"]
+        assert data["meta"] == {"operator": "ana"}, data["meta"]
+        keep = np.ones(reach.t.size, bool)
+        keep[30:50:2] = False  # irregular sampling: a warning of its own
+        r = c.post(f"{API}/demonstrations/json", json={**body, "name": "irregular", "t": reach.t[keep].tolist(),
+                                                       "positions": positions[keep].tolist()})
+        assert r.status_code == 201, r.text
+        warned = r.json()["created"][0]["warnings"]
+        assert len(warned) == 1 and "sampling is irregular" in warned[0] and "stale" not in warned[0], warned
