@@ -222,49 +222,62 @@ def _comparisons(layout: Layout, theta: np.ndarray, xs: np.ndarray, ys: np.ndarr
 
 
 
-#: One child process's timing of the LM's normal equations, as ``train_lm`` builds them on a multi-setting
-#: size fit set (two threads over 4,096-row chunks), with glibc's default malloc or with
-#: ``reactive_dmp._memory.retain_freed_memory`` (argv[1]); prints ms per call and page faults per call.
-_NORMAL_EQUATIONS_CHILD = """
-import json, resource, sys, time
+#: One child process's run of the LM's normal equations as ``train_lm`` builds them (two threads over
+#: 4,096-row chunks), with glibc's default malloc or with ``reactive_dmp._memory.retain_freed_memory``:
+#: ``python -c NORMAL_EQUATIONS_CHILD default|retained ROWS CALLS`` prints one JSON line: ms and page faults
+#: per call after two warm-up calls, and a hash of the last J^T J and J^T r (the same in both modes), or
+#: ``{"unsupported": true}`` where the memory cannot be retained (not glibc).
+NORMAL_EQUATIONS_CHILD = """
+import hashlib, json, resource, sys, time
 from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 from reactive_dmp._memory import retain_freed_memory
 from reactive_dmp.training._mlp import Layout, init_theta
 from reactive_dmp.training.lm import _normal_equations
-if sys.argv[1] == "retained":
-    retain_freed_memory()
+mode, rows, calls = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+if mode == "retained" and not retain_freed_memory():
+    print(json.dumps({"unsupported": True}))
+    sys.exit(0)
 layout = Layout((17, 20, 10, 3))
 rng = np.random.default_rng(0)
 theta = init_theta(layout, rng)
-x, y = rng.uniform(-1, 1, (30000, 17)), rng.uniform(-1, 1, (30000, 3))
+x, y = rng.uniform(-1, 1, (rows, 17)), rng.uniform(-1, 1, (rows, 3))
 caches = {}
 with ThreadPoolExecutor(2) as pool:
     for _ in range(2):
         _normal_equations(layout, theta, x, y, "kron", True, pool, caches)
     f0, t0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt, time.perf_counter()
-    for _ in range(8):
-        _normal_equations(layout, theta, x, y, "kron", True, pool, caches)
-    ms = (time.perf_counter() - t0) / 8 * 1e3
-print(json.dumps({"ms": ms, "faults": (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0) / 8}))
+    for _ in range(calls):
+        jtj, jtr, _ = _normal_equations(layout, theta, x, y, "kron", True, pool, caches)
+    ms = (time.perf_counter() - t0) / calls * 1e3
+faults = (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0) / calls
+print(json.dumps({"ms": ms, "faults": faults, "sha256": hashlib.sha256(jtj.tobytes() + jtr.tobytes()).hexdigest()}))
 """
 
 
-def _retained_memory(figures: dict[str, float]) -> None:
-    """Side by side, alternating child processes (malloc settings are per process): the normal equations
-    of 30,000 rows with glibc's default malloc (before) and with the freed memory retained (after)."""
+def normal_equations_in_child(mode: str, rows: int, calls: int) -> dict:
+    """:data:`NORMAL_EQUATIONS_CHILD` in a fresh interpreter (malloc settings are per process), one BLAS thread."""
     import json
     import subprocess
     import sys
 
-    print("\n2b. normal equations, 30,000 rows, 2 threads: default malloc (before) vs retained freed memory")
     env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-    runs: dict[str, list[dict[str, float]]] = {"default": [], "retained": []}
+    done = subprocess.run([sys.executable, "-c", NORMAL_EQUATIONS_CHILD, mode, str(rows), str(calls)],
+                          capture_output=True, text=True, env=env, check=True)
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def _retained_memory(figures: dict[str, float]) -> None:
+    """Side by side, alternating child processes: the normal equations of 30,000 rows with glibc's
+    default malloc (before) and with the freed memory retained (after)."""
+    print("\n2b. normal equations, 30,000 rows, 2 threads: default malloc (before) vs retained freed memory")
+    runs: dict[str, list[dict]] = {"default": [], "retained": []}
     for _ in range(3):
         for mode, out in runs.items():
-            done = subprocess.run([sys.executable, "-c", _NORMAL_EQUATIONS_CHILD, mode], capture_output=True,
-                                  text=True, env=env, check=True)
-            out.append(json.loads(done.stdout.strip().splitlines()[-1]))
+            out.append(normal_equations_in_child(mode, 30000, 8))
+    if any(r.get("unsupported") for r in runs["retained"]):
+        print("   not glibc: the memory cannot be retained here")
+        return
     for mode, out in runs.items():
         ms = statistics.median(r["ms"] for r in out)
         faults = statistics.median(r["faults"] for r in out)

@@ -129,47 +129,14 @@ def test_lm_threads_give_the_same_training_bit_for_bit() -> None:
     assert abs(mse - sse / (n_fit * 3)) < 1e-12
 
 
-_FAULTS_CHILD = """
-import hashlib, resource, sys
-from concurrent.futures import ThreadPoolExecutor
-import numpy as np
-import pytest
-from reactive_dmp._memory import retain_freed_memory
-from reactive_dmp.training._mlp import Layout, init_theta
-from reactive_dmp.training.lm import _normal_equations
-if sys.argv[1] == "retained" and not retain_freed_memory():
-    print("unsupported")
-    sys.exit(0)
-layout = Layout((17, 20, 10, 3))
-rng = np.random.default_rng(0)
-theta = init_theta(layout, rng)
-x, y = rng.uniform(-1, 1, (12000, 17)), rng.uniform(-1, 1, (12000, 3))
-caches = {}
-with ThreadPoolExecutor(2) as pool:
-    first = _normal_equations(layout, theta, x, y, "kron", True, pool, caches)
-    f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-    for _ in range(3):
-        again = _normal_equations(layout, theta, x, y, "kron", True, pool, caches)
-print((resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0) / 3,
-      hashlib.sha256(first[0].tobytes() + again[1].tobytes()).hexdigest())
-"""
-
-
 def test_training_reuses_freed_memory_instead_of_faulting_it_in_each_epoch() -> None:
     """``train_lm`` keeps glibc from returning the epochs' large temporaries to the kernel
     (``reactive_dmp._memory``): the normal equations of a 12,000-row fit set then page-fault a
     fraction of what they do with the default malloc, and give the same numbers."""
-    import os
-    import subprocess
-    import sys
+    from bench.bench_training import normal_equations_in_child
 
-    out = {}
-    for mode in ("default", "retained"):
-        done = subprocess.run([sys.executable, "-c", _FAULTS_CHILD, mode], capture_output=True, text=True,
-                              check=True, env={**os.environ, "OPENBLAS_NUM_THREADS": "1"})
-        out[mode] = done.stdout.split()
-    if out["retained"] == ["unsupported"]:
+    default, retained = (normal_equations_in_child(mode, 12000, 3) for mode in ("default", "retained"))
+    if retained.get("unsupported"):
         pytest.skip("not glibc: mallopt is not available")
-    default, retained = float(out["default"][0]), float(out["retained"][0])
-    assert out["default"][1] == out["retained"][1]  # J^T J and J^T r bit for bit
-    assert default > 1000 and retained < 0.1 * default, (default, retained)
+    assert default["sha256"] == retained["sha256"]  # J^T J and J^T r bit for bit
+    assert default["faults"] > 1000 and retained["faults"] < 0.1 * default["faults"], (default, retained)
