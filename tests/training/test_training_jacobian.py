@@ -131,12 +131,14 @@ def test_lm_threads_give_the_same_training_bit_for_bit() -> None:
 
 def test_training_reuses_freed_memory_instead_of_faulting_it_in_each_epoch() -> None:
     """``train_lm`` keeps glibc from returning the epochs' large temporaries to the kernel
-    (``reactive_dmp._memory``): the normal equations of a 12,000-row fit set then page-fault a
+    (``reactive_dmp._memory``): the normal equations of a 12,000-row fit set then page-fault a small
     fraction of what they do with the default malloc, and give the same numbers."""
     from bench.bench_training import normal_equations_in_child
 
-    default, retained = (normal_equations_in_child(mode, 12000, 3) for mode in ("default", "retained"))
+    default, retained = (normal_equations_in_child(mode, 12000, 5) for mode in ("default", "retained"))
     if retained.get("unsupported"):
         pytest.skip("not glibc: mallopt is not available")
     assert default["sha256"] == retained["sha256"]  # J^T J and J^T r bit for bit
-    assert default["faults"] > 1000 and retained["faults"] < 0.1 * default["faults"], (default, retained)
+    # (measured: ~8,000-17,000 against ~15-900 a call; the threads' malloc arenas may still grow a little
+    # after the warm-up on a loaded machine, so the bound leaves room; doing nothing gives about 1.1)
+    assert default["faults"] > 1000 and retained["faults"] < 0.25 * default["faults"], (default, retained)
