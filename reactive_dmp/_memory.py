@@ -14,7 +14,6 @@ Elsewhere than glibc (macOS, musl) this does nothing.
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import threading
 
 #: glibc's mallopt parameters (malloc.h)
@@ -26,22 +25,25 @@ MMAP_THRESHOLD_BYTES = 32 * 1024 * 1024
 TRIM_THRESHOLD_BYTES = 1024 * 1024 * 1024
 
 _lock = threading.Lock()
-_done = False
+_outcome: bool | None = None  # None: not tried yet in this process
 
 
 def retain_freed_memory() -> bool:
-    """Set the two malloc parameters once per process; True where they were set (glibc)."""
-    global _done
+    """Set the two malloc parameters, tried once per process; True where they were set (glibc)."""
+    global _outcome
     with _lock:
-        if _done:
-            return True
-        try:
-            libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-            mallopt = libc.mallopt
-        except (OSError, AttributeError):  # not glibc
-            return False
-        mallopt.argtypes = (ctypes.c_int, ctypes.c_int)
-        mallopt.restype = ctypes.c_int
-        _done = bool(mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES)) and \
-            bool(mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD_BYTES))
-        return _done
+        if _outcome is None:
+            _outcome = _set_mallopt()
+        return _outcome
+
+
+def _set_mallopt() -> bool:
+    try:
+        mallopt = ctypes.CDLL(None).mallopt  # the process's own symbols: libc's, without a library search
+    except (OSError, AttributeError):  # no mallopt (macOS, Windows)
+        return False
+    mallopt.argtypes = (ctypes.c_int, ctypes.c_int)
+    mallopt.restype = ctypes.c_int
+    # musl's mallopt is a stub that returns 0
+    return bool(mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES)) and bool(mallopt(_M_TRIM_THRESHOLD,
+                                                                                  TRIM_THRESHOLD_BYTES))

@@ -43,12 +43,6 @@ MAX_ACCELERATION = 50.0  # m/s^2, after light smoothing
 MIN_PATH_LENGTH = 0.05  # m
 MAX_ABS_POSITION_M = 10.0  # m; larger coordinates are taken as centimetres or millimetres
 
-
-def _units_guess(biggest: float) -> str:
-    """What coordinates up to ``biggest`` (> 10) are likely in: beyond 1000 they would be more than 10 m
-    even in centimetres; below, a workspace in cm (up to 10 m) and one in mm (up to 1 m) both fit."""
-    return "units look like millimetres" if biggest > 100 * MAX_ABS_POSITION_M else \
-        "units look like centimetres or millimetres"
 #: m/s; a demo longer than a minute whose hand never gets this fast has its time stamps in another
 #: unit than seconds (a 0.5 m, 1.5 s reach stamped in ms peaks at 0.6 mm/s over "1500 s"); a slow,
 #: careful 10 cm reach over 20 s is a demonstration
@@ -65,6 +59,13 @@ _SMOOTH_WINDOW_S = 0.05  # s, Savitzky-Golay window for the speed and accelerati
 _RATE_DRIFT_M = 0.05
 _RATE_DRIFT_M_S = 0.05
 _RATE_DRIFT_SHARE = 0.25
+
+
+def _units_guess(biggest: float) -> str:
+    """What coordinates up to ``biggest`` (> 10) are likely in: beyond 1000 they would be more than 10 m
+    even in centimetres; below, a workspace in cm (up to 10 m) and one in mm (up to 1 m) both fit."""
+    return "units look like millimetres" if biggest > 100 * MAX_ABS_POSITION_M else \
+        "units look like centimetres or millimetres"
 
 
 def _first_bad(mask: NDArray[np.bool_]) -> int:
