@@ -47,6 +47,7 @@ CREATE TABLE IF NOT EXISTS models (
     active INTEGER NOT NULL DEFAULT 0,
     created_at REAL NOT NULL
 );
+CREATE INDEX IF NOT EXISTS models_sha256 ON models (sha256);
 CREATE TABLE IF NOT EXISTS jobs (
     id INTEGER PRIMARY KEY AUTOINCREMENT,
     status TEXT NOT NULL,
@@ -322,6 +323,12 @@ class Storage:
 
     def list_models(self) -> list[ModelRecord]:
         return [_model(r) for r in self._query("SELECT * FROM models ORDER BY id")]
+
+    def model_with_sha256(self, sha256: str) -> ModelRecord | None:
+        """The first registered model whose artifact file has this sha256 (an indexed lookup: an import's
+        duplicate check must not read every model's row and card)."""
+        rows = self._query("SELECT * FROM models WHERE sha256 = ? ORDER BY id LIMIT 1", (sha256,))
+        return _model(rows[0]) if rows else None
 
     def get_model(self, model_id: int) -> ModelRecord | None:
         rows = self._query("SELECT * FROM models WHERE id = ?", (model_id,))

@@ -213,7 +213,7 @@ class ModelRegistry:
         # Under the lock activate() and delete() take: the active flag committed here and the model in
         # memory change together, with no other activation in between (which left them disagreeing).
         with self._lock:
-            twin = next((r for r in self.storage.list_models() if r.sha256 == sha256), None) if unique else None
+            twin = self.storage.model_with_sha256(sha256) if unique else None
             if twin is not None:
                 path.unlink(missing_ok=True)
                 raise Conflict(f"this artifact is registered already, as model {twin.id} ({twin.name!r}); "

@@ -1180,6 +1180,35 @@ def test_plan_check_scales_only_a_plan_that_comes_too_close(srv: RunningServer, 
             assert "plan_check" in r.text
 
 
+def test_a_model_is_found_by_its_artifact_hash_through_an_index(tmp_path: Path) -> None:
+    """The import's duplicate check looks one hash up instead of reading every model's row; a database
+    made before the index gets it when it is opened."""
+    import sqlite3
+
+    from server.storage import Storage
+
+    path = tmp_path / "db.sqlite"
+    storage = Storage(path)
+    try:
+        first = storage.insert_model(name="a", kind="nn", card={}, artifact_path="a.json", sha256="aa", origin="t")
+        storage.insert_model(name="b", kind="nn", card={}, artifact_path="b.json", sha256="bb", origin="t")
+        storage.insert_model(name="a2", kind="nn", card={}, artifact_path="c.json", sha256="aa", origin="t")
+        found = storage.model_with_sha256("aa")
+        assert found is not None and (found.id, found.name) == (first, "a")
+        assert storage.model_with_sha256("cc") is None
+    finally:
+        storage.close()
+    with sqlite3.connect(path) as conn:  # as an older version left it: no index
+        conn.execute("DROP INDEX models_sha256")
+    storage = Storage(path)
+    try:
+        plan = storage._query("EXPLAIN QUERY PLAN SELECT * FROM models WHERE sha256 = ?", ("aa",))
+        assert any("models_sha256" in row["detail"] for row in plan), [row["detail"] for row in plan]
+        assert storage.model_with_sha256("bb").name == "b"
+    finally:
+        storage.close()
+
+
 def test_deleting_a_model_unlinks_the_jobs_that_made_it(tmp_path: Path) -> None:
     from server.storage import Storage
 
