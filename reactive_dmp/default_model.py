@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from .artifacts import ModelArtifact
-from .demos.synthetic import generate_baseline, generate_setting
+from .demos.synthetic import DemonstratorConfig, generate_baseline, generate_setting
 from .learning import baseline_primitive, evaluate_unseen, train_from_demonstrations
 
 DEFAULT_RECIPE: dict[str, Any] = {
@@ -23,6 +23,9 @@ DEFAULT_RECIPE: dict[str, Any] = {
     # the shipped model predates the unroll tuning (reactive_dmp.training.unroll_tuning): off, so that this
     # recipe rebuilds it
     "unroll_tuning": False,
+    # and the demonstrations it was trained on: synthetic/4's detour preference (the defaults since
+    # synthetic/5 pass more obstacles over the top)
+    "demonstrator": {"sideways_cost": 0.15, "under_cost": 0.6},
 }
 
 
@@ -30,10 +33,11 @@ def build_default_model(out: str | Path, *, progress: bool = True, **overrides: 
     """Train, evaluate and write the default model; ``overrides`` change :data:`DEFAULT_RECIPE`."""
     recipe = {**DEFAULT_RECIPE, **overrides}
     t0 = time.perf_counter()
-    base = generate_baseline(seed=recipe["seed"])
+    config = DemonstratorConfig.from_options(recipe["demonstrator"])
+    base = generate_baseline(seed=recipe["seed"], config=config)
     primitive = baseline_primitive(base)
     demos = [d for shape in recipe["shapes"] for i in range(recipe["n_settings"])
-             for d in generate_setting(shape, i, seed=recipe["seed"], n_demos=recipe["n_demos"])]
+             for d in generate_setting(shape, i, seed=recipe["seed"], n_demos=recipe["n_demos"], config=config)]
     art = train_from_demonstrations(base, demos, seed=recipe["seed"], primitive=primitive, progress=progress,
                                     name="default-synthetic-nn", row_stride=recipe["row_stride"],
                                     augment=recipe["augment"], candidates=recipe["candidates"],

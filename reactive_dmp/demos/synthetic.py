@@ -13,9 +13,9 @@ demonstrations that look like them, without any DMP or coupling model:
   8 directions (over, over-left, left, ..., under) the detour that clears the obstacle's true
   surface (``signed_distance``) by 5 cm and keeps the berth from the virtual sphere below is computed,
   weighted by a human preference (over < sideways < under), and the cheapest is kept - so obstacles
-  on the path are mostly passed over (the tall cylinder too: the berth from its virtual sphere makes
-  going over about as short as going around), obstacles beside the path on the far side and
-  obstacles above the path underneath or beside them. Each demo then draws its own margin (3-7 cm)
+  on the path, and those up to about 8 cm above it, are passed over (the tall cylinder too: the berth
+  from its virtual sphere makes going over about as short as going around), obstacles beside the
+  path on the far side and obstacles high above it beside them. Each demo then draws its own margin (3-7 cm)
   and the detour size is solved (bisection) so the *preprocessed* demo clears the surface by that
   margin, and the obstacle's virtual sphere (the paper's hit metric) by 1.4 of its radius, as the
   paper's demonstrations do (less for an obstacle near the start or the goal); an obstacle the
@@ -96,6 +96,9 @@ _N_TEMPLATES = 40
 DETOUR_PROFILES = ("via", "submovement")
 #: m beyond 0.11 m from the obstacle's edge to the start (goal) of the near_start (near_goal) settings
 NEAR_END_GAPS = (0.0, 0.02, 0.03, 0.05)
+#: the demonstrator's version, in every demo's and dataset's meta: a new one makes other demonstrations
+#: from the same seed (5: the over-first detour preference, see ``DemonstratorConfig.sideways_cost``)
+GENERATOR = "synthetic/5"
 _FILTER_END_PULL_M = 0.0065  # m; measured: filtfilt of the trimmed reach moves its ends this far inwards
 
 
@@ -124,7 +127,12 @@ class DemonstratorConfig:
             where ``virtual_sphere_clearance`` and the room at the ends allow less.
         sideways_cost, under_cost: the human preference among detour directions: a detour's size is
             weighted by 1 + ``sideways_cost`` |sin a| + ``under_cost`` max(0, -cos a), a the angle from
-            local up (over) towards local +y, and a setting takes the cheapest direction.
+            local up (over) towards local +y, and a setting takes the cheapest direction. The default
+            (over 1.0, sideways 1.65, under 2.67: ``synthetic/5``) passes obstacles up to about 8 cm
+            above the path over them; ``synthetic/4``'s (0.15, 0.6) passed those 3 cm or more above
+            it beside them, on the side their jitter put them away from, so the left-right turn of the
+            demonstrated push lay right above the path, where the unseen row of spheres 2.5 cm above
+            it is (``reports/synthetic-40x15-seed0/seed_study_over_first_tuned.md``).
         detour_profile: the shape of a detour in time. ``"via"`` (default): the min-jerk reach through
             the displaced via-point, so the detour starts at motion onset and the reach arrives at
             the goal obliquely; the 1.5 cm trim then ends the demo 1.5-3 cm from the goal, on the
@@ -160,8 +168,8 @@ class DemonstratorConfig:
     nominal_margin: float = 0.05
     virtual_sphere_clearance: float = 1.4
     virtual_sphere_margin: float = 0.03
-    sideways_cost: float = 0.15
-    under_cost: float = 0.6
+    sideways_cost: float = 0.65
+    under_cost: float = 1.67
     trim_threshold: float = TRIM_THRESHOLD_M
     trim_window: int = 1
     detour_profile: str = "via"
@@ -492,7 +500,7 @@ _DIRECTIONS_DEG = np.arange(0, 360, 45)  # angle from local +z (over) towards lo
 
 
 def _direction_cost(angle_deg: float, cfg: DemonstratorConfig) -> float:
-    """Human preference weight of a detour direction (default: over 1.0, sideways 1.15, under 1.6)."""
+    """Human preference weight of a detour direction (default: over 1.0, sideways 1.65, under 2.67)."""
     a = np.deg2rad(angle_deg)
     return 1.0 + cfg.sideways_cost * abs(np.sin(a)) + cfg.under_cost * max(0.0, -np.cos(a))
 
@@ -613,7 +621,7 @@ def generate_baseline(seed: int = 0, n_demos: int = 21, *, config: DemonstratorC
         draw = _draw(_demo_rng(seed, 0, 0, k), cfg)
         reach = _Reach(draw, frame, None, np.zeros(3), cfg.trim_threshold)
         t, p, v, a = _final_demo(reach, 0.0, cfg)
-        meta = {"generator": "synthetic/4", "seed": int(seed), "demo": k + 1, "category": "baseline",
+        meta = {"generator": GENERATOR, "seed": int(seed), "demo": k + 1, "category": "baseline",
                 "duration_drawn_s": draw.duration, "bow_local_yz_m": draw.bow.tolist()}
         demos.append(_demo_record(t, p, v, a, [], "baseline", f"baseline_{k + 1}", meta, cfg))
     return demos
@@ -658,7 +666,7 @@ def generate_setting(shape: str, index: int, seed: int = 0, n_demos: int = 15, *
         if h is None or clearance <= cfg.min_clearance:
             raise RuntimeError(f"setting {name} ({shape}, template {index}) demo {k + 1}: no detour clears the "
                                f"obstacle by {draw.margin:.3f} m (best {clearance:.3f} m)")
-        meta = {"generator": "synthetic/4", "seed": int(seed), "demo": k + 1, "shape": shape,
+        meta = {"generator": GENERATOR, "seed": int(seed), "demo": k + 1, "shape": shape,
                 "template_index": int(index), "category": template.category,
                 "detour_direction_deg": angle, "detour_profile": cfg.detour_profile, "detour_m": float(h),
                 "margin_m": float(draw.margin),
@@ -677,7 +685,8 @@ def generate_dataset(seed: int = 0, shapes: tuple[str, ...] = SHAPES, n_settings
         for i in range(n_settings):
             demos += generate_setting(shape, i, seed, n_demos, setting=str(setting_number(shape, i, n_settings)),
                                       config=cfg)
-    meta = {"generator": "reactive_dmp.demos.synthetic/4", "seed": int(seed), "shapes": [_canonical(s) for s in shapes],
+    meta = {"generator": f"reactive_dmp.demos.{GENERATOR}", "seed": int(seed),
+            "shapes": [_canonical(s) for s in shapes],
             "n_settings": int(n_settings), "n_demos": int(n_demos), "n_baseline": int(n_baseline),
             "start": list(cfg.start), "goal": list(cfg.goal), "duration_s": cfg.duration,
             "rate_hz": cfg.rate_hz, "capture_hz": cfg.capture_hz}

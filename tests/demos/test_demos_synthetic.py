@@ -75,15 +75,19 @@ def test_detour_side_follows_the_geometry() -> None:
         c = d.obstacles[0].center
         i = np.argmin(np.abs(d.positions[:, 0] - c[0]))
         assert d.positions[i, 2] > c[2] + 0.06 + 0.02
-    # an obstacle above the path is passed under or beside it, never over
-    for shape, index in (("sphere", 2), ("cube", 9), ("cylinder", 2)):
-        angle = generate_setting(shape, index, seed=0, n_demos=1)[0].meta["detour_direction_deg"]
-        assert np.cos(np.deg2rad(angle)) < 0.5, (shape, index, angle)
-    # an obstacle beside the path is passed on its far side
-    for shape, index in (("sphere", 1), ("sphere", 8), ("cube", 1), ("cube", 8), ("cylinder", 15)):
+    # an obstacle a little above the path (4.8-8.3 cm) is passed over it, one high above it (8.6 cm or
+    # more) under or beside it, never over
+    for shape, index, over in (("sphere", 2, True), ("cube", 9, True), ("cylinder", 2, True),
+                               ("sphere", 16, False), ("cube", 30, False), ("cylinder", 9, False)):
+        d = generate_setting(shape, index, seed=0, n_demos=1)[0]
+        assert frame.points_to_local(d.obstacles[0].center)[2] > 0.045
+        angle = d.meta["detour_direction_deg"]
+        assert (angle == 0.0) if over else (np.cos(np.deg2rad(angle)) < 0.5), (shape, index, angle)
+    # an obstacle well beside the path (7 cm or more) is passed on its far side
+    for shape, index in (("sphere", 15), ("sphere", 37), ("cube", 22), ("cube", 39), ("cylinder", 39)):
         d = generate_setting(shape, index, seed=0, n_demos=1)[0]
         side = frame.points_to_local(d.obstacles[0].center)[1]
-        assert abs(side) > 0.03
+        assert abs(side) > 0.07
         assert np.sin(np.deg2rad(d.meta["detour_direction_deg"])) * side < 0, (shape, index)
 
 
@@ -143,19 +147,20 @@ def test_demos_generate_main_writes_both_layouts(tmp_path, capsys) -> None:
 def test_direction_preference_is_configurable() -> None:
     from reactive_dmp.demos.synthetic import DemonstratorConfig
 
-    # cube setting index 9 sits 5.7 cm above the path: passed beside it by default (sideways costs 1.15x,
-    # under 1.6x, and the berth from its virtual sphere makes every detour about as long), underneath
-    # when ducking under costs no more than going over, over the top when sideways costs 1.5x and under 3x
+    # cube setting index 9 sits 5.7 cm above the path: passed over the top by default (sideways costs
+    # 1.65x, under 2.67x), beside it with synthetic/4's preference (sideways 1.15x, under 1.6x: the berth
+    # from its virtual sphere makes every detour about as long), underneath when ducking under costs no
+    # more than going over
     default = generate_setting("cube", 9, seed=0, n_demos=1)
+    beside = generate_setting("cube", 9, seed=0, n_demos=1, config=DemonstratorConfig(sideways_cost=0.15,
+                                                                                      under_cost=0.6))
     ducking = generate_setting("cube", 9, seed=0, n_demos=1, config=DemonstratorConfig(under_cost=0.0))
-    averse = generate_setting("cube", 9, seed=0, n_demos=1,
-                              config=DemonstratorConfig(under_cost=2.0, sideways_cost=0.5))
-    assert default[0].meta["detour_direction_deg"] in (90.0, 270.0)
+    assert default[0].meta["detour_direction_deg"] == 0.0
+    assert beside[0].meta["detour_direction_deg"] in (90.0, 270.0)
     assert ducking[0].meta["detour_direction_deg"] == 180.0
-    assert averse[0].meta["detour_direction_deg"] == 0.0
-    c = averse[0].obstacles[0].center
-    i = np.argmin(np.abs(averse[0].positions[:, 0] - c[0]))
-    assert averse[0].positions[i, 2] > c[2] + 0.05  # above the cube's top face
+    c = default[0].obstacles[0].center
+    i = np.argmin(np.abs(default[0].positions[:, 0] - c[0]))
+    assert default[0].positions[i, 2] > c[2] + 0.05  # above the cube's top face
 
 
 def test_virtual_sphere_berth_is_configurable() -> None:
@@ -246,14 +251,14 @@ def test_direction_map_gives_the_side_each_setting_takes() -> None:
 
     cfg = DemonstratorConfig()
     # the map at a generated setting's own obstacle position is the direction its demos took
-    for shape, index in (("sphere", 0), ("sphere", 1), ("sphere", 2), ("cylinder", 15)):
+    for shape, index in (("sphere", 0), ("sphere", 15), ("sphere", 37), ("cylinder", 39), ("cube", 30)):
         d = generate_setting(shape, index, seed=0, n_demos=1)[0]
         x, y, z = cfg.frame.points_to_local(d.obstacles[0].center[None])[0]
         angles = detour_direction_map(shape, [y], [z], x_fraction=x / cfg.length)
         assert angles.shape == (1, 1)
         assert angles[0, 0] == d.meta["detour_direction_deg"], (shape, index)
     # on the path: over; beside it: the far side; far above it: no detour (NaN)
-    row = detour_direction_map("sphere", [-0.06, 0.0, 0.06], [0.0], x_fraction=0.45)[0]
+    row = detour_direction_map("sphere", [-0.10, 0.0, 0.10], [0.0], x_fraction=0.45)[0]
     assert row[1] == 0.0
     assert np.sin(np.deg2rad(row[0])) > 0 > np.sin(np.deg2rad(row[2]))
     assert np.isnan(detour_direction_map("sphere", [0.0], [0.45])[0, 0])
