@@ -336,8 +336,10 @@ def table_i_markdown(table: dict[str, dict]) -> str:
 
 
 def table_ii_markdown(shapes: dict[str, dict]) -> str:
+    # the true-shape columns (not the paper's): a tall cylinder's ends lie outside its virtual sphere, so a
+    # path can clip one and still read as clear in the paper's measure
     lines = ["| shape | | NMSE train | NMSE test | goal max (m) | goal mean (m) | obstacle mean | obstacle min "
-             "| hits |", "|---|---|---|---|---|---|---|---|---|"]
+             "| hits | true-shape clearance min (m) | true-shape hits |", "|" + "---|" * 11]
     for shape, rows in shapes.items():
         for name in ("Baseline", "Unrolled"):
             r = rows[name]
@@ -345,11 +347,12 @@ def table_ii_markdown(shapes: dict[str, dict]) -> str:
             te = np.mean(r["nmse_test"]) if "nmse_test" in r else None
             lines.append(f"| {shape} | {name} (ours) | {_fmt(tr)} | {_fmt(te)} | {_fmt(r['goal_distance_max'])} | "
                          f"{_fmt(r['goal_distance_mean'])} | {_fmt(r['obstacle_distance_mean'])} | "
-                         f"{_fmt(r['obstacle_distance_min'])} | {r['hits']} / {r['n']} |")
+                         f"{_fmt(r['obstacle_distance_min'])} | {r['hits']} / {r['n']} | "
+                         f"{_fmt(r['clearance_min_m'])} | {r['true_shape_hits']} / {r['n']} |")
             p = PAPER_TABLE_II.get(shape, {}).get(name)
             if p:
                 lines.append(f"| {shape} | {name} (paper) | {_fmt(p[0])} | {_fmt(p[1])} | {p[2]} | {p[3]} | {p[4]} | "
-                             f"{p[5]} | {p[6]} / 40 |")
+                             f"{p[5]} | {p[6]} / 40 | — | — |")
     return "\n".join(lines)
 
 

@@ -37,6 +37,13 @@ def test_all_outputs_written(report):
         assert heading in md
     assert "(paper)" in md and "(ours)" in md
     assert "| sphere + plan check (ours) |" in md and "are not the paper's" in md
+    # Table II shows the true-shape clearance beside the paper's virtual-sphere numbers, as Table I does
+    table_ii = md.split("## Multi setting (Table II)")[1].split("##")[0]
+    unrolled = results["multi_setting"]["shapes"]["cylinder"]["Unrolled"]
+    row = next(line for line in table_ii.splitlines() if line.startswith("| cylinder | Unrolled (ours) |"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert "true-shape clearance min (m)" in table_ii
+    assert cells[-2:] == [f"{unrolled['clearance_min_m']:.3f}", f"{unrolled['true_shape_hits']} / {unrolled['n']}"]
 
 
 def test_tables_are_consistent_with_scenarios(report):
