@@ -38,7 +38,7 @@ from .unseen import run_unseen
 
 #: Per shape and seed: what the study reports (Table II's training-setting row, Table III's row).
 COLUMNS = ("multi_hits", "multi_goal_max_m", "unseen_hits", "unseen_d_n_min", "unseen_goal_max_m", "train_s",
-           "checked_unseen_hits", "checked_unseen_goal_max_m")
+           "checked_unseen_hits", "checked_unseen_goal_max_m", "multi_true_shape_hits", "multi_clearance_min_m")
 
 
 def seed_study(seeds: list[int], cfg: ExperimentConfig | None = None, progress: Progress | None = print, *,
@@ -69,6 +69,10 @@ def seed_study(seeds: list[int], cfg: ExperimentConfig | None = None, progress: 
             checked = run_unseen(primitive, ms["models"][shape].coupling_model(), check=cfg.plan_check or PlanCheck())
             c = checked.summary()
             rows.append({"shape": shape, "seed": int(seed), "multi_hits": ours["hits"],
+                         # by the true shapes (not the paper's measure): a tall cylinder's ends lie
+                         # outside its virtual sphere
+                         "multi_true_shape_hits": ours["true_shape_hits"],
+                         "multi_clearance_min_m": ours["clearance_min_m"],
                          "multi_goal_max_m": ours["goal_distance_max"], "unseen_hits": u["hits"],
                          "unseen_d_n_min": u["obstacle_distance_min"], "unseen_goal_max_m": u["goal_distance_max"],
                          "train_s": table["train_s"], "checked_unseen_hits": c["hits"],
@@ -93,18 +97,22 @@ def study_markdown(study: dict[str, Any]) -> str:
     options = study.get("multi_setting_options")
     demonstrator = study.get("demonstrator_options")
     head = ("| shape | seed | hits, own training settings | goal max (m) | unseen hits | unseen d_n min "
-            "| unseen goal max (m) | training (s) | unseen hits, plan check | unseen goal max, plan check (m) |")
+            "| unseen goal max (m) | training (s) | unseen hits, plan check | unseen goal max, plan check (m) "
+            "| true-shape hits, own training settings | true-shape clearance min there (m) |")
     if options:
         head = f"Multi-setting training options: `{json.dumps(options, sort_keys=True)}`\n\n" + head
     if demonstrator:
         head = f"Demonstrator options: `{json.dumps(demonstrator, sort_keys=True)}`\n\n" + head
-    lines = [head, "|" + "---|" * 10]
+    lines = [head, "|" + "---|" * 12]
     for r in study["rows"]:
+        # a study written before the true-shape columns has none: a dash
+        clear = r.get("multi_clearance_min_m")
         lines.append(f"| {r['shape']} | {r['seed']} | {r['multi_hits']} | {r['multi_goal_max_m']:.3f} | "
                      f"{r['unseen_hits']} | {r['unseen_d_n_min']:.3f} | {r['unseen_goal_max_m']:.3f} | "
-                     f"{r['train_s']:.1f} | {r['checked_unseen_hits']} | {r['checked_unseen_goal_max_m']:.3f} |")
+                     f"{r['train_s']:.1f} | {r['checked_unseen_hits']} | {r['checked_unseen_goal_max_m']:.3f} | "
+                     f"{r.get('multi_true_shape_hits', '—')} | {'—' if clear is None else f'{clear:.3f}'} |")
     for shape, s in study["summary"].items():
-        cells = [f"{s[c]['median']:.3g} [{s[c]['min']:.3g}, {s[c]['max']:.3g}]" for c in COLUMNS]
+        cells = [f"{s[c]['median']:.3g} [{s[c]['min']:.3g}, {s[c]['max']:.3g}]" if c in s else "—" for c in COLUMNS]
         lines.append(f"| {shape} | median [min, max] | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

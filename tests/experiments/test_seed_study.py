@@ -52,6 +52,21 @@ def test_each_row_is_the_model_that_seed_trains(tmp_path):
         assert s[c]["median"] == np.median(values)
     md = study_markdown(study)
     assert md.count("\n| sphere |") == 3  # two seeds and the summary line
+    # the true-shape columns: the model's closest approach to its training obstacles' true surfaces
+    from reactive_dmp.experiments.paper import score_unrolls
+
+    per_setting = [float(score_unrolls(prim, art.coupling_model(), v[0].obstacles[0],
+                                       [float(d.duration) for d in v])["min_clearance"].min())
+                   for k, v in ds.by_setting().items() if k != "baseline"]
+    clearance = min(per_setting)
+    assert row["multi_clearance_min_m"] == pytest.approx(clearance, abs=1e-12)
+    assert row["multi_true_shape_hits"] == sum(c <= 0.0 for c in per_setting)
+    assert f"| {row['multi_true_shape_hits']} | {clearance:.3f} |" in md
+    # a study written before those columns still renders, with dashes
+    old = {**study, "rows": [{k: v for k, v in r.items() if not k.startswith("multi_true") and
+                              k != "multi_clearance_min_m"} for r in study["rows"]],
+           "summary": {"sphere": {c: v for c, v in s.items() if c in COLUMNS[:8]}}}
+    assert study_markdown(old).count("| — | — |") == 3
 
 
 def test_cli_rejects_bad_seeds(capsys):
