@@ -177,7 +177,10 @@ def test_the_scene_follows_a_duration_set_elsewhere(services: Any, scene: Any) -
     before = services.simulation.loop.snapshot().duration
     try:
         services.simulation.set_duration(3.0)
-        wait_until(lambda: scene._duration == 3.0, timeout=5)
+        # the scene's thread sets its duration, then the field: wait for what the user sees (waiting for
+        # the first alone read the field in between, once in a CI dry run)
+        wait_until(lambda: scene._duration == 3.0
+                   and abs(scene.gui_duration.value - 3.0 * float(scene.gui_speed.value)) <= 1e-3, timeout=5)
         assert scene.gui_duration.value == pytest.approx(3.0 * float(scene.gui_speed.value), abs=1e-3)
         assert services.simulation.loop.snapshot().duration == 3.0  # the field's echo changed nothing
     finally:
