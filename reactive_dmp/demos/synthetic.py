@@ -15,7 +15,7 @@ demonstrations that look like them, without any DMP or coupling model:
   weighted by a human preference (over < sideways < under), and the cheapest is kept - so obstacles
   on the path, and those up to about 8 cm above it, are passed over (the tall cylinder too: the berth
   from its virtual sphere makes going over about as short as going around), obstacles beside the
-  path on the far side and obstacles high above it beside them. Each demo then draws its own margin (3-7 cm)
+  path on the far side and obstacles high above it under or beside them. Each demo then draws its own margin (3-7 cm)
   and the detour size is solved (bisection) so the *preprocessed* demo clears the surface by that
   margin, and the obstacle's virtual sphere (the paper's hit metric) by 1.4 of its radius, as the
   paper's demonstrations do (less for an obstacle near the start or the goal); an obstacle the
