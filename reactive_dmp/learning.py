@@ -943,7 +943,8 @@ def _tune_kept_net(result: Any, check: dict[str, Any], primitive: Primitive, dem
 
     frame = primitive.frame
     settings = [(frame.points_to_local(demos[group[0]].obstacles[0].points()),
-                 [float(demos[k].duration) for k in group]) for group in _setting_groups(demos).values()]
+                 [float(demos[k].duration) for k in group], demos[group[0]].obstacles[0])
+                for group in _setting_groups(demos).values()]
     bar = None
     report: Callable[[float, dict[str, Any]], None] | None = None
     if progress is True:
@@ -960,7 +961,8 @@ def _tune_kept_net(result: Any, check: dict[str, Any], primitive: Primitive, dem
     anchor = data.features[:: max(1, data.n // 4000)]
     try:
         tuned, summary = tune_through_unroll(result.params, primitive, settings, anchor, score, options=tuning,
-                                             post=post, progress=report, cancel=cancel, parallel=parallel)
+                                             post=post, progress=report, cancel=cancel, parallel=parallel,
+                                             good_enough=lambda key: key[0] == 0 and key[1] == 0)
     finally:
         if bar is not None:
             bar.close()

@@ -14,6 +14,9 @@ decay of the step size) on the weights and biases of
 
     goal:      mean over the scenes of w_goal * (max(0, |y(T) - g| - goal_margin) / 1 cm)^2
   + clearance: mean of w_clear * max(0, clearance_margin - min_t d_n)^2 (the paper's normalised distance)
+  + surface:   mean of w_clear * (max(0, surface_margin - min_t sd) / r)^2, sd the true signed distance to
+               the obstacle's surface, r its virtual radius (a cylinder's ends and a box's corners lie
+               outside its virtual sphere, so a path can pass through them at d_n > 0)
   + anchor:    anchor_weight * mean of the squared change of the net's scaled outputs on the
                training rows, / 0.01 (keeps the fitted coupling where the demonstrations were)
 
@@ -23,7 +26,8 @@ and its obstacle moved by each of ``shifts`` along local +-y and +-z at the sett
 (w_goal = 0, w_clear = ``shift_weight``: a clearance that needs no demonstration). Every ``check_every``
 steps the net is scored by the caller's ``score`` (training: the closed-loop check of the training
 settings, touching settings first); the best-scored iterate is kept, so the step never returns a net
-the check ranks worse than the one it was given.
+the check ranks worse than the one it was given. With ``patience`` > 0 it stops once the best score
+passes (the caller's ``good_enough``) and that many checks in a row have not beaten it.
 
 Only the training demonstrations' obstacles are used: nothing here sees a test scene. Measured with
 the seed study (training seeds 0-3, ``reports/synthetic-40x15-seed0/seed_study_unroll_tuning.md``):
@@ -46,6 +50,7 @@ from .._jit import HAVE_NUMBA, jit, prange
 from ..coupling import MinMaxMLP
 from ..dmp import Primitive, forcing_sequence, n_steps
 from ..metrics import virtual_sphere
+from ..obstacles import Box, Cylinder, Obstacle, Sphere
 from ..postprocess import PostProcessing
 from ._mlp import Layout, _sensitivities
 from ._mlp import forward as mlp_forward
@@ -68,13 +73,15 @@ class UnrollTuning:
     anchor_weight: float = 1.0
     durations_per_setting: int = 15
     check_every: int = 10
+    patience: int = 0
     shifts: tuple[float, ...] = (0.02, 0.04)
     shift_weight: float = 1.0
     clearance_weight: float = 30.0
+    surface_margin: float | None = 0.03
 
     def __post_init__(self) -> None:
-        for name in ("steps", "durations_per_setting", "check_every"):
-            value, least = getattr(self, name), 0 if name == "steps" else 1
+        for name in ("steps", "durations_per_setting", "check_every", "patience"):
+            value, least = getattr(self, name), 0 if name in ("steps", "patience") else 1
             if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < least:
                 raise ValueError(f"unroll tuning {name} must be an integer >= {least}, got {value!r}")
         try:
@@ -91,17 +98,35 @@ class UnrollTuning:
             if not ok or value < 0 or (name == "learning_rate" and value == 0):
                 kind = "positive" if name == "learning_rate" else "non-negative"
                 raise ValueError(f"unroll tuning {name} must be a {kind} number, got {value!r}")
+        margin = self.surface_margin
+        if margin is not None and (isinstance(margin, bool) or not isinstance(margin, int | float)
+                                   or not np.isfinite(margin) or margin < 0):
+            raise ValueError("unroll tuning surface_margin must be a non-negative distance in m or None, "
+                             f"got {margin!r}")
+
+
+#: the compiled signed distances' shape codes (``UnrollBatch.surface_kind``)
+SURFACE_NONE, SURFACE_SPHERE, SURFACE_BOX, SURFACE_CYLINDER, SURFACE_POINTS = 0, 1, 2, 3, 4
 
 
 class UnrollBatch:
     """Scenes to unroll: one obstacle cloud (local frame) and one duration each, all from the
-    primitive's own start to its goal, in the layout of :func:`_scene_loss_and_gradient`."""
+    primitive's own start to its goal, in the layout of :func:`_scene_loss_and_gradient`.
 
-    def __init__(self, primitive: Primitive, clouds_local: Sequence[ArrayLike], durations: ArrayLike) -> None:
+    ``obstacles`` (world frame, one per scene or None) give each scene's true surface for the surface
+    term: a sphere, box or cylinder by its exact signed distance, any other obstacle by the distance
+    to the nearest point of its scene's cloud (a point cloud's own measure). Without them, or for a
+    scene whose obstacle is None, the term is off.
+    """
+
+    def __init__(self, primitive: Primitive, clouds_local: Sequence[ArrayLike], durations: ArrayLike,
+                 obstacles: Sequence[Obstacle | None] | None = None) -> None:
         clouds = [np.asarray(c, dtype=float) for c in clouds_local]
         dur = np.asarray(durations, dtype=float).reshape(-1)
         if not clouds or len(clouds) != dur.size:
             raise ValueError(f"need one duration per obstacle cloud, got {len(clouds)} clouds and {dur.size} durations")
+        if obstacles is not None and len(obstacles) != len(clouds):
+            raise ValueError(f"need one obstacle (or None) per cloud, got {len(obstacles)} for {len(clouds)} clouds")
         cfg = primitive.config
         self.primitive = primitive
         self.points = np.zeros((len(clouds), max(c.shape[0] for c in clouds), 3))
@@ -124,6 +149,26 @@ class UnrollBatch:
         self.start = np.asarray(frame.points_to_local(primitive.start), dtype=float)
         self.goal = np.asarray(frame.points_to_local(primitive.goal), dtype=float)
         self.beyond_goal = self.goal[0] < np.array([c[:, 0].min() for c in clouds])
+        s = len(clouds)
+        self.surface_kind = np.zeros(s, dtype=np.int64)
+        self.surface_center = np.zeros((s, 3))
+        self.surface_rotation = np.broadcast_to(np.eye(3), (s, 3, 3)).copy()  # own frame -> local frame
+        self.surface_dims = np.zeros((s, 3))
+        for i, ob in enumerate(obstacles if obstacles is not None else [None] * s):
+            if ob is None:
+                continue
+            if isinstance(ob, Sphere | Box | Cylinder):
+                self.surface_center[i] = frame.points_to_local(ob.position)
+                self.surface_rotation[i] = frame.rotation.T @ ob.rotation
+            if isinstance(ob, Sphere):
+                self.surface_kind[i], self.surface_dims[i, 0] = SURFACE_SPHERE, ob.radius
+            elif isinstance(ob, Box):
+                self.surface_kind[i], self.surface_dims[i] = SURFACE_BOX, 0.5 * ob.size
+            elif isinstance(ob, Cylinder):
+                self.surface_kind[i] = SURFACE_CYLINDER
+                self.surface_dims[i, :2] = ob.radius, 0.5 * ob.height
+            else:
+                self.surface_kind[i] = SURFACE_POINTS
 
     def __len__(self) -> int:
         return int(self.points.shape[0])
@@ -131,14 +176,17 @@ class UnrollBatch:
 
 def unroll_loss(params: MinMaxMLP, batch: UnrollBatch, post: PostProcessing, *, goal_margin: float,
                 clearance_margin: float, goal_weight: ArrayLike = 1.0, clearance_weight: ArrayLike = 1.0,
-                parallel: bool = True) -> dict[str, Any]:
-    """The unroll's goal and clearance terms and their gradient with respect to ``params``.
+                surface_margin: float | None = None, parallel: bool = True) -> dict[str, Any]:
+    """The unroll's goal, clearance and surface terms and their gradient with respect to ``params``.
 
-    ``goal_weight`` and ``clearance_weight`` (scalars or one per scene) weight each scene's terms;
-    ``parallel``: spread the scenes over numba's threads (False: one thread).
-    Returns ``goal`` and ``clearance`` (the terms of the module docstring, weighted means over the scenes),
-    ``final`` (S, 3) the last positions (local frame), ``d_n_min`` (S,) and ``grad_weights`` /
-    ``grad_biases``: the gradient of goal + clearance, one array per layer as ``params.weights``.
+    ``goal_weight`` and ``clearance_weight`` (scalars or one per scene) weight each scene's terms (the
+    clearance weight both the virtual-sphere and the surface term); ``surface_margin`` (m): the surface
+    term's margin, None: no surface term; ``parallel``: spread the scenes over numba's threads (False:
+    one thread).
+    Returns ``goal``, ``clearance`` and ``surface`` (the terms of the module docstring, weighted means over
+    the scenes), ``final`` (S, 3) the last positions (local frame), ``d_n_min`` (S,), ``surface_min`` (S,,
+    m; inf where a scene has no surface) and ``grad_weights`` / ``grad_biases``: the gradient of the sum
+    of the terms, one array per layer as ``params.weights``.
     """
     packed = PackedNet.from_mlp(params)
     if packed is None:
@@ -147,11 +195,11 @@ def unroll_loss(params: MinMaxMLP, batch: UnrollBatch, post: PostProcessing, *, 
     s = len(batch)
     consts = np.array([cfg.alpha_z, cfg.beta_z, cfg.alpha_g, cfg.dt, post.fade_gain, float(post.zero_x),
                        float(post.fade_past_obstacle), float(post.drop_beyond_goal), goal_margin, GOAL_SCALE_M,
-                       clearance_margin])
+                       clearance_margin, -1.0 if surface_margin is None else float(surface_margin)])
     n_layers, width = packed.W.shape[0], packed.W.shape[1]
     grad_w = np.zeros((s, n_layers, width, width))
     grad_b = np.zeros((s, n_layers, width))
-    out = np.zeros((s, 6))  # goal term, clearance term, final position, d_n min
+    out = np.zeros((s, 8))  # goal term, clearance term, final position, d_n min, surface term, surface min
     scene_weights = np.empty((s, 2))
     scene_weights[:, 0], scene_weights[:, 1] = goal_weight, clearance_weight
     # numba's default threading layer runs one parallel kernel at a time: take the compiled unroll's lock,
@@ -161,7 +209,8 @@ def unroll_loss(params: MinMaxMLP, batch: UnrollBatch, post: PostProcessing, *, 
     try:
         kernel = _loss_and_gradient_parallel if threaded else _loss_and_gradient_serial
         kernel(batch.points, batch.n_points, batch.centroid, batch.x_max, batch.beyond_goal, batch.sphere_center,
-               batch.sphere_radius, batch.duration, batch.steps, batch.forcing, batch.start, batch.goal, consts,
+               batch.sphere_radius, batch.surface_kind, batch.surface_center, batch.surface_rotation,
+               batch.surface_dims, batch.duration, batch.steps, batch.forcing, batch.start, batch.goal, consts,
                packed.W, packed.B, packed.sizes, packed.out_scale, packed.out_shift, packed.tanh_out, scene_weights,
                grad_w, grad_b, out)
     finally:
@@ -179,34 +228,36 @@ def unroll_loss(params: MinMaxMLP, batch: UnrollBatch, post: PostProcessing, *, 
         biases.append(gb[k, : sizes[k + 1]].copy())
     terms = scene_weights * out[:, :2]
     return {"goal": float(terms[:, 0].mean()), "clearance": float(terms[:, 1].mean()),
-            "final": out[:, 2:5].copy(),
-            "d_n_min": out[:, 5].copy(), "grad_weights": weights, "grad_biases": biases}
+            "surface": float((scene_weights[:, 1] * out[:, 6]).mean()), "final": out[:, 2:5].copy(),
+            "d_n_min": out[:, 5].copy(), "surface_min": out[:, 7].copy(), "grad_weights": weights,
+            "grad_biases": biases}
 
 
 @jit(parallel=True)
-def _loss_and_gradient_parallel(pts, n_pts, centroid, x_max, beyond, sph_c, sph_r, dur, steps, forcing, start, goal,
-                                consts, net_w, net_b, sizes, out_scale, out_shift, tanh_out, weights, grad_w, grad_b,
-                                out):
+def _loss_and_gradient_parallel(pts, n_pts, centroid, x_max, beyond, sph_c, sph_r, sk, sc, srot, sdim, dur, steps,
+                                forcing, start, goal, consts, net_w, net_b, sizes, out_scale, out_shift, tanh_out,
+                                weights, grad_w, grad_b, out):
     for s in prange(pts.shape[0]):
-        _scene_loss_and_gradient(s, pts, n_pts, centroid, x_max, beyond, sph_c, sph_r, dur, steps, forcing, start,
-                                 goal, consts, net_w, net_b, sizes, out_scale, out_shift, tanh_out, weights, grad_w,
-                                 grad_b, out)
+        _scene_loss_and_gradient(s, pts, n_pts, centroid, x_max, beyond, sph_c, sph_r, sk, sc, srot, sdim, dur, steps,
+                                 forcing, start, goal, consts, net_w, net_b, sizes, out_scale, out_shift, tanh_out,
+                                 weights, grad_w, grad_b, out)
 
 
 @jit()
-def _loss_and_gradient_serial(pts, n_pts, centroid, x_max, beyond, sph_c, sph_r, dur, steps, forcing, start, goal,
-                              consts, net_w, net_b, sizes, out_scale, out_shift, tanh_out, weights, grad_w, grad_b,
-                              out):
+def _loss_and_gradient_serial(pts, n_pts, centroid, x_max, beyond, sph_c, sph_r, sk, sc, srot, sdim, dur, steps,
+                              forcing, start, goal, consts, net_w, net_b, sizes, out_scale, out_shift, tanh_out,
+                              weights, grad_w, grad_b, out):
     for s in range(pts.shape[0]):
-        _scene_loss_and_gradient(s, pts, n_pts, centroid, x_max, beyond, sph_c, sph_r, dur, steps, forcing, start,
-                                 goal, consts, net_w, net_b, sizes, out_scale, out_shift, tanh_out, weights, grad_w,
-                                 grad_b, out)
+        _scene_loss_and_gradient(s, pts, n_pts, centroid, x_max, beyond, sph_c, sph_r, sk, sc, srot, sdim, dur, steps,
+                                 forcing, start, goal, consts, net_w, net_b, sizes, out_scale, out_shift, tanh_out,
+                                 weights, grad_w, grad_b, out)
 
 
 # the compiled unroll's flags: LLVM may reorder the net's sums to vectorise them
 @jit(fastmath=_DOT_FASTMATH)
-def _scene_loss_and_gradient(s, pts, n_pts, centroid, x_max, beyond, sph_c, sph_r, dur, steps, forcing, start, goal,
-                             consts, net_w, net_b, sizes, out_scale, out_shift, tanh_out, weights, grad_w, grad_b, out):
+def _scene_loss_and_gradient(s, pts, n_pts, centroid, x_max, beyond, sph_c, sph_r, sk, sc, srot, sdim, dur, steps,
+                             forcing, start, goal, consts, net_w, net_b, sizes, out_scale, out_shift, tanh_out, weights,
+                             grad_w, grad_b, out):
     """Scene ``s``: the coupled unroll (as ``reactive_dmp.planning``'s), its loss terms and, by the adjoint
     of every step in reverse, the gradient of their sum with respect to the packed net's weights.
 
@@ -215,7 +266,8 @@ def _scene_loss_and_gradient(s, pts, n_pts, centroid, x_max, beyond, sph_c, sph_
     """
     alpha_z, beta_z, alpha_g, dt, fade_gain = consts[0], consts[1], consts[2], consts[3], consts[4]
     zero_x, fade_on, drop_on = consts[5] != 0.0, consts[6] != 0.0, consts[7] != 0.0
-    goal_margin, goal_scale, clear_margin = consts[8], consts[9], consts[10]
+    goal_margin, goal_scale, clear_margin, surf_margin = consts[8], consts[9], consts[10], consts[11]
+    surfaced = surf_margin >= 0.0 and sk[s] != 0
     n_layers = sizes.shape[0] - 1
     width = net_w.shape[1]
     n = steps[s]
@@ -232,6 +284,8 @@ def _scene_loss_and_gradient(s, pts, n_pts, centroid, x_max, beyond, sph_c, sph_
     ct = np.zeros(3)
     d_min = np.inf
     i_min = -1
+    sd_min = np.inf
+    i_sd = -1
     coupled = not (drop_on and beyond[s])
     for i in range(n):
         ys[i, :] = y
@@ -282,15 +336,22 @@ def _scene_loss_and_gradient(s, pts, n_pts, centroid, x_max, beyond, sph_c, sph_
         d_n = (math.sqrt(dc0 * dc0 + dc1 * dc1 + dc2 * dc2) - sph_r[s]) / sph_r[s]
         if d_n < d_min:
             d_min, i_min = d_n, i
+        if surfaced:
+            sd, _, _, _ = _surface_distance(sk[s], sc[s], srot[s], sdim[s], pts[s], n_pts[s], y[0], y[1], y[2])
+            if sd < sd_min:
+                sd_min, i_sd = sd, i
     # loss terms, then the adjoint (lam_*) of the state after each step, from the last step back
     e0, e1, e2 = y[0] - goal[0], y[1] - goal[1], y[2] - goal[2]
     gd = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
     miss = max(gd - goal_margin, 0.0)
     short = max(clear_margin - d_min, 0.0)
+    # the surface term in units of the virtual radius, as d_n: a shortfall of 0.1 r costs as much in both
+    inside = max(surf_margin - sd_min, 0.0) / sph_r[s] if surfaced else 0.0
     out[s, 0] = (miss / goal_scale) ** 2
     out[s, 1] = short * short
     out[s, 2], out[s, 3], out[s, 4], out[s, 5] = y[0], y[1], y[2], d_min
-    if not ((miss > 0.0 and weights[s, 0] != 0.0) or (short > 0.0 and weights[s, 1] != 0.0)):
+    out[s, 6], out[s, 7] = inside * inside, sd_min
+    if not ((miss > 0.0 and weights[s, 0] != 0.0) or ((short > 0.0 or inside > 0.0) and weights[s, 1] != 0.0)):
         return  # no loss from this scene: its adjoint is zero throughout
     lam_y = np.zeros(3)
     lam_z = np.zeros(3)
@@ -312,6 +373,13 @@ def _scene_loss_and_gradient(s, pts, n_pts, centroid, x_max, beyond, sph_c, sph_
             lam_y[0] += k * dc0
             lam_y[1] += k * dc1
             lam_y[2] += k * dc2
+        if i == i_sd and inside > 0.0 and weights[s, 1] != 0.0:  # the surface distance there, likewise
+            p0, p1, p2 = (ys[i + 1, 0], ys[i + 1, 1], ys[i + 1, 2]) if i + 1 < n else (y[0], y[1], y[2])
+            _, g0, g1, g2 = _surface_distance(sk[s], sc[s], srot[s], sdim[s], pts[s], n_pts[s], p0, p1, p2)
+            k = -weights[s, 1] * 2.0 * inside / sph_r[s]
+            lam_y[0] += k * g0
+            lam_y[1] += k * g1
+            lam_y[2] += k * g2
         lam_ct = np.empty(3)
         for a in range(3):
             lam_ynew = lam_y[a] - lam_z[a] * dt * tr * alpha_z * beta_z
@@ -371,6 +439,72 @@ def _scene_loss_and_gradient(s, pts, n_pts, centroid, x_max, beyond, sph_c, sph_
                 lam_v[a] += lam_f[16] * (na / (n1 * speed) - cos * va / (speed * speed))
 
 
+@jit()
+def _surface_distance(kind, c, rot, dims, pts, n_pts, p0, p1, p2):
+    """Signed distance (m) from (p0, p1, p2) to a scene's surface (:class:`UnrollBatch`'s codes, local
+    frame) and its gradient in the point; on an edge or the axis, one of the one-sided gradients."""
+    if kind == SURFACE_POINTS:  # the nearest point of the cloud, as PointCloud.signed_distance
+        best, k_best = np.inf, 0
+        for k in range(n_pts):
+            dx, dy, dz = p0 - pts[k, 0], p1 - pts[k, 1], p2 - pts[k, 2]
+            d = dx * dx + dy * dy + dz * dz
+            if d < best:
+                best, k_best = d, k
+        d = math.sqrt(best)
+        if d == 0.0:
+            return 0.0, 0.0, 0.0, 0.0
+        return d, (p0 - pts[k_best, 0]) / d, (p1 - pts[k_best, 1]) / d, (p2 - pts[k_best, 2]) / d
+    r0, r1, r2 = p0 - c[0], p1 - c[1], p2 - c[2]
+    if kind == SURFACE_SPHERE:
+        d = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+        if d == 0.0:
+            return -dims[0], 0.0, 0.0, 0.0
+        return d - dims[0], r0 / d, r1 / d, r2 / d
+    q = np.empty(3)  # the point in the obstacle's own frame: rot^T (p - c)
+    for a in range(3):
+        q[a] = rot[0, a] * r0 + rot[1, a] * r1 + rot[2, a] * r2
+    gq = np.zeros(3)
+    if kind == SURFACE_BOX:
+        e = np.empty(3)
+        for a in range(3):
+            e[a] = abs(q[a]) - dims[a]
+        worst = 0
+        for a in range(1, 3):
+            if e[a] > e[worst]:
+                worst = a
+        if e[worst] > 0.0:  # outside: the distance to the nearest point of the box
+            sq = 0.0
+            for a in range(3):
+                if e[a] > 0.0:
+                    sq += e[a] * e[a]
+            d = math.sqrt(sq)
+            for a in range(3):
+                if e[a] > 0.0:
+                    gq[a] = math.copysign(e[a] / d, q[a])
+        else:  # inside: the nearest face
+            d = e[worst]
+            gq[worst] = math.copysign(1.0, q[worst])
+    else:  # SURFACE_CYLINDER: radius dims[0], half height dims[1], along its own z
+        rho = math.sqrt(q[0] * q[0] + q[1] * q[1])
+        er, ea = rho - dims[0], abs(q[2]) - dims[1]
+        gr = ga = 0.0
+        if er > 0.0 or ea > 0.0:
+            mr, ma = max(er, 0.0), max(ea, 0.0)
+            d = math.sqrt(mr * mr + ma * ma)
+            gr, ga = mr / d, ma / d
+        elif er > ea:
+            d, gr = er, 1.0
+        else:
+            d, ga = ea, 1.0
+        if rho > 0.0:
+            gq[0], gq[1] = gr * q[0] / rho, gr * q[1] / rho
+        gq[2] = math.copysign(ga, q[2])
+    # back to the local frame: rot gq
+    return (d, rot[0, 0] * gq[0] + rot[0, 1] * gq[1] + rot[0, 2] * gq[2],
+            rot[1, 0] * gq[0] + rot[1, 1] * gq[1] + rot[1, 2] * gq[2],
+            rot[2, 0] * gq[0] + rot[2, 1] * gq[1] + rot[2, 2] * gq[2])
+
+
 def _with_theta(params: MinMaxMLP, layout: Layout, theta: NDArray[np.float64]) -> MinMaxMLP:
     """``params`` with the weights and biases of the flat vector ``theta`` (copies)."""
     weights, biases = layout.unpack(theta)
@@ -399,28 +533,33 @@ def pick_durations(durations: ArrayLike, count: int) -> NDArray[np.float64]:
     return d[np.unique(np.linspace(0, d.size - 1, count).round().astype(int))]
 
 
-def tune_through_unroll(params: MinMaxMLP, primitive: Primitive, settings: Sequence[tuple[ArrayLike, ArrayLike]],
+def tune_through_unroll(params: MinMaxMLP, primitive: Primitive, settings: Sequence[tuple[Any, ...]],
                         anchor_features: ArrayLike, score: Callable[[MinMaxMLP], tuple], *,
                         options: UnrollTuning | None = None, post: PostProcessing | None = None,
                         progress: Callable[[float, dict[str, Any]], None] | None = None,
-                        cancel: Callable[[], bool] | None = None, parallel: bool = True
-                        ) -> tuple[MinMaxMLP, dict[str, Any]]:
+                        cancel: Callable[[], bool] | None = None, parallel: bool = True,
+                        good_enough: Callable[[tuple], bool] | None = None) -> tuple[MinMaxMLP, dict[str, Any]]:
     """Tune ``params`` by gradient steps through the unroll (module docstring).
 
     Args:
         params: the fitted network (its scaling is kept; only weights and biases change).
         primitive: the baseline primitive the net is unrolled with.
-        settings: per training setting, its obstacle points (P, 3, local frame) and its demonstrations'
-            durations (s).
+        settings: per training setting, its obstacle points (P, 3, local frame), its demonstrations'
+            durations (s) and, optionally, the obstacle itself (world frame: its true surface for the surface
+            term; without it the setting has none).
         anchor_features: (M, 17) training rows at which the net's outputs are kept near the fitted ones.
         score: ranks a net, lower is better (the closed-loop check's key); the best-scored iterate
             is returned, ``params`` itself unless a step beats it.
         options: :class:`UnrollTuning`; post: the post-processing of the unroll (its far gate is not used).
         progress: ``progress(fraction, info)`` after each step; cancel: polled before each step.
         parallel: unroll the scenes on numba's threads (False: on the calling thread only).
+        good_enough: whether a score passes (the training's: no setting fails the check); with
+            ``options.patience`` > 0 the tuning stops once the best score is good enough and that many
+            checks in a row have not beaten it (the later steps rarely do, and each costs an unroll of
+            every scene).
 
-    Returns the kept network and a summary (``steps``, ``kept_step`` (-1: the input), the score before
-    and of the kept net, the loss at each step and the ``seconds`` it took).
+    Returns the kept network and a summary (``steps`` taken, ``kept_step`` (-1: the input), the score
+    before and of the kept net, the loss at each step and the ``seconds`` it took).
     """
     options = options or UnrollTuning()
     post = post or PostProcessing()
@@ -431,17 +570,23 @@ def tune_through_unroll(params: MinMaxMLP, primitive: Primitive, settings: Seque
     if options.steps == 0 or not settings:
         summary["score_kept"] = list(first)
         return params, summary
-    clouds, durations, shifted = [], [], []
-    for points, durs in settings:
+    clouds, durations, obstacles, shifted = [], [], [], []
+    frame = primitive.frame
+    for setting in settings:
+        points, durs = setting[0], setting[1]
+        obstacle = setting[2] if len(setting) > 2 else None
         for t in pick_durations(durs, options.durations_per_setting):
             clouds.append(points)
             durations.append(t)
+            obstacles.append(obstacle)
         for d in options.shifts:  # the obstacle moved across the path: no demonstration, clearance only
             for offset in ((0.0, d, 0.0), (0.0, -d, 0.0), (0.0, 0.0, d), (0.0, 0.0, -d)):
                 clouds.append(np.asarray(points, dtype=float) + offset)
                 durations.append(float(np.median(durs)))
+                obstacles.append(None if obstacle is None else
+                                 obstacle.moved(position=obstacle.center + frame.vectors_to_world(np.array(offset))))
                 shifted.append(len(clouds) - 1)
-    batch = UnrollBatch(primitive, clouds, durations)
+    batch = UnrollBatch(primitive, clouds, durations, obstacles)
     goal_weight = np.ones(len(batch))
     clearance_weight = np.full(len(batch), options.clearance_weight)
     goal_weight[shifted] = 0.0
@@ -454,13 +599,16 @@ def tune_through_unroll(params: MinMaxMLP, primitive: Primitive, settings: Seque
     mean, second = np.zeros_like(theta), np.zeros_like(theta)
     beta1, beta2, eps = 0.9, 0.999, 1e-8
     best = (tuple(first), None, -1)
+    stale = 0  # checks since the best score last improved
+    taken = 0
     for step in range(options.steps):
         if cancel is not None and cancel():
             raise TrainingCancelled("training cancelled")
         current = _with_theta(params, layout, theta)
         terms = unroll_loss(current, batch, post, goal_margin=options.goal_margin,
                             clearance_margin=options.clearance_margin, goal_weight=goal_weight,
-                            clearance_weight=clearance_weight, parallel=parallel)
+                            clearance_weight=clearance_weight, surface_margin=options.surface_margin,
+                            parallel=parallel)
         drift, drift_grad = _anchor_term(layout, theta, rows, anchor)
         grad = layout.pack(terms["grad_weights"], terms["grad_biases"]) + options.anchor_weight * drift_grad
         mean = beta1 * mean + (1.0 - beta1) * grad
@@ -468,15 +616,24 @@ def tune_through_unroll(params: MinMaxMLP, primitive: Primitive, settings: Seque
         rate = options.learning_rate * 0.5 * (1.0 + math.cos(math.pi * step / options.steps))
         theta = theta - rate * (mean / (1.0 - beta1 ** (step + 1))) / (np.sqrt(second / (1.0 - beta2 ** (step + 1)))
                                                                        + eps)
-        summary["loss"].append({"goal": terms["goal"], "clearance": terms["clearance"], "anchor": drift})
+        summary["loss"].append({"goal": terms["goal"], "clearance": terms["clearance"], "surface": terms["surface"],
+                                "anchor": drift})
+        taken = step + 1
+        stop = False
         if (step + 1) % options.check_every == 0 or step == options.steps - 1:
             candidate = _with_theta(params, layout, theta)
             key = tuple(score(candidate))
             if key < best[0]:
-                best = (key, candidate, step)
+                best, stale = (key, candidate, step), 0
+            else:
+                stale += 1
+            stop = (options.patience > 0 and stale >= options.patience and good_enough is not None
+                    and good_enough(best[0]))
         if progress is not None:
             progress((step + 1) / options.steps, {"stage": "unroll tuning", "step": step + 1})
-    summary["steps"] = options.steps
+        if stop:
+            break
+    summary["steps"] = taken
     summary["seconds"] = time.perf_counter() - started
     summary["kept_step"] = best[2]
     summary["score_kept"] = list(best[0])

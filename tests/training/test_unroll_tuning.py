@@ -13,8 +13,9 @@ import torch
 
 from reactive_dmp.coupling import NeuralCoupling
 from reactive_dmp.experiments.unseen import unseen_sphere_centers
+from reactive_dmp.frames import matrix_to_quat_wxyz
 from reactive_dmp.metrics import normalized_distance, virtual_sphere
-from reactive_dmp.obstacles import Sphere
+from reactive_dmp.obstacles import Box, Cylinder, PointCloud, Sphere
 from reactive_dmp.planning import rollout
 from reactive_dmp.postprocess import PostProcessing
 from reactive_dmp.training.unroll_tuning import UnrollBatch, UnrollTuning, tune_through_unroll, unroll_loss
@@ -36,8 +37,27 @@ def _spheres(primitive, which, radius=0.05):
     return [Sphere(position=centers[k], radius=radius).points() for k in which]
 
 
-def _torch_unroll_terms(params, batch, post, goal_margin, clearance_margin, goal_weight, clearance_weight):
-    """The oracle: the same unroll in torch, differentiated by autograd (the goal + clearance terms)."""
+def _torch_signed_distance(obstacle, frame, y_local):
+    """``obstacle.signed_distance`` (obstacles.py's formulas) in torch, of (3,) local-frame positions."""
+    world = y_local @ torch.from_numpy(frame.rotation).T + torch.from_numpy(frame.origin)
+    if isinstance(obstacle, PointCloud):
+        return (torch.from_numpy(obstacle.cloud) - world).norm(dim=1).min()
+    rel = world - torch.from_numpy(obstacle.position)
+    if isinstance(obstacle, Sphere):
+        return rel.norm() - obstacle.radius
+    q = rel @ torch.from_numpy(obstacle.rotation)
+    if isinstance(obstacle, Box):
+        d = q.abs() - torch.from_numpy(0.5 * obstacle.size)
+    else:  # a cylinder: radial, then axial; the tiny offsets keep sqrt's gradient finite at 0
+        rho = torch.sqrt(q[0] ** 2 + q[1] ** 2 + 1e-300)
+        d = torch.stack([rho - obstacle.radius, q[2].abs() - 0.5 * obstacle.height])
+    return torch.sqrt((torch.relu(d) ** 2).sum() + 1e-300) + torch.clamp(d.max(), max=0.0)
+
+
+def _torch_unroll_terms(params, batch, post, goal_margin, clearance_margin, goal_weight, clearance_weight,
+                        obstacles=None, surface_margin=None):
+    """The oracle: the same unroll in torch, differentiated by autograd (the goal, clearance and surface
+    terms)."""
     from reactive_dmp.torch_nets import MinMaxMLPModule
     from reactive_dmp.training.unroll_tuning import GOAL_SCALE_M
 
@@ -57,6 +77,7 @@ def _torch_unroll_terms(params, batch, post, goal_margin, clearance_margin, goal
     yd = torch.zeros_like(z)
     tr, vscale = (0.5 / dur)[:, None], (dur / 0.5)[:, None]
     d_n_min = torch.full((s,), float("inf"), dtype=torch.float64)
+    sd_min = [torch.tensor(float("inf"), dtype=torch.float64) for _ in range(s)]
     keep = torch.tensor([0.0 if post.zero_x else 1.0, 1.0, 1.0], dtype=torch.float64)
     for i in range(forcing.shape[1]):
         rel = pts - y[:, None, :]
@@ -83,11 +104,21 @@ def _torch_unroll_terms(params, batch, post, goal_margin, clearance_margin, goal
         d_n = ((y - torch.from_numpy(batch.sphere_center)).norm(dim=1) - torch.from_numpy(batch.sphere_radius)) \
             / torch.from_numpy(batch.sphere_radius)
         d_n_min = torch.where(act[:, 0], torch.minimum(d_n_min, d_n), d_n_min)
+        if obstacles is not None:
+            for k in range(s):
+                if i < batch.steps[k]:
+                    sd = _torch_signed_distance(obstacles[k], batch.primitive.frame, y[k])
+                    sd_min[k] = torch.minimum(sd_min[k], sd)
     goal_term = (torch.from_numpy(goal_weight) * torch.relu((y - goal).norm(dim=1) - goal_margin) ** 2).mean() \
         / GOAL_SCALE_M**2
     clear_term = (torch.from_numpy(clearance_weight) * torch.relu(clearance_margin - d_n_min) ** 2).mean()
-    (goal_term + clear_term).backward()
-    return {"goal": goal_term.item(), "clearance": clear_term.item(), "final": y.detach().numpy(),
+    surface_term = torch.zeros((), dtype=torch.float64)
+    if obstacles is not None:
+        inside = torch.relu(surface_margin - torch.stack(sd_min)) / torch.from_numpy(batch.sphere_radius)
+        surface_term = (torch.from_numpy(clearance_weight) * inside**2).mean()
+    (goal_term + clear_term + surface_term).backward()
+    return {"goal": goal_term.item(), "clearance": clear_term.item(), "surface": surface_term.item(),
+            "final": y.detach().numpy(),
             "d_n_min": d_n_min.detach().numpy(), "grad_weights": [lay.weight.grad.numpy() for lay in net.layers],
             "grad_biases": [lay.bias.grad.numpy() for lay in net.layers]}
 
@@ -102,6 +133,68 @@ def _scenes(prim):
     far = prim.goal + np.array([0.4, 0.0, 0.0])  # beyond the goal along the path: no coupling (step 3)
     clouds.append(Sphere(position=far, radius=0.05).points())
     return clouds, [prim.duration, 1.2, 2.0, 1.7, 1.5, 1.6, 1.5]
+
+
+def _shaped_scenes(prim):
+    """Obstacles of every kind near the path, two of them turned, one past the goal; their durations."""
+    centers = unseen_sphere_centers(prim.start, prim.goal)
+    turn = np.array([0.9, 0.2, -0.3, 0.25]) / np.linalg.norm([0.9, 0.2, -0.3, 0.25])
+    obstacles = [Sphere(position=centers[24], radius=0.05),
+                 Box(position=centers[31], size=[0.08, 0.1, 0.12], wxyz=turn),
+                 Cylinder(position=centers[45], radius=0.03, height=0.2, wxyz=turn),
+                 Cylinder(position=centers[7], radius=0.025, height=0.19),
+                 PointCloud(Sphere(position=centers[59], radius=0.05).points()[::3]),
+                 Box(position=prim.goal + np.array([0.4, 0.0, 0.0]), size=[0.1, 0.1, 0.1]),
+                 # too large to pass: the paths go through them
+                 Box(position=0.5 * (prim.start + prim.goal), size=[0.2, 0.25, 0.3], wxyz=turn),
+                 Cylinder(position=0.4 * prim.start + 0.6 * prim.goal, radius=0.1, height=0.8,
+                          wxyz=[0.7071, 0.7071, 0.0, 0.0]),
+                 # a disc across the path: its paths go through its faces
+                 Cylinder(position=0.7 * prim.start + 0.3 * prim.goal, radius=0.2, height=0.04,
+                          wxyz=matrix_to_quat_wxyz(prim.frame.rotation[:, [1, 2, 0]]))]
+    return obstacles, [prim.duration, 1.2, 1.6, 1.4, 1.5, 1.5, 1.3, 1.7, 1.5]
+
+
+def test_the_tuning_measures_the_true_surfaces_as_the_obstacles_do(authors_primitive, authors_network):
+    prim = authors_primitive
+    obstacles, durations = _shaped_scenes(prim)
+    post = PostProcessing(far_gate=False)
+    batch = UnrollBatch(prim, [prim.frame.points_to_local(o.points()) for o in obstacles], durations, obstacles)
+    out = unroll_loss(authors_network.params, batch, post, goal_margin=0.01, clearance_margin=0.3, surface_margin=0.02)
+    expected = []
+    for ob, t in zip(obstacles, durations, strict=True):
+        ro = rollout(prim, durations=[t], obstacle_points=[ob.points()], model=authors_network, post=post,
+                     backend="numpy")
+        expected.append(ob.signed_distance(ro.positions[0, 1: ro.n_steps[0]]).min())
+    np.testing.assert_allclose(out["surface_min"], expected, atol=1e-9, rtol=0)
+    assert max(expected[-3:]) < 0 < min(expected[:-3])  # paths through the last three, clear of the others
+    assert out["surface"] > 0
+    # no obstacles, or no margin: no surface term
+    plain = UnrollBatch(prim, [prim.frame.points_to_local(o.points()) for o in obstacles], durations)
+    assert unroll_loss(authors_network.params, plain, post, goal_margin=0.01, clearance_margin=0.3,
+                       surface_margin=0.02)["surface"] == 0.0
+    assert unroll_loss(authors_network.params, batch, post, goal_margin=0.01, clearance_margin=0.3)["surface"] == 0.0
+
+
+@pytest.mark.parametrize("post", POSTS, ids=["paper", "zero_x and fade off"])
+def test_the_compiled_surface_gradient_is_autograds(authors_primitive, authors_network, post):
+    prim = authors_primitive
+    obstacles, durations = _shaped_scenes(prim)
+    batch = UnrollBatch(prim, [prim.frame.points_to_local(o.points()) for o in obstacles], durations, obstacles)
+    # a margin that every scene's surface term is active at, clearance and goal terms off
+    w_clear = np.array([1.0, 2.0, 1.0, 0.5, 1.0, 1.0, 1.0, 1.0, 1.0])
+    kw = {"goal_weight": np.zeros(9), "clearance_weight": w_clear}
+    mine = unroll_loss(authors_network.params, batch, post, goal_margin=0.001, clearance_margin=-1.0,
+                       surface_margin=0.5, **kw)
+    oracle = _torch_unroll_terms(authors_network.params, batch, post, 0.001, -1.0, kw["goal_weight"], w_clear,
+                                 obstacles=obstacles, surface_margin=0.5)
+    assert mine["surface"] > 0 and mine["clearance"] == 0.0
+    assert mine["surface"] == pytest.approx(oracle["surface"], rel=1e-10)
+    for mine_g, oracle_g in zip(mine["grad_weights"] + mine["grad_biases"],
+                                oracle["grad_weights"] + oracle["grad_biases"], strict=True):
+        scale = np.abs(oracle_g).max()
+        assert scale > 0
+        np.testing.assert_allclose(mine_g, oracle_g, atol=1e-8 * scale, rtol=0)
 
 
 @pytest.mark.parametrize("post", POSTS, ids=["paper", "zero_x and fade off"])
@@ -181,6 +274,40 @@ def test_tuning_brings_the_plans_nearer_the_goal_without_a_hit(authors_primitive
         np.testing.assert_array_equal(a, b)
 
 
+def test_the_surface_term_lifts_a_path_out_of_an_end_the_virtual_sphere_misses(authors_primitive, authors_network,
+                                                                                real_samples):
+    from dataclasses import replace
+
+    prim, post = authors_primitive, PostProcessing(far_gate=False)
+    p = authors_network.params  # weakened: its plan passes the post below 7 mm from it, the real net's 6 cm
+    weak = replace(p, weights=[*p.weights[:-1], 0.1 * p.weights[-1]], biases=[*p.biases[:-1], 0.1 * p.biases[-1]])
+    # a 30 cm post standing under the middle of the reach, its top 1 cm above the baseline's straight line
+    # (the uncoupled plan passes it 3 mm away)
+    up = prim.frame.rotation[:, 2]
+    post_top = Cylinder(position=0.5 * (prim.start + prim.goal) - 0.14 * up, radius=0.02, height=0.3)
+    c, r = virtual_sphere(post_top.points())
+
+    def measure(params):
+        ro = rollout(prim, durations=[prim.duration], obstacle_points=[post_top.points()], model=NeuralCoupling(params),
+                     post=post)
+        path = ro.positions[0, : ro.n_steps[0]]
+        return float(post_top.signed_distance(path).min()), float(normalized_distance(path, c, r).min())
+
+    def score(params):
+        return (round(-measure(params)[0], 6),)
+
+    clear, d_n = measure(weak)
+    assert 0 < clear < 0.01 and d_n > 0.5  # close to its top, far outside its virtual sphere
+    settings = [(prim.frame.points_to_local(post_top.points()), [prim.duration], post_top)]
+    found = {}
+    for margin in (None, 0.03):  # the goal term off: only the clearance terms and the anchor act
+        options = UnrollTuning(steps=10, check_every=2, shifts=(), goal_margin=1.0, surface_margin=margin)
+        found[margin] = tune_through_unroll(weak, prim, settings, real_samples[0], score, options=options, post=post)
+    assert found[None][0] is weak and found[None][1]["kept_step"] == -1  # d_n > 0.3: no gradient to follow
+    assert measure(found[0.03][0])[0] > clear + 0.005
+    assert found[0.03][1]["loss"][0]["surface"] > found[0.03][1]["loss"][-1]["surface"]
+
+
 def test_the_input_comes_back_when_no_step_scores_better(authors_primitive, authors_network, real_samples):
     prim = authors_primitive
     clouds = _spheres(prim, [59])
@@ -191,12 +318,37 @@ def test_the_input_comes_back_when_no_step_scores_better(authors_primitive, auth
     assert summary["kept_step"] == -1 and len(summary["loss"]) == 2
 
 
+def test_the_tuning_stops_once_a_passing_net_stops_improving(authors_primitive, authors_network, real_samples):
+    prim = authors_primitive
+    clouds = _spheres(prim, [59])
+    settings = [(prim.frame.points_to_local(clouds[0]), [prim.duration])]
+
+    def tune(patience, good_enough):
+        """The summary of a tuning whose checks score, in turn, the input and then each step as below."""
+        scores = iter([(1, 0.5), (0, 0.3), (0, 0.4), (0, 0.2), (0, 0.9), (0, 0.9), (0, 0.1)] + [(0, 0.0)] * 20)
+        return tune_through_unroll(authors_network.params, prim, settings, real_samples[0][:50],
+                                   lambda params: next(scores), good_enough=good_enough,
+                                   options=UnrollTuning(steps=12, check_every=1, patience=patience))[1]
+
+    passing = lambda key: key[0] == 0  # noqa: E731
+    # best at the third check (0, 0.2), then two checks that do not beat it: stop after step 5 of 12
+    summary = tune(2, passing)
+    assert summary["steps"] == 5 and len(summary["loss"]) == 5 and summary["kept_step"] == 2
+    assert summary["score_kept"] == [0, 0.2]
+    # no early stop without patience, without a pass test, or while the best does not pass
+    assert tune(0, passing)["steps"] == 12 and tune(2, None)["steps"] == 12
+    assert tune(2, lambda key: False)["steps"] == 12
+
+
 @pytest.mark.parametrize(("options", "message"), [
     ({"steps": -1}, "steps must be an integer >= 0"),
     ({"steps": 2.5}, "steps must be an integer"),
     ({"learning_rate": 0.0}, "learning_rate must be a positive number"),
     ({"goal_margin": float("nan")}, "goal_margin must be a non-negative number"),
     ({"durations_per_setting": 0}, "durations_per_setting must be an integer >= 1"),
+    ({"surface_margin": -0.01}, "surface_margin must be a non-negative distance in m or None"),
+    ({"patience": -1}, "patience must be an integer >= 0"),
+    ({"surface_margin": "3 cm"}, "surface_margin must be a non-negative distance"),
 ])
 def test_bad_options_are_refused(options, message):
     with pytest.raises(ValueError, match=message):
