@@ -293,6 +293,11 @@ def _scene_loss_and_gradient(s, pts, n_pts, centroid, x_max, beyond, sph_c, sph_
         ct[:] = 0.0
         if coupled:
             i1, i2, i3 = nearest_three(pts[s], 0, n_pts[s], y[0], y[1], y[2])  # the compiled unroll's choice
+            if surfaced and sk[s] == SURFACE_POINTS and i > 0:  # a cloud's surface distance after step i - 1
+                dx, dy, dz = y[0] - pts[s, i1, 0], y[1] - pts[s, i1, 1], y[2] - pts[s, i1, 2]
+                sd = math.sqrt(dx * dx + dy * dy + dz * dz)
+                if sd < sd_min:
+                    sd_min, i_sd = sd, i - 1
             f = acts[i, 0]
             for a in range(3):
                 f[a] = centroid[s, a] - y[a]
@@ -336,7 +341,8 @@ def _scene_loss_and_gradient(s, pts, n_pts, centroid, x_max, beyond, sph_c, sph_
         d_n = (math.sqrt(dc0 * dc0 + dc1 * dc1 + dc2 * dc2) - sph_r[s]) / sph_r[s]
         if d_n < d_min:
             d_min, i_min = d_n, i
-        if surfaced:
+        # a cloud's nearest point is the next step's first feature point (above): searched here only at the end
+        if surfaced and not (coupled and sk[s] == SURFACE_POINTS and i + 1 < n):
             sd, _, _, _ = _surface_distance(sk[s], sc[s], srot[s], sdim[s], pts[s], n_pts[s], y[0], y[1], y[2])
             if sd < sd_min:
                 sd_min, i_sd = sd, i

@@ -139,12 +139,17 @@ def _shaped_scenes(prim):
     """Obstacles of every kind near the path, two of them turned, one past the goal; their durations."""
     centers = unseen_sphere_centers(prim.start, prim.goal)
     turn = np.array([0.9, 0.2, -0.3, 0.25]) / np.linalg.norm([0.9, 0.2, -0.3, 0.25])
+    ring = np.linspace(0, 2 * np.pi, 12, endpoint=False)
     obstacles = [Sphere(position=centers[24], radius=0.05),
                  Box(position=centers[31], size=[0.08, 0.1, 0.12], wxyz=turn),
                  Cylinder(position=centers[45], radius=0.03, height=0.2, wxyz=turn),
                  Cylinder(position=centers[7], radius=0.025, height=0.19),
                  PointCloud(Sphere(position=centers[59], radius=0.05).points()[::3]),
                  Box(position=prim.goal + np.array([0.4, 0.0, 0.0]), size=[0.1, 0.1, 0.1]),
+                 # markers on a ring around the goal, across the path: nearest at the plans' last position (off
+                 # the path's axis, else every marker is as near as every other and the oracle picks others)
+                 PointCloud(prim.goal + (np.stack([0.3 * np.cos(ring), 0.3 * np.sin(ring) + 0.04, 0 * ring - 1e-4], 1)
+                                         @ prim.frame.rotation[:, [1, 2, 0]].T)),
                  # too large to pass: the paths go through them
                  Box(position=0.5 * (prim.start + prim.goal), size=[0.2, 0.25, 0.3], wxyz=turn),
                  Cylinder(position=0.4 * prim.start + 0.6 * prim.goal, radius=0.1, height=0.8,
@@ -152,7 +157,7 @@ def _shaped_scenes(prim):
                  # a disc across the path: its paths go through its faces
                  Cylinder(position=0.7 * prim.start + 0.3 * prim.goal, radius=0.2, height=0.04,
                           wxyz=matrix_to_quat_wxyz(prim.frame.rotation[:, [1, 2, 0]]))]
-    return obstacles, [prim.duration, 1.2, 1.6, 1.4, 1.5, 1.5, 1.3, 1.7, 1.5]
+    return obstacles, [prim.duration, 1.2, 1.6, 1.4, 1.5, 1.5, 1.6, 1.3, 1.7, 1.5]
 
 
 def test_the_tuning_measures_the_true_surfaces_as_the_obstacles_do(authors_primitive, authors_network):
@@ -167,6 +172,9 @@ def test_the_tuning_measures_the_true_surfaces_as_the_obstacles_do(authors_primi
                      backend="numpy")
         expected.append(ob.signed_distance(ro.positions[0, 1: ro.n_steps[0]]).min())
     np.testing.assert_allclose(out["surface_min"], expected, atol=1e-9, rtol=0)
+    ring = obstacles[6]  # the ring's nearest approach is the last position
+    ro = rollout(prim, durations=[durations[6]], obstacle_points=[ring.points()], model=authors_network, post=post)
+    assert np.argmin(ring.signed_distance(ro.positions[0, : ro.n_steps[0]])) == ro.n_steps[0] - 1
     assert max(expected[-3:]) < 0 < min(expected[:-3])  # paths through the last three, clear of the others
     assert out["surface"] > 0
     # no obstacles, or no margin: no surface term
@@ -182,8 +190,8 @@ def test_the_compiled_surface_gradient_is_autograds(authors_primitive, authors_n
     obstacles, durations = _shaped_scenes(prim)
     batch = UnrollBatch(prim, [prim.frame.points_to_local(o.points()) for o in obstacles], durations, obstacles)
     # a margin that every scene's surface term is active at, clearance and goal terms off
-    w_clear = np.array([1.0, 2.0, 1.0, 0.5, 1.0, 1.0, 1.0, 1.0, 1.0])
-    kw = {"goal_weight": np.zeros(9), "clearance_weight": w_clear}
+    w_clear = np.array([1.0, 2.0, 1.0, 0.5, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0])
+    kw = {"goal_weight": np.zeros(10), "clearance_weight": w_clear}
     mine = unroll_loss(authors_network.params, batch, post, goal_margin=0.001, clearance_margin=-1.0,
                        surface_margin=0.5, **kw)
     oracle = _torch_unroll_terms(authors_network.params, batch, post, 0.001, -1.0, kw["goal_weight"], w_clear,
