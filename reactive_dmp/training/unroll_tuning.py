@@ -267,7 +267,7 @@ def _scene_loss_and_gradient(s, pts, n_pts, centroid, x_max, beyond, sph_c, sph_
     alpha_z, beta_z, alpha_g, dt, fade_gain = consts[0], consts[1], consts[2], consts[3], consts[4]
     zero_x, fade_on, drop_on = consts[5] != 0.0, consts[6] != 0.0, consts[7] != 0.0
     goal_margin, goal_scale, clear_margin, surf_margin = consts[8], consts[9], consts[10], consts[11]
-    surfaced = surf_margin >= 0.0 and sk[s] != 0
+    surfaced = surf_margin >= 0.0 and sk[s] != SURFACE_NONE
     n_layers = sizes.shape[0] - 1
     width = net_w.shape[1]
     n = steps[s]
