@@ -396,6 +396,8 @@ def test_training_tunes_a_net_that_misses_the_goal(small_cylinder_set):
     assert again["passed"] and again["goal_max"] < 0.02, again
     assert tuned.metrics["closed_loop"]["goal_max"] == pytest.approx(again["goal_max"], abs=1e-9)
     assert record["kept_step"] >= 0 and record["options"]["shifts"] == (0.02, 0.04)
+    # the training settings' obstacles reach the surface term (a net this short comes within its 3 cm)
+    assert record["options"]["surface_margin"] == 0.03 and record["loss"][0]["surface"] > 0
     short = train_from_demonstrations([], demos, primitive=primitive, unroll_tuning={"steps": 5, "shifts": []},
                                       **SMALL)
     record = short.training["unroll_tuning"]
