@@ -54,6 +54,15 @@ def train_options(args: argparse.Namespace) -> dict[str, Any]:
         options["fade_aware"] = False
     if args.no_unroll_tuning:
         options["unroll_tuning"] = False
+    if args.unroll_tuning:
+        if args.no_unroll_tuning:
+            raise ValueError("give --no-unroll-tuning or --unroll-tuning OPTION=VALUE, not both")
+        from .jsonio import parse_assignments
+
+        try:  # the values' checks are the library's, before it trains
+            options["unroll_tuning"] = parse_assignments(args.unroll_tuning)
+        except ValueError as exc:
+            raise ValueError(f"--unroll-tuning {exc}") from None
     return options
 
 
@@ -210,6 +219,10 @@ def register_cli(sub: argparse._SubParsersAction) -> None:
     tr.add_argument("--no-unroll-tuning", action="store_true",
                     help="keep the fitted net as it is where it fails the closed-loop check (no gradient steps "
                          "through its own unroll)")
+    tr.add_argument("--unroll-tuning", action="append", default=[], metavar="OPTION=VALUE",
+                    help="an option of the unroll tuning (reactive_dmp.training.unroll_tuning.UnrollTuning), the "
+                         "value as JSON, e.g. steps=100, patience=2, surface_margin=null (no true-surface term); "
+                         "repeatable")
     tr.add_argument("--name", type=_model_name,
                     help=f"the model's name, at most {MAX_NAME_CHARS} characters (default DATASETNAME-ALGORITHM-seedN)")
     tr.add_argument("--preprocess", action="store_true",

@@ -305,6 +305,23 @@ def test_no_unroll_tuning_keeps_the_fitted_net(generated: Path, tmp_path: Path,
     assert "unroll_tuning" not in ModelArtifact.load(tmp_path / "plain.json").training
 
 
+def test_unroll_tuning_options_reach_the_tuning(generated: Path, tmp_path: Path,
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "short.json"
+    rc, _, err = train(capsys, generated, out, "--unroll-tuning", "steps=7", "--unroll-tuning", "surface_margin=null")
+    assert rc == 0, err
+    record = ModelArtifact.load(out).training["unroll_tuning"]
+    assert record["options"]["steps"] == 7 and record["options"]["surface_margin"] is None
+    assert len(record["loss"]) == 7 and {step["surface"] for step in record["loss"]} == {0.0}
+    for extra, message in ((["--unroll-tuning", "stepz=7"], "error: unroll_tuning takes ["),
+                           (["--unroll-tuning", "steps=-1"], "error: unroll tuning steps must be an integer >= 0"),
+                           (["--unroll-tuning", "steps"], "error: --unroll-tuning takes OPTION=VALUE, got 'steps'"),
+                           (["--unroll-tuning", "steps=7", "--no-unroll-tuning"], "error: give --no-unroll-tuning or")):
+        rc, _, err = train(capsys, generated, tmp_path / "bad.json", *extra)
+        assert rc == 2 and err.startswith(message), (extra, err)
+    assert not (tmp_path / "bad.json").exists()
+
+
 def test_validation_warnings_about_the_demos_are_printed_before_training(
         generated: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """What a REST upload answers with (suspicious but usable data) the command prints on stderr."""
