@@ -606,7 +606,6 @@ def tune_through_unroll(params: MinMaxMLP, primitive: Primitive, settings: Seque
     beta1, beta2, eps = 0.9, 0.999, 1e-8
     best = (tuple(first), None, -1)
     stale = 0  # checks since the best score last improved
-    taken = 0
     for step in range(options.steps):
         if cancel is not None and cancel():
             raise TrainingCancelled("training cancelled")
@@ -624,7 +623,6 @@ def tune_through_unroll(params: MinMaxMLP, primitive: Primitive, settings: Seque
                                                                        + eps)
         summary["loss"].append({"goal": terms["goal"], "clearance": terms["clearance"], "surface": terms["surface"],
                                 "anchor": drift})
-        taken = step + 1
         stop = False
         if (step + 1) % options.check_every == 0 or step == options.steps - 1:
             candidate = _with_theta(params, layout, theta)
@@ -639,7 +637,7 @@ def tune_through_unroll(params: MinMaxMLP, primitive: Primitive, settings: Seque
             progress((step + 1) / options.steps, {"stage": "unroll tuning", "step": step + 1})
         if stop:
             break
-    summary["steps"] = taken
+    summary["steps"] = len(summary["loss"])  # taken: fewer than options.steps where it stopped early
     summary["seconds"] = time.perf_counter() - started
     summary["kept_step"] = best[2]
     summary["score_kept"] = list(best[0])
