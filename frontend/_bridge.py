@@ -27,7 +27,7 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-POST_STEPS = ("zero_x", "fade_past_obstacle", "drop_beyond_goal", "far_gate")
+POST_STEPS = ("zero_x", "fade_past_obstacle", "drop_beyond_goal", "far_gate", "return_past_obstacle")
 """The post-processing steps the GUI switches (``reactive_dmp.postprocess.PostProcessing`` fields)."""
 COMBINE = "combine_obstacles"
 """The GUI's one post-processing choice that is not a switch: one of ``COMBINE_RULES``."""

@@ -21,7 +21,8 @@ Packed layouts (all float64 unless said; local frame, m, s):
 * ``dmp_p``: see ``P_*`` below (DMP constants, step, post-processing switches).
 * obstacles (one scene): ``pts`` (sum P_k, 3) all obstacles' points; ``meta`` (M, 5) rows ``[cx, cy, cz, x_min,
   x_max]``; ``offsets`` (int64, M + 1) row ranges into ``pts``.
-* state ``st`` (22,): ``y(3) z(3) yd(3) ydd(3) g(3) goal(3) x v tau_r amplitude``.
+* state ``st`` (31,): ``y(3) z(3) yd(3) ydd(3) g(3) goal(3) x v tau_r amplitude y_u(3) z_u(3) yd_u(3)``,
+  the last three the uncoupled twin's (``PostProcessing.return_past_obstacle``).
 """
 
 from __future__ import annotations
@@ -47,9 +48,11 @@ P_AZ, P_BZ, P_AG, P_AV, P_BV, P_AS, P_ORDER, P_DUR_SCALE = 0, 1, 2, 3, 4, 5, 6, 
 P_ZERO_X, P_FADE, P_DROP, P_FINITE, P_FADE_GAIN, P_COUPLED = 8, 9, 10, 11, 12, 13
 P_GATE, P_GATE_MARGIN, P_BOX = 14, 15, 16  # far_gate: flag, margin, box lo (4) then hi (4) at P_BOX..P_BOX+7
 P_STRONGEST = 24  # 1: combine_obstacles "strongest", 0: "sum"
-N_DMP_P = 25
-N_STATE = 22
+P_RETURN, P_RETURN_RAMP, P_DT = 25, 26, 27  # return_past_obstacle: speed-up (0: off), ramp (m); the step dt (s)
+N_DMP_P = 28
+N_STATE = 31
 S_Y, S_Z, S_YD, S_YDD, S_G, S_GOAL, S_X, S_V, S_TAU, S_AMP = 0, 3, 6, 9, 12, 15, 18, 19, 20, 21
+S_YU, S_ZU, S_YDU = 22, 25, 28  # the same DMP without coupling (y, z, yd): the return pull's reference
 MAX_WIDTH = 512  # wider networks take the numpy path (the padded layout grows as width^2)
 
 
@@ -114,10 +117,12 @@ def _coupling(st, pts, meta, offsets, net_W, net_B, net_sizes, out_scale, out_sh
     # per axis the largest positive and the most negative term; "c != c" lets a NaN through, as numpy's
     # max and min do
     hi0, hi1, hi2, lo0, lo1, lo2 = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    past_all = math.inf  # how far past the last counted obstacle (PostProcessing.return_weight)
     for m in range(meta.shape[0]):
         x_min, x_max = meta[m, 3], meta[m, 4]
         if p[P_DROP] != 0.0 and goal_x < x_min:
             continue  # the post-processing zeroes this obstacle's term: skip its network
+        past_all = min(past_all, y0 - x_max)
         oc0, oc1, oc2 = meta[m, 0] - y0, meta[m, 1] - y1, meta[m, 2] - y2
         dist = math.sqrt(oc0 * oc0 + oc1 * oc1 + oc2 * oc2)
         gate = 1.0
@@ -184,6 +189,14 @@ def _coupling(st, pts, meta, offsets, net_W, net_B, net_sizes, out_scale, out_sh
             ct[2] += c2
     if strongest:
         ct[0], ct[1], ct[2] = hi0 + lo0, hi1 + lo1, hi2 + lo2
+    if p[P_RETURN] != 0.0 and past_all > 0.0 and past_all != math.inf:
+        u = min(past_all / p[P_RETURN_RAMP], 1.0)
+        w = u * u * (3.0 - 2.0 * u)
+        az = p[P_AZ]
+        sp = max(1.0, min(p[P_RETURN], 1.0 / (st[S_TAU] * az * p[P_DT])))  # capped where Euler would go unstable
+        k_pos, k_vel = w * (sp * sp - 1.0) * az * p[P_BZ], w * (sp - 1.0) * az
+        for a in range(1, 3):
+            ct[a] -= k_pos * (st[S_Y + a] - st[S_YU + a]) + k_vel * (st[S_Z + a] - st[S_ZU + a])
     return raw_bad
 
 
@@ -219,6 +232,11 @@ def _dmp_step(st, ct, f, p, dt):
         st[S_YDD + a] = tr * zd
         st[S_YD + a] = tr * z
         st[S_Z + a] = z + zd * dt
+        yu = st[S_YU + a] + st[S_YDU + a] * dt  # the uncoupled twin: same g and f, no C_t
+        zu = st[S_ZU + a]
+        st[S_YU + a] = yu
+        st[S_YDU + a] = tr * zu
+        st[S_ZU + a] = zu + tr * (az * (bz * (st[S_G + a] - yu) - zu) + f[a]) * dt
         g = st[S_G + a]
         st[S_G + a] = g + tr * p[P_AG] * (st[S_GOAL + a] - g) * dt
     if p[P_ORDER] == 2.0:
@@ -323,7 +341,7 @@ def unroll(st0: NDArray, steps: NDArray, dur_scale: NDArray, forcing: NDArray, w
     """Unroll S scenes; returns local positions and world positions, velocities, accelerations, and C_t
     (local frame), each (S, n_max, 3), n_max = ``forcing.shape[1]``.
 
-    ``st0`` (S, 22) initial states (local frame); ``steps`` (S,) DMP steps per scene (samples after
+    ``st0`` (S, N_STATE) initial states (local frame); ``steps`` (S,) DMP steps per scene (samples after
     them repeat the last state); ``forcing`` (U, n_max, 3) the forcing term per step of each distinct
     duration (before amplitude scaling), ``which`` (S,) each scene's row; ``pts`` (S, sum P, 3) and
     ``meta`` (S, M, 5) the scenes' obstacles; ``post_p`` a ``dmp_p`` vector from :func:`params`;
@@ -391,9 +409,10 @@ class PackedDMP:
 
 
 def initial_states(start: NDArray, goal: NDArray, tau_r: NDArray, amplitude: NDArray) -> NDArray[np.float64]:
-    """(S, 22) states at rest at ``start`` (S, 3) heading for ``goal`` (S, 3), local frame."""
+    """(S, N_STATE) states at rest at ``start`` (S, 3) heading for ``goal`` (S, 3), local frame."""
     st = np.zeros((start.shape[0], N_STATE))
     st[:, S_Y:S_Y + 3] = start
+    st[:, S_YU:S_YU + 3] = start
     st[:, S_G:S_G + 3] = start
     st[:, S_GOAL:S_GOAL + 3] = goal
     st[:, S_X] = 1.0
@@ -403,8 +422,9 @@ def initial_states(start: NDArray, goal: NDArray, tau_r: NDArray, amplitude: NDA
 
 
 def params(cfg, post, coupled: bool, duration_scale: float = 1.0,  # noqa: ANN001
-           box: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
-    """The ``dmp_p`` vector from a DMPConfig, a PostProcessing and the network's ``far_gate_box``."""
+           box: NDArray[np.float64] | None = None, dt: float | None = None) -> NDArray[np.float64]:
+    """The ``dmp_p`` vector from a DMPConfig, a PostProcessing, the network's ``far_gate_box`` and the
+    step ``dt`` (default the config's)."""
     p = np.zeros(N_DMP_P)
     p[[P_AZ, P_BZ, P_AG, P_AV, P_BV, P_AS]] = (cfg.alpha_z, cfg.beta_z, cfg.alpha_g, cfg.alpha_v, cfg.beta_v,
                                                cfg.alpha_s)
@@ -415,6 +435,9 @@ def params(cfg, post, coupled: bool, duration_scale: float = 1.0,  # noqa: ANN00
     p[P_FADE_GAIN] = post.fade_gain
     p[P_COUPLED] = float(coupled)
     p[P_STRONGEST] = float(post.combine_obstacles == "strongest")
+    p[P_RETURN] = post.return_speedup if post.return_past_obstacle else 0.0
+    p[P_RETURN_RAMP] = post.return_ramp
+    p[P_DT] = cfg.dt if dt is None else float(dt)
     if post.far_gate and box is not None:
         p[P_GATE], p[P_GATE_MARGIN] = 1.0, post.far_gate_margin
         p[P_BOX:P_BOX + 8] = np.asarray(box, dtype=float).reshape(8)

@@ -37,11 +37,16 @@ def cmd_reproduce_unseen(args: argparse.Namespace) -> int:
     from .paper_setup import is_authors_setup
 
     primitive = load_authors_primitive(args.primitive)
+    from .postprocess import PostProcessing
+
     model = NeuralCoupling(load_authors_network(args.network)) if args.network else None
-    result = run_unseen(primitive, model)
+    paper_post = PostProcessing.paper()
+    result = run_unseen(primitive, model, post=paper_post)
     summary = result.summary()
     label = f"ours: {'NN ' + Path(args.network).name if args.network else 'Initial (no coupling)'}"
     rows = [(label, summary)]
+    if model is not None:  # this project's default post-processing adds the return pull past the obstacle
+        rows.append(("ours + return pull", run_unseen(primitive, model).summary()))
     authors_reach = is_authors_setup(primitive.start, primitive.goal, primitive.duration)
     if authors_reach:
         paper = PAPER_TABLE_III["cylinder" if args.network else "initial"]
@@ -51,7 +56,7 @@ def cmd_reproduce_unseen(args: argparse.Namespace) -> int:
         from .planning import PlanCheck
 
         check = PlanCheck()
-        checked = run_unseen(primitive, model, check=check)
+        checked = run_unseen(primitive, model, check=check, post=paper_post)
         rows.append(("ours + plan check", checked.summary()))
     print("Unseen settings (63 spheres, r = 0.05 m), paper Table III columns")
     print(_table(rows, UNSEEN_COLUMNS))

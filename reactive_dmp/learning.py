@@ -695,10 +695,12 @@ def train_from_demonstrations(
         raise ValueError(f"target_end must be one of {TARGET_ENDS}, got {target_end!r}")
     primitive = primitive or baseline_primitive(baseline_demos)
     post = post or PostProcessing()
-    # The closed-loop rounds, check and probe judge the net itself: without the far gate, a guard for
-    # obstacles beyond the training range (which the training obstacles themselves define), so that
-    # neither the states aggregated nor the kept round depend on it. The artifact stores ``post``.
-    train_post = replace(post, far_gate=False)
+    # The closed-loop rounds, check, probe and unroll tuning judge the net itself: without the far gate, a
+    # guard for obstacles beyond the training range (which the training obstacles themselves define), and
+    # without the return pull, a guard that would hide a net's slow return (and that the tuning's adjoint
+    # does not model), so that neither the states aggregated nor the kept net depend on them. The artifact
+    # stores ``post``.
+    train_post = replace(post, far_gate=False, return_past_obstacle=False)
     data = training_data(primitive, demos, goal_init=target_goal, end=target_end)
     full_data = data
     row_stride = auto_row_stride(data.n * (2 if mirror else 1)) if row_stride == "auto" else int(row_stride)

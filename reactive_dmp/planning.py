@@ -224,7 +224,7 @@ def rollout(
         pos, world, vel, acc, cts = _fused.unroll(
             _fused.initial_states(start_l, goal_l, tau_r, np.broadcast_to(amplitude, (s_count,))),
             steps, dur / REFERENCE_DURATION, forcing, which, pts, meta, offsets, net,
-            _fused.params(cfg, post, net is not None, box=getattr(model, "far_gate_box", None)), dt, rot, org)
+            _fused.params(cfg, post, net is not None, box=getattr(model, "far_gate_box", None), dt=dt), dt, rot, org)
     else:
         pos, vel, acc, cts = _unroll_numpy(primitive, dt, dur, steps, start_l, goal_l, amplitude, obstacles_local,
                                            model, post)
@@ -389,9 +389,18 @@ def _unroll_numpy(primitive: Primitive, dt: float, dur: NDArray, steps: NDArray,
     # The phase is independent of the state: compute f for every step of each distinct duration up front.
     unique_dur, which = np.unique(dur, return_inverse=True)
     forcing = np.stack([forcing_sequence(cfg, primitive.weights, T, dt, n_max) for T in unique_dur])
+    returns = post.return_past_obstacle and obstacles_local and not isinstance(model, NoCoupling)
+    twin = state.copy()  # the same DMP without coupling: what the return pull brings the movement back to
     for i in range(n_max):
+        active = None if uniform else i < steps
         ct = coupled_term(model, post, state.y, state.yd, obstacles_local, state.goal, dur)
-        dmp_step(cfg, primitive.weights, state, ct, dt, None if uniform else i < steps, forcing[which, i])
+        if returns:
+            w = post.return_weight(state.y[:, 0], [o.x_max for o in obstacles_local],
+                                   [o.x_min for o in obstacles_local], state.goal[:, 0])
+            ct = ct + post.return_pull(w, state.y - twin.y, state.z - twin.z, state.tau_r, cfg.alpha_z,
+                                       cfg.beta_z, dt)
+            dmp_step(cfg, primitive.weights, twin, None, dt, active, forcing[which, i])
+        dmp_step(cfg, primitive.weights, state, ct, dt, active, forcing[which, i])
         pos[:, i], vel[:, i], acc[:, i], cts[:, i] = state.y, state.yd, state.ydd, ct
     return pos, vel, acc, cts
 
@@ -442,7 +451,7 @@ class DMPController:
         self._uncoupled = isinstance(self._model, NoCoupling)
         self._box = getattr(self._model, "far_gate_box", None)
         self._p = _fused.params(self.primitive.config, self._post, self._net is not None,
-                                self.duration / REFERENCE_DURATION, box=self._box)
+                                self.duration / REFERENCE_DURATION, box=self._box, dt=self.dt)
 
     @property
     def model(self) -> CouplingModel:
@@ -550,7 +559,17 @@ class DMPController:
             if check_finite and not np.all(np.isfinite(raw)):
                 raise NonFiniteCoupling(f"coupling model {self.model.name!r} returned {raw[0].tolist()}")
             terms.append(self.post.apply(raw, p, batch, goal, self._box))
-        return self.post.combine(terms)[0] if terms else ct
+        if not terms:
+            return ct
+        out = self.post.combine(terms)
+        if self.post.return_past_obstacle:
+            cfg = self.primitive.config
+            w = self.post.return_weight(p[:, 0], [b.x_max for b in self._local_batches],
+                                        [b.x_min for b in self._local_batches], goal[:, 0])
+            y_u, z_u, z = (st[None, k:k + 3] for k in (_fused.S_YU, _fused.S_ZU, _fused.S_Z))
+            out = out + self.post.return_pull(w, p - y_u, z - z_u, st[[_fused.S_TAU]], cfg.alpha_z, cfg.beta_z,
+                                              self.dt)
+        return out[0]
 
     def step(self, coupling: ArrayLike | None = None) -> StepOutput:
         """Advance one step. ``coupling`` (3,), local frame, overrides the model's term if given."""

@@ -20,6 +20,17 @@ Two guards that are not the paper's, each switchable:
   their training range (``far_gate_box``: the network, from the range its training recorded, else
   its input scaling) are gated; obstacles nearer than in training are never gated.
 - ``finite_only`` replaces non-finite outputs by zero (the control loop also stops on them).
+- ``return_past_obstacle``: once the end effector is past every obstacle along x, the DMP's own
+  spring back to its uncoupled path is made ``return_speedup`` times faster across the reach (local y
+  and z), still critically damped: the term ``-(s^2 - 1) alpha_z beta_z e - (s - 1) alpha_z e_z`` is
+  added, with e (e_z) the position (scaled velocity) of the movement minus that of the same DMP
+  unrolled without coupling, blended in over ``return_ramp`` m past the obstacle (smoothstep). The
+  paper's 17 features say nothing of the goal or of the time left, so a net cannot tell an obstacle
+  just before the goal from one mid-reach: it makes the same wide detour, and the DMP's spring
+  (critically damped, rate ``alpha_z / 2 tau``: about 0.26 s at the authors' T = 1.6 s) had not
+  brought it back by T. Past the obstacle's largest x the DMP moves away from it (no coupling along
+  x), so the pull cannot lead into it. Measured on the report's multi-setting models (seed 0): the
+  unseen spheres' worst final goal distance 8.3 / 5.3 / 2.9 cm without, see the README for with.
 
 Several obstacles (``combine_obstacles``, not the paper's, which has one obstacle per scene): each
 obstacle's term is computed and post-processed on its own, then ``"sum"`` (the default) adds them, as
@@ -61,11 +72,15 @@ class PostProcessing:
     far_gate: bool = True
     far_gate_margin: float = 0.1
     combine_obstacles: str = "sum"
+    return_past_obstacle: bool = True
+    return_speedup: float = 4.0
+    return_ramp: float = 0.03
 
     def __post_init__(self) -> None:
         # Checked here, as it is built from artifacts and request bodies: a string or NaN gain would
         # otherwise surface at the first unroll (or, NaN, silently zero every term).
-        for name in ("zero_x", "fade_past_obstacle", "drop_beyond_goal", "finite_only", "far_gate"):
+        for name in ("zero_x", "fade_past_obstacle", "drop_beyond_goal", "finite_only", "far_gate",
+                     "return_past_obstacle"):
             if not isinstance(getattr(self, name), bool | np.bool_):
                 raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
         gain = self.fade_gain
@@ -74,12 +89,26 @@ class PostProcessing:
         margin = self.far_gate_margin
         if isinstance(margin, bool) or not isinstance(margin, int | float) or not (np.isfinite(margin) and margin > 0):
             raise ValueError(f"far_gate_margin must be a positive number of metres, got {self.far_gate_margin!r}")
+        speedup = self.return_speedup
+        if isinstance(speedup, bool) or not isinstance(speedup, int | float) or not (np.isfinite(speedup)
+                                                                                     and 1.0 <= speedup <= 20.0):
+            raise ValueError(f"return_speedup must be a number from 1 to 20, got {speedup!r}")
+        ramp = self.return_ramp
+        if isinstance(ramp, bool) or not isinstance(ramp, int | float) or not (np.isfinite(ramp) and ramp > 0):
+            raise ValueError(f"return_ramp must be a positive number of metres, got {ramp!r}")
         if self.combine_obstacles not in COMBINE_RULES:
             raise ValueError(f"combine_obstacles must be one of {list(COMBINE_RULES)}, got {self.combine_obstacles!r}")
 
     @classmethod
     def off(cls) -> PostProcessing:
-        return cls(zero_x=False, fade_past_obstacle=False, drop_beyond_goal=False, finite_only=False, far_gate=False)
+        return cls(zero_x=False, fade_past_obstacle=False, drop_beyond_goal=False, finite_only=False, far_gate=False,
+                   return_past_obstacle=False)
+
+    @classmethod
+    def paper(cls) -> PostProcessing:
+        """The paper's steps, without the return pull (its far gate and finite guard leave the authors'
+        reference numbers as they are): what ``reactive-dmp reproduce`` unrolls with."""
+        return cls(return_past_obstacle=False)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -147,3 +176,31 @@ class PostProcessing:
         if self.finite_only:
             ct[~np.isfinite(ct)] = 0.0
         return ct
+
+    def return_weight(self, p_x: NDArray[np.float64], x_max: Sequence[NDArray[np.float64]],
+                      x_min: Sequence[NDArray[np.float64]], goal_x: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The share (B,) of the return pull at local x positions ``p_x`` (B,): 0 before the last of the
+        obstacles (each ``x_max`` / ``x_min`` (B,) its points' largest / smallest x), 1 from
+        ``return_ramp`` past it on; an obstacle the post-processing drops (beyond the goal) does not count.
+        Zero without obstacles or with the step off."""
+        p_x = np.asarray(p_x, dtype=float)
+        if not self.return_past_obstacle or not len(x_max):
+            return np.zeros_like(p_x)
+        past = np.full_like(p_x, np.inf)
+        for hi, lo in zip(x_max, x_min, strict=True):
+            counted = ~(np.asarray(goal_x) < lo) if self.drop_beyond_goal else np.ones_like(p_x, dtype=bool)
+            past = np.where(counted, np.minimum(past, p_x - hi), past)
+        u = np.clip(np.where(np.isfinite(past), past, -1.0) / self.return_ramp, 0.0, 1.0)
+        return u * u * (3.0 - 2.0 * u)
+
+    def return_pull(self, weight: NDArray[np.float64], deviation: NDArray[np.float64],
+                    deviation_z: NDArray[np.float64], tau_r: NDArray[np.float64], alpha_z: float, beta_z: float,
+                    dt: float) -> NDArray[np.float64]:
+        """The return term (B, 3), local frame (x component zero), for deviations from the uncoupled
+        unroll in position ``deviation`` and scaled velocity ``deviation_z`` (B, 3). The speed-up is
+        capped where explicit Euler would go unstable (``tau_r * s * alpha_z * dt <= 1``)."""
+        s = np.minimum(self.return_speedup, 1.0 / (np.asarray(tau_r, dtype=float) * alpha_z * dt))
+        s = np.maximum(s, 1.0)[:, None]
+        pull = weight[:, None] * (-(s * s - 1.0) * alpha_z * beta_z * deviation - (s - 1.0) * alpha_z * deviation_z)
+        pull[:, 0] = 0.0
+        return pull

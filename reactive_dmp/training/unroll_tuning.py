@@ -556,7 +556,8 @@ def tune_through_unroll(params: MinMaxMLP, primitive: Primitive, settings: Seque
         anchor_features: (M, 17) training rows at which the net's outputs are kept near the fitted ones.
         score: ranks a net, lower is better (the closed-loop check's key); the best-scored iterate
             is returned, ``params`` itself unless a step beats it.
-        options: :class:`UnrollTuning`; post: the post-processing of the unroll (its far gate is not used).
+        options: :class:`UnrollTuning`; post: the post-processing of the unroll (its far gate and
+            return pull are not used: the tuning judges the network itself).
         progress: ``progress(fraction, info)`` after each step; cancel: polled before each step.
         parallel: unroll the scenes on numba's threads (False: on the calling thread only).
         good_enough: whether a score passes (the training's: no setting fails the check); with

@@ -37,6 +37,12 @@ class PostProcessingSpec(BaseModel):
         default=None, description="how several obstacles' terms make one (not the paper's: it has one "
         "obstacle): their sum (the default), or per axis the strongest push each way (touching obstacles do "
         "not add up their detours: plans end nearer the goal, but hit more often)")
+    return_past_obstacle: bool | None = Field(default=None, description="past every obstacle, bring the movement "
+                                              "back to its uncoupled path return_speedup times faster (not the "
+                                              "paper's)")
+    return_speedup: Number | None = Field(default=None, ge=1, le=20, description="how much faster the return is")
+    return_ramp: Number | None = Field(default=None, gt=0, le=1, description="m past the obstacle over which "
+                                       "the return pull comes in")
 
 
 class PlanCheckSpec(BaseModel):

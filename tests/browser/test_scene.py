@@ -132,26 +132,36 @@ def test_coupling_switch_changes_the_predicted_path(live: Any, page: Any) -> Non
 
 def test_the_several_obstacles_choice_shows_and_changes_the_predicted_path(live: Any, page: Any) -> None:
     """Three touching spheres 6 cm above the path: summed (the default) their pushes add up; the "Several
-    obstacles" dropdown's strongest push draws a path that ends nearer the goal."""
+    obstacles" dropdown's strongest push draws a path that ends nearer the goal. Both with the
+    ``return_past_obstacle`` box unticked: ticked (the default), the summed path comes back to the goal too."""
     assert page.get_by_text("Several obstacles", exact=True).is_visible()
+    assert page.get_by_text("return_past_obstacle", exact=True).is_visible()
     _clear_obstacles(live)
     start, goal = live.scene._start.copy(), live.scene._goal.copy()
     for dx in (-0.09, 0.0, 0.09):
         _rest_obstacle(live, ((start + goal) / 2 + [dx, 0.0, 0.06]).tolist())
 
-    def rule_is(name: str) -> Any:
-        return lambda r: dict(r.signature[5])["combine_obstacles"] == name
+    def rule_is(name: str, pull: bool = False) -> Any:
+        return lambda r: (dict(r.signature[5])["combine_obstacles"] == name
+                          and dict(r.signature[5])["return_past_obstacle"] is pull)
 
-    summed = _fresh_plan(live, rule=rule_is("sum"))
-    live.scene.gui_combine.value = "strongest"
+    live.scene.gui_post["return_past_obstacle"].value = False
     try:
+        summed = _fresh_plan(live, rule=rule_is("sum"))
+        live.scene.gui_combine.value = "strongest"
         strongest = _fresh_plan(live, rule=rule_is("strongest"))
         assert _path_gap(summed.coupled, strongest.coupled) > 0.01
         miss = [float(np.linalg.norm(p.coupled[-1] - goal)) for p in (summed, strongest)]
         assert miss[1] + 0.02 < miss[0], miss
         assert strongest.min_clearance is not None and strongest.min_clearance > 0.0
+        live.scene.gui_combine.value = "sum"
+        live.scene.gui_post["return_past_obstacle"].value = True
+        pulled = _fresh_plan(live, rule=rule_is("sum", pull=True))
+        assert float(np.linalg.norm(pulled.coupled[-1] - goal)) < 0.02 < miss[0]
+        assert pulled.min_clearance is not None and pulled.min_clearance > 0.0
     finally:
         live.scene.gui_combine.value = "sum"
+        live.scene.gui_post["return_past_obstacle"].value = True
         _clear_obstacles(live)
 
 

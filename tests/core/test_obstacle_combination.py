@@ -76,7 +76,8 @@ def _plan(art: ModelArtifact, obstacles: list[Sphere], post: PostProcessing, bac
 def test_with_the_strongest_push_touching_spheres_are_avoided_like_one(backend: str) -> None:
     """Three spheres in a chain along the shipped model's path, each touching the next, 6 cm above it:
     summed (the default), their pushes end the plan 15.6 cm from the goal; the strongest push clears them
-    all (5.4 cm) and ends 0.6 cm away."""
+    all (5.4 cm) and ends 0.6 cm away. Both without the return pull, which would bring the summed plan
+    back as well (checked last)."""
     from reactive_dmp import _fused
 
     if backend == "compiled" and not _fused.enabled():
@@ -84,11 +85,14 @@ def test_with_the_strongest_push_touching_spheres_are_avoided_like_one(backend: 
     art = ModelArtifact.load(PROJECT_ROOT / "models" / "default.json")
     mid = (np.asarray(art.primitive.start) + np.asarray(art.primitive.goal)) / 2
     chain = [Sphere(mid + [dx, 0.0, 0.06], radius=0.05) for dx in (-0.09, 0.0, 0.09)]
-    strongest = PostProcessing(combine_obstacles="strongest")
-    _, summed_clear, summed_goal = _plan(art, chain, PostProcessing(), backend)
+    strongest = PostProcessing(combine_obstacles="strongest", return_past_obstacle=False)
+    _, summed_clear, summed_goal = _plan(art, chain, PostProcessing(return_past_obstacle=False), backend)
     pos, clear, goal = _plan(art, chain, strongest, backend)
     assert clear > 0.0 and summed_clear > 0.0
     assert goal < 0.05 < summed_goal, (goal, summed_goal)
     # a copy of an obstacle changes nothing under the strongest push
     copied, _, _ = _plan(art, [*chain, chain[1]], strongest, backend)
     np.testing.assert_array_equal(copied, pos)
+    # the default post-processing's return pull brings the summed plan back once past the chain
+    _, returned_clear, returned_goal = _plan(art, chain, PostProcessing(), backend)
+    assert returned_clear > 0.0 and returned_goal < 0.02 < summed_goal, (returned_goal, summed_goal)

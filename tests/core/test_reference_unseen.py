@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from reactive_dmp.experiments.unseen import run_unseen, unseen_sphere_centers
+from reactive_dmp.postprocess import PostProcessing
 from reactive_dmp.planning import rollout
 from tests.conftest import AUTHORS_NETWORK_DIR, AUTHORS_PRIMITIVE_DIR
 
@@ -22,7 +23,7 @@ def initial(authors_primitive):
 
 @pytest.fixture(scope="module")
 def coupled(authors_primitive, authors_network):
-    return run_unseen(authors_primitive, authors_network)
+    return run_unseen(authors_primitive, authors_network, post=PostProcessing.paper())
 
 
 def test_sphere_grid_order(authors_primitive):
@@ -88,7 +89,7 @@ def test_authors_network_matches_reference(coupled):
 
 
 def test_per_setting_numbers_are_deterministic_and_batch_independent(authors_primitive, authors_network, coupled):
-    again = run_unseen(authors_primitive, authors_network)
+    again = run_unseen(authors_primitive, authors_network, post=PostProcessing.paper())
     np.testing.assert_allclose(again.min_distance, coupled.min_distance, atol=1e-6, rtol=0)
     np.testing.assert_allclose(again.goal_distance, coupled.goal_distance, atol=1e-6, rtol=0)
     # one scene at a time gives the batch's numbers
@@ -96,7 +97,7 @@ def test_per_setting_numbers_are_deterministic_and_batch_independent(authors_pri
 
     for k in (0, 17, 24, 62):
         pts = reference_sphere_points(coupled.centers[k], 0.05)
-        single = rollout(authors_primitive, obstacle_points=[pts], model=authors_network)
+        single = rollout(authors_primitive, obstacle_points=[pts], model=authors_network, post=PostProcessing.paper())
         np.testing.assert_allclose(single.positions[0], coupled.rollout.positions[k], atol=1e-9, rtol=0)
 
 
@@ -175,3 +176,21 @@ def test_cli_json_holds_the_plan_check_run(tmp_path):
     assert pc["summary"]["obstacle_distance_min"] > 0.3  # sphere 18 is re-planned with a larger gain
     assert pc["settings"][17]["coupling_gain"] > 1.0
     assert pc["summary"]["scaled_plans"] == sum(s["coupling_gain"] != 1.0 for s in pc["settings"])
+
+
+def test_the_return_pull_brings_the_authors_plans_to_the_goal(authors_primitive, authors_network, coupled):
+    """The default post-processing's return pull (not the paper's): the authors' net ends its 63 unseen plans
+    up to 13.1 cm from the goal with the paper's post-processing, within 2 cm with the pull, which comes in
+    only past the sphere: each plan is the paper's until it passes the sphere's last point along the reach."""
+    from reactive_dmp.obstacles import reference_sphere_points
+
+    pulled = run_unseen(authors_primitive, authors_network)
+    assert coupled.goal_distance.max() > 0.1
+    assert pulled.goal_distance.max() < 0.02
+    assert pulled.hits.sum() == 0
+    np.testing.assert_allclose(pulled.min_distance.min(), coupled.min_distance.min(), atol=1e-9)
+    ro = coupled.rollout
+    for k in range(63):
+        x_max = (reference_sphere_points(coupled.centers[k], 0.05) - ro.origins[k]) @ ro.rotations[k][:, 0]
+        before = ro.positions_local[k, :, 0] <= x_max.max()
+        np.testing.assert_allclose(pulled.rollout.positions[k, before], ro.positions[k, before], atol=1e-12)

@@ -102,6 +102,7 @@ def test_the_several_obstacles_rule_reaches_the_loop_and_the_plans_and_follows_r
     start, goal = np.array([-0.725, 2.0015, 0.9435]), np.array([-0.0622, 2.0383, 0.9402])
     chain = [{"kind": "sphere", "position": ((start + goal) / 2 + [dx, 0.0, 0.06]).tolist(), "radius": 0.05}
              for dx in (-0.09, 0.0, 0.09)]
+    scene.gui_post["return_past_obstacle"].value = False  # the pull would bring the summed plan back too
     summed = scene.bridge.plan(start, goal, chain, None)["coupled"]["metrics"]["goal_distance"]
     scene.gui_combine.value = "strongest"
     try:
@@ -116,6 +117,7 @@ def test_the_several_obstacles_rule_reaches_the_loop_and_the_plans_and_follows_r
         assert services.simulation.loop.post.combine_obstacles == "sum"
     finally:
         services.simulation.set_coupling(post_processing={"combine_obstacles": "sum"})
+        scene.gui_post["return_past_obstacle"].value = True
 
 
 def test_teleop_records_a_demonstration_with_the_obstacles(services: Any, scene: Any) -> None:

@@ -135,8 +135,9 @@ def test_dagger_rounds_fix_the_paper_nets_closed_loop_failure(primitive, cube_be
         paper = train_from_demonstrations([], cube_below, seed=seed, primitive=primitive, closed_loop_rounds=0,
                                           fade_aware=False, **kw)
         ours = train_from_demonstrations([], cube_below, seed=seed, primitive=primitive, closed_loop_rounds=3, **kw)
-        befores.append(closed_loop_check(primitive, cube_below, paper.coupling_model()))
-        afters.append(closed_loop_check(primitive, cube_below, ours.coupling_model()))
+        # the nets themselves: without the return pull, which would bring their plans to the goal
+        befores.append(closed_loop_check(primitive, cube_below, paper.coupling_model(), post=PostProcessing.paper()))
+        afters.append(closed_loop_check(primitive, cube_below, ours.coupling_model(), post=PostProcessing.paper()))
         arts.append(ours)
     assert sum(not b["passed"] for b in befores) >= 2, befores
     for after in afters:

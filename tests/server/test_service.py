@@ -633,7 +633,8 @@ def test_plan_far_gate_keeps_a_far_sphere_from_bending_the_plan(srv: RunningServ
 def test_plan_sums_the_obstacles_terms_unless_asked_for_the_strongest_push(srv: RunningServer) -> None:
     """Three touching spheres along the path, 6 cm above it: by default their terms add up; with
     ``combine_obstacles: "strongest"`` the plan still clears them and ends nearer the goal (the authors'
-    network: 5.7 cm against 26.7 cm)."""
+    network: 5.7 cm against 26.7 cm), both without the return pull; with it (the default) the summed plan
+    comes back to the goal as well."""
     start, goal = np.array([-0.725, 2.0015, 0.9435]), np.array([-0.0622, 2.0383, 0.9402])
     mid = (start + goal) / 2
     chain = [{"kind": "sphere", "position": (mid + [dx, 0.0, 0.06]).tolist(), "radius": 0.05}
@@ -641,13 +642,22 @@ def test_plan_sums_the_obstacles_terms_unless_asked_for_the_strongest_push(srv: 
     with srv.client() as c:  # the authors' model by id: tests before this one may activate others
         authors = next(m["id"] for m in c.get(f"{API}/models").json()["items"] if m["name"] == "authors-cyl-multi")
         body = {"start": start.tolist(), "goal": goal.tolist(), "obstacles": chain, "model_id": authors}
-        summed = c.post(f"{API}/plan", json=body).json()
-        strongest = c.post(f"{API}/plan", json={**body, "post_processing": {"combine_obstacles": "strongest"}}).json()
+        no_pull = {"return_past_obstacle": False}
+        summed = c.post(f"{API}/plan", json={**body, "post_processing": no_pull}).json()
+        strongest = c.post(f"{API}/plan", json={**body, "post_processing": {**no_pull,
+                                                                            "combine_obstacles": "strongest"}}).json()
         assert summed["post_processing"]["combine_obstacles"] == "sum"
         assert strongest["post_processing"]["combine_obstacles"] == "strongest"
+        assert summed["post_processing"]["return_past_obstacle"] is False
         a, b = strongest["scenes"][0]["coupled"]["metrics"], summed["scenes"][0]["coupled"]["metrics"]
         assert a["hit"] is False and b["hit"] is False
         assert a["goal_distance"] + 0.02 < b["goal_distance"], (a["goal_distance"], b["goal_distance"])
+        pulled = c.post(f"{API}/plan", json=body).json()
+        assert pulled["post_processing"]["return_past_obstacle"] is True
+        m = pulled["scenes"][0]["coupled"]["metrics"]
+        assert m["hit"] is False and m["goal_distance"] < 0.02 < b["goal_distance"], m
+        r = c.post(f"{API}/plan", json={**body, "post_processing": {"return_speedup": 0.5}})
+        assert r.status_code == 422 and "return_speedup" in r.text, r.text
         r = c.post(f"{API}/plan", json={**body, "post_processing": {"combine_obstacles": "max"}})
         assert r.status_code == 422 and "combine_obstacles" in r.text, r.text
 
