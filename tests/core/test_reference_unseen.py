@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from reactive_dmp.experiments.unseen import run_unseen, unseen_sphere_centers
-from reactive_dmp.postprocess import PostProcessing
 from reactive_dmp.planning import rollout
+from reactive_dmp.postprocess import PostProcessing
 from tests.conftest import AUTHORS_NETWORK_DIR, AUTHORS_PRIMITIVE_DIR
 
 

@@ -7,6 +7,8 @@ net back unchanged.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -123,7 +125,10 @@ def _torch_unroll_terms(params, batch, post, goal_margin, clearance_margin, goal
             "grad_biases": [lay.bias.grad.numpy() for lay in net.layers]}
 
 
-POSTS = [PostProcessing(far_gate=False, return_past_obstacle=False), PostProcessing(zero_x=False, fade_past_obstacle=False, far_gate=False, return_past_obstacle=False)]
+#: the post-processing the tuning models: the paper's steps (the far gate and the return pull are guards
+#: it leaves out)
+NET_ONLY = PostProcessing(far_gate=False, return_past_obstacle=False)
+POSTS = [NET_ONLY, replace(NET_ONLY, zero_x=False, fade_past_obstacle=False)]
 
 
 def _scenes(prim):
@@ -163,7 +168,7 @@ def _shaped_scenes(prim):
 def test_the_tuning_measures_the_true_surfaces_as_the_obstacles_do(authors_primitive, authors_network):
     prim = authors_primitive
     obstacles, durations = _shaped_scenes(prim)
-    post = PostProcessing(far_gate=False, return_past_obstacle=False)
+    post = NET_ONLY
     batch = UnrollBatch(prim, [prim.frame.points_to_local(o.points()) for o in obstacles], durations, obstacles)
     out = unroll_loss(authors_network.params, batch, post, goal_margin=0.01, clearance_margin=0.3, surface_margin=0.02)
     expected = []
@@ -250,7 +255,7 @@ def _worst_goal_score(primitive, clouds_world, durations):
         worst, hits = 0.0, 0
         for pts, t in zip(clouds_world, durations, strict=True):
             ro = rollout(primitive, durations=[t], obstacle_points=[pts], model=model,
-                         post=PostProcessing(far_gate=False, return_past_obstacle=False))
+                         post=NET_ONLY)
             c, r = virtual_sphere(pts)
             hits += int(normalized_distance(ro.positions[0, : ro.n_steps[0]], c, r).min() <= 0)
             worst = max(worst, float(np.linalg.norm(ro.final_positions()[0] - primitive.goal)))
@@ -269,7 +274,7 @@ def test_tuning_brings_the_plans_nearer_the_goal_without_a_hit(authors_primitive
     settings = [(prim.frame.points_to_local(c), durations) for c in clouds]
     tuned, summary = tune_through_unroll(authors_network.params, prim, settings, real_samples[0], score,
                                          options=UnrollTuning(steps=10, check_every=2),
-                                         post=PostProcessing(far_gate=False, return_past_obstacle=False))
+                                         post=NET_ONLY)
     after = score(tuned)
     assert after[0] == 0 and after[1] < before[1] - 0.005
     assert summary["kept_step"] >= 0 and summary["score_kept"] == list(after)
@@ -277,7 +282,7 @@ def test_tuning_brings_the_plans_nearer_the_goal_without_a_hit(authors_primitive
     # the input scaling is the fitted one; only weights and biases moved
     np.testing.assert_array_equal(tuned.x_gain, authors_network.params.x_gain)
     again, _ = tune_through_unroll(authors_network.params, prim, settings, real_samples[0], score,
-                                   options=UnrollTuning(steps=10, check_every=2), post=PostProcessing(far_gate=False, return_past_obstacle=False))
+                                   options=UnrollTuning(steps=10, check_every=2), post=NET_ONLY)
     for a, b in zip(tuned.weights, again.weights, strict=True):  # repeatable
         np.testing.assert_array_equal(a, b)
 
@@ -286,7 +291,7 @@ def test_the_surface_term_lifts_a_path_out_of_an_end_the_virtual_sphere_misses(a
                                                                                 real_samples):
     from dataclasses import replace
 
-    prim, post = authors_primitive, PostProcessing(far_gate=False, return_past_obstacle=False)
+    prim, post = authors_primitive, NET_ONLY
     p = authors_network.params  # weakened: its plan passes the post below 7 mm from it, the real net's 6 cm
     weak = replace(p, weights=[*p.weights[:-1], 0.1 * p.weights[-1]], biases=[*p.biases[:-1], 0.1 * p.biases[-1]])
     # a 30 cm post standing under the middle of the reach, its top 1 cm above the baseline's straight line
@@ -392,7 +397,7 @@ def test_training_tunes_a_net_that_misses_the_goal(small_cylinder_set):
     assert record["score_before"][1] == before["n_failed"]
     assert record["score_before"][3] == pytest.approx(before["goal_max"], abs=1e-5)
     assert record["score_kept"][0] <= record["score_before"][0]  # no more settings touching their obstacle
-    again = closed_loop_check(primitive, demos, tuned.coupling_model(), post=PostProcessing(far_gate=False, return_past_obstacle=False))
+    again = closed_loop_check(primitive, demos, tuned.coupling_model(), post=NET_ONLY)
     assert again["passed"] and again["goal_max"] < 0.02, again
     assert tuned.metrics["closed_loop"]["goal_max"] == pytest.approx(again["goal_max"], abs=1e-9)
     assert record["kept_step"] >= 0 and record["options"]["shifts"] == (0.02, 0.04)
@@ -465,7 +470,7 @@ def test_the_threaded_and_the_serial_kernel_agree(authors_primitive, authors_net
     clouds, durations = clouds * 3, durations * 3  # enough scenes for the threaded kernel
     batch = UnrollBatch(prim, [prim.frame.points_to_local(c) for c in clouds], durations)
     kw = {"goal_margin": 0.001, "clearance_margin": 3.0}
-    post = PostProcessing(far_gate=False, return_past_obstacle=False)
+    post = NET_ONLY
     threaded = unroll_loss(authors_network.params, batch, post, **kw)
     again = unroll_loss(authors_network.params, batch, post, **kw)
     serial = unroll_loss(authors_network.params, batch, post, parallel=False, **kw)
