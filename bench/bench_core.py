@@ -24,6 +24,7 @@ from reactive_dmp.dmp import load_authors_primitive  # noqa: E402
 from reactive_dmp.experiments.unseen import run_unseen  # noqa: E402
 from reactive_dmp.obstacles import reference_sphere_points  # noqa: E402
 from reactive_dmp.planning import DMPController, PlanCheck, rollout  # noqa: E402
+from reactive_dmp.postprocess import PostProcessing  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "gsutanto_dmp_learn_obs_avoid" / "static_obs"
 PRIM = DATA / "learned_prims_params" / "position" / "prim1"
@@ -66,15 +67,17 @@ def bench_step(prim, net, n: int = 20000) -> dict:
 
 
 def bench_unseen(prim, net, repeats: int) -> dict:
-    """The 63 unseen settings, batched; beside it the same with the plan check (which unrolls the
-    plans that come too close again: one of the 63 for the authors' net)."""
+    """The 63 unseen settings, batched; beside it the same without the post-processing's return pull
+    (what the pull costs), and with the plan check (which unrolls the plans that come too close again:
+    one of the 63 for the authors' net)."""
     out = {}
-    for name, check in (("unseen63", None), ("unseen63_checked", PlanCheck())):
-        result = run_unseen(prim, net, check=check)
+    for name, check, post in (("unseen63", None, None), ("unseen63_no_pull", None, PostProcessing.paper()),
+                              ("unseen63_checked", PlanCheck(), None)):
+        result = run_unseen(prim, net, check=check, post=post)
         times = []
         for _ in range(repeats):
             t0 = time.perf_counter()
-            run_unseen(prim, net, check=check)
+            run_unseen(prim, net, check=check, post=post)
             times.append(time.perf_counter() - t0)
         out.update({f"{name}_s_median": float(np.median(times)), f"{name}_s_min": float(np.min(times))})
         if check is not None:

@@ -21,8 +21,8 @@ Packed layouts (all float64 unless said; local frame, m, s):
 * ``dmp_p``: see ``P_*`` below (DMP constants, step, post-processing switches).
 * obstacles (one scene): ``pts`` (sum P_k, 3) all obstacles' points; ``meta`` (M, 5) rows ``[cx, cy, cz, x_min,
   x_max]``; ``offsets`` (int64, M + 1) row ranges into ``pts``.
-* state ``st`` (31,): ``y(3) z(3) yd(3) ydd(3) g(3) goal(3) x v tau_r amplitude y_u(3) z_u(3) yd_u(3)``,
-  the last three the uncoupled twin's (``PostProcessing.return_past_obstacle``).
+* state ``st`` (32,): ``y(3) z(3) yd(3) ydd(3) g(3) goal(3) x v tau_r amplitude y_u(3) z_u(3) yd_u(3) t``:
+  the uncoupled twin's state and the time since the start, for ``PostProcessing.return_past_obstacle``.
 """
 
 from __future__ import annotations
@@ -48,11 +48,13 @@ P_AZ, P_BZ, P_AG, P_AV, P_BV, P_AS, P_ORDER, P_DUR_SCALE = 0, 1, 2, 3, 4, 5, 6, 
 P_ZERO_X, P_FADE, P_DROP, P_FINITE, P_FADE_GAIN, P_COUPLED = 8, 9, 10, 11, 12, 13
 P_GATE, P_GATE_MARGIN, P_BOX = 14, 15, 16  # far_gate: flag, margin, box lo (4) then hi (4) at P_BOX..P_BOX+7
 P_STRONGEST = 24  # 1: combine_obstacles "strongest", 0: "sum"
-P_RETURN, P_RETURN_RAMP, P_DT = 25, 26, 27  # return_past_obstacle: speed-up (0: off), ramp (m); the step dt (s)
-N_DMP_P = 28
-N_STATE = 31
+P_RETURN, P_RETURN_RAMP, P_DT, P_RETURN_SETTLE = 25, 26, 27, 28  # return_past_obstacle: largest speed-up
+# (0: off), ramp (m), the step dt (s), postprocess.RETURN_SETTLE
+N_DMP_P = 29
+N_STATE = 32
 S_Y, S_Z, S_YD, S_YDD, S_G, S_GOAL, S_X, S_V, S_TAU, S_AMP = 0, 3, 6, 9, 12, 15, 18, 19, 20, 21
 S_YU, S_ZU, S_YDU = 22, 25, 28  # the same DMP without coupling (y, z, yd): the return pull's reference
+S_T = 31  # time since the movement started (s)
 MAX_WIDTH = 512  # wider networks take the numpy path (the padded layout grows as width^2)
 
 
@@ -192,8 +194,10 @@ def _coupling(st, pts, meta, offsets, net_W, net_B, net_sizes, out_scale, out_sh
     if p[P_RETURN] != 0.0 and past_all > 0.0 and past_all != math.inf:
         u = min(past_all / p[P_RETURN_RAMP], 1.0)
         w = u * u * (3.0 - 2.0 * u)
-        az = p[P_AZ]
-        sp = max(1.0, min(p[P_RETURN], 1.0 / (st[S_TAU] * az * p[P_DT])))  # capped where Euler would go unstable
+        az, tr = p[P_AZ], st[S_TAU]
+        time_left = max(0.5 / tr - st[S_T], 1e-9)
+        # fast enough to settle by T (PostProcessing.return_pull), capped, and where Euler would go unstable
+        sp = max(1.0, min(p[P_RETURN], 1.0 / (tr * az * p[P_DT]), p[P_RETURN_SETTLE] / (0.5 * tr * az * time_left)))
         k_pos, k_vel = w * (sp * sp - 1.0) * az * p[P_BZ], w * (sp - 1.0) * az
         for a in range(1, 3):
             ct[a] -= k_pos * (st[S_Y + a] - st[S_YU + a]) + k_vel * (st[S_Z + a] - st[S_ZU + a])
@@ -239,6 +243,7 @@ def _dmp_step(st, ct, f, p, dt):
         st[S_ZU + a] = zu + tr * (az * (bz * (st[S_G + a] - yu) - zu) + f[a]) * dt
         g = st[S_G + a]
         st[S_G + a] = g + tr * p[P_AG] * (st[S_GOAL + a] - g) * dt
+    st[S_T] += dt
     if p[P_ORDER] == 2.0:
         st[S_X] = x + tr * v * dt
         st[S_V] = v + tr * p[P_AV] * (p[P_BV] * (0.0 - x) - v) * dt
@@ -437,6 +442,9 @@ def params(cfg, post, coupled: bool, duration_scale: float = 1.0,  # noqa: ANN00
     p[P_STRONGEST] = float(post.combine_obstacles == "strongest")
     p[P_RETURN] = post.return_speedup if post.return_past_obstacle else 0.0
     p[P_RETURN_RAMP] = post.return_ramp
+    from .postprocess import RETURN_SETTLE  # postprocess is the definition; imported here, not at the top
+
+    p[P_RETURN_SETTLE] = RETURN_SETTLE
     p[P_DT] = cfg.dt if dt is None else float(dt)
     if post.far_gate and box is not None:
         p[P_GATE], p[P_GATE_MARGIN] = 1.0, post.far_gate_margin

@@ -21,16 +21,16 @@ Two guards that are not the paper's, each switchable:
   its input scaling) are gated; obstacles nearer than in training are never gated.
 - ``finite_only`` replaces non-finite outputs by zero (the control loop also stops on them).
 - ``return_past_obstacle``: once the end effector is past every obstacle along x, the DMP's own
-  spring back to its uncoupled path is made ``return_speedup`` times faster across the reach (local y
-  and z), still critically damped: the term ``-(s^2 - 1) alpha_z beta_z e - (s - 1) alpha_z e_z`` is
-  added, with e (e_z) the position (scaled velocity) of the movement minus that of the same DMP
-  unrolled without coupling, blended in over ``return_ramp`` m past the obstacle (smoothstep). The
-  paper's 17 features say nothing of the goal or of the time left, so a net cannot tell an obstacle
-  just before the goal from one mid-reach: it makes the same wide detour, and the DMP's spring
-  (critically damped, rate ``alpha_z / 2 tau``: about 0.26 s at the authors' T = 1.6 s) had not
-  brought it back by T. Past the obstacle's largest x the DMP moves away from it (no coupling along
-  x), so the pull cannot lead into it. Measured on the report's multi-setting models (seed 0): the
-  unseen spheres' worst final goal distance 8.3 / 5.3 / 2.9 cm without, see the README for with.
+  spring back to its uncoupled path is made s times faster across the reach (local y and z), still
+  critically damped: the term ``-(s^2 - 1) alpha_z beta_z e - (s - 1) alpha_z e_z`` is added, with e
+  (e_z) the position (scaled velocity) of the movement minus that of the same DMP unrolled without
+  coupling, blended in over ``return_ramp`` m past the obstacle (smoothstep). s is what settles the
+  return by the movement's end T (:meth:`PostProcessing.return_pull`): 1 while there is time, up to
+  ``return_speedup`` just before T. The paper's 17 features say nothing of the goal or of the time
+  left, so a net cannot tell an obstacle just before the goal from one mid-reach: it makes the same
+  wide detour, and the DMP's spring (critically damped, rate ``alpha_z / 2 tau``: about 0.26 s at the
+  authors' T = 1.6 s) had not brought it back by T. Past the obstacle's largest x the DMP moves away
+  from it (no coupling along x), so the pull cannot lead into it.
 
 Several obstacles (``combine_obstacles``, not the paper's, which has one obstacle per scene): each
 obstacle's term is computed and post-processed on its own, then ``"sum"`` (the default) adds them, as
@@ -56,6 +56,12 @@ from numpy.typing import NDArray
 
 from .features import ObstacleBatch
 
+#: the return pull's rate times the time left (``PostProcessing.return_pull``). At a constant rate 3 / t
+#: a critically damped return leaves (1 + 3) e^-3 = 20 % of a deviation after t; the rate grows as the
+#: time runs out, so less is left at T. Chosen over 24 models (seed study, seeds 0-7): with 3 every unseen
+#: plan ends within 0.7 cm of the goal and the median peak acceleration stays 2.1 m/s^2 (1.9 without the
+#: pull); with 2 within 1.9 cm, with 4 the accelerations' 99th percentile grows from 11.5 to 17 m/s^2.
+RETURN_SETTLE = 3.0
 #: how the terms of several obstacles make one (``PostProcessing.combine_obstacles``)
 COMBINE_RULES = ("sum", "strongest")
 
@@ -73,7 +79,7 @@ class PostProcessing:
     far_gate_margin: float = 0.1
     combine_obstacles: str = "sum"
     return_past_obstacle: bool = True
-    return_speedup: float = 4.0
+    return_speedup: float = 8.0
     return_ramp: float = 0.03
 
     def __post_init__(self) -> None:
@@ -194,12 +200,21 @@ class PostProcessing:
         return u * u * (3.0 - 2.0 * u)
 
     def return_pull(self, weight: NDArray[np.float64], deviation: NDArray[np.float64],
-                    deviation_z: NDArray[np.float64], tau_r: NDArray[np.float64], alpha_z: float, beta_z: float,
-                    dt: float) -> NDArray[np.float64]:
+                    deviation_z: NDArray[np.float64], tau_r: NDArray[np.float64], time_left: NDArray[np.float64],
+                    alpha_z: float, beta_z: float, dt: float) -> NDArray[np.float64]:
         """The return term (B, 3), local frame (x component zero), for deviations from the uncoupled
-        unroll in position ``deviation`` and scaled velocity ``deviation_z`` (B, 3). The speed-up is
-        capped where explicit Euler would go unstable (``tau_r * s * alpha_z * dt <= 1``)."""
-        s = np.minimum(self.return_speedup, 1.0 / (np.asarray(tau_r, dtype=float) * alpha_z * dt))
+        unroll in position ``deviation`` and scaled velocity ``deviation_z`` (B, 3), ``time_left`` (B,)
+        s before the movement's end T.
+
+        The speed-up s is what settles the return by T: the DMP's own rate ``tau_r alpha_z / 2`` times s
+        is ``RETURN_SETTLE / time_left``, at least 1 (the DMP as it is), at most ``return_speedup``, and
+        capped where explicit Euler would go unstable (``tau_r * s * alpha_z * dt <= 1``). So a detour
+        passed early comes back at the DMP's own pace, one passed just before the goal fast.
+        """
+        tau_r = np.asarray(tau_r, dtype=float)
+        rate = 0.5 * tau_r * alpha_z
+        s = np.minimum(np.minimum(self.return_speedup, 1.0 / (tau_r * alpha_z * dt)),
+                       RETURN_SETTLE / (rate * np.maximum(np.asarray(time_left, dtype=float), 1e-9)))
         s = np.maximum(s, 1.0)[:, None]
         pull = weight[:, None] * (-(s * s - 1.0) * alpha_z * beta_z * deviation - (s - 1.0) * alpha_z * deviation_z)
         pull[:, 0] = 0.0

@@ -38,7 +38,8 @@ from .unseen import run_unseen
 
 #: Per shape and seed: what the study reports (Table II's training-setting row, Table III's row).
 COLUMNS = ("multi_hits", "multi_goal_max_m", "unseen_hits", "unseen_d_n_min", "unseen_goal_max_m", "train_s",
-           "checked_unseen_hits", "checked_unseen_goal_max_m", "multi_true_shape_hits", "multi_clearance_min_m")
+           "checked_unseen_hits", "checked_unseen_goal_max_m", "multi_true_shape_hits", "multi_clearance_min_m",
+           "unseen_hits_without_pull", "unseen_goal_max_without_pull_m")
 
 
 def seed_study(seeds: list[int], cfg: ExperimentConfig | None = None, progress: Progress | None = print, *,
@@ -68,6 +69,9 @@ def seed_study(seeds: list[int], cfg: ExperimentConfig | None = None, progress: 
             u = result.summary()
             checked = run_unseen(primitive, ms["models"][shape].coupling_model(), check=cfg.plan_check or PlanCheck())
             c = checked.summary()
+            # the same net without the post-processing's return pull (the training never uses it)
+            bare = run_unseen(primitive, ms["models"][shape].coupling_model(),
+                              post=replace(ms["models"][shape].post_processing, return_past_obstacle=False)).summary()
             rows.append({"shape": shape, "seed": int(seed), "multi_hits": ours["hits"],
                          # by the true shapes (not the paper's measure): a tall cylinder's ends lie
                          # outside its virtual sphere
@@ -77,6 +81,8 @@ def seed_study(seeds: list[int], cfg: ExperimentConfig | None = None, progress: 
                          "unseen_d_n_min": u["obstacle_distance_min"], "unseen_goal_max_m": u["goal_distance_max"],
                          "train_s": table["train_s"], "checked_unseen_hits": c["hits"],
                          "checked_unseen_goal_max_m": c["goal_distance_max"],
+                         "unseen_hits_without_pull": bare["hits"],
+                         "unseen_goal_max_without_pull_m": bare["goal_distance_max"],
                          # which of the 63 (counting from 1, as the reference) were hit: where a variant fails
                          "unseen_hit_settings": (np.flatnonzero(result.hits) + 1).tolist()})
             if progress:
@@ -87,9 +93,13 @@ def seed_study(seeds: list[int], cfg: ExperimentConfig | None = None, progress: 
     for shape in dict.fromkeys(r["shape"] for r in rows):
         mine = [r for r in rows if r["shape"] == shape]
         summary[shape] = {c: {"median": float(np.median([r[c] for r in mine])), "min": float(min(r[c] for r in mine)),
-                              "max": float(max(r[c] for r in mine))} for c in COLUMNS}
+                              "max": float(max(r[c] for r in mine))} for c in COLUMNS if all(c in r for r in mine)}
     return {"data_seed": cfg.seed, "seeds": [int(s) for s in seeds], "multi_setting_options": cfg.multi_setting_options,
             "demonstrator_options": demonstrator, "rows": rows, "summary": summary}
+
+
+def _m(value: float | None) -> str:
+    return "—" if value is None else f"{value:.3f}"
 
 
 def study_markdown(study: dict[str, Any]) -> str:
@@ -98,19 +108,21 @@ def study_markdown(study: dict[str, Any]) -> str:
     demonstrator = study.get("demonstrator_options")
     head = ("| shape | seed | hits, own training settings | goal max (m) | unseen hits | unseen d_n min "
             "| unseen goal max (m) | training (s) | unseen hits, plan check | unseen goal max, plan check (m) "
-            "| true-shape hits, own training settings | true-shape clearance min there (m) |")
+            "| true-shape hits, own training settings | true-shape clearance min there (m) "
+            "| unseen hits, no return pull | unseen goal max, no return pull (m) |")
     if options:
         head = f"Multi-setting training options: `{json.dumps(options, sort_keys=True)}`\n\n" + head
     if demonstrator:
         head = f"Demonstrator options: `{json.dumps(demonstrator, sort_keys=True)}`\n\n" + head
-    lines = [head, "|" + "---|" * 12]
+    lines = [head, "|" + "---|" * 14]
     for r in study["rows"]:
         # a study written before the true-shape columns has none: a dash
         clear = r.get("multi_clearance_min_m")
         lines.append(f"| {r['shape']} | {r['seed']} | {r['multi_hits']} | {r['multi_goal_max_m']:.3f} | "
                      f"{r['unseen_hits']} | {r['unseen_d_n_min']:.3f} | {r['unseen_goal_max_m']:.3f} | "
                      f"{r['train_s']:.1f} | {r['checked_unseen_hits']} | {r['checked_unseen_goal_max_m']:.3f} | "
-                     f"{r.get('multi_true_shape_hits', '—')} | {'—' if clear is None else f'{clear:.3f}'} |")
+                     f"{r.get('multi_true_shape_hits', '—')} | {'—' if clear is None else f'{clear:.3f}'} | "
+                     f"{r.get('unseen_hits_without_pull', '—')} | {_m(r.get('unseen_goal_max_without_pull_m'))} |")
     for shape, s in study["summary"].items():
         cells = [f"{s[c]['median']:.3g} [{s[c]['min']:.3g}, {s[c]['max']:.3g}]" if c in s else "—" for c in COLUMNS]
         lines.append(f"| {shape} | median [min, max] | " + " | ".join(cells) + " |")

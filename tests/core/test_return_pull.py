@@ -55,12 +55,33 @@ def test_bad_settings_are_refused_by_name(field: str, value: object) -> None:
 
 
 def test_the_pull_is_zero_without_a_deviation_and_keeps_the_x_axis_free() -> None:
-    tau_r = np.array([0.3, 0.3])
-    pull = PULL.return_pull(np.ones(2), np.zeros((2, 3)), np.zeros((2, 3)), tau_r, 25.0, 6.25, 1 / 300)
+    tau_r, soon = np.array([0.3, 0.3]), np.array([0.2, 0.2])
+    pull = PULL.return_pull(np.ones(2), np.zeros((2, 3)), np.zeros((2, 3)), tau_r, soon, 25.0, 6.25, 1 / 300)
     np.testing.assert_array_equal(pull, np.zeros((2, 3)))
-    pull = PULL.return_pull(np.ones(1), np.array([[0.1, 0.05, -0.02]]), np.zeros((1, 3)), tau_r[:1], 25.0, 6.25,
-                            1 / 300)
+    pull = PULL.return_pull(np.ones(1), np.array([[0.1, 0.05, -0.02]]), np.zeros((1, 3)), tau_r[:1], soon[:1], 25.0,
+                            6.25, 1 / 300)
     assert pull[0, 0] == 0.0 and pull[0, 1] < 0.0 < pull[0, 2]  # towards the uncoupled path, across the reach
+
+
+def test_the_pull_is_as_fast_as_the_time_left_needs() -> None:
+    """With time to spare the DMP's own spring is left as it is; the less time is left, the stiffer the
+    return, up to ``return_speedup``."""
+    from reactive_dmp.postprocess import RETURN_SETTLE
+
+    tau_r, e = np.array([0.3]), np.array([[0.0, 0.1, 0.0]])
+
+    def pull(time_left: float, post: PostProcessing = PULL) -> float:
+        return float(post.return_pull(np.ones(1), e, np.zeros((1, 3)), tau_r, np.array([time_left]), 25.0, 6.25,
+                                      1 / 300)[0, 1])
+
+    rate = 0.5 * 0.3 * 25.0
+    assert pull(RETURN_SETTLE / rate) == 0.0 and pull(2.0) == 0.0  # s = 1 there
+    s = 2.0  # RETURN_SETTLE / (rate * time_left) = 2
+    assert pull(RETURN_SETTLE / (2 * rate)) == pytest.approx(-(s * s - 1) * 25.0 * 6.25 * 0.1)
+    assert pull(0.3) < pull(0.5) < 0.0
+    capped = -(8.0 ** 2 - 1) * 25.0 * 6.25 * 0.1
+    assert pull(1e-6) == pytest.approx(capped) and pull(0.0) == pytest.approx(capped)
+    assert pull(1e-6, PostProcessing(return_speedup=2.0)) == pytest.approx(-3 * 25.0 * 6.25 * 0.1)
 
 
 def test_a_plan_is_the_papers_until_it_passes_the_obstacle_and_ends_at_the_goal(authors_primitive,

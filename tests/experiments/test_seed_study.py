@@ -38,6 +38,11 @@ def test_each_row_is_the_model_that_seed_trains(tmp_path):
     checked = run_unseen(prim, art.coupling_model(), check=PlanCheck()).summary()
     assert row["checked_unseen_hits"] == checked["hits"] <= row["unseen_hits"]
     assert row["checked_unseen_goal_max_m"] == checked["goal_distance_max"]
+    from reactive_dmp.postprocess import PostProcessing
+
+    bare = run_unseen(prim, art.coupling_model(), post=PostProcessing.paper()).summary()
+    assert row["unseen_goal_max_without_pull_m"] == bare["goal_distance_max"]
+    assert row["unseen_hits_without_pull"] == bare["hits"]
     hits = run_unseen(prim, art.coupling_model()).hits
     assert row["unseen_hit_settings"] == (np.flatnonzero(hits) + 1).tolist()
     # the saved model is that one
