@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -133,3 +134,36 @@ def test_cli_reports_a_wrong_real_data_folder(tmp_path, capsys) -> None:  # noqa
     assert rc == 2
     err = capsys.readouterr().err
     assert err.startswith("error: real data: ") and "unroll_test_dataset" in err
+
+
+def test_a_per_setting_net_above_the_nmse_limit_is_trained_again(monkeypatch) -> None:  # noqa: ANN001
+    """The per-setting target's retries (``ExperimentConfig.per_setting_nmse_limit``): the next candidate
+    seeds, one at a time, until one passes its closed-loop check and meets the limit; else the first net."""
+    from types import SimpleNamespace
+
+    import reactive_dmp.experiments.paper as paper
+
+    # seed -> (worst NMSE over the axes, closed-loop pass)
+    nets = {0: (0.2, True), 1000: (0.05, False), 2000: (0.08, True), 3000: (0.01, True)}
+    calls = []
+
+    def fake_training(baseline, demos, *, seed, **options):  # noqa: ANN001, ANN202
+        calls.append((seed, options.get("candidates")))
+        worst, passed = nets[seed]
+        return SimpleNamespace(seed=seed, metrics={"nmse_train": [worst / 2, worst, 0.0], "nmse_test": [0.0] * 3,
+                                                   "closed_loop": {"passed": passed}})
+
+    monkeypatch.setattr(paper, "train_from_demonstrations", fake_training)
+    cfg = ExperimentConfig()
+    art, retries = paper._per_setting_net([], None, cfg)
+    assert art.seed == 2000  # 1000 meets the limit but fails its closed-loop check
+    assert [(r["seed"], r["kept"], r["closed_loop_passed"]) for r in retries] == [(1000, False, False),
+                                                                                  (2000, True, True)]
+    assert calls == [(0, 3), (1000, 1), (2000, 1)]  # retries train one candidate each
+    calls.clear()
+    art, retries = paper._per_setting_net([], None, replace(cfg, per_setting_nmse_retries=1))
+    assert art.seed == 0 and len(retries) == 1  # none met it: the first net
+    art, retries = paper._per_setting_net([], None, replace(cfg, per_setting_nmse_limit=0.3))
+    assert art.seed == 0 and retries == []
+    art, retries = paper._per_setting_net([], None, replace(cfg, per_setting_nmse_limit=None))
+    assert art.seed == 0 and retries == []
