@@ -236,7 +236,9 @@ def _dmp_step(st, ct, f, p, dt):
         st[S_YDD + a] = tr * zd
         st[S_YD + a] = tr * z
         st[S_Z + a] = z + zd * dt
-        yu = st[S_YU + a] + st[S_YDU + a] * dt  # the uncoupled twin: same g and f, no C_t
+        # the uncoupled twin: same g and f, no C_t; stepped even with the pull off, since a controller's
+        # post-processing can be switched on mid-movement
+        yu = st[S_YU + a] + st[S_YDU + a] * dt
         zu = st[S_ZU + a]
         st[S_YU + a] = yu
         st[S_YDU + a] = tr * zu
@@ -430,6 +432,8 @@ def params(cfg, post, coupled: bool, duration_scale: float = 1.0,  # noqa: ANN00
            box: NDArray[np.float64] | None = None, dt: float | None = None) -> NDArray[np.float64]:
     """The ``dmp_p`` vector from a DMPConfig, a PostProcessing, the network's ``far_gate_box`` and the
     step ``dt`` (default the config's)."""
+    from .postprocess import RETURN_SETTLE  # postprocess is the definition (a local import: no cycle at load)
+
     p = np.zeros(N_DMP_P)
     p[[P_AZ, P_BZ, P_AG, P_AV, P_BV, P_AS]] = (cfg.alpha_z, cfg.beta_z, cfg.alpha_g, cfg.alpha_v, cfg.beta_v,
                                                cfg.alpha_s)
@@ -442,8 +446,6 @@ def params(cfg, post, coupled: bool, duration_scale: float = 1.0,  # noqa: ANN00
     p[P_STRONGEST] = float(post.combine_obstacles == "strongest")
     p[P_RETURN] = post.return_speedup if post.return_past_obstacle else 0.0
     p[P_RETURN_RAMP] = post.return_ramp
-    from .postprocess import RETURN_SETTLE  # postprocess is the definition; imported here, not at the top
-
     p[P_RETURN_SETTLE] = RETURN_SETTLE
     p[P_DT] = cfg.dt if dt is None else float(dt)
     if post.far_gate and box is not None:

@@ -395,10 +395,8 @@ def _unroll_numpy(primitive: Primitive, dt: float, dur: NDArray, steps: NDArray,
         active = None if uniform else i < steps
         ct = coupled_term(model, post, state.y, state.yd, obstacles_local, state.goal, dur)
         if returns:
-            w = post.return_weight(state.y[:, 0], [o.x_max for o in obstacles_local],
-                                   [o.x_min for o in obstacles_local], state.goal[:, 0])
-            ct = ct + post.return_pull(w, state.y - twin.y, state.z - twin.z, state.tau_r, dur - i * dt,
-                                       cfg.alpha_z, cfg.beta_z, dt)
+            ct = ct + post.return_term(state.y, state.y - twin.y, state.z - twin.z, obstacles_local,
+                                       state.goal[:, 0], state.tau_r, dur - i * dt, cfg.alpha_z, cfg.beta_z, dt)
             dmp_step(cfg, primitive.weights, twin, None, dt, active, forcing[which, i])
         dmp_step(cfg, primitive.weights, state, ct, dt, active, forcing[which, i])
         pos[:, i], vel[:, i], acc[:, i], cts[:, i] = state.y, state.yd, state.ydd, ct
@@ -564,12 +562,10 @@ class DMPController:
         out = self.post.combine(terms)
         if self.post.return_past_obstacle:
             cfg = self.primitive.config
-            w = self.post.return_weight(p[:, 0], [b.x_max for b in self._local_batches],
-                                        [b.x_min for b in self._local_batches], goal[:, 0])
             y_u, z_u, z = (st[None, k:k + 3] for k in (_fused.S_YU, _fused.S_ZU, _fused.S_Z))
             tau_r = st[[_fused.S_TAU]]
-            out = out + self.post.return_pull(w, p - y_u, z - z_u, tau_r, 0.5 / tau_r - st[_fused.S_T],
-                                              cfg.alpha_z, cfg.beta_z, self.dt)
+            out = out + self.post.return_term(p, p - y_u, z - z_u, self._local_batches, goal[:, 0], tau_r,
+                                              0.5 / tau_r - st[_fused.S_T], cfg.alpha_z, cfg.beta_z, self.dt)
         return out[0]
 
     def step(self, coupling: ArrayLike | None = None) -> StepOutput:

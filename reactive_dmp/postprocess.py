@@ -199,6 +199,14 @@ class PostProcessing:
         u = np.clip(np.where(np.isfinite(past), past, -1.0) / self.return_ramp, 0.0, 1.0)
         return u * u * (3.0 - 2.0 * u)
 
+    def return_term(self, p: NDArray[np.float64], deviation: NDArray[np.float64], deviation_z: NDArray[np.float64],
+                    obstacles: Sequence[ObstacleBatch], goal_x: NDArray[np.float64], tau_r: NDArray[np.float64],
+                    time_left: NDArray[np.float64], alpha_z: float, beta_z: float, dt: float) -> NDArray[np.float64]:
+        """The return pull (B, 3) to add to the combined term at positions ``p`` (B, 3), local frame:
+        :meth:`return_weight` of the ``obstacles`` times :meth:`return_pull` (the numpy paths' one call)."""
+        w = self.return_weight(p[:, 0], [o.x_max for o in obstacles], [o.x_min for o in obstacles], goal_x)
+        return self.return_pull(w, deviation, deviation_z, tau_r, time_left, alpha_z, beta_z, dt)
+
     def return_pull(self, weight: NDArray[np.float64], deviation: NDArray[np.float64],
                     deviation_z: NDArray[np.float64], tau_r: NDArray[np.float64], time_left: NDArray[np.float64],
                     alpha_z: float, beta_z: float, dt: float) -> NDArray[np.float64]:
