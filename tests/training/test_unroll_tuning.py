@@ -380,7 +380,9 @@ def small_cylinder_set():
     return primitive, demos
 
 
-SMALL = {"seed": 0, "candidates": 1, "max_epochs": 40, "restarts": 1, "num_threads": 1, "closed_loop_rounds": 1}
+# the check without the return pull, which would pass this short training's slow return to the goal
+SMALL = {"seed": 0, "candidates": 1, "max_epochs": 40, "restarts": 1, "num_threads": 1, "closed_loop_rounds": 1,
+         "post": NET_ONLY}
 
 
 def test_training_tunes_a_net_that_misses_the_goal(small_cylinder_set):
