@@ -18,8 +18,7 @@ paper's procedure):
   past the obstacle; fitting the raw output to C_t divided by that fade gives the unroll the
   demonstrated coupling back, so it returns to the goal on time.
 * **Closed-loop selection** (:func:`closed_loop_check`): rounds stop once the net's unrolls on the
-  training settings, with the model's post-processing (its return pull included), clear the obstacles
-  and reach the goal; otherwise the best round of up to
+  training settings clear the obstacles and reach the goal; otherwise the best round of up to
   ``candidates`` seeds is kept; the seeds are raced: after round 1 only the one nearest to passing
   goes on.
 * **Unroll tuning** (:mod:`reactive_dmp.training.unroll_tuning`): a kept net that still fails the
@@ -583,8 +582,7 @@ def train_from_demonstrations(
         select: how the network is chosen. ``"first"``: one call of the trainer with ``seed`` (the
             paper's procedure: up to 5 restarts, the first that meets the NMSE rule). ``"closed_loop"``
             (default): the same, then the net is unrolled in closed loop on the training settings
-            themselves, with ``post`` but without its far gate (see :func:`closed_loop_check`); if it
-            touches an obstacle (clearance below
+            themselves (see :func:`closed_loop_check`); if it touches an obstacle (clearance below
             ``clearance_margin``, m) or ends farther than ``goal_tolerance`` (m) from the goal, the
             trainer is run again with the next candidate seed (``seed + 1000 * j``), up to
             ``candidates`` trainings, and the best by :func:`closed_loop_check` is kept. It uses the
@@ -697,16 +695,12 @@ def train_from_demonstrations(
         raise ValueError(f"target_end must be one of {TARGET_ENDS}, got {target_end!r}")
     primitive = primitive or baseline_primitive(baseline_demos)
     post = post or PostProcessing()
-    # The closed-loop rounds, probe and unroll tuning unroll the net without the far gate, a guard for
-    # obstacles beyond the training range (which the training obstacles themselves define), and without the
-    # return pull, which would hide a net's own slow return from the states aggregated (and which the
-    # tuning's adjoint does not model). The closed-loop check, which decides whether a net is kept or
-    # trained further, judges it as it will run: with the artifact's post-processing (``post``), the
-    # return pull included where it is on, but without the far gate. A net that misses the goal only by
-    # a slow return the pull corrects needs no more rounds (at 0cc31a5, 75 of the 78 per-setting nets
-    # that needed rounds failed their first check on the goal alone).
+    # The closed-loop rounds, check, probe and unroll tuning judge the net itself: without the far gate, a
+    # guard for obstacles beyond the training range (which the training obstacles themselves define), and
+    # without the return pull, a guard that would hide a net's slow return (and that the tuning's adjoint
+    # does not model), so that neither the states aggregated nor the kept net depend on them. The artifact
+    # stores ``post``.
     train_post = replace(post, far_gate=False, return_past_obstacle=False)
-    check_post = replace(post, far_gate=False)
     data = training_data(primitive, demos, goal_init=target_goal, end=target_end)
     full_data = data
     row_stride = auto_row_stride(data.n * (2 if mirror else 1)) if row_stride == "auto" else int(row_stride)
@@ -806,7 +800,7 @@ def train_from_demonstrations(
                 best = ((), result, None, cand.seed)
                 return False
             check = closed_loop_check(primitive, demos, result.coupling(), clearance_margin=clearance_margin,
-                                      goal_tolerance=goal_tolerance, post=check_post)
+                                      goal_tolerance=goal_tolerance, post=train_post)
             cand.check = {"seed": cand.seed, "round": rnd, **{k: v for k, v in check.items() if k != "per_setting"}}
             checks.append(cand.check)
             # among nets that fail, the one nearest to passing: fewest failed settings, then the
@@ -869,7 +863,7 @@ def train_from_demonstrations(
         tuning_summary: dict[str, Any] | None = None
         if tuning.steps and check is not None and not check["passed"]:
             result, check, tuning_summary = _tune_kept_net(
-                result, check, primitive, demos, data, tuning, post=train_post, check_post=check_post, cancel=cancel,
+                result, check, primitive, demos, data, tuning, post=train_post, cancel=cancel,
                 clearance_margin=clearance_margin, goal_tolerance=goal_tolerance,
                 progress=progress, done=n_trained / max_trainings,
                 parallel=train_options.get("num_threads") != 1)  # one thread asked for: the tuning's too
@@ -929,13 +923,12 @@ def _unroll_tuning_options(value: int | dict[str, Any] | UnrollTuning) -> Unroll
 
 
 def _tune_kept_net(result: Any, check: dict[str, Any], primitive: Primitive, demos: Sequence[Demonstration],
-                   data: TrainingData, tuning: UnrollTuning, *, post: PostProcessing, check_post: PostProcessing,
+                   data: TrainingData, tuning: UnrollTuning, *, post: PostProcessing,
                    cancel: Callable[[], bool] | None, clearance_margin: float, goal_tolerance: float,
                    progress: ProgressCallback | bool | None, done: float, parallel: bool = True
                    ) -> tuple[Any, dict[str, Any], dict[str, Any]]:
     """Tune the kept net through its unroll (:func:`~reactive_dmp.training.unroll_tuning.tune_through_unroll`)
-    on the training settings, unrolled with ``post``, each step scored by the closed-loop check with
-    ``check_post``; returns the (possibly unchanged) result, its closed-loop check and a summary."""
+    on the training settings; returns the (possibly unchanged) result, its closed-loop check and a summary."""
     from .coupling import NeuralCoupling
     from .training.unroll_tuning import tune_through_unroll
 
@@ -945,7 +938,7 @@ def _tune_kept_net(result: Any, check: dict[str, Any], primitive: Primitive, dem
         """Fewest settings that touch their obstacle, then fewest failing the check, then the shortfall and the
         worst goal: a net that reaches the goal on more settings never wins by touching an obstacle more often."""
         found = closed_loop_check(primitive, demos, NeuralCoupling(params), clearance_margin=clearance_margin,
-                                  goal_tolerance=goal_tolerance, post=check_post)
+                                  goal_tolerance=goal_tolerance, post=post)
         checks[id(params)] = found
         touching = sum(v["clearance"] <= clearance_margin or v["d_n"] <= 0.0 for v in found["per_setting"].values())
         return (touching, found["n_failed"], round(found["shortfall"], 4), round(found["goal_max"], 5))

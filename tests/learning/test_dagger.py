@@ -134,10 +134,8 @@ def test_dagger_rounds_fix_the_paper_nets_closed_loop_failure(primitive, cube_be
     for seed in (0, 1, 2):
         paper = train_from_demonstrations([], cube_below, seed=seed, primitive=primitive, closed_loop_rounds=0,
                                           fade_aware=False, **kw)
-        # the nets themselves, trained and judged without the return pull, which would bring their plans to
-        # the goal (and end the rounds there)
-        ours = train_from_demonstrations([], cube_below, seed=seed, primitive=primitive, closed_loop_rounds=3,
-                                         post=PostProcessing.paper(), **kw)
+        ours = train_from_demonstrations([], cube_below, seed=seed, primitive=primitive, closed_loop_rounds=3, **kw)
+        # the nets themselves: without the return pull, which would bring their plans to the goal
         befores.append(closed_loop_check(primitive, cube_below, paper.coupling_model(), post=PostProcessing.paper()))
         afters.append(closed_loop_check(primitive, cube_below, ours.coupling_model(), post=PostProcessing.paper()))
         arts.append(ours)
@@ -264,27 +262,3 @@ def test_candidates_are_raced_after_round_one(primitive, four_cube_settings, mon
     assert len(runs(every)) == 9  # without racing each seed runs all its rounds, one after the other
     assert not any("raced_out" in c for c in every.training["closed_loop_candidates"])
     assert every.training["kept_seed"] == 2000
-
-
-def test_the_check_judges_a_net_with_its_return_pull(primitive):
-    """Whether a net trains a round further is decided as the model will run: a round-0 net that clears
-    the cube and misses the goal only by a slow return, which the model's return pull corrects, is kept;
-    with the pull off the same net misses the goal by more than 2 cm and is trained a round further."""
-    from dataclasses import replace
-
-    demos = generate_setting("cube", 2, seed=0, n_demos=4)  # above the path
-    kw = {"candidates": 1, "closed_loop_rounds": 1, "unroll_tuning": False, "num_threads": 1, "restarts": 1}
-    pulled = train_from_demonstrations([], demos, seed=0, primitive=primitive, **kw)
-    bare = train_from_demonstrations([], demos, seed=0, primitive=primitive,
-                                     post=PostProcessing(return_past_obstacle=False), **kw)
-    (first,) = pulled.training["closed_loop_candidates"]
-    first_bare = bare.training["closed_loop_candidates"][0]
-    assert first["passed"] and first["goal_max"] < 0.02 and first["clearance_min"] > 0.005, first
-    assert not first_bare["passed"] and first_bare["goal_max"] > 0.02, first_bare
-    assert first_bare["clearance_min"] == pytest.approx(first["clearance_min"], abs=1e-4)  # the same net
-    assert [c["round"] for c in bare.training["closed_loop_candidates"]] == [0, 1]
-    # the check the artifact records is the model's own: its post-processing, without the far gate
-    again = closed_loop_check(primitive, demos, pulled.coupling_model(),
-                              post=replace(pulled.post_processing, far_gate=False))
-    assert again["goal_max"] == pytest.approx(pulled.metrics["closed_loop"]["goal_max"], abs=1e-9)
-    assert again["passed"]

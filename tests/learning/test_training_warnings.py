@@ -8,7 +8,6 @@ import numpy as np
 from reactive_dmp.demos import Demonstration
 from reactive_dmp.demos.synthetic import generate_baseline, generate_setting
 from reactive_dmp.learning import baseline_primitive, train_from_demonstrations
-from reactive_dmp.postprocess import PostProcessing
 
 KW = {"max_epochs": 5, "restarts": 1, "num_threads": 1, "closed_loop_rounds": 0}
 
@@ -45,8 +44,7 @@ def test_a_failed_closed_loop_check_is_a_warning():
     primitive = baseline_primitive(generate_baseline(seed=0, n_demos=3))
     demos = generate_setting("sphere", 0, seed=0, n_demos=3)  # on the path: the untrained net hits it
     art = train_from_demonstrations([], demos, seed=0, primitive=primitive, select="closed_loop", candidates=1,
-                                    max_epochs=1, restarts=1, num_threads=1, closed_loop_rounds=0,
-                                    unroll_tuning=False, post=PostProcessing.paper())  # no rescue of the net
+                                    max_epochs=1, restarts=1, num_threads=1, closed_loop_rounds=0)
     closed = art.metrics["closed_loop"]
     failing = [w for w in art.training["warnings"] if w.startswith("the closed-loop check fails")]
     assert closed["passed"] is False, closed

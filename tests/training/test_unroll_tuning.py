@@ -380,9 +380,7 @@ def small_cylinder_set():
     return primitive, demos
 
 
-# the check without the return pull, which would pass this short training's slow return to the goal
-SMALL = {"seed": 0, "candidates": 1, "max_epochs": 40, "restarts": 1, "num_threads": 1, "closed_loop_rounds": 1,
-         "post": NET_ONLY}
+SMALL = {"seed": 0, "candidates": 1, "max_epochs": 40, "restarts": 1, "num_threads": 1, "closed_loop_rounds": 1}
 
 
 def test_training_tunes_a_net_that_misses_the_goal(small_cylinder_set):
