@@ -26,6 +26,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from .._jit import jit
+
 INIT_METHODS = ("nguyen_widrow", "torch")
 
 
@@ -35,7 +37,7 @@ class Layout:
 
     layer_sizes: tuple[int, ...]
     output_activation: str = "tanh"
-    _tri: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+    _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     @property
     def n_layers(self) -> int:
@@ -69,13 +71,25 @@ class Layout:
 
     def tri_index(self, n: int) -> tuple[NDArray, NDArray, NDArray]:
         """Upper-triangle indices (iu, ju) of an n x n matrix and the (n, n) map to their position."""
-        if n not in self._tri:
+        key = ("tri", n)
+        if key not in self._cache:
             iu, ju = np.triu_indices(n)
             pos = np.empty((n, n), dtype=np.intp)
             pos[iu, ju] = np.arange(iu.size)
             pos[ju, iu] = np.arange(iu.size)
-            self._tri[n] = (iu, ju, pos)
-        return self._tri[n]
+            self._cache[key] = (iu, ju, pos)
+        return self._cache[key]
+
+    def diagonal_block_index(self, o: int, c: int) -> NDArray[np.intp]:
+        """(o c, o c) flat indices into the (o(o+1)/2, c(c+1)/2) product of upper triangles that lay it
+        out as a layer's diagonal ``J^T J`` block: entry (a c + k, b c + l) is the product's
+        (tri(a, b), tri(k, l)). Cached: one gather per epoch instead of building a 4-D index."""
+        key = ("diag", o, c)
+        if key not in self._cache:
+            pos_o, pos_c = self.tri_index(o)[2], self.tri_index(c)[2]
+            idx = pos_o[:, :, None, None] * (c * (c + 1) // 2) + pos_c[None, None, :, :]  # (a, b, k, l)
+            self._cache[key] = np.ascontiguousarray(idx.transpose(0, 2, 1, 3).reshape(o * c, o * c))
+        return self._cache[key]
 
 
 def init_theta(layout: Layout, rng: np.random.Generator, method: str = "nguyen_widrow") -> NDArray[np.float64]:
@@ -170,10 +184,39 @@ def jacobian_into(layout: Layout, theta: NDArray[np.float64], x: NDArray[np.floa
     return y
 
 
+@jit()
+def _outer_rows(al: NDArray, am: NDArray, out: NDArray) -> None:  # pragma: no cover - compiled
+    """``out[n, c * cm + d] = al[n, c] * am[n, d]``: each row's outer product ``a_l[n] a_m[n]^T``, flat."""
+    cm = am.shape[1]
+    for n in range(al.shape[0]):
+        for c in range(al.shape[1]):
+            v = al[n, c]
+            for d in range(cm):
+                out[n, c * cm + d] = v * am[n, d]
+
+
+@jit()
+def _outer_tri_rows(a: NDArray, out: NDArray) -> None:  # pragma: no cover - compiled
+    """``out[n, :]``: the upper triangle of ``a[n] a[n]^T``, row by row (``np.triu_indices`` order)."""
+    c = a.shape[1]
+    for n in range(a.shape[0]):
+        k = 0
+        for i in range(c):
+            v = a[n, i]
+            for j in range(i, c):
+                out[n, k] = v * a[n, j]
+                k += 1
+
+
 def _tri_products(layout: Layout, a: NDArray) -> NDArray:
-    """(N, c(c+1)/2): the upper triangle of ``a[n] a[n]^T`` per row, for ``a`` (N, c)."""
-    ic, jc, _ = layout.tri_index(a.shape[1])
-    return a.take(ic, axis=1) * a.take(jc, axis=1)
+    """(N, c(c+1)/2): the upper triangle of ``a[n] a[n]^T`` per row, for ``a`` (N, c), in ``a``'s dtype.
+
+    One product per entry, as ``a.take(iu, axis=1) * a.take(ju, axis=1)`` gives, bit for bit (a single
+    IEEE multiplication), without its two gathered copies: ~2x faster, compiled (:mod:`.._jit`)."""
+    c = a.shape[1]
+    out = np.empty((a.shape[0], c * (c + 1) // 2), dtype=a.dtype)
+    _outer_tri_rows(np.ascontiguousarray(a), out)
+    return out
 
 
 def gauss_newton(layout: Layout, theta: NDArray[np.float64], x: NDArray[np.float64], y: NDArray[np.float64],
@@ -215,19 +258,17 @@ def gauss_newton(layout: Layout, theta: NDArray[np.float64], x: NDArray[np.float
         # J^T r block: sum_n kron(sum_j r_nj g_l[n, j], a_l[n]).
         jtr[s0:e0] = (np.matmul(gts[li], r[:, :, None])[:, :, 0].T @ acts[li]).ravel()
         # Diagonal block from the upper triangles of S_n and T_n.
-        iu, ju, pos = layout.tri_index(ol)
-        posc = layout.tri_index(cl)[2]
+        iu, ju, _ = layout.tri_index(ol)
         s_tri = np.matmul(gts_k[li], gl).reshape(n, ol * ol).take(iu * ol + ju, axis=1)
         t_tri = first["t_tri"] if li == 0 else _tri_products(layout, al)
-        r_tri = s_tri.T @ t_tri
-        blk = r_tri[pos[:, :, None, None], posc[None, None, :, :]]  # (ol, ol, cl, cl)
-        jtj[s0:e0, s0:e0] = blk.transpose(0, 2, 1, 3).reshape(ol * cl, ol * cl)
+        jtj[s0:e0, s0:e0] = (s_tri.T @ t_tri).take(layout.diagonal_block_index(ol, cl))
         for mi in range(li + 1, nl):
             s1, e1 = offs[mi]
             gm, am = gs_k[mi], acts_k[mi]
             om, cm = gm.shape[2], am.shape[1]
             s_full = np.matmul(gts_k[li], gm).reshape(n, ol * om)
-            t_full = (al[:, :, None] * am[:, None, :]).reshape(n, cl * cm)
+            t_full = np.empty((n, cl * cm), dtype=dtype)
+            _outer_rows(al, am, t_full)  # as (al[:, :, None] * am[:, None, :]), bit for bit, ~3x faster
             rr = (s_full.T @ t_full).reshape(ol, om, cl, cm).transpose(0, 2, 1, 3).reshape(ol * cl, om * cm)
             jtj[s0:e0, s1:e1] = rr
             jtj[s1:e1, s0:e0] = rr.T
