@@ -142,3 +142,26 @@ def test_training_reuses_freed_memory_instead_of_faulting_it_in_each_epoch() -> 
     # (measured: ~8,000-17,000 against ~15-900 a call; the threads' malloc arenas may still grow a little
     # after the warm-up on a loaded machine, so the bound leaves room; doing nothing gives about 1.1)
     assert default["faults"] > 1000 and retained["faults"] < 0.25 * default["faults"], (default, retained)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_compiled_input_products_are_numpys_bit_for_bit(dtype) -> None:
+    """The J^T J blocks' input products (compiled) are the numpy broadcast products they replace, bit
+    for bit, so the LM's steps are the same; and the diagonal blocks' cached layout is the 4-D gather's."""
+    from reactive_dmp.training._mlp import _outer_rows, _tri_products
+
+    layout = Layout((17, 20, 10, 3))
+    rng = np.random.default_rng(5)
+    a = rng.standard_normal((300, 21)).astype(dtype)
+    b = rng.standard_normal((300, 11)).astype(dtype)
+    iu, ju, pos = layout.tri_index(21)
+    np.testing.assert_array_equal(_tri_products(layout, a), a[:, iu] * a[:, ju])
+    np.testing.assert_array_equal(_tri_products(layout, a[:, ::2]), a[:, ::2][:, layout.tri_index(11)[0]]
+                                  * a[:, ::2][:, layout.tri_index(11)[1]])  # a strided view too
+    out = np.empty((300, 21 * 11), dtype=dtype)
+    _outer_rows(a, b, out)
+    np.testing.assert_array_equal(out, (a[:, :, None] * b[:, None, :]).reshape(300, -1))
+    r_tri = rng.standard_normal((10 * 11 // 2, 21 * 22 // 2))
+    pos_o = layout.tri_index(10)[2]
+    expected = r_tri[pos_o[:, :, None, None], pos[None, None, :, :]].transpose(0, 2, 1, 3).reshape(210, 210)
+    np.testing.assert_array_equal(r_tri.take(layout.diagonal_block_index(10, 21)), expected)
