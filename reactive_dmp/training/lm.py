@@ -199,6 +199,9 @@ def train_lm(
                 # of a per-setting training). The factorisation is numpy's LAPACK, not scipy's: mixing
                 # the two OpenBLAS thread pools in one loop made each factorisation ~5x slower on 2
                 # cores (busy-waiting threads contend); only the O(P^2) triangular solves are scipy's.
+                # (Single-threaded, scipy's dpotrf takes 3 against numpy's 5-6 ms, but its factor differs
+                # in the last bits, and so would every trained net. Factorising the next mu beside this
+                # one on a second thread, the same numbers, was 10% slower when this VM was quiet.)
                 # Where rounding leaves it not positive definite (mu ~ 0), mu grows as for a failed step.
                 try:
                     chol = np.linalg.cholesky(jtj + mu * eye)
