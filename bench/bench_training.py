@@ -39,7 +39,7 @@ import scipy
 import sklearn
 import torch
 
-from reactive_dmp.training import LMConfig, fit_rai2014, train_coupling_network
+from reactive_dmp.training import LMConfig, TrainingResult, fit_rai2014, train_coupling_network
 from reactive_dmp.training._mlp import Layout, gauss_newton, init_theta, jacobian_into
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "gsutanto_dmp_learn_obs_avoid" / "static_obs"
@@ -89,17 +89,25 @@ def run(quick: bool = False, repeats: int = 5) -> dict[str, float]:
     variants = {"kron": LMConfig(), "kron-1t": LMConfig(threads=1),
                 "kron-f64": LMConfig(float32_jtj=False, threads=1),
                 "explicit": LMConfig(jacobian="explicit", threads=1)}
-    for jac, lm_cfg in variants.items():
-        med, mn, r = _times(lambda lm_cfg=lm_cfg: train_coupling_network(X, Y, seed=0, restarts=1, lm_config=lm_cfg),
-                            reps)
+    if quick:
+        variants = {"kron": variants["kron"]}
+    # the variants' repeats interleaved (one of each in turn), so that every variant sees the same
+    # stretch of this VM's drifting speed: run one after the other, the first ran 15-35 % slower
+    times: dict[str, list[float]] = {jac: [] for jac in variants}
+    results: dict[str, TrainingResult] = {}
+    for _ in range(reps):
+        for jac, lm_cfg in variants.items():
+            t0 = time.perf_counter()
+            results[jac] = train_coupling_network(X, Y, seed=0, restarts=1, lm_config=lm_cfg)
+            times[jac].append(time.perf_counter() - t0)
+    for jac, r in results.items():
+        med, mn = statistics.median(times[jac]), min(times[jac])
         print(f"   jacobian={jac:8s}: median {med:.2f} s, min {mn:.2f} s; {r.epochs} epochs ({r.stop_reason}), "
               f"{med / max(r.epochs, 1) * 1e3:.0f} ms/epoch; NMSE train {np.round(r.nmse_train, 3)} "
               f"test {np.round(r.nmse_test, 3)}")
         figures[f"lm_train_7400rows_{jac}_median_s" if jac != "kron" else "lm_train_7400rows_median_s"] = med
         figures[f"lm_epoch_7400rows_{jac}_ms"] = med / max(r.epochs, 1) * 1e3
         NOTES.append(f"LM ({jac}) on {X.shape[0]} rows: {r.epochs} epochs, stop {r.stop_reason}")
-        if quick:
-            break
 
     layout = Layout((17, 20, 10, 3))
     rng = np.random.default_rng(0)
