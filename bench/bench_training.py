@@ -46,8 +46,11 @@ DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "gsutant
 UNROLL = DATA / "neural_nets" / "pmnn" / "unroll_test_dataset"
 
 
+#: Issue 3's training targets, end to end as the experiment trains. The 7,400-row LM micro-bench has
+#: none: a per-setting training fits its setting's 7,000-8,000 samples thinned by the auto row stride
+#: (3: ~2,500 rows, 80 % of them in the fit set, closed-loop rows added in later rounds), so the
+#: per-setting target is ``per_setting_model_median_s``'s (until 0893670 the micro-bench carried it too).
 TARGETS: dict[str, tuple[str, float]] = {
-    "lm_train_7400rows_median_s": ("<=", 2.0),
     "per_setting_model_median_s": ("<=", 2.0),
     "multi_setting_model_s": ("<=", 60.0),  # the slowest shape's
 }
