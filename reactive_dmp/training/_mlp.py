@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from .._jit import enabled as jit_enabled
 from .._jit import jit
 
 INIT_METHODS = ("nguyen_widrow", "torch")
@@ -213,9 +214,22 @@ def _tri_products(layout: Layout, a: NDArray) -> NDArray:
 
     One product per entry, as ``a.take(iu, axis=1) * a.take(ju, axis=1)`` gives, bit for bit (a single
     IEEE multiplication), without its two gathered copies: ~2x faster, compiled (:mod:`.._jit`)."""
+    if not jit_enabled():  # interpreted, the loops would take minutes an epoch: numpy's two gathers
+        ic, jc, _ = layout.tri_index(a.shape[1])
+        return a.take(ic, axis=1) * a.take(jc, axis=1)
     c = a.shape[1]
     out = np.empty((a.shape[0], c * (c + 1) // 2), dtype=a.dtype)
     _outer_tri_rows(np.ascontiguousarray(a), out)
+    return out
+
+
+def _outer_products(al: NDArray, am: NDArray) -> NDArray:
+    """(N, cl cm): each row's outer product ``al[n] am[n]^T``, flat, as ``al[:, :, None] * am[:, None, :]``
+    gives it, bit for bit, ~3x faster compiled."""
+    if not jit_enabled():
+        return (al[:, :, None] * am[:, None, :]).reshape(al.shape[0], -1)
+    out = np.empty((al.shape[0], al.shape[1] * am.shape[1]), dtype=np.result_type(al, am))
+    _outer_rows(al, am, out)
     return out
 
 
@@ -267,8 +281,7 @@ def gauss_newton(layout: Layout, theta: NDArray[np.float64], x: NDArray[np.float
             gm, am = gs_k[mi], acts_k[mi]
             om, cm = gm.shape[2], am.shape[1]
             s_full = np.matmul(gts_k[li], gm).reshape(n, ol * om)
-            t_full = np.empty((n, cl * cm), dtype=dtype)
-            _outer_rows(al, am, t_full)  # as (al[:, :, None] * am[:, None, :]), bit for bit, ~3x faster
+            t_full = _outer_products(al, am)
             rr = (s_full.T @ t_full).reshape(ol, om, cl, cm).transpose(0, 2, 1, 3).reshape(ol * cl, om * cm)
             jtj[s0:e0, s1:e1] = rr
             jtj[s1:e1, s0:e0] = rr.T

@@ -148,7 +148,7 @@ def test_training_reuses_freed_memory_instead_of_faulting_it_in_each_epoch() -> 
 def test_compiled_input_products_are_numpys_bit_for_bit(dtype) -> None:
     """The J^T J blocks' input products (compiled) are the numpy broadcast products they replace, bit
     for bit, so the LM's steps are the same; and the diagonal blocks' cached layout is the 4-D gather's."""
-    from reactive_dmp.training._mlp import _outer_rows, _tri_products
+    from reactive_dmp.training._mlp import _outer_products, _tri_products
 
     layout = Layout((17, 20, 10, 3))
     rng = np.random.default_rng(5)
@@ -158,8 +158,8 @@ def test_compiled_input_products_are_numpys_bit_for_bit(dtype) -> None:
     np.testing.assert_array_equal(_tri_products(layout, a), a[:, iu] * a[:, ju])
     np.testing.assert_array_equal(_tri_products(layout, a[:, ::2]), a[:, ::2][:, layout.tri_index(11)[0]]
                                   * a[:, ::2][:, layout.tri_index(11)[1]])  # a strided view too
-    out = np.empty((300, 21 * 11), dtype=dtype)
-    _outer_rows(a, b, out)
+    out = _outer_products(a, b)
+    assert out.dtype == dtype
     np.testing.assert_array_equal(out, (a[:, :, None] * b[:, None, :]).reshape(300, -1))
     r_tri = rng.standard_normal((10 * 11 // 2, 21 * 22 // 2))
     pos_o = layout.tri_index(10)[2]
