@@ -62,16 +62,15 @@ def seed_study(seeds: list[int], cfg: ExperimentConfig | None = None, progress: 
     for seed in seeds:
         ms = multi_setting(dataset, primitive, replace(cfg, seed=int(seed)))
         for shape, table in ms["shapes"].items():
-            ours = table["Unrolled"]
+            ours, art = table["Unrolled"], ms["models"][shape]
             if models_dir is not None:
-                ms["models"][shape].save(Path(models_dir) / f"{shape}-seed{int(seed)}.json")
-            result = run_unseen(primitive, ms["models"][shape].coupling_model())
+                art.save(Path(models_dir) / f"{shape}-seed{int(seed)}.json")
+            model = art.coupling_model()
+            result = run_unseen(primitive, model)
             u = result.summary()
-            checked = run_unseen(primitive, ms["models"][shape].coupling_model(), check=cfg.plan_check or PlanCheck())
-            c = checked.summary()
+            c = run_unseen(primitive, model, check=cfg.plan_check or PlanCheck()).summary()
             # the same net without the post-processing's return pull (the training never uses it)
-            bare = run_unseen(primitive, ms["models"][shape].coupling_model(),
-                              post=replace(ms["models"][shape].post_processing, return_past_obstacle=False)).summary()
+            bare = run_unseen(primitive, model, post=replace(art.post_processing, return_past_obstacle=False)).summary()
             rows.append({"shape": shape, "seed": int(seed), "multi_hits": ours["hits"],
                          # by the true shapes (not the paper's measure): a tall cylinder's ends lie
                          # outside its virtual sphere
