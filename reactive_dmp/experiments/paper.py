@@ -188,8 +188,9 @@ def _per_setting_net(demos: Sequence[Demonstration], primitive: Primitive, cfg: 
         other = train_from_demonstrations([], demos, seed=seed, primitive=primitive, progress=False,
                                           **{**options, "candidates": 1})
         passed = bool(other.metrics.get("closed_loop", {}).get("passed", True))  # select="first": no check
-        ok = passed and _nmse_max(other) <= limit
-        retries.append({"seed": seed, "nmse_max": _nmse_max(other), "closed_loop_passed": passed, "kept": ok})
+        worst = _nmse_max(other)
+        ok = passed and worst <= limit
+        retries.append({"seed": seed, "nmse_max": worst, "closed_loop_passed": passed, "kept": ok})
         if ok:
             return other, retries
     return art, retries
