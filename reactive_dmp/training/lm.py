@@ -33,7 +33,8 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.linalg import solve_triangular
+from scipy.linalg import cho_factor, solve_triangular
+from threadpoolctl import ThreadpoolController
 
 from .._memory import retain_freed_memory
 from ._mlp import Layout, forward, gauss_newton, jacobian_into
@@ -69,6 +70,13 @@ class LMConfig:
     #: Form the Kronecker-factored J^T J in float32 (~1.7x faster; steps are still accepted on the
     #: float64 loss, so it only changes which steps are proposed, by ~1e-6 relative).
     float32_jtj: bool = True
+    #: Solve for the step with a float32 Cholesky factor and one float64 refinement step (the residual of
+    #: the float64 system, solved with the same factor): ~2.5x faster than the float64 factorisation
+    #: (scipy's LAPACK ``spotrf``: 2.2-2.5 against numpy's 6-9 ms for 603 parameters here, the
+    #: factorisations ~40 % of a per-setting training). Where the float32 factor fails (``J^T J + mu I``
+    #: not positive definite in float32, mu ~ 0) or gives a non-finite step, the float64 one is used.
+    #: Like ``float32_jtj`` it only changes which steps are proposed: each is accepted on the float64 loss.
+    float32_cholesky: bool = True
     #: Threads that build the normal equations, one sample chunk each (numpy releases the GIL in its
     #: products); 0 = one per CPU. Meant with single-threaded BLAS, as ``train_coupling_network``'s
     #: default ``num_threads=1`` sets it. The chunks and the order of their sum do not depend on it,
@@ -131,6 +139,62 @@ def _normal_equations(layout: Layout, theta: NDArray, x: NDArray, y: NDArray,
     return jtj, jtr, sse / (n * y.shape[1])
 
 
+#: A float32-factored step is used only where its float64 residual is at most this fraction of ``J^T r``
+#: (one refinement step reaches ~1e-10 on well-conditioned systems); otherwise float64's factor.
+REFINED_RESIDUAL = 1e-6
+
+
+def _one_blas_thread() -> Callable[[], Any]:
+    """A context factory that runs BLAS / LAPACK on one thread (a no-op where that is already so).
+
+    The float32 factorisation is scipy's LAPACK, the normal equations' products numpy's: with both
+    OpenBLAS pools on several threads, their busy-waiting threads contend and an LM training took
+    2.5x as long on 2 cores (30 against 12 s for 10 trainings). A factorisation this size gains
+    little from threads anyway. Switching costs ~25 us a call."""
+    blas = ThreadpoolController().select(user_api="blas")
+    if all(lib.num_threads <= 1 for lib in blas.lib_controllers):
+        return contextlib.nullcontext
+    return lambda: blas.limit(limits=1)
+
+
+class _Steps:
+    """The LM steps of one epoch's normal equations: ``steps(mu)`` solves ``(J^T J + mu I) d = J^T r`` by
+    Cholesky. ``single``: the factor in float32 and one refinement step against the float64 system
+    (:class:`LMConfig`, ``float32_cholesky``), float64's factor where that is not accurate."""
+
+    def __init__(self, jtj: NDArray, jtr: NDArray, eye: NDArray, single: bool, one_thread: Callable[[], Any]) -> None:
+        self.jtj, self.jtr, self.eye, self.one_thread = jtj, jtr, eye, one_thread
+        self.jtj32 = jtj.astype(np.float32) if single else None  # one cast an epoch, not one per mu tried
+        self.limit = REFINED_RESIDUAL * float(np.linalg.norm(jtr))
+
+    def _solve32(self, chol: NDArray, rhs: NDArray) -> NDArray:
+        half = solve_triangular(chol, rhs.astype(np.float32), lower=True, check_finite=False)
+        return solve_triangular(chol, half, lower=True, trans=1, check_finite=False).astype(np.float64)
+
+    def __call__(self, mu: float) -> NDArray:
+        """The step for ``mu``; raises ``LinAlgError`` where the system is not positive definite in float64."""
+        if self.jtj32 is not None:
+            a = self.jtj32.copy()
+            a.flat[:: a.shape[0] + 1] += np.float32(mu)
+            with self.one_thread():
+                try:
+                    chol, _ = cho_factor(a, lower=True, overwrite_a=True, check_finite=False)
+                except np.linalg.LinAlgError:  # not positive definite in float32 (mu ~ 0): float64's
+                    chol = None
+                if chol is not None:
+                    step = self._solve32(chol, self.jtr)
+                    step += self._solve32(chol, self.jtr - (self.jtj @ step + mu * step))
+                    # an ill-conditioned system (cond >~ 1e6) leaves the refined step inaccurate: float64's
+                    if np.linalg.norm(self.jtr - (self.jtj @ step + mu * step)) <= self.limit:
+                        return step
+        # J^T J + mu I is symmetric positive definite: Cholesky, half the flops of the LU in
+        # np.linalg.solve. The float64 factorisation is numpy's LAPACK, not scipy's: scipy's (3 against
+        # 6 ms single-threaded) gives other last bits, and so would every net trained with float64 steps.
+        chol = np.linalg.cholesky(self.jtj + mu * self.eye)
+        step = solve_triangular(chol, self.jtr, lower=True, check_finite=False)
+        return solve_triangular(chol.T, step, lower=False, check_finite=False)
+
+
 def train_lm(
     layout: Layout,
     theta0: NDArray[np.float64],
@@ -157,16 +221,16 @@ def train_lm(
     cfg = config or LMConfig()
     retain_freed_memory()  # the epochs' large temporaries are reused, not faulted in afresh (see _memory)
     theta = np.array(theta0, dtype=float, copy=True)
-    p = layout.n_params
+    eye = np.eye(layout.n_params)
     has_test = x_test is not None and y_test is not None and x_test.shape[0] > 0
     if cfg.jacobian not in ("kron", "explicit"):
         raise ValueError(f"jacobian must be 'kron' or 'explicit', got {cfg.jacobian!r}")
     hist = FitHistory()
     mu = cfg.mu
-    eye = np.eye(p)
     n_threads = min(cfg.threads or _available_cpus(), -(-x_train.shape[0] // JACOBIAN_CHUNK))
     pooled = ThreadPoolExecutor(n_threads, thread_name_prefix="lm") if n_threads > 1 else contextlib.nullcontext()
     caches: dict[tuple[int, int], dict] = {}  # the fit set is fixed: its chunks' first-layer terms once
+    one_thread = _one_blas_thread() if cfg.float32_cholesky else contextlib.nullcontext
     with pooled as pool:
         jtj, jtr, perf = _normal_equations(layout, theta, x_train, y_train, cfg.jacobian, cfg.float32_jtj, pool,
                                            caches)
@@ -193,23 +257,14 @@ def train_lm(
                 break
             epoch += 1
             accepted = False
+            steps = _Steps(jtj, jtr, eye, cfg.float32_cholesky, one_thread)
             while mu <= cfg.mu_max:
-                # J^T J + mu I is symmetric positive definite: Cholesky, half the flops of the LU in
-                # np.linalg.solve (4.1 against 7.8 ms for 603 parameters, one thread; the solve was ~40%
-                # of a per-setting training). The factorisation is numpy's LAPACK, not scipy's: mixing
-                # the two OpenBLAS thread pools in one loop made each factorisation ~5x slower on 2
-                # cores (busy-waiting threads contend); only the O(P^2) triangular solves are scipy's.
-                # (Single-threaded, scipy's dpotrf takes 3 against numpy's 5-6 ms, but its factor differs
-                # in the last bits, and so would every trained net. Factorising the next mu beside this
-                # one on a second thread, the same numbers, was 10% slower when this VM was quiet.)
                 # Where rounding leaves it not positive definite (mu ~ 0), mu grows as for a failed step.
                 try:
-                    chol = np.linalg.cholesky(jtj + mu * eye)
+                    step = steps(mu)
                 except np.linalg.LinAlgError:
                     mu *= cfg.mu_inc
                     continue
-                step = solve_triangular(chol, jtr, lower=True, check_finite=False)
-                step = solve_triangular(chol.T, step, lower=False, check_finite=False)
                 theta2 = theta - step
                 perf2 = _mse(layout, theta2, x_train, y_train)
                 if perf2 < perf:
