@@ -72,11 +72,15 @@ class LMConfig:
     float32_jtj: bool = True
     #: Solve for the step with a float32 Cholesky factor and one float64 refinement step (the residual of
     #: the float64 system, solved with the same factor): ~2.5x faster than the float64 factorisation
-    #: (scipy's LAPACK ``spotrf``: 2.2-2.5 against numpy's 6-9 ms for 603 parameters here, the
-    #: factorisations ~40 % of a per-setting training). Where the float32 factor fails (``J^T J + mu I``
-    #: not positive definite in float32, mu ~ 0) or gives a non-finite step, the float64 one is used.
-    #: Like ``float32_jtj`` it only changes which steps are proposed: each is accepted on the float64 loss.
-    float32_cholesky: bool = True
+    #: (scipy's LAPACK ``spotrf``: 2.2-2.5 against numpy's 6-9 ms for 603 parameters here). That pays
+    #: where the fit set is small: at ~1,400 rows (a per-setting training) the factorisations were
+    #: ~45 % of an epoch, at 35,000 (a multi-setting one) under 10 %. Where the float32 factor fails
+    #: (``J^T J + mu I`` not positive definite in float32, mu ~ 0) or its refined residual exceeds
+    #: :data:`REFINED_RESIDUAL`, the float64 one is used. Like ``float32_jtj`` it only changes which steps
+    #: are proposed (each is accepted on the float64 loss), but from the first epoch on in the last
+    #: bits, so the trained nets are other draws. Off by default: the committed report and shipped
+    #: model were trained with float64 factors; the per-setting experiment turns it on.
+    float32_cholesky: bool = False
     #: Threads that build the normal equations, one sample chunk each (numpy releases the GIL in its
     #: products); 0 = one per CPU. Meant with single-threaded BLAS, as ``train_coupling_network``'s
     #: default ``num_threads=1`` sets it. The chunks and the order of their sum do not depend on it,

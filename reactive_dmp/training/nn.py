@@ -24,7 +24,7 @@ from __future__ import annotations
 import contextlib
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -151,6 +151,21 @@ def _threads(n: int | None) -> Iterator[None]:
         torch.set_num_threads(old)
 
 
+def _lm_options(lm_config: LMConfig | dict[str, Any] | None) -> dict[str, Any]:
+    """``lm_config`` as a dict of :class:`LMConfig` fields; ValueError naming unknown ones."""
+    if lm_config is None:
+        return {}
+    if isinstance(lm_config, LMConfig):
+        return dict(lm_config.__dict__)
+    if not isinstance(lm_config, dict):
+        raise ValueError(f"lm_config must be an LMConfig or a dict of its fields, got {type(lm_config).__name__}")
+    known = [f.name for f in fields(LMConfig)]
+    unknown = sorted(set(lm_config) - set(known))
+    if unknown:
+        raise ValueError(f"lm_config has no option {', '.join(map(repr, unknown))}; its options: {', '.join(known)}")
+    return dict(lm_config)
+
+
 def train_coupling_network(
     X: ArrayLike,
     Y: ArrayLike,
@@ -168,7 +183,7 @@ def train_coupling_network(
     init: str = "nguyen_widrow",
     output_activation: str = "tanh",
     num_threads: int | None = 1,
-    lm_config: LMConfig | None = None,
+    lm_config: LMConfig | dict[str, Any] | None = None,
     adam_config: AdamConfig | None = None,
     initial: MinMaxMLP | None = None,
     test_index: ArrayLike | None = None,
@@ -196,7 +211,8 @@ def train_coupling_network(
             process-wide while it runs); ``None`` leaves them alone. Default 1: on the shared 2-core
             machine one thread was as fast as two when idle and ~7x faster under load (4.5 s vs
             32 s for one 7400-row LM training), and keeps results independent of the core count.
-        lm_config, adam_config: optimiser settings beyond the defaults.
+        lm_config, adam_config: optimiser settings beyond the defaults (``lm_config`` also as a dict of
+            :class:`LMConfig` fields, as JSON options give it).
         initial: a network to continue from (warm start): its scalings are kept (inputs outside its
             range simply map beyond [-1, 1]; targets beyond its output range are clipped to it, as a
             bounded output cannot reach them) and the first restart starts from its weights; later
@@ -226,6 +242,7 @@ def train_coupling_network(
     if any(not 0 <= a < n_out for a in accept_axes):
         raise ValueError(f"accept_axes {accept_axes} out of range for {n_out} outputs")
     restarts, max_epochs = int(restarts), int(max_epochs)
+    lm_options = _lm_options(lm_config)
     layout = Layout((X.shape[1], *[int(h) for h in hidden], n_out), output_activation)
 
     if test_index is None:
@@ -298,7 +315,7 @@ def train_coupling_network(
 
                 args = (layout, theta0, xs_fit[tr], ys_fit[tr], xs_fit[va], ys_fit[va], xs_fit[te], ys_fit[te])
                 if algorithm == "lm":
-                    cfg = LMConfig(**{**(lm_config.__dict__ if lm_config else {}), "max_epochs": max_epochs})
+                    cfg = LMConfig(**{**lm_options, "max_epochs": max_epochs})
                     theta, hist = train_lm(*args, config=cfg, on_epoch=on_epoch)
                 else:
                     cfg_a = AdamConfig(**{**(adam_config.__dict__ if adam_config else {}), "max_epochs": max_epochs})

@@ -29,7 +29,8 @@ def test_all_outputs_written(report):
     data = json.loads((out / "results.json").read_text())
     assert set(data) >= {"per_setting", "multi_setting", "unseen", "real_samples", "commit", "config"}
     # what the models trained with, the given options over each experiment's own (not just the latter)
-    assert data["config"]["per_setting_training"] == {"candidates": 3, "race": False, "max_epochs": 60, "restarts": 1}
+    assert data["config"]["per_setting_training"] == {"candidates": 3, "race": False, "max_epochs": 60, "restarts": 1,
+                                                      "lm_config": {"float32_cholesky": True}}
     assert data["config"]["multi_setting_training"] == {"restarts": 1, "max_epochs": 60}
     assert ExperimentConfig(train_options={"restarts": 4}).multi_setting_training()["restarts"] == 4
     md = (out / "report.md").read_text()

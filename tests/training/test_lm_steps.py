@@ -81,9 +81,27 @@ def test_float32_steps_train_as_well_as_float64_steps() -> None:
     x = rng.uniform(-1, 1, (700, 17))
     y = np.tanh(x[:, :3] * 1.5 - x[:, 3:6] * x[:, 6:9])
     args = (layout, init_theta(layout, rng), x[:500], y[:500], x[500:600], y[500:600], x[600:], y[600:])
-    _, h32 = train_lm(*args, config=LMConfig(max_epochs=30, max_fail=100))
-    _, h64 = train_lm(*args, config=LMConfig(max_epochs=30, max_fail=100, float32_cholesky=False))
+    _, h32 = train_lm(*args, config=LMConfig(max_epochs=30, max_fail=100, float32_cholesky=True))
+    _, h64 = train_lm(*args, config=LMConfig(max_epochs=30, max_fail=100))  # the default: float64 factors
     # the same first steps (to float32 rounding of the proposals), then the same descent
     np.testing.assert_allclose(h32.train_mse[:4], h64.train_mse[:4], rtol=1e-4)
     assert h32.train_mse[-1] < 0.1 * h32.train_mse[0]
     assert h32.train_mse[-1] <= 1.5 * h64.train_mse[-1] and h64.train_mse[-1] <= 1.5 * h32.train_mse[-1]
+
+
+def test_lm_config_as_json_options_and_its_unknown_fields_refused() -> None:
+    from reactive_dmp.training import train_coupling_network
+
+    rng = np.random.default_rng(2)
+    x = rng.uniform(-1, 1, (300, 17))
+    y = np.tanh(x[:, :3])
+    kw = {"seed": 0, "restarts": 1, "max_epochs": 8}
+    as_dict = train_coupling_network(x, y, lm_config={"float32_cholesky": True}, **kw)
+    as_config = train_coupling_network(x, y, lm_config=LMConfig(float32_cholesky=True), **kw)
+    default = train_coupling_network(x, y, **kw)
+    np.testing.assert_array_equal(as_dict.params.weights[0], as_config.params.weights[0])
+    assert not np.array_equal(as_dict.params.weights[0], default.params.weights[0])  # float32 steps differ
+    with pytest.raises(ValueError, match="no option 'float32_cholsky'.*float32_cholesky"):
+        train_coupling_network(x, y, lm_config={"float32_cholsky": True}, **kw)
+    with pytest.raises(ValueError, match="LMConfig or a dict"):
+        train_coupling_network(x, y, lm_config=[("mu", 1.0)], **kw)
