@@ -4,8 +4,8 @@ Prints hardware and versions, then median (and min) wall times:
 
 1. one LM training (one restart, full ``trainlm`` schedule) on ~7400 rows: the authors' 823 real
    samples repeated 9x with 1% noise (a per-setting dataset is ~15 demos x ~500 samples), with the
-   Kronecker-factored ``J^T J`` (default: float32 products), the same in float64 and the explicit Jacobian
-   (the two "before" paths);
+   Kronecker-factored ``J^T J`` (default: float32 products), with float32 Cholesky factors, the
+   products in float64 and the explicit Jacobian (the two "before" paths);
 2. the per-epoch cost pieces: ``J^T J`` kron vs explicit, Jacobian via ``torch.func.vmap(jacrev)``,
    one ``scipy.optimize.least_squares(method="lm")`` iteration (why LM is hand-written); and, in
    child processes side by side, the normal equations of a 30,000-row fit set with glibc's default
@@ -15,7 +15,9 @@ Prints hardware and versions, then median (and min) wall times:
    with the harness's options, synthetic demonstrations): one per-setting model (15 demos of one
    sphere setting; median over settings) and one multi-setting model per shape (all 40 settings);
    targets <= 2 s and <= 60 s (issue 3, the slowest shape). The per-setting figure is the median over
-   one setting of each of the 7 categories. Each multi-setting model is timed twice, side by side:
+   one setting of each of the 7 categories; each setting is trained twice, side by side: as the
+   experiment trains (float32 Cholesky factors in the LM) and with float64 factors (``*_chol64_*``).
+   Each multi-setting model is timed twice, side by side:
    without the unroll tuning (``unroll_tuning=False``, ``*_untuned_s``, as before it) and with it (the
    default). (Raced candidate seeds were compared with sequential ones the same way at 302123c: 45-51 s
    against 65-70 s.)
@@ -87,9 +89,10 @@ def run(quick: bool = False, repeats: int = 5) -> dict[str, float]:
 
     X, Y = _dataset()
     print(f"\n1. LM training, {X.shape[0]} rows (80% fit set, trainlm 70/15/15 of it), 1 restart, seed 0")
-    # kron = the default (float32 J^T J products, one thread per CPU over the sample chunks); kron-1t,
+    # kron = the default (float32 J^T J products, float64 Cholesky factors, one thread per CPU over the
+    # sample chunks); kron-chol32 = with float32 factors (the per-setting experiment's); kron-1t,
     # kron-f64 and explicit are the earlier paths ("before", one thread).
-    variants = {"kron": LMConfig(), "kron-1t": LMConfig(threads=1),
+    variants = {"kron": LMConfig(), "kron-chol32": LMConfig(float32_cholesky=True), "kron-1t": LMConfig(threads=1),
                 "kron-f64": LMConfig(float32_jtj=False, threads=1),
                 "explicit": LMConfig(jacobian="explicit", threads=1)}
     if quick:
@@ -172,11 +175,20 @@ def _end_to_end(figures: dict[str, float], quick: bool) -> None:
             return cap
         return time.perf_counter() - t0
 
-    times = [timed(generate_setting("sphere", k, cfg.seed, n_demos), PER_SETTING_CAP_S,
-                   cfg.per_setting_training()) for k in range(n_per)]
-    figures["per_setting_model_median_s"] = float(np.median(times))
-    figures["per_setting_model_max_s"] = float(np.max(times))
-    print(f"   per setting: median {np.median(times):.2f} s, max {np.max(times):.2f} s")
+    # side by side, setting by setting: as the experiment trains (float32 Cholesky factors) and with
+    # float64 factors (the default LMConfig; before 619c557 the only path)
+    per_setting = {"": cfg.per_setting_training(),
+                   "_chol64": {**cfg.per_setting_training(), "lm_config": {"float32_cholesky": False}}}
+    times: dict[str, list[float]] = {label: [] for label in per_setting}
+    for k in range(n_per):
+        demos = generate_setting("sphere", k, cfg.seed, n_demos)
+        for label, options in per_setting.items():
+            times[label].append(timed(demos, PER_SETTING_CAP_S, options))
+    for label, ts in times.items():
+        figures[f"per_setting_model{label}_median_s"] = float(np.median(ts))
+        figures[f"per_setting_model{label}_max_s"] = float(np.max(ts))
+        name = "per setting" + (" (float64 Cholesky)" if label else "")
+        print(f"   {name}: median {np.median(ts):.2f} s, max {np.max(ts):.2f} s")
     slowest = 0.0  # the target's figure: the slowest shape's model, on the default path
     for shape in ("sphere",) if quick else ("sphere", "cube", "cylinder"):
         demos = [d for k in range(n_multi) for d in generate_setting(shape, k, cfg.seed, n_demos)]
