@@ -15,7 +15,7 @@ Prints hardware and versions, then median (and min) wall times:
    with the harness's options, synthetic demonstrations): one per-setting model (15 demos of one
    sphere setting; median over settings) and one multi-setting model per shape (all 40 settings);
    targets <= 2 s and <= 60 s (issue 3, the slowest shape). The per-setting figure is the median over
-   one setting of each of the 7 categories; each setting is trained twice, side by side: as the
+   three settings of each of the 7 categories (21); each setting is trained twice, side by side: as the
    experiment trains (float32 Cholesky factors in the LM) and with float64 factors (``*_chol64_*``).
    Each multi-setting model is timed twice, side by side:
    without the unroll tuning (``unroll_tuning=False``, ``*_untuned_s``, as before it) and with it (the
@@ -158,43 +158,52 @@ def _end_to_end(figures: dict[str, float], quick: bool) -> None:
     from reactive_dmp.training import TrainingCancelled
 
     cfg = ExperimentConfig()
-    # 7 = one setting of each category (on path, beside, above, below, near start, near goal, far).
-    n_per, n_multi, n_demos = (2, 4, 5) if quick else (7, cfg.n_settings, cfg.n_demos)
+    # 21 = three settings of each category (on path, beside, above, below, near start, near goal, far):
+    # how many closed-loop rounds a setting needs (1-6 trainings) is a draw of its net, so 7 settings
+    # gave medians that swapped the two variants below (2.40 against 2.20 s at 27cea3b, while over
+    # 60 settings alternating they took 1.69 against 1.98 s, in 131 against 139 trainings).
+    n_per, n_multi, n_demos = (2, 4, 5) if quick else (21, cfg.n_settings, cfg.n_demos)
     print(f"\n4. end to end (train_from_demonstrations, the experiment harness's options): per-setting models on "
           f"{n_per} sphere settings x {n_demos} demos; one multi-setting model per shape on {n_multi} settings; each "
           f"stopped at {PER_SETTING_CAP_S:g} s / {MULTI_SETTING_CAP_S:g} s (then reported as that, a lower bound)")
     prim = baseline_primitive(generate_baseline(cfg.seed, cfg.n_baseline))
 
-    def timed(demos: list, cap: float, options: dict) -> float:
+    def timed(demos: list, cap: float, options: dict) -> tuple[float, int]:
+        """Seconds, and the trainings run (closed-loop rounds over every candidate seed)."""
         t0 = time.perf_counter()
         try:
-            train_from_demonstrations([], demos, primitive=prim, seed=cfg.seed, progress=False,
-                                      cancel=lambda: time.perf_counter() - t0 > cap, **options)
+            art = train_from_demonstrations([], demos, primitive=prim, seed=cfg.seed, progress=False,
+                                            cancel=lambda: time.perf_counter() - t0 > cap, **options)
         except TrainingCancelled:
             NOTES.append(f"a training of {len(demos)} demos was stopped at its {cap:g} s cap")
-            return cap
-        return time.perf_counter() - t0
+            return cap, 0
+        return time.perf_counter() - t0, max(1, len(art.training.get("closed_loop_candidates", [])))
 
     # side by side, setting by setting: as the experiment trains (float32 Cholesky factors) and with
     # float64 factors (the default LMConfig; before 619c557 the only path)
     per_setting = {"": cfg.per_setting_training(),
                    "_chol64": {**cfg.per_setting_training(), "lm_config": {"float32_cholesky": False}}}
     times: dict[str, list[float]] = {label: [] for label in per_setting}
+    trainings = dict.fromkeys(per_setting, 0)
     for k in range(n_per):
         demos = generate_setting("sphere", k, cfg.seed, n_demos)
         for label, options in per_setting.items():
-            times[label].append(timed(demos, PER_SETTING_CAP_S, options))
+            seconds, n_trained = timed(demos, PER_SETTING_CAP_S, options)
+            times[label].append(seconds)
+            trainings[label] += n_trained
     for label, ts in times.items():
         figures[f"per_setting_model{label}_median_s"] = float(np.median(ts))
         figures[f"per_setting_model{label}_max_s"] = float(np.max(ts))
         name = "per setting" + (" (float64 Cholesky)" if label else "")
-        print(f"   {name}: median {np.median(ts):.2f} s, max {np.max(ts):.2f} s")
+        figures[f"per_setting_model{label}_trainings"] = float(trainings[label])
+        print(f"   {name}: median {np.median(ts):.2f} s, max {np.max(ts):.2f} s, {trainings[label]} trainings over "
+              f"{len(ts)} settings")
     slowest = 0.0  # the target's figure: the slowest shape's model, on the default path
     for shape in ("sphere",) if quick else ("sphere", "cube", "cylinder"):
         demos = [d for k in range(n_multi) for d in generate_setting(shape, k, cfg.seed, n_demos)]
         # side by side: without the unroll tuning (as before it) and with it (the default)
         for label, tuning in (("untuned", False), ("", True)):
-            t = timed(demos, MULTI_SETTING_CAP_S, {**cfg.multi_setting_training(), "unroll_tuning": tuning})
+            t, _ = timed(demos, MULTI_SETTING_CAP_S, {**cfg.multi_setting_training(), "unroll_tuning": tuning})
             key = f"multi_setting_{shape}_{label}_s" if label else f"multi_setting_{shape}_s"
             figures[key] = t
             slowest = slowest if label else max(slowest, t)
