@@ -72,7 +72,7 @@ class LMConfig:
     float32_jtj: bool = True
     #: Solve for the step with a float32 Cholesky factor and one float64 refinement step (the residual of
     #: the float64 system, solved with the same factor): ~2.5x faster than the float64 factorisation
-    #: (scipy's LAPACK ``spotrf``: 2.2-2.5 against numpy's 6-9 ms for 603 parameters here). That pays
+    #: (scipy's LAPACK ``spotrf``: 2.2-2.5 against numpy's 6-12 ms for 603 parameters here). That pays
     #: where the fit set is small: at ~1,400 rows (a per-setting training) the factorisations were
     #: ~45 % of an epoch, at 35,000 (a multi-setting one) under 10 %. Where the float32 factor fails
     #: (``J^T J + mu I`` not positive definite in float32, mu ~ 0) or its refined residual exceeds
@@ -194,6 +194,8 @@ class _Steps:
         # J^T J + mu I is symmetric positive definite: Cholesky, half the flops of the LU in
         # np.linalg.solve. The float64 factorisation is numpy's LAPACK, not scipy's: scipy's (3 against
         # 6 ms single-threaded) gives other last bits, and so would every net trained with float64 steps.
+        # (Factorising the next mu beside this one on a second thread, the same numbers, was 10 % slower
+        # when this VM was quiet.)
         chol = np.linalg.cholesky(self.jtj + mu * self.eye)
         step = solve_triangular(chol, self.jtr, lower=True, check_finite=False)
         return solve_triangular(chol.T, step, lower=False, check_finite=False)
