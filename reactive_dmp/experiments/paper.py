@@ -69,10 +69,10 @@ class ExperimentConfig:
     # that fail after round 1 pass after round 2 or 3 (19 of 20 at cc3cc18, 23 of 26 at cf68d47);
     # racing would train the other seeds first. Options in ``train_options`` (the CLI's) take precedence.
     # The per-setting nets also take their LM steps from a float32 Cholesky factor (LMConfig's
-    # float32_cholesky): the factorisations were ~45 % of a per-setting epoch, and the report at 619c557
-    # met every per-setting target with it (median 1.77 s against 2.19 s). Not the multi-setting models:
-    # there it saves under 10 % of an epoch, and that report's draw of them hit 8 and 4 unseen spheres
-    # (cube, cylinder) against the float64 steps' 0 and 0.
+    # float32_cholesky): the factorisations were ~45 % of a per-setting epoch (1.06 against 1.18 s a
+    # training, alternating over 60 settings), and the report at 619c557 met every per-setting target
+    # with it. Not the multi-setting models: there it saves under 10 % of an epoch, and that report's
+    # draw of them hit 8 and 4 unseen spheres (cube, cylinder) against the float64 steps' 0 and 0.
     per_setting_options: dict[str, Any] = field(default_factory=lambda: {
         "candidates": 3, "race": False, "lm_config": {"float32_cholesky": True}})
     # The per-setting target (NMSE <= 0.1 on every axis, train and test): a kept net above it on an axis

@@ -144,7 +144,8 @@ def _normal_equations(layout: Layout, theta: NDArray, x: NDArray, y: NDArray,
 
 
 #: A float32-factored step is used only where its float64 residual is at most this fraction of ``J^T r``
-#: (one refinement step reaches ~1e-10 on well-conditioned systems); otherwise float64's factor.
+#: (after one refinement step 8e-9 median, 4e-7 at the 90th percentile on per-setting systems);
+#: otherwise float64's factor.
 REFINED_RESIDUAL = 1e-6
 
 
