@@ -93,6 +93,32 @@ class Layout:
         return self._cache[key]
 
 
+    def block_groups(self, workers: int) -> list[list[tuple[int, int]]]:
+        """The layer pairs (l <= m) of the ``J^T J`` blocks in at most ``workers`` groups of about equal
+        cost (largest first, each to the lightest group), for threads to build side by side."""
+        key = ("groups", int(workers))
+        if key not in self._cache:
+            sizes = [(o, i + 1) for i, o in zip(self.layer_sizes[:-1], self.layer_sizes[1:], strict=True)]
+
+            def cost(pair: tuple[int, int]) -> float:  # per row: the GEMM's products and its factors'
+                (ol, cl), (om, cm) = sizes[pair[0]], sizes[pair[1]]
+                if pair[0] == pair[1]:  # upper triangles only
+                    s, t = ol * (ol + 1) // 2, cl * (cl + 1) // 2
+                else:
+                    s, t = ol * om, cl * cm
+                return s * t + 8.0 * (s + t)
+
+            pairs = [(li, mi) for li in range(self.n_layers) for mi in range(li, self.n_layers)]
+            groups: list[list[tuple[int, int]]] = [[] for _ in range(max(1, min(int(workers), len(pairs))))]
+            loads = [0.0] * len(groups)
+            for pair in sorted(pairs, key=cost, reverse=True):
+                k = loads.index(min(loads))
+                groups[k].append(pair)
+                loads[k] += cost(pair)
+            self._cache[key] = [sorted(g) for g in groups]
+        return self._cache[key]
+
+
 def init_theta(layout: Layout, rng: np.random.Generator, method: str = "nguyen_widrow") -> NDArray[np.float64]:
     """Random initial parameters.
 
@@ -233,6 +259,69 @@ def _outer_products(al: NDArray, am: NDArray) -> NDArray:
     return out
 
 
+@dataclass
+class GaussNewtonTerms:
+    """One sample chunk's Kronecker factors at ``theta`` (:func:`gauss_newton_terms`), in the products'
+    dtype: per layer the sensitivities ``g_l`` (N, m, out_l), their transposes (N, out_l, m) and the
+    augmented inputs ``a_l`` (N, in_l + 1), the first layer's input products; and the chunk's ``J^T r``
+    and sum of squares."""
+
+    n: int
+    gs: list[NDArray]
+    gts: list[NDArray]
+    acts: list[NDArray]
+    t_tri0: NDArray
+    jtr: NDArray
+    sse: float
+
+
+def gauss_newton_terms(layout: Layout, theta: NDArray[np.float64], x: NDArray[np.float64], y: NDArray[np.float64],
+                       *, single: bool = False, cache: dict | None = None) -> GaussNewtonTerms:
+    """The forward and backward pass of :func:`gauss_newton` and its ``J^T r``; the blocks of ``J^T J``
+    follow from them (:func:`gauss_newton_blocks`), in any grouping, the same numbers."""
+    dtype = np.float32 if single else np.float64
+    first = cache if cache is not None else {}
+    if "x_aug" not in first:  # the first layer's input terms: they depend on x only
+        x_aug = np.hstack([x, np.ones((x.shape[0], 1))])
+        x_aug_k = x_aug.astype(dtype, copy=False)
+        first.update(x_aug=x_aug, x_aug_k=x_aug_k, t_tri=_tri_products(layout, x_aug_k))
+    yhat, acts, gs = _sensitivities(layout, theta, x, first["x_aug"])
+    r = yhat - y
+    jtr = np.empty(layout.n_params)
+    gts = [np.ascontiguousarray(g.transpose(0, 2, 1)) for g in gs]  # (N, out_l, m)
+    for li, (s0, e0) in enumerate(layout.offsets):
+        # J^T r block: sum_n kron(sum_j r_nj g_l[n, j], a_l[n]).
+        jtr[s0:e0] = (np.matmul(gts[li], r[:, :, None])[:, :, 0].T @ acts[li]).ravel()
+    return GaussNewtonTerms(n=x.shape[0], gs=[g.astype(dtype, copy=False) for g in gs],
+                            gts=[g.astype(dtype, copy=False) for g in gts],
+                            acts=[first["x_aug_k"], *(a.astype(dtype, copy=False) for a in acts[1:])],
+                            t_tri0=first["t_tri"], jtr=jtr, sse=float(np.sum(r * r)))
+
+
+def gauss_newton_blocks(layout: Layout, terms: GaussNewtonTerms, pairs: list[tuple[int, int]],
+                        jtj: NDArray[np.float64]) -> None:
+    """Write the ``J^T J`` blocks of the layer ``pairs`` (l <= m; the (m, l) block too) into ``jtj``."""
+    n, offs = terms.n, layout.offsets
+    for li, mi in pairs:
+        s0, e0 = offs[li]
+        gtl, al = terms.gts[li], terms.acts[li]
+        ol, cl = gtl.shape[1], al.shape[1]
+        if li == mi:  # from the upper triangles of S_n and T_n
+            iu, ju, _ = layout.tri_index(ol)
+            s_tri = np.matmul(gtl, terms.gs[li]).reshape(n, ol * ol).take(iu * ol + ju, axis=1)
+            t_tri = terms.t_tri0 if li == 0 else _tri_products(layout, al)
+            jtj[s0:e0, s0:e0] = (s_tri.T @ t_tri).take(layout.diagonal_block_index(ol, cl))
+            continue
+        s1, e1 = offs[mi]
+        am = terms.acts[mi]
+        om, cm = terms.gts[mi].shape[1], am.shape[1]
+        s_full = np.matmul(gtl, terms.gs[mi]).reshape(n, ol * om)
+        t_full = _outer_products(al, am)
+        rr = (s_full.T @ t_full).reshape(ol, om, cl, cm).transpose(0, 2, 1, 3).reshape(ol * cl, om * cm)
+        jtj[s0:e0, s1:e1] = rr
+        jtj[s1:e1, s0:e0] = rr.T
+
+
 def gauss_newton(layout: Layout, theta: NDArray[np.float64], x: NDArray[np.float64], y: NDArray[np.float64],
                  *, single: bool = False, cache: dict | None = None
                  ) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
@@ -247,42 +336,7 @@ def gauss_newton(layout: Layout, theta: NDArray[np.float64], x: NDArray[np.float
     the first layer's input terms, which do not depend on ``theta``, are built once and reused (the
     same numbers, bit for bit).
     """
-    dtype = np.float32 if single else np.float64
-    first = cache if cache is not None else {}
-    if "x_aug" not in first:  # the first layer's input terms: they depend on x only
-        x_aug = np.hstack([x, np.ones((x.shape[0], 1))])
-        x_aug_k = x_aug.astype(dtype, copy=False)
-        first.update(x_aug=x_aug, x_aug_k=x_aug_k, t_tri=_tri_products(layout, x_aug_k))
-    yhat, acts, gs = _sensitivities(layout, theta, x, first["x_aug"])
-    r = yhat - y
-    n = x.shape[0]
-    p = layout.n_params
-    jtj = np.empty((p, p))
-    jtr = np.empty(p)
-    offs = layout.offsets
-    nl = layout.n_layers
-    gts = [np.ascontiguousarray(g.transpose(0, 2, 1)) for g in gs]  # (N, out_l, m)
-    gts_k = [g.astype(dtype, copy=False) for g in gts]
-    gs_k = [g.astype(dtype, copy=False) for g in gs]
-    acts_k = [first["x_aug_k"], *(a.astype(dtype, copy=False) for a in acts[1:])]
-    for li in range(nl):
-        s0, e0 = offs[li]
-        gl, al = gs_k[li], acts_k[li]
-        ol, cl = gl.shape[2], al.shape[1]
-        # J^T r block: sum_n kron(sum_j r_nj g_l[n, j], a_l[n]).
-        jtr[s0:e0] = (np.matmul(gts[li], r[:, :, None])[:, :, 0].T @ acts[li]).ravel()
-        # Diagonal block from the upper triangles of S_n and T_n.
-        iu, ju, _ = layout.tri_index(ol)
-        s_tri = np.matmul(gts_k[li], gl).reshape(n, ol * ol).take(iu * ol + ju, axis=1)
-        t_tri = first["t_tri"] if li == 0 else _tri_products(layout, al)
-        jtj[s0:e0, s0:e0] = (s_tri.T @ t_tri).take(layout.diagonal_block_index(ol, cl))
-        for mi in range(li + 1, nl):
-            s1, e1 = offs[mi]
-            gm, am = gs_k[mi], acts_k[mi]
-            om, cm = gm.shape[2], am.shape[1]
-            s_full = np.matmul(gts_k[li], gm).reshape(n, ol * om)
-            t_full = _outer_products(al, am)
-            rr = (s_full.T @ t_full).reshape(ol, om, cl, cm).transpose(0, 2, 1, 3).reshape(ol * cl, om * cm)
-            jtj[s0:e0, s1:e1] = rr
-            jtj[s1:e1, s0:e0] = rr.T
-    return jtj, jtr, float(np.sum(r * r))
+    terms = gauss_newton_terms(layout, theta, x, y, single=single, cache=cache)
+    jtj = np.empty((layout.n_params, layout.n_params))
+    gauss_newton_blocks(layout, terms, layout.block_groups(1)[0], jtj)
+    return jtj, terms.jtr, terms.sse

@@ -165,3 +165,27 @@ def test_compiled_input_products_are_numpys_bit_for_bit(dtype) -> None:
     pos_o = layout.tri_index(10)[2]
     expected = r_tri[pos_o[:, :, None, None], pos[None, None, :, :]].transpose(0, 2, 1, 3).reshape(210, 210)
     np.testing.assert_array_equal(r_tri.take(layout.diagonal_block_index(10, 21)), expected)
+
+
+def test_block_groups_cover_every_block_once_and_rebuild_gauss_newton_bit_for_bit() -> None:
+    """The J^T J blocks split into groups for threads (an odd number of chunks on two threads): every
+    layer pair in exactly one group, the costliest (the first two layers' cross block) alone on two,
+    and the blocks built group by group are gauss_newton's, bit for bit."""
+    from reactive_dmp.training._mlp import gauss_newton_blocks, gauss_newton_terms
+
+    layout, theta, x, y = _setup(n=300, seed=7)
+    pairs = sorted((li, mi) for li in range(3) for mi in range(li, 3))
+    for workers in (1, 2, 3, 4, 10):
+        groups = layout.block_groups(workers)
+        assert len(groups) == min(workers, len(pairs))
+        assert sorted(p for g in groups for p in g) == pairs
+    assert [(0, 1)] in layout.block_groups(2)
+    for single in (True, False):
+        jtj, jtr, sse = gauss_newton(layout, theta, x, y, single=single)
+        terms = gauss_newton_terms(layout, theta, x, y, single=single)
+        rebuilt = np.full_like(jtj, np.nan)
+        for group in reversed(layout.block_groups(3)):  # in any order
+            gauss_newton_blocks(layout, terms, group, rebuilt)
+        np.testing.assert_array_equal(rebuilt, jtj)
+        np.testing.assert_array_equal(terms.jtr, jtr)
+        assert terms.sse == sse
