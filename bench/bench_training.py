@@ -197,9 +197,9 @@ def _end_to_end(figures: dict[str, float], quick: bool) -> None:
         name = "per setting" + (" (float64 Cholesky)" if label else "")
         figures[f"per_setting_model{label}_trainings"] = float(trainings[label])
         # per training: the comparison that does not hang on how many rounds each variant's nets drew
-        figures[f"per_setting_model{label}_s_per_training"] = sum(ts) / max(1, trainings[label])
+        each = figures[f"per_setting_model{label}_s_per_training"] = sum(ts) / max(1, trainings[label])
         print(f"   {name}: median {np.median(ts):.2f} s, max {np.max(ts):.2f} s, {sum(ts):.1f} s in all, "
-              f"{trainings[label]} trainings over {len(ts)} settings ({sum(ts) / max(1, trainings[label]):.2f} s each)")
+              f"{trainings[label]} trainings over {len(ts)} settings ({each:.2f} s each)")
     slowest = 0.0  # the target's figure: the slowest shape's model, on the default path
     for shape in ("sphere",) if quick else ("sphere", "cube", "cylinder"):
         demos = [d for k in range(n_multi) for d in generate_setting(shape, k, cfg.seed, n_demos)]

@@ -92,6 +92,10 @@ class Layout:
             self._cache[key] = np.ascontiguousarray(idx.transpose(0, 2, 1, 3).reshape(o * c, o * c))
         return self._cache[key]
 
+    @property
+    def block_pairs(self) -> list[tuple[int, int]]:
+        """The layer pairs (l, m), l <= m, of the ``J^T J`` blocks, row by row."""
+        return [(li, mi) for li in range(self.n_layers) for mi in range(li, self.n_layers)]
 
     def block_groups(self, workers: int) -> list[list[tuple[int, int]]]:
         """The layer pairs (l <= m) of the ``J^T J`` blocks in at most ``workers`` groups of about equal
@@ -100,7 +104,7 @@ class Layout:
         if key not in self._cache:
             sizes = [(o, i + 1) for i, o in zip(self.layer_sizes[:-1], self.layer_sizes[1:], strict=True)]
 
-            def cost(pair: tuple[int, int]) -> float:  # per row: the GEMM's products and its factors'
+            def cost(pair: tuple[int, int]) -> float:  # per row: the GEMM's products and its factors
                 (ol, cl), (om, cm) = sizes[pair[0]], sizes[pair[1]]
                 if pair[0] == pair[1]:  # upper triangles only
                     s, t = ol * (ol + 1) // 2, cl * (cl + 1) // 2
@@ -108,7 +112,7 @@ class Layout:
                     s, t = ol * om, cl * cm
                 return s * t + 8.0 * (s + t)
 
-            pairs = [(li, mi) for li in range(self.n_layers) for mi in range(li, self.n_layers)]
+            pairs = self.block_pairs
             groups: list[list[tuple[int, int]]] = [[] for _ in range(max(1, min(int(workers), len(pairs))))]
             loads = [0.0] * len(groups)
             for pair in sorted(pairs, key=cost, reverse=True):
@@ -338,5 +342,5 @@ def gauss_newton(layout: Layout, theta: NDArray[np.float64], x: NDArray[np.float
     """
     terms = gauss_newton_terms(layout, theta, x, y, single=single, cache=cache)
     jtj = np.empty((layout.n_params, layout.n_params))
-    gauss_newton_blocks(layout, terms, layout.block_groups(1)[0], jtj)
+    gauss_newton_blocks(layout, terms, layout.block_pairs, jtj)
     return jtj, terms.jtr, terms.sse

@@ -137,11 +137,13 @@ def _normal_equations(layout: Layout, theta: NDArray, x: NDArray, y: NDArray,
     size = -(-n // n_chunks)  # equal chunks: 4148 rows -> 2 x 2074, not 4096 + 52
     bounds = [(s, min(n, s + size)) for s in range(0, n, size)]
 
+    def cache_of(se: tuple[int, int]) -> dict | None:
+        return None if caches is None else caches.setdefault(se, {})
+
     def chunk(se: tuple[int, int]) -> tuple[NDArray, NDArray, float]:
         s, e = se
         if jacobian != "explicit":
-            cache = None if caches is None else caches.setdefault(se, {})
-            return gauss_newton(layout, theta, x[s:e], y[s:e], single=single, cache=cache)
+            return gauss_newton(layout, theta, x[s:e], y[s:e], single=single, cache=cache_of(se))
         jb = np.empty((e - s, y.shape[1], p))
         r = (jacobian_into(layout, theta, x[s:e], jb) - y[s:e]).reshape(-1)
         j2 = jb.reshape(-1, p)
@@ -150,8 +152,7 @@ def _normal_equations(layout: Layout, theta: NDArray, x: NDArray, y: NDArray,
     if pool is not None and jacobian != "explicit":
         def terms(se: tuple[int, int]) -> GaussNewtonTerms:
             s, e = se
-            cache = None if caches is None else caches.setdefault(se, {})
-            return gauss_newton_terms(layout, theta, x[s:e], y[s:e], single=single, cache=cache)
+            return gauss_newton_terms(layout, theta, x[s:e], y[s:e], single=single, cache=cache_of(se))
 
         chunk_terms = list(pool.map(terms, bounds))
         jtjs = [np.empty((p, p)) for _ in bounds]
@@ -199,6 +200,10 @@ class _Steps:
         self.jtj32 = jtj.astype(np.float32) if single else None  # one cast an epoch, not one per mu tried
         self.limit = REFINED_RESIDUAL * float(np.linalg.norm(jtr))
 
+    def _residual(self, step: NDArray, mu: float) -> NDArray:
+        """``J^T r - (J^T J + mu I) step`` in float64."""
+        return self.jtr - (self.jtj @ step + mu * step)
+
     def _solve32(self, chol: NDArray, rhs: NDArray) -> NDArray:
         half = solve_triangular(chol, rhs.astype(np.float32), lower=True, check_finite=False)
         return solve_triangular(chol, half, lower=True, trans=1, check_finite=False).astype(np.float64)
@@ -215,9 +220,9 @@ class _Steps:
                     chol = None
                 if chol is not None:
                     step = self._solve32(chol, self.jtr)
-                    step += self._solve32(chol, self.jtr - (self.jtj @ step + mu * step))
+                    step += self._solve32(chol, self._residual(step, mu))
                     # an ill-conditioned system (cond >~ 1e6) leaves the refined step inaccurate: float64's
-                    if np.linalg.norm(self.jtr - (self.jtj @ step + mu * step)) <= self.limit:
+                    if np.linalg.norm(self._residual(step, mu)) <= self.limit:
                         return step
         # J^T J + mu I is symmetric positive definite: Cholesky, half the flops of the LU in
         # np.linalg.solve. The float64 factorisation is numpy's LAPACK, not scipy's: scipy's (3 against
