@@ -8,14 +8,19 @@ two are interchangeable in :func:`reactive_dmp.training.train_coupling_network`.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 from numpy.typing import NDArray
 
-from ..torch_nets import MinMaxMLPModule
 from ._mlp import Layout
 from .lm import EpochCallback, FitHistory
+
+if TYPE_CHECKING:
+    from ..torch_nets import MinMaxMLPModule
+
+# torch is imported where Adam runs, not with this module: ``reactive_dmp.training`` imports it, and
+# every LM training (a service's retraining worker, a CLI run) would wait ~2 s for torch it never uses.
 
 
 @dataclass
@@ -27,6 +32,10 @@ class AdamConfig:
 
 
 def _module_from_theta(layout: Layout, theta: NDArray[np.float64]) -> MinMaxMLPModule:
+    import torch
+
+    from ..torch_nets import MinMaxMLPModule
+
     m = MinMaxMLPModule(list(layout.layer_sizes), output_activation=layout.output_activation)
     ws, bs = layout.unpack(theta)
     with torch.no_grad():
@@ -55,6 +64,8 @@ def train_adam(
 
     ``rng`` shuffles the minibatches (unused for full batch), so a seed fixes the result.
     """
+    import torch
+
     cfg = config or AdamConfig()
     rng = rng if rng is not None else np.random.default_rng(0)
     m = _module_from_theta(layout, theta0)

@@ -135,20 +135,25 @@ def split_indices(n: int, fractions: tuple[float, ...], rng: np.random.Generator
 
 
 @contextlib.contextmanager
-def _threads(n: int | None) -> Iterator[None]:
+def _threads(n: int | None, torch_too: bool) -> Iterator[None]:
+    """BLAS (and, for Adam, torch) limited to ``n`` threads; torch is not imported for LM (~1.5 s)."""
     if n is None:
         yield
         return
-    import torch
     from threadpoolctl import threadpool_limits
 
-    old = torch.get_num_threads()
-    torch.set_num_threads(int(n))
+    torch = None
+    if torch_too:
+        import torch
+
+        old = torch.get_num_threads()
+        torch.set_num_threads(int(n))
     try:
         with threadpool_limits(limits=int(n)):
             yield
     finally:
-        torch.set_num_threads(old)
+        if torch is not None:
+            torch.set_num_threads(old)
 
 
 def _lm_options(lm_config: LMConfig | dict[str, Any] | None) -> dict[str, Any]:
@@ -290,7 +295,7 @@ def train_coupling_network(
     runs: list[tuple[MinMaxMLP, Any, NDArray, NDArray]] = []
     kept: int | None = None
     try:
-        with _threads(num_threads):
+        with _threads(num_threads, torch_too=algorithm == "adam"):
             for r in range(restarts):
                 if cancel is not None and cancel():
                     raise TrainingCancelled(f"training cancelled before restart {r}")

@@ -129,6 +129,26 @@ def test_lm_threads_give_the_same_training_bit_for_bit() -> None:
     assert abs(mse - sse / (n_fit * 3)) < 1e-12
 
 
+@pytest.mark.parametrize("n", [2 * 4096 + 1, 4 * 4096 + 777])
+def test_chunked_mse_on_threads_is_the_whole_sets_bit_for_bit(n) -> None:
+    """The LM's trial, validation and test MSEs run their forward pass chunk by chunk on the pool's
+    threads: every chunk is computed (a skipped one would leave the buffer's garbage in the sum) and the
+    MSE is the one-pass forward's exactly, so the pool cannot change a training."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from reactive_dmp.training._mlp import forward
+    from reactive_dmp.training.lm import _chunk_bounds, _mse
+
+    layout, theta, x, _ = _setup(n=n, seed=5)
+    y = np.tanh(x[:, :3] - x[:, 3:6])
+    bounds = _chunk_bounds(n)
+    assert len(bounds) >= 3 and bounds[0][0] == 0 and bounds[-1][1] == n
+    assert all(a[1] == b[0] for a, b in zip(bounds[:-1], bounds[1:], strict=True))
+    d = forward(layout, theta, x) - y
+    with ThreadPoolExecutor(2) as pool:
+        assert _mse(layout, theta, x, y, pool) == float(np.mean(d * d)) == _mse(layout, theta, x, y)
+
+
 def test_training_reuses_freed_memory_instead_of_faulting_it_in_each_epoch() -> None:
     """``train_lm`` keeps glibc from returning the epochs' large temporaries to the kernel
     (``reactive_dmp._memory``): the normal equations of a 12,000-row fit set then page-fault a small

@@ -169,3 +169,18 @@ def test_small_dataset_trains(real_xy) -> None:
     X, Y = real_xy
     r = train_coupling_network(X[:10], Y[:10], restarts=1, max_epochs=5)
     assert np.all(np.isfinite(r.nmse_train))
+
+
+def test_lm_training_does_not_import_torch() -> None:
+    """torch is Adam's alone: a fresh process that trains with LM (the service's retraining worker, a CLI
+    run) imports the training and learning modules without it (it took ~1.5 s of every such start)."""
+    import subprocess
+    import sys
+
+    code = ("import sys, numpy as np; from reactive_dmp.training import train_coupling_network; "
+            "import reactive_dmp.learning, reactive_dmp.training.unroll_tuning; "
+            "r = np.random.default_rng(0); x = r.uniform(-1, 1, (60, 17)); "
+            "train_coupling_network(x, np.tanh(x[:, :3]), restarts=1, max_epochs=3); "
+            "print('torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    assert out.stdout.strip() == "False", out.stdout + out.stderr
