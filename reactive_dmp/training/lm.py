@@ -121,13 +121,14 @@ def _chunk_bounds(n: int) -> list[tuple[int, int]]:
 
 
 def _mse(layout: Layout, theta: NDArray, x: NDArray, y: NDArray, pool: ThreadPoolExecutor | None = None) -> float:
-    """The MSE of the net on (x, y). With ``pool``, the forward pass of each of :func:`_chunk_bounds`'s
-    chunks runs on its threads; a row's output does not depend on the rows beside it in the product (it
-    did not in any split tried: 4,097-35,011 rows in 2-9 chunks), so the MSE is the same bit for bit."""
+    """The MSE of the net on (x, y), its forward pass chunk by chunk (:func:`_chunk_bounds`), on ``pool``'s
+    threads where given: the same chunks either way, so the MSE does not depend on the threads. (It is
+    also the one-pass forward's, bit for bit, wherever a row's output does not depend on the rows beside
+    it in BLAS's product, as on this machine in every split tried: 4,097-35,011 rows in 2-9 chunks.)"""
     if x.shape[0] == 0:
         return float("nan")
     bounds = _chunk_bounds(x.shape[0])
-    if pool is None or len(bounds) < 2:
+    if len(bounds) == 1:
         d = forward(layout, theta, x) - y
     else:
         out = np.empty(y.shape)
@@ -135,7 +136,7 @@ def _mse(layout: Layout, theta: NDArray, x: NDArray, y: NDArray, pool: ThreadPoo
         def part(se: tuple[int, int]) -> None:
             out[se[0]:se[1]] = forward(layout, theta, x[se[0]:se[1]])
 
-        list(pool.map(part, bounds))
+        list(pool.map(part, bounds) if pool is not None else map(part, bounds))
         d = out - y
     return float(np.mean(d * d))
 
