@@ -20,7 +20,7 @@ if TYPE_CHECKING:
     from ..torch_nets import MinMaxMLPModule
 
 # torch is imported where Adam runs, not with this module: ``reactive_dmp.training`` imports it, and
-# every LM training (a service's retraining worker, a CLI run) would wait ~2 s for torch it never uses.
+# every LM training (a service's retraining worker, a CLI run) would wait ~1.5 s for torch it never uses.
 
 
 @dataclass

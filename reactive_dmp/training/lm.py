@@ -289,7 +289,7 @@ def train_lm(
     mu = cfg.mu
     # no more threads than chunks: one chunk's blocks on two threads took 16.9 against 14.9 ms (1,400
     # rows; this VM's two vCPUs gain little from a second thread on work that size)
-    n_threads = min(cfg.threads or _available_cpus(), -(-x_train.shape[0] // JACOBIAN_CHUNK))
+    n_threads = min(cfg.threads or _available_cpus(), max(1, len(_chunk_bounds(x_train.shape[0]))))
     pooled = ThreadPoolExecutor(n_threads, thread_name_prefix="lm") if n_threads > 1 else contextlib.nullcontext()
     caches: dict[tuple[int, int], dict] = {}  # the fit set is fixed: its chunks' first-layer terms once
     one_thread = _one_blas_thread() if cfg.float32_cholesky else contextlib.nullcontext

@@ -142,7 +142,6 @@ def _threads(n: int | None, torch_too: bool) -> Iterator[None]:
         return
     from threadpoolctl import threadpool_limits
 
-    torch = None
     if torch_too:
         import torch
 
@@ -152,7 +151,7 @@ def _threads(n: int | None, torch_too: bool) -> Iterator[None]:
         with threadpool_limits(limits=int(n)):
             yield
     finally:
-        if torch is not None:
+        if torch_too:
             torch.set_num_threads(old)
 
 
