@@ -216,8 +216,8 @@ class _Steps:
     Cholesky. ``single``: the factor in float32 and one refinement step against the float64 system
     (:class:`LMConfig`, ``float32_cholesky``), float64's factor where that is not accurate."""
 
-    def __init__(self, jtj: NDArray, jtr: NDArray, eye: NDArray, single: bool, one_thread: Callable[[], Any]) -> None:
-        self.jtj, self.jtr, self.eye, self.one_thread = jtj, jtr, eye, one_thread
+    def __init__(self, jtj: NDArray, jtr: NDArray, single: bool, one_thread: Callable[[], Any]) -> None:
+        self.jtj, self.jtr, self.one_thread = jtj, jtr, one_thread
         self.jtj32 = jtj.astype(np.float32) if single else None  # one cast an epoch, not one per mu tried
         self.limit = REFINED_RESIDUAL * float(np.linalg.norm(jtr))
 
@@ -250,7 +250,12 @@ class _Steps:
         # 6 ms single-threaded) gives other last bits, and so would every net trained with float64 steps.
         # (Factorising the next mu beside this one on a second thread, the same numbers, was 10 % slower
         # when this VM was quiet.)
-        chol = np.linalg.cholesky(self.jtj + mu * self.eye)
+        # The system is given transposed, an F-ordered view of the same (exactly symmetric) numbers: numpy
+        # copies it for LAPACK column by column, contiguous reads instead of strided ones (~1 ms of ~6 here;
+        # the same factor bit for bit). mu on the diagonal in place: jtj + mu * eye without the temporaries.
+        a = self.jtj.copy()
+        a.flat[:: a.shape[0] + 1] += mu
+        chol = np.linalg.cholesky(a.T)
         step = solve_triangular(chol, self.jtr, lower=True, check_finite=False)
         return solve_triangular(chol.T, step, lower=False, check_finite=False)
 
@@ -281,7 +286,6 @@ def train_lm(
     cfg = config or LMConfig()
     retain_freed_memory()  # the epochs' large temporaries are reused, not faulted in afresh (see _memory)
     theta = np.array(theta0, dtype=float, copy=True)
-    eye = np.eye(layout.n_params)
     has_test = x_test is not None and y_test is not None and x_test.shape[0] > 0
     if cfg.jacobian not in ("kron", "explicit"):
         raise ValueError(f"jacobian must be 'kron' or 'explicit', got {cfg.jacobian!r}")
@@ -319,7 +323,7 @@ def train_lm(
                 break
             epoch += 1
             accepted = False
-            steps = _Steps(jtj, jtr, eye, cfg.float32_cholesky, one_thread)
+            steps = _Steps(jtj, jtr, cfg.float32_cholesky, one_thread)
             while mu <= cfg.mu_max:
                 # Where rounding leaves it not positive definite (mu ~ 0), mu grows as for a failed step.
                 try:

@@ -368,6 +368,7 @@ def _scene_loss_and_gradient(s, pts, n_pts, centroid, x_max, beyond, sph_c, sph_
     lam_pre = np.zeros(width)
     lam_act = np.zeros(width)
     lam_f = np.zeros(width)
+    lam_ct = np.empty(3)  # written in full at each step before it is read
     for i in range(n - 1, -1, -1):
         if i == i_min and short > 0.0 and weights[s, 1] != 0.0:  # d_n at the state after step i
             yn = np.empty(3)
@@ -386,7 +387,6 @@ def _scene_loss_and_gradient(s, pts, n_pts, centroid, x_max, beyond, sph_c, sph_
             lam_y[0] += k * g0
             lam_y[1] += k * g1
             lam_y[2] += k * g2
-        lam_ct = np.empty(3)
         for a in range(3):
             lam_ynew = lam_y[a] - lam_z[a] * dt * tr * alpha_z * beta_z
             lam_ct[a] = lam_z[a] * dt * tr
@@ -466,33 +466,45 @@ def _surface_distance(kind, c, rot, dims, pts, n_pts, p0, p1, p2):
         if d == 0.0:
             return -dims[0], 0.0, 0.0, 0.0
         return d - dims[0], r0 / d, r1 / d, r2 / d
-    q = np.empty(3)  # the point in the obstacle's own frame: rot^T (p - c)
-    for a in range(3):
-        q[a] = rot[0, a] * r0 + rot[1, a] * r1 + rot[2, a] * r2
-    gq = np.zeros(3)
+    # scalars, not 3-arrays: this runs at every step of every scene, and a numba array is a heap
+    # allocation (the tuning's unroll took ~1.4x as long with them)
+    q0 = rot[0, 0] * r0 + rot[1, 0] * r1 + rot[2, 0] * r2  # the point in the obstacle's own frame: rot^T (p - c)
+    q1 = rot[0, 1] * r0 + rot[1, 1] * r1 + rot[2, 1] * r2
+    q2 = rot[0, 2] * r0 + rot[1, 2] * r1 + rot[2, 2] * r2
+    g0 = g1 = g2 = 0.0
     if kind == SURFACE_BOX:
-        e = np.empty(3)
-        for a in range(3):
-            e[a] = abs(q[a]) - dims[a]
-        worst = 0
-        for a in range(1, 3):
-            if e[a] > e[worst]:
-                worst = a
-        if e[worst] > 0.0:  # outside: the distance to the nearest point of the box
+        e0, e1, e2 = abs(q0) - dims[0], abs(q1) - dims[1], abs(q2) - dims[2]
+        worst, e_worst = 0, e0
+        if e1 > e_worst:
+            worst, e_worst = 1, e1
+        if e2 > e_worst:
+            worst, e_worst = 2, e2
+        if e_worst > 0.0:  # outside: the distance to the nearest point of the box
             sq = 0.0
-            for a in range(3):
-                if e[a] > 0.0:
-                    sq += e[a] * e[a]
+            if e0 > 0.0:
+                sq += e0 * e0
+            if e1 > 0.0:
+                sq += e1 * e1
+            if e2 > 0.0:
+                sq += e2 * e2
             d = math.sqrt(sq)
-            for a in range(3):
-                if e[a] > 0.0:
-                    gq[a] = math.copysign(e[a] / d, q[a])
+            if e0 > 0.0:
+                g0 = math.copysign(e0 / d, q0)
+            if e1 > 0.0:
+                g1 = math.copysign(e1 / d, q1)
+            if e2 > 0.0:
+                g2 = math.copysign(e2 / d, q2)
         else:  # inside: the nearest face
-            d = e[worst]
-            gq[worst] = math.copysign(1.0, q[worst])
+            d = e_worst
+            if worst == 0:
+                g0 = math.copysign(1.0, q0)
+            elif worst == 1:
+                g1 = math.copysign(1.0, q1)
+            else:
+                g2 = math.copysign(1.0, q2)
     else:  # SURFACE_CYLINDER: radius dims[0], half height dims[1], along its own z
-        rho = math.sqrt(q[0] * q[0] + q[1] * q[1])
-        er, ea = rho - dims[0], abs(q[2]) - dims[1]
+        rho = math.sqrt(q0 * q0 + q1 * q1)
+        er, ea = rho - dims[0], abs(q2) - dims[1]
         gr = ga = 0.0
         if er > 0.0 or ea > 0.0:
             mr, ma = max(er, 0.0), max(ea, 0.0)
@@ -503,12 +515,12 @@ def _surface_distance(kind, c, rot, dims, pts, n_pts, p0, p1, p2):
         else:
             d, ga = ea, 1.0
         if rho > 0.0:
-            gq[0], gq[1] = gr * q[0] / rho, gr * q[1] / rho
-        gq[2] = math.copysign(ga, q[2])
-    # back to the local frame: rot gq
-    return (d, rot[0, 0] * gq[0] + rot[0, 1] * gq[1] + rot[0, 2] * gq[2],
-            rot[1, 0] * gq[0] + rot[1, 1] * gq[1] + rot[1, 2] * gq[2],
-            rot[2, 0] * gq[0] + rot[2, 1] * gq[1] + rot[2, 2] * gq[2])
+            g0, g1 = gr * q0 / rho, gr * q1 / rho
+        g2 = math.copysign(ga, q2)
+    # back to the local frame: rot g
+    return (d, rot[0, 0] * g0 + rot[0, 1] * g1 + rot[0, 2] * g2,
+            rot[1, 0] * g0 + rot[1, 1] * g1 + rot[1, 2] * g2,
+            rot[2, 0] * g0 + rot[2, 1] * g1 + rot[2, 2] * g2)
 
 
 def _with_theta(params: MinMaxMLP, layout: Layout, theta: NDArray[np.float64]) -> MinMaxMLP:

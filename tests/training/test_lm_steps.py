@@ -4,14 +4,22 @@ that is not accurate, on one BLAS thread."""
 from __future__ import annotations
 
 import contextlib
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
-from scipy.linalg import cho_factor
+from scipy.linalg import cho_factor, solve_triangular
 from threadpoolctl import ThreadpoolController, threadpool_limits
 
 from reactive_dmp.training._mlp import Layout, gauss_newton, init_theta
-from reactive_dmp.training.lm import REFINED_RESIDUAL, LMConfig, _one_blas_thread, _Steps, train_lm
+from reactive_dmp.training.lm import (
+    REFINED_RESIDUAL,
+    LMConfig,
+    _normal_equations,
+    _one_blas_thread,
+    _Steps,
+    train_lm,
+)
 
 
 def _system(n: int = 600, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -25,14 +33,34 @@ def _system(n: int = 600, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _float64_step(jtj: np.ndarray, jtr: np.ndarray, mu: float) -> np.ndarray:
-    return _Steps(jtj, jtr, np.eye(jtj.shape[0]), False, contextlib.nullcontext)(mu)
+    return _Steps(jtj, jtr, False, contextlib.nullcontext)(mu)
+
+
+def test_float64_step_is_numpys_factor_of_the_damped_system_bit_for_bit() -> None:
+    """The float64 path hands numpy the system transposed (contiguous copies for LAPACK) and adds mu in
+    place: that gives the factor of ``jtj + mu I`` bit for bit only because the normal equations are
+    exactly symmetric, as built (pooled or not, over several chunks)."""
+    layout = Layout((17, 20, 10, 3))
+    rng = np.random.default_rng(8)
+    x = rng.uniform(-1, 1, (9000, 17))
+    y = np.tanh(x[:, :3] - x[:, 3:6] * x[:, 6:9])
+    theta = init_theta(layout, rng)
+    with ThreadPoolExecutor(2) as pool:
+        for kwargs in ({}, {"pool": pool, "workers": 2}):
+            jtj, jtr, _ = _normal_equations(layout, theta, x, y, "kron", True, **kwargs)
+            np.testing.assert_array_equal(jtj, jtj.T)
+    for mu in (1e-3, 1e-1, 1.0, 10.0):  # (scipy's LAPACK gives other last bits for some of these)
+        chol = np.linalg.cholesky(jtj + mu * np.eye(jtj.shape[0]))
+        half = solve_triangular(chol, jtr, lower=True, check_finite=False)
+        expected = solve_triangular(chol.T, half, lower=False, check_finite=False)
+        np.testing.assert_array_equal(_float64_step(jtj, jtr, mu), expected)
 
 
 @pytest.mark.parametrize("mu", [1e-1, 1.0, 10.0])
 def test_float32_factor_gives_the_float64_step(mu: float) -> None:
     jtj, jtr = _system()
     eye = np.eye(jtj.shape[0])
-    step = _Steps(jtj, jtr, eye, True, contextlib.nullcontext)(mu)
+    step = _Steps(jtj, jtr, True, contextlib.nullcontext)(mu)
     exact = np.linalg.solve(jtj + mu * eye, jtr)
     assert step.dtype == np.float64
     assert np.linalg.norm(step - exact) <= 1e-5 * np.linalg.norm(exact)
@@ -48,7 +76,7 @@ def test_ill_conditioned_or_indefinite_float32_systems_fall_back_to_float64() ->
     j = rng.standard_normal((40, 200))  # rank 40 of 200
     jtj, jtr = j.T @ j, j.T @ rng.standard_normal(40)
     for mu in (1e-9, 1e-6):
-        step = _Steps(jtj, jtr, np.eye(200), True, contextlib.nullcontext)(mu)
+        step = _Steps(jtj, jtr, True, contextlib.nullcontext)(mu)
         np.testing.assert_array_equal(step, _float64_step(jtj, jtr, mu))
     # positive definite in float32 too, but cond 1e6: the float32 factor exists, its step is too far off
     q, _ = np.linalg.qr(rng.standard_normal((100, 100)))
@@ -56,10 +84,10 @@ def test_ill_conditioned_or_indefinite_float32_systems_fall_back_to_float64() ->
     a = (a + a.T) / 2
     b = rng.standard_normal(100)
     cho_factor(a.astype(np.float32), lower=True)  # does not raise
-    step = _Steps(a, b, np.eye(100), True, contextlib.nullcontext)(0.0)
+    step = _Steps(a, b, True, contextlib.nullcontext)(0.0)
     np.testing.assert_array_equal(step, _float64_step(a, b, 0.0))
     with pytest.raises(np.linalg.LinAlgError):  # not positive definite in float64 either: LM raises mu
-        _Steps(-np.eye(5), np.ones(5), np.eye(5), True, contextlib.nullcontext)(0.0)
+        _Steps(-np.eye(5), np.ones(5), True, contextlib.nullcontext)(0.0)
 
 
 def test_factorisations_run_on_one_blas_thread_and_restore_the_callers() -> None:
