@@ -146,6 +146,8 @@ def run(quick: bool = False, repeats: int = 5) -> dict[str, float]:
     if not quick:
         _comparisons(layout, theta, xs, ys, jbuf, reps)
         _retained_memory(figures)
+        _block_groups(figures)
+        _float64_step(figures)
     _rai(figures, reps)
     _end_to_end(figures, quick)
     return figures
@@ -319,6 +321,90 @@ def _retained_memory(figures: dict[str, float]) -> None:
         print(f"   {mode:9s}: median {ms:.0f} ms per call ({each}), {faults:.0f} page faults per call")
         figures[f"normal_equations_30k_{mode}_ms"] = ms
         figures[f"normal_equations_30k_{mode}_faults"] = faults
+
+
+def _block_groups(figures: dict[str, float]) -> None:
+    """Side by side, alternating in one process: the pooled normal equations of the cube multi-setting
+    model's fit sets (4-6 chunks) on two threads, with the J^T J blocks grouped for the threads by the
+    cost model before (:data:`~reactive_dmp.training._mlp.FACTOR_COST` 8: the first two layers' cross
+    block alone) and now. The same numbers either way (checked)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from threadpoolctl import threadpool_limits
+
+    import reactive_dmp.training._mlp as mlp
+    from reactive_dmp.training.lm import _normal_equations
+
+    print("\n2c. normal equations on two threads, the J^T J blocks grouped by the cost model before "
+          "(FACTOR_COST 8) and now")
+    now = Layout((17, 20, 10, 3))
+    kept, mlp.FACTOR_COST = mlp.FACTOR_COST, 8.0
+    try:
+        before = Layout((17, 20, 10, 3))
+        before.block_groups(2)  # cached on the layout
+    finally:
+        mlp.FACTOR_COST = kept
+    print(f"   groups before {before.block_groups(2)}, now {now.block_groups(2)}")
+    rng = np.random.default_rng(1)
+    theta = init_theta(now, rng)
+    with threadpool_limits(1), ThreadPoolExecutor(2) as pool:
+        for rows in (13930, 17452, 24498):
+            x, y = rng.uniform(-1, 1, (rows, 17)), rng.uniform(-1, 1, (rows, 3))
+            caches: dict[str, dict] = {"before": {}, "now": {}}
+            layouts = {"before": before, "now": now}
+            out = {k: _normal_equations(lay, theta, x, y, "kron", True, pool, caches[k], 2)
+                   for k, lay in layouts.items()}
+            same = all(np.array_equal(a, b) for a, b in zip(out["before"], out["now"], strict=True))
+            times: dict[str, list[float]] = {k: [] for k in layouts}
+            for _ in range(10):
+                for k, lay in layouts.items():
+                    t0 = time.perf_counter()
+                    _normal_equations(lay, theta, x, y, "kron", True, pool, caches[k], 2)
+                    times[k].append(time.perf_counter() - t0)
+            med = {k: statistics.median(v) * 1e3 for k, v in times.items()}
+            print(f"   {rows} rows: before median {med['before']:.1f} ms (min {min(times['before']) * 1e3:.1f}), now "
+                  f"{med['now']:.1f} ms (min {min(times['now']) * 1e3:.1f}); the same numbers: {same}")
+            for k in layouts:
+                figures[f"normal_equations_{rows}_groups_{k}_ms"] = med[k]
+
+
+def _float64_step(figures: dict[str, float]) -> None:
+    """Side by side, alternating: the LM's float64 step as before (``np.linalg.cholesky(jtj + mu * eye)``)
+    and now (the system transposed, mu added in place: :class:`reactive_dmp.training.lm._Steps`), the
+    same step bit for bit (checked), on a 603-parameter system, one BLAS thread."""
+    import contextlib
+
+    from scipy.linalg import solve_triangular
+    from threadpoolctl import threadpool_limits
+
+    from reactive_dmp.training.lm import _Steps
+
+    layout = Layout((17, 20, 10, 3))
+    rng = np.random.default_rng(2)
+    x = rng.uniform(-1, 1, (4000, 17))
+    jtj, jtr, _ = gauss_newton(layout, init_theta(layout, rng), x, np.tanh(x[:, :3] - x[:, 3:6] * x[:, 6:9]),
+                               single=True)
+    eye = np.eye(layout.n_params)
+
+    def before(mu: float) -> np.ndarray:
+        chol = np.linalg.cholesky(jtj + mu * eye)
+        half = solve_triangular(chol, jtr, lower=True, check_finite=False)
+        return solve_triangular(chol.T, half, lower=False, check_finite=False)
+
+    steps = _Steps(jtj, jtr, False, contextlib.nullcontext)
+    times: dict[str, list[float]] = {"before": [], "now": []}
+    with threadpool_limits(1):
+        same = all(np.array_equal(before(mu), steps(mu)) for mu in (1e-3, 1e-1, 10.0))
+        for _ in range(30):
+            for k, fn in (("before", before), ("now", steps)):
+                t0 = time.perf_counter()
+                fn(1e-2)
+                times[k].append(time.perf_counter() - t0)
+    med = {k: statistics.median(v) * 1e3 for k, v in times.items()}
+    print(f"\n2d. LM float64 step, {layout.n_params} parameters, one BLAS thread: before median "
+          f"{med['before']:.2f} ms, now {med['now']:.2f} ms; the same step: {same}")
+    for k, v in med.items():
+        figures[f"lm_float64_step_{k}_ms"] = v
 
 
 def _rai(figures: dict[str, float], reps: int) -> None:

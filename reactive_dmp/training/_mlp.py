@@ -32,6 +32,14 @@ from .._jit import jit
 INIT_METHODS = ("nguyen_widrow", "torch")
 
 
+#: What one element of a ``J^T J`` block's factors S and T costs to build (their batched products,
+#: gathers and casts), in multiply-adds of the block's float32 GEMM (~110 GFlop/s here, the factors far
+#: below): fitted to the six blocks of the 603-parameter net timed one by one (3,500 rows, one thread;
+#: 0.7-9.6 ms, the fit within 0.6 ms of each). With 8, the value before, the cross block of the first two
+#: layers went alone to one of two threads: 9.6 against 17.2 ms of blocks a chunk.
+FACTOR_COST = 150.0
+
+
 @dataclass(frozen=True)
 class Layout:
     """Where each layer's ``[W | b]`` lives in the flat parameter vector."""
@@ -97,28 +105,32 @@ class Layout:
         """The layer pairs (l, m), l <= m, of the ``J^T J`` blocks, row by row."""
         return [(li, mi) for li in range(self.n_layers) for mi in range(li, self.n_layers)]
 
+    def block_cost(self, pair: tuple[int, int]) -> float:
+        """The modelled time per row to build the (l, m) block of ``J^T J`` (l <= m), in multiply-adds of
+        its GEMM: the GEMM's products plus :data:`FACTOR_COST` per element of its factors S (for a
+        diagonal block the full o x o product, before its triangle is taken) and T."""
+        sizes = [(o, i + 1) for i, o in zip(self.layer_sizes[:-1], self.layer_sizes[1:], strict=True)]
+        (ol, cl), (om, cm) = sizes[pair[0]], sizes[pair[1]]
+        if pair[0] == pair[1]:  # upper triangles only
+            s, t, s_built = ol * (ol + 1) // 2, cl * (cl + 1) // 2, ol * ol
+        else:
+            s, t = ol * om, cl * cm
+            s_built = s
+        return s * t + FACTOR_COST * (s_built + t)
+
     def block_groups(self, workers: int) -> list[list[tuple[int, int]]]:
         """The layer pairs (l <= m) of the ``J^T J`` blocks in at most ``workers`` groups of about equal
-        cost (largest first, each to the lightest group), for threads to build side by side."""
+        cost (:meth:`block_cost`; largest first, each to the lightest group), for threads to build side
+        by side."""
         key = ("groups", int(workers))
         if key not in self._cache:
-            sizes = [(o, i + 1) for i, o in zip(self.layer_sizes[:-1], self.layer_sizes[1:], strict=True)]
-
-            def cost(pair: tuple[int, int]) -> float:  # per row: the GEMM's products and its factors
-                (ol, cl), (om, cm) = sizes[pair[0]], sizes[pair[1]]
-                if pair[0] == pair[1]:  # upper triangles only
-                    s, t = ol * (ol + 1) // 2, cl * (cl + 1) // 2
-                else:
-                    s, t = ol * om, cl * cm
-                return s * t + 8.0 * (s + t)
-
             pairs = self.block_pairs
             groups: list[list[tuple[int, int]]] = [[] for _ in range(max(1, min(int(workers), len(pairs))))]
             loads = [0.0] * len(groups)
-            for pair in sorted(pairs, key=cost, reverse=True):
+            for pair in sorted(pairs, key=self.block_cost, reverse=True):
                 k = loads.index(min(loads))
                 groups[k].append(pair)
-                loads[k] += cost(pair)
+                loads[k] += self.block_cost(pair)
             self._cache[key] = [sorted(g) for g in groups]
         return self._cache[key]
 

@@ -189,8 +189,8 @@ def test_compiled_input_products_are_numpys_bit_for_bit(dtype) -> None:
 
 def test_block_groups_cover_every_block_once_and_rebuild_gauss_newton_bit_for_bit() -> None:
     """The J^T J blocks split into groups for threads (an odd number of chunks on two threads): every
-    layer pair in exactly one group, the costliest (the first two layers' cross block) alone on two,
-    and the blocks built group by group are gauss_newton's, bit for bit."""
+    layer pair in exactly one group, two groups within 10 % of each other's modelled cost, and the
+    blocks built group by group are gauss_newton's, bit for bit."""
     from reactive_dmp.training._mlp import gauss_newton_blocks, gauss_newton_terms
 
     layout, theta, x, y = _setup(n=300, seed=7)
@@ -199,7 +199,8 @@ def test_block_groups_cover_every_block_once_and_rebuild_gauss_newton_bit_for_bi
         groups = layout.block_groups(workers)
         assert len(groups) == min(workers, len(pairs))
         assert sorted(p for g in groups for p in g) == pairs
-    assert [(0, 1)] in layout.block_groups(2)
+    loads = sorted(sum(layout.block_cost(p) for p in g) for g in layout.block_groups(2))
+    assert loads[1] <= 1.1 * loads[0]
     for single in (True, False):
         jtj, jtr, sse = gauss_newton(layout, theta, x, y, single=single)
         terms = gauss_newton_terms(layout, theta, x, y, single=single)
