@@ -249,7 +249,8 @@ class _Steps:
         # np.linalg.solve. The float64 factorisation is numpy's LAPACK, not scipy's: scipy's (3 against
         # 6 ms single-threaded) gives other last bits, and so would every net trained with float64 steps.
         # (Factorising the next mu beside this one on a second thread, the same numbers, was 10 % slower
-        # when this VM was quiet.)
+        # when this VM was quiet; again no faster at e9f6f61, though two factorisations side by side take
+        # the time of one: the one not used holds a CPU from the trial MSE and the next normal equations.)
         # The system is given transposed, an F-ordered view of the same (exactly symmetric) numbers: numpy
         # copies it for LAPACK column by column, contiguous reads instead of strided ones (~1 ms of ~6 here;
         # the same factor bit for bit). mu on the diagonal in place: jtj + mu * eye without the temporaries.

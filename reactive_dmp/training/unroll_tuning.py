@@ -467,7 +467,7 @@ def _surface_distance(kind, c, rot, dims, pts, n_pts, p0, p1, p2):
             return -dims[0], 0.0, 0.0, 0.0
         return d - dims[0], r0 / d, r1 / d, r2 / d
     # scalars, not 3-arrays: this runs at every step of every scene, and a numba array is a heap
-    # allocation (the tuning's unroll took ~1.4x as long with them)
+    # allocation (with them a cube scene's unroll and adjoint took ~1.15x as long)
     q0 = rot[0, 0] * r0 + rot[1, 0] * r1 + rot[2, 0] * r2  # the point in the obstacle's own frame: rot^T (p - c)
     q1 = rot[0, 1] * r0 + rot[1, 1] * r1 + rot[2, 1] * r2
     q2 = rot[0, 2] * r0 + rot[1, 2] * r1 + rot[2, 2] * r2
