@@ -51,9 +51,11 @@ def _compile(args: argparse.Namespace) -> int:  # noqa: ARG001
     from .control import ControlLoop
     from .planning import warm_up_kernels
     from .robot import RobotModel
+    from .training.unroll_tuning import warm_up_training_kernels
 
     t0 = time.perf_counter()
     warm_up_kernels()
+    warm_up_training_kernels()
     for robot in (RobotModel.wam(), RobotModel.panda()):
         prim = _toy_primitive(robot)
         ControlLoop(robot, prim)  # builds and warms the IK, kinematics and clearance kernels

@@ -655,3 +655,34 @@ def tune_through_unroll(params: MinMaxMLP, primitive: Primitive, settings: Seque
     summary["kept_step"] = best[2]
     summary["score_kept"] = list(best[0])
     return (best[1] if best[1] is not None else params), summary
+
+
+def warm_up_training_kernels() -> None:
+    """Compile (or load from numba's cache) the kernels a training runs: the normal equations' input
+    products (float32 and float64) and the unroll tuning's loss and gradient, threaded and serial.
+    ``reactive-dmp compile`` (the Docker image's build) calls it beside the planning's
+    (:func:`reactive_dmp.planning.warm_up_kernels`), so that the first retraining of a fresh install does
+    not compile them. Cheap where the cache is filled."""
+    if not HAVE_NUMBA:
+        return
+    from ._mlp import gauss_newton, init_theta
+
+    rng = np.random.default_rng(0)
+    layout = Layout((17, 4, 3))
+    x, y = rng.uniform(-1, 1, (8, 17)), rng.uniform(-1, 1, (8, 3))
+    theta = init_theta(layout, rng)
+    for single in (True, False):
+        gauss_newton(layout, theta, x, y, single=single)
+    weights, biases = layout.unpack(theta)
+    net = MinMaxMLP([w.copy() for w in weights], [b.copy() for b in biases], np.zeros(17), np.ones(17), np.zeros(3),
+                    np.ones(3))
+    from ..dmp import DMPConfig
+
+    primitive = Primitive(np.zeros((3, DMPConfig().n_basis)), 0.1, np.zeros(3), np.array([0.1, 0.0, 0.0]))
+    cloud = np.array([[0.05, 0.01, 0.0], [0.05, -0.01, 0.0]])
+    batch = UnrollBatch(primitive, [cloud] * PARALLEL_MIN_SCENES, [0.1] * PARALLEL_MIN_SCENES,
+                        [Sphere(position=primitive.frame.points_to_world(cloud.mean(axis=0)), radius=0.01)]
+                        * PARALLEL_MIN_SCENES)
+    for parallel in (True, False):
+        unroll_loss(net, batch, PostProcessing(), goal_margin=0.0, clearance_margin=1.0, surface_margin=0.03,
+                    parallel=parallel)

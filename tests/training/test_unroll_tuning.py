@@ -480,3 +480,32 @@ def test_the_threaded_and_the_serial_kernel_agree(authors_primitive, authors_net
         # the two compilations of the adjoint may vectorise its sums differently (fastmath)
         np.testing.assert_allclose(t, s, rtol=0, atol=1e-12 * np.abs(s).max())
     assert np.abs(threaded["grad_weights"][0]).max() > 0
+
+
+def test_the_compile_command_warms_the_training_kernels_too():
+    """``reactive-dmp compile`` (run when the Docker image is built) compiles the training's kernels
+    beside the planning's: in a fresh process it leaves the normal equations' products and the tuning's
+    threaded and serial kernels compiled, so that the first retraining of an install compiles nothing
+    (~16 s otherwise)."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from reactive_dmp._jit import HAVE_NUMBA
+
+    if not HAVE_NUMBA:
+        pytest.skip("numba is not installed: nothing is compiled")
+    code = ("import contextlib, io, json\n"
+            "from reactive_dmp.cli import main\n"
+            "with contextlib.redirect_stdout(io.StringIO()):\n"
+            "    assert main(['compile']) == 0\n"
+            "from reactive_dmp.training import _mlp, unroll_tuning as ut\n"
+            "kernels = (_mlp._outer_rows, _mlp._outer_tri_rows, ut._loss_and_gradient_parallel,\n"
+            "           ut._loss_and_gradient_serial)\n"
+            "print(json.dumps([len(k.signatures) for k in kernels]))\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                          cwd=Path(__file__).resolve().parents[2])
+    counts = json.loads(done.stdout.strip().splitlines()[-1])
+    assert counts[0] >= 1 and counts[1] >= 2  # float32 and float64 products
+    assert counts[2] >= 1 and counts[3] >= 1
