@@ -17,9 +17,9 @@ RUN useradd --create-home --uid 10001 rdmp && mkdir -p /data "$NUMBA_CACHE_DIR" 
 USER rdmp
 # Compile the numba kernels into the image (else the first start compiles the planning's, 20-30 s, and
 # the first retraining the training's, ~16 s). Run from /app as the CMD runs: `python -m` puts the
-# working directory first on sys.path, so the container
-# imports /app's sources, and numba keys its cache by the source file (the console script would
-# compile the site-packages copy, which the server never imports).
+# working directory first on sys.path, so the container imports /app's sources, and numba keys its
+# cache by the source file (the console script would compile the site-packages copy, which the server
+# never imports).
 RUN python -m reactive_dmp.cli compile
 # Back to root for the entry point only: it gives /data to rdmp (a volume an older, root-run image
 # made holds root's files) and runs the command as rdmp (docker/entrypoint.sh).
