@@ -48,11 +48,11 @@ from numpy.typing import ArrayLike, NDArray
 from .._fused import _DOT_FASTMATH, _PARALLEL_LOCK, PARALLEL_MIN_SCENES, PackedNet, nearest_three
 from .._jit import HAVE_NUMBA, jit, prange
 from ..coupling import MinMaxMLP
-from ..dmp import Primitive, forcing_sequence, n_steps
+from ..dmp import DMPConfig, Primitive, forcing_sequence, n_steps
 from ..metrics import virtual_sphere
 from ..obstacles import Box, Cylinder, Obstacle, Sphere
 from ..postprocess import PostProcessing
-from ._mlp import Layout, _sensitivities
+from ._mlp import Layout, _sensitivities, gauss_newton, init_theta
 from ._mlp import forward as mlp_forward
 from .nn import TrainingCancelled
 
@@ -665,8 +665,6 @@ def warm_up_training_kernels() -> None:
     not compile them. Cheap where the cache is filled."""
     if not HAVE_NUMBA:
         return
-    from ._mlp import gauss_newton, init_theta
-
     rng = np.random.default_rng(0)
     layout = Layout((17, 4, 3))
     x, y = rng.uniform(-1, 1, (8, 17)), rng.uniform(-1, 1, (8, 3))
@@ -674,10 +672,7 @@ def warm_up_training_kernels() -> None:
     for single in (True, False):
         gauss_newton(layout, theta, x, y, single=single)
     weights, biases = layout.unpack(theta)
-    net = MinMaxMLP([w.copy() for w in weights], [b.copy() for b in biases], np.zeros(17), np.ones(17), np.zeros(3),
-                    np.ones(3))
-    from ..dmp import DMPConfig
-
+    net = MinMaxMLP(weights, biases, np.zeros(17), np.ones(17), np.zeros(3), np.ones(3))
     primitive = Primitive(np.zeros((3, DMPConfig().n_basis)), 0.1, np.zeros(3), np.array([0.1, 0.0, 0.0]))
     cloud = np.array([[0.05, 0.01, 0.0], [0.05, -0.01, 0.0]])
     batch = UnrollBatch(primitive, [cloud] * PARALLEL_MIN_SCENES, [0.1] * PARALLEL_MIN_SCENES,
