@@ -189,8 +189,9 @@ def test_compiled_input_products_are_numpys_bit_for_bit(dtype) -> None:
 
 def test_block_groups_cover_every_block_once_and_rebuild_gauss_newton_bit_for_bit() -> None:
     """The J^T J blocks split into groups for threads (an odd number of chunks on two threads): every
-    layer pair in exactly one group, two groups within 10 % of each other's modelled cost, and the
-    blocks built group by group are gauss_newton's, bit for bit."""
+    layer pair in exactly one group, two groups within 10 % of each other's modelled cost and split as
+    the blocks' measured times split them, and the blocks built group by group are gauss_newton's, bit
+    for bit."""
     from reactive_dmp.training._mlp import gauss_newton_blocks, gauss_newton_terms
 
     layout, theta, x, y = _setup(n=300, seed=7)
@@ -201,6 +202,9 @@ def test_block_groups_cover_every_block_once_and_rebuild_gauss_newton_bit_for_bi
         assert sorted(p for g in groups for p in g) == pairs
     loads = sorted(sum(layout.block_cost(p) for p in g) for g in layout.block_groups(2))
     assert loads[1] <= 1.1 * loads[0]
+    # as the blocks' measured times split them (13.0 / 13.8 ms a 3,500-row chunk); with the cost model
+    # before, the first two layers' cross block went alone to one thread (9.6 against 17.2 ms)
+    assert sorted(layout.block_groups(2)) == [[(0, 0), (1, 1), (1, 2)], [(0, 1), (0, 2), (2, 2)]]
     for single in (True, False):
         jtj, jtr, sse = gauss_newton(layout, theta, x, y, single=single)
         terms = gauss_newton_terms(layout, theta, x, y, single=single)
